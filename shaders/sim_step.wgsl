@@ -1,0 +1,189 @@
+// Reset and step of the batched grasp simulator (owner: src/sim/gpu.rs).
+// One invocation per env. Transliterates reset_env, grasp_success and step_env of
+// src/sim/model.rs. Prepended with common.wgsl.
+
+@group(0) @binding(3) var<storage, read> templates: array<Template>;
+@group(0) @binding(4) var<storage, read> actions: array<f32>;       // [N, 4]
+@group(0) @binding(5) var<storage, read_write> info: array<StepInfo>;
+// 0: keep, 1: next episode, 2: episode 0 with counters cleared. Cleared when consumed.
+@group(0) @binding(6) var<storage, read_write> reset_mask: array<u32>;
+
+fn reset_env(env: u32, episode: u32) {
+    let key = key_of(P, env, episode);
+    var st = states[env];
+    st.x = 0.0;
+    st.y = 0.0;
+    st.z = P.start_z;
+    st.phi = 0.0;
+    st.t = 0u;
+    st.episode = episode;
+    st.flags = 0u;
+    st.policy = P.policy;
+    if (P.policy == POLICY_MIXED) {
+        if (draw_unit(key, DRAW_POLICY + 14u) < P.expert_frac) {
+            st.policy = POLICY_EXPERT;
+        } else {
+            st.policy = POLICY_HEURISTIC;
+        }
+    }
+    states[env] = st;
+    for (var j = 0u; j < P.n_objects; j = j + 1u) {
+        let base = j * 32u;
+        let ti = min(u32(draw_unit(key, base) * f32(P.tmpl_count)), P.tmpl_count - 1u);
+        let tp = templates[P.tmpl_offset + ti];
+        var o: Object;
+        o.kind = tp.kind;
+        o.sa = draw_range(key, base + 1u, tp.min_a, tp.max_a);
+        o.sb = draw_range(key, base + 2u, tp.min_b, tp.max_b);
+        o.sc = draw_range(key, base + 3u, tp.min_c, tp.max_c);
+        o.yaw = draw_range(key, base + 4u, -PI, PI);
+        o.r = clamp(tp.r + draw_range(key, base + 5u, -0.08, 0.08), 0.0, 1.0);
+        o.g = clamp(tp.g + draw_range(key, base + 6u, -0.08, 0.08), 0.0, 1.0);
+        o.b = clamp(tp.b + draw_range(key, base + 7u, -0.08, 0.08), 0.0, 1.0);
+        if (o.kind == KIND_BOX) {
+            o.top = 2.0 * o.sc;
+            o.bound = sqrt(o.sa * o.sa + o.sb * o.sb);
+        } else if (o.kind == KIND_CYLINDER) {
+            o.top = 2.0 * o.sb;
+            o.bound = o.sa;
+        } else if (o.kind == KIND_SPHERE) {
+            o.top = 2.0 * o.sa;
+            o.bound = o.sa;
+        } else {
+            o.top = 2.0 * o.sa;
+            o.bound = o.sa + o.sb;
+        }
+        for (var k = 0u; k < 8u; k = k + 1u) {
+            o.x = draw_range(key, base + 8u + 2u * k, -P.spawn_half, P.spawn_half);
+            o.y = draw_range(key, base + 9u + 2u * k, -P.spawn_half, P.spawn_half);
+            var free = true;
+            for (var q = 0u; q < j; q = q + 1u) {
+                let other = objs[env * MAX_OBJECTS + q];
+                let dx = o.x - other.x;
+                let dy = o.y - other.y;
+                let rr = o.bound + other.bound + 0.005;
+                if (dx * dx + dy * dy < rr * rr) {
+                    free = false;
+                }
+            }
+            if (free) {
+                break;
+            }
+        }
+        objs[env * MAX_OBJECTS + j] = o;
+    }
+}
+
+fn grasp_success(env: u32, st: EnvState, slip_u: f32) -> bool {
+    let ux = cos(st.phi);
+    let uy = sin(st.phi);
+    let fo = finger_offset(P);
+    let sf = max(support(env, st.x + fo * ux, st.y + fo * uy, P.finger_r),
+                 support(env, st.x - fo * ux, st.y - fo * uy, P.finger_r));
+    if (sf > 1e-4 && sf >= st.z - 1e-4) {
+        return false;
+    }
+    var held = false;
+    for (var j = 0u; j < P.n_objects; j = j + 1u) {
+        let o = objs[env * MAX_OBJECTS + j];
+        let rx = o.x - st.x;
+        let ry = o.y - st.y;
+        let a = rx * ux + ry * uy;
+        let b = -rx * uy + ry * ux;
+        let e = half_extents(o, st.phi);
+        let fits = abs(a) + e.x <= 0.5 * P.opening;
+        let wide = 2.0 * e.x >= P.min_width;
+        let centred = abs(b) <= P.center_tol * e.y;
+        let deep = st.z <= o.top * (1.0 - P.depth_frac);
+        if (fits && wide && centred && deep) {
+            held = true;
+        }
+    }
+    return held && slip_u >= P.slip_prob;
+}
+
+@compute @workgroup_size(64)
+fn reset(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let env = gid.x;
+    if (env >= P.num_envs) {
+        return;
+    }
+    let m = reset_mask[env];
+    let st = states[env];
+    if (m == 2u) {
+        var fresh: EnvState;
+        states[env] = fresh;
+        reset_env(env, 0u);
+    } else if (m == 1u || (P.auto_reset != 0u && (st.flags & FLAG_DONE) != 0u)) {
+        reset_env(env, st.episode + 1u);
+    }
+    reset_mask[env] = 0u;
+}
+
+@compute @workgroup_size(64)
+fn step(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let env = gid.x;
+    if (env >= P.num_envs) {
+        return;
+    }
+    var st = states[env];
+    var inf: StepInfo;
+    inf.episode = st.episode;
+    inf.length = st.t;
+    if ((st.flags & FLAG_DONE) != 0u) {
+        info[env] = inf;
+        return;
+    }
+    var flags = 0u;
+    var a = array<f32, 4>(0.0, 0.0, 0.0, 0.0);
+    for (var k = 0u; k < 4u; k = k + 1u) {
+        let v = actions[env * 4u + k];
+        if (!is_finite_f32(v)) {
+            flags = flags | FLAG_NONFINITE;
+        } else if (abs(v) > 1.0) {
+            flags = flags | FLAG_CLAMPED;
+            a[k] = clamp(v, -1.0, 1.0);
+        } else {
+            a[k] = v;
+        }
+    }
+    let lim = P.bin_half - finger_offset(P) - P.finger_r;
+    let x0 = st.x;
+    let y0 = st.y;
+    let phi0 = st.phi;
+    let tx = clamp(x0 + a[0] * P.move_scale, -lim, lim);
+    let ty = clamp(y0 + a[1] * P.move_scale, -lim, lim);
+    let tphi = clamp(phi0 + a[3] * P.rot_scale, -PI, PI);
+    for (var k = 1u; k <= MOVE_SUBSTEPS; k = k + 1u) {
+        let f = f32(k) / f32(MOVE_SUBSTEPS);
+        let cx = x0 + f * (tx - x0);
+        let cy = y0 + f * (ty - y0);
+        let cphi = phi0 + f * (tphi - phi0);
+        if (min_tip_z(env, cx, cy, cphi) > st.z + 1e-5) {
+            flags = flags | FLAG_BLOCKED;
+            break;
+        }
+        st.x = cx;
+        st.y = cy;
+        st.phi = cphi;
+    }
+    let floor_z = min_tip_z(env, st.x, st.y, st.phi);
+    st.z = max(min(st.z + a[2] * P.move_scale, P.start_z), floor_z);
+    st.t = st.t + 1u;
+    inf.length = st.t;
+    inf.flags = flags;
+    if (st.z <= P.grasp_z + 1e-6 || st.t >= P.t_max) {
+        let key = key_of(P, env, st.episode);
+        let ok = grasp_success(env, st, draw_unit(key, DRAW_GRASP));
+        inf.done = 1u;
+        inf.success = select(0u, 1u, ok);
+        inf.reward = select(0.0, 1.0, ok);
+        st.flags = st.flags | FLAG_DONE;
+        st.ep_count = st.ep_count + 1u;
+        st.succ_count = st.succ_count + select(0u, 1u, ok);
+        st.len_sum = st.len_sum + st.t;
+    }
+    st.flags = (st.flags & FLAG_DONE) | flags;
+    states[env] = st;
+    info[env] = inf;
+}

@@ -1,0 +1,418 @@
+//! `grasplab collect`: thousands of envs at once, whole trajectories, sharded output.
+//!
+//! Trajectory j is episode 0 of global env j (its random stream is keyed by
+//! (seed, j, 0)), so its content does not depend on `--envs`, on the device batch it ran
+//! in, or on which worker of a `--shard k/n` job array collected it. Shard s holds
+//! trajectories [s * S, (s + 1) * S); worker k of n collects shards [k m / n, (k + 1) m / n).
+//! Shards are written under a temporary name and renamed when complete; `--resume` keeps
+//! complete shards and collects the rest, giving the same bytes as an uninterrupted run.
+
+use crate::config::SimConfig;
+use crate::dataset::{check_shard_file, crc32_file, Manifest, ShardData, ShardEntry, FORMAT_VERSION, MANIFEST};
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::io::{ensure_dir, write_atomic};
+use crate::sim::pack::{pack_cpu, Packer};
+use crate::sim::{AnySim, PolicyConfig, PolicyKind, SimSetup};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// What a dataset is: equal for every part of one dataset.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSpec {
+    pub sim: SimConfig,
+    pub policy: PolicyKind,
+    pub policy_cfg: PolicyConfig,
+    pub trajectories: u64,
+    /// Trajectories per shard file. Default 500 (about 3,000 transitions).
+    pub shard_trajectories: u32,
+    pub seed: u64,
+}
+
+/// How to collect it (does not change the result).
+#[derive(Clone, Debug)]
+pub struct CollectOpts {
+    pub out: PathBuf,
+    pub envs: u32,
+    /// (k, n): this worker's part of an n-way split.
+    pub shard: (u32, u32),
+    pub resume: bool,
+    pub force: bool,
+    pub progress: bool,
+}
+
+#[derive(Default)]
+struct Traj {
+    rgb: Vec<u8>,
+    depth: Vec<u16>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    done: Vec<u8>,
+    final_rgb: Vec<u8>,
+    final_depth: Vec<u16>,
+    success: u8,
+}
+
+pub fn shard_file(index: u32) -> String {
+    format!("shard-{index:05}.safetensors")
+}
+
+const SPEC_FILE: &str = "collect.json";
+
+impl CollectSpec {
+    pub fn validate(&self) -> Result<()> {
+        self.sim.validate()?;
+        self.policy_cfg.validate()?;
+        if !(1..=100_000_000).contains(&self.trajectories) {
+            return Err(Error::invalid("trajectories", self.trajectories, "1..=100000000"));
+        }
+        if !(1..=1_000_000).contains(&self.shard_trajectories) {
+            return Err(Error::invalid("shard-trajectories", self.shard_trajectories, "1..=1000000"));
+        }
+        Ok(())
+    }
+
+    pub fn total_shards(&self) -> u32 {
+        self.trajectories.div_ceil(self.shard_trajectories as u64) as u32
+    }
+
+    fn shard_range(&self, s: u32) -> (u64, u64) {
+        let a = s as u64 * self.shard_trajectories as u64;
+        (a, (a + self.shard_trajectories as u64).min(self.trajectories))
+    }
+}
+
+/// Parse `k/n`.
+pub fn parse_shard(s: &str) -> Result<(u32, u32)> {
+    let bad = || Error::invalid("shard", s, "k/n with 0 <= k < n, e.g. 0/4");
+    let (k, n) = s.split_once('/').ok_or_else(bad)?;
+    let k: u32 = k.trim().parse().map_err(|_| bad())?;
+    let n: u32 = n.trim().parse().map_err(|_| bad())?;
+    if n == 0 || k >= n {
+        return Err(bad());
+    }
+    Ok((k, n))
+}
+
+fn part_name(shard: (u32, u32)) -> String {
+    if shard.1 == 1 { "all".into() } else { format!("{}/{}", shard.0, shard.1) }
+}
+
+/// Prepare the output directory; returns the shard indices already complete.
+fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> {
+    let out = &opts.out;
+    if out.exists() && !out.is_dir() {
+        return Err(Error::Other(format!("{}: exists and is not a directory", out.display())));
+    }
+    if out.is_dir() {
+        let spec_path = out.join(SPEC_FILE);
+        let entries: Vec<_> = std::fs::read_dir(out)
+            .map_err(|e| Error::io(out, e))?
+            .filter_map(|e| e.ok())
+            .collect();
+        if spec_path.exists() {
+            let text = std::fs::read_to_string(&spec_path).map_err(|e| Error::io(&spec_path, e))?;
+            let old: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
+                path: spec_path.clone(),
+                message: e.to_string(),
+            })?;
+            let same = &old == spec_json;
+            if opts.force {
+                for e in &entries {
+                    let name = e.file_name().to_string_lossy().to_string();
+                    if name.starts_with("shard-") || name == MANIFEST || name == SPEC_FILE || name.ends_with(".tmp") {
+                        let _ = std::fs::remove_file(e.path());
+                    }
+                }
+            } else if !same {
+                return Err(Error::Other(format!(
+                    "{}: holds a different dataset (its {SPEC_FILE} differs); use another directory or --force",
+                    out.display()
+                )));
+            } else if !opts.resume {
+                return Err(Error::Other(format!(
+                    "{}: already holds this dataset{}; use --resume to continue it or --force to start over",
+                    out.display(),
+                    if out.join(MANIFEST).exists() { "" } else { " (interrupted)" }
+                )));
+            }
+        } else if !entries.is_empty() {
+            return Err(Error::Other(format!(
+                "{}: not empty and not a grasplab dataset; refusing to write into it",
+                out.display()
+            )));
+        }
+    }
+    ensure_dir(out)?;
+    write_atomic(&out.join(SPEC_FILE), serde_json::to_string_pretty(spec_json).expect("json").as_bytes())
+}
+
+/// Run one batch of consecutive trajectories `first..first + n` to the end.
+fn run_batch(
+    spec: &CollectSpec,
+    first: u64,
+    n: u32,
+    ctx: &Option<Arc<GpuContext>>,
+    packer: &Option<Packer>,
+) -> Result<Vec<Traj>> {
+    let mut setup = SimSetup::new(spec.sim.clone(), spec.policy, spec.seed);
+    setup.policy_cfg = spec.policy_cfg.clone();
+    setup.auto_reset = false;
+    setup.env_base = first as u32;
+    let mut sim = AnySim::new(&setup, n, ctx.clone())?;
+    let hw = (spec.sim.resolution * spec.sim.resolution) as usize;
+    let mut trajs: Vec<Traj> = (0..n).map(|_| Traj::default()).collect();
+    let mut active = vec![true; n as usize];
+    let pack = |sim: &AnySim| -> Result<(Vec<u8>, Vec<u16>)> {
+        match (sim, packer) {
+            (AnySim::Gpu(g), Some(p)) => p.pack(g, false),
+            _ => Ok(pack_cpu(&sim.obs()?, n as usize, hw)),
+        }
+    };
+    for _t in 0..spec.sim.t_max {
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+        let (rgb, depth) = pack(&sim)?;
+        let actions: Vec<[f32; 4]> = match &mut sim {
+            AnySim::Cpu(c) => {
+                let a = c.policy_actions();
+                c.step(&a);
+                a
+            }
+            AnySim::Gpu(g) => {
+                g.step_policy();
+                g.read_actions()?
+            }
+        };
+        let info = sim.info()?;
+        for e in 0..n as usize {
+            if !active[e] {
+                continue;
+            }
+            let tr = &mut trajs[e];
+            tr.rgb.extend_from_slice(&rgb[e * 3 * hw..(e + 1) * 3 * hw]);
+            tr.depth.extend_from_slice(&depth[e * hw..(e + 1) * hw]);
+            tr.action.extend_from_slice(&actions[e]);
+            tr.reward.push(info[e].reward);
+            tr.done.push(info[e].done as u8);
+            if info[e].done != 0 {
+                active[e] = false;
+                tr.success = info[e].success as u8;
+            }
+        }
+    }
+    // Without auto-reset the observation now shows each env's terminal state.
+    let (rgb, depth) = pack(&sim)?;
+    for (e, tr) in trajs.iter_mut().enumerate() {
+        tr.final_rgb = rgb[e * 3 * hw..(e + 1) * 3 * hw].to_vec();
+        tr.final_depth = depth[e * hw..(e + 1) * hw].to_vec();
+    }
+    Ok(trajs)
+}
+
+fn build_shard(spec: &CollectSpec, first: u64, trajs: Vec<Traj>) -> ShardData {
+    let mut d = ShardData {
+        resolution: spec.sim.resolution,
+        ..Default::default()
+    };
+    for (k, tr) in trajs.into_iter().enumerate() {
+        let id = first + k as u64;
+        d.traj_id.push(id as i64);
+        d.traj_start.push(d.reward.len() as i64);
+        d.traj_len.push(tr.reward.len() as i32);
+        d.success.push(tr.success);
+        for t in 0..tr.reward.len() {
+            d.timestep.push(t as i32);
+            d.episode.push(id as i64);
+        }
+        d.obs_rgb.extend(tr.rgb);
+        d.obs_depth.extend(tr.depth);
+        d.action.extend(tr.action);
+        d.reward.extend(tr.reward);
+        d.done.extend(tr.done);
+        d.final_rgb.extend(tr.final_rgb);
+        d.final_depth.extend(tr.final_depth);
+    }
+    d
+}
+
+/// Collect this worker's shards and write its manifest.
+pub fn collect(spec: &CollectSpec, opts: &CollectOpts, ctx: Option<Arc<GpuContext>>) -> Result<Manifest> {
+    spec.validate()?;
+    if opts.envs == 0 || opts.envs > 1 << 20 {
+        return Err(Error::invalid("envs", opts.envs, "1..=1048576"));
+    }
+    let (k, nparts) = opts.shard;
+    let m = spec.total_shards();
+    let mine: Vec<u32> = ((k as u64 * m as u64 / nparts as u64) as u32..((k as u64 + 1) * m as u64 / nparts as u64) as u32).collect();
+    let spec_json = serde_json::json!({
+        "format": "grasplab", "format_version": FORMAT_VERSION,
+        "sim": spec.sim, "policy": spec.policy, "policy_cfg": spec.policy_cfg,
+        "trajectories": spec.trajectories, "shard_trajectories": spec.shard_trajectories,
+        "seed": spec.seed, "part": part_name(opts.shard),
+    });
+    prepare_out(&spec_json, opts)?;
+    let out = &opts.out;
+    // complete shards from an interrupted run
+    let mut pending = Vec::new();
+    for &s in &mine {
+        let p = out.join(shard_file(s));
+        let ok = p.exists() && opts.resume && check_shard_file(&p, spec.sim.resolution).is_ok();
+        if !ok {
+            pending.push(s);
+        }
+    }
+    let todo: u64 = pending.iter().map(|&s| { let (a, b) = spec.shard_range(s); b - a }).sum();
+    let pb = if opts.progress {
+        let pb = indicatif::ProgressBar::new(todo);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} trajectories, {per_sec}, ETA {eta} {msg}",
+            )
+            .expect("template"),
+        );
+        pb
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let packer = ctx.as_ref().map(|c| Packer::new(&c.device));
+    let t0 = std::time::Instant::now();
+    let mut transitions = 0u64;
+    let mut done_trajs: BTreeMap<u64, Traj> = BTreeMap::new();
+    let mut i = 0;
+    while i < pending.len() {
+        // the run of consecutive pending shards starting at pending[i]
+        let mut j = i;
+        while j + 1 < pending.len() && pending[j + 1] == pending[j] + 1 {
+            j += 1;
+        }
+        let (start, _) = spec.shard_range(pending[i]);
+        let (_, end) = spec.shard_range(pending[j]);
+        let mut next = start;
+        let mut next_shard = i;
+        while next < end {
+            let n = (opts.envs as u64).min(end - next) as u32;
+            let trajs = run_batch(spec, next, n, &ctx, &packer)?;
+            for (e, tr) in trajs.into_iter().enumerate() {
+                transitions += tr.reward.len() as u64;
+                done_trajs.insert(next + e as u64, tr);
+            }
+            next += n as u64;
+            pb.set_position(pb.position() + n as u64);
+            pb.set_message(format!("{:.0} transitions/s", transitions as f64 / t0.elapsed().as_secs_f64()));
+            // write every shard whose trajectories are all present
+            while next_shard <= j {
+                let s = pending[next_shard];
+                let (a, b) = spec.shard_range(s);
+                if next < b {
+                    break;
+                }
+                let trs: Vec<Traj> = (a..b).map(|id| done_trajs.remove(&id).expect("collected")).collect();
+                let data = build_shard(spec, a, trs);
+                write_atomic(&out.join(shard_file(s)), &data.to_bytes()?)?;
+                next_shard += 1;
+            }
+        }
+        i = j + 1;
+    }
+    pb.finish_and_clear();
+    let mut shards = Vec::new();
+    for &s in &mine {
+        let p = out.join(shard_file(s));
+        let (t, kk, succ) = check_shard_file(&p, spec.sim.resolution)?;
+        let (crc, bytes) = crc32_file(&p)?;
+        let (a, _) = spec.shard_range(s);
+        shards.push(ShardEntry {
+            file: shard_file(s),
+            index: s,
+            first_trajectory: a,
+            trajectories: kk,
+            transitions: t,
+            successes: succ,
+            bytes,
+            crc32: crc,
+        });
+    }
+    let manifest = Manifest {
+        format: "grasplab".into(),
+        format_version: FORMAT_VERSION,
+        spec: spec_json,
+        part: part_name(opts.shard),
+        total_shards: m,
+        trajectories: shards.iter().map(|s| s.trajectories).sum(),
+        transitions: shards.iter().map(|s| s.transitions).sum(),
+        shards,
+        device: ctx.as_ref().map_or("cpu".to_string(), |c| c.info.name.clone()),
+    };
+    manifest.save(out)?;
+    Ok(manifest)
+}
+
+/// `dataset merge`: join the manifests of the parts of one dataset into `out`
+/// (shard files are hard-linked, or copied across file systems).
+pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
+    if parts.is_empty() {
+        return Err(Error::Other("dataset merge needs at least one part directory".into()));
+    }
+    let ms: Vec<Manifest> = parts.iter().map(|p| Manifest::load(p)).collect::<Result<_>>()?;
+    let strip = |v: &serde_json::Value| {
+        let mut v = v.clone();
+        v.as_object_mut().map(|o| o.remove("part"));
+        v
+    };
+    let spec = strip(&ms[0].spec);
+    for (p, m) in parts.iter().zip(&ms) {
+        if strip(&m.spec) != spec {
+            return Err(Error::Other(format!("{}: a part of a different dataset", p.display())));
+        }
+        m.verify(p)?;
+    }
+    let mut by_index = BTreeMap::new();
+    for (p, m) in parts.iter().zip(&ms) {
+        for s in &m.shards {
+            if by_index.insert(s.index, (p.clone(), s.clone())).is_some() {
+                return Err(Error::Other(format!("shard {} appears in more than one part", s.index)));
+            }
+        }
+    }
+    let total = ms[0].total_shards;
+    if by_index.len() as u32 != total {
+        let missing: Vec<u32> = (0..total).filter(|i| !by_index.contains_key(i)).collect();
+        return Err(Error::Other(format!("parts cover {} of {total} shards; missing {:?}", by_index.len(), missing)));
+    }
+    if out.join(MANIFEST).exists() && !force {
+        return Err(Error::OutputExists { path: out.to_path_buf() });
+    }
+    ensure_dir(out)?;
+    let mut shards = Vec::new();
+    for (_, (p, s)) in by_index {
+        let src = p.join(&s.file);
+        let dst = out.join(&s.file);
+        if !dst.exists() && std::fs::hard_link(&src, &dst).is_err() {
+            let tmp = out.join(format!("{}.tmp", s.file));
+            std::fs::copy(&src, &tmp).map_err(|e| Error::io(&tmp, e))?;
+            std::fs::rename(&tmp, &dst).map_err(|e| Error::io(&dst, e))?;
+        }
+        shards.push(s);
+    }
+    let mut spec_out = spec;
+    spec_out["part"] = "all".into();
+    let m = Manifest {
+        format: "grasplab".into(),
+        format_version: FORMAT_VERSION,
+        spec: spec_out.clone(),
+        part: "all".into(),
+        total_shards: total,
+        trajectories: shards.iter().map(|s| s.trajectories).sum(),
+        transitions: shards.iter().map(|s| s.transitions).sum(),
+        shards,
+        device: ms.iter().map(|m| m.device.clone()).collect::<Vec<_>>().join(", "),
+    };
+    write_atomic(&out.join(SPEC_FILE), serde_json::to_string_pretty(&spec_out).expect("json").as_bytes())?;
+    m.save(out)?;
+    Ok(m)
+}

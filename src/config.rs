@@ -1,0 +1,230 @@
+//! Typed, documented simulator configuration (`configs/*.toml`, `[sim]` table).
+//!
+//! Every field has a default (the value in the doc comment), unknown keys are rejected,
+//! and [`SimConfig::validate`] names the key and the allowed range of a bad value.
+
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Which scene to simulate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Scene {
+    /// One object in the bin.
+    Single,
+    /// `multi_objects` objects (default 5) in the bin.
+    Multi,
+}
+
+/// Which object set of the catalogue (`assets/objects.toml`) to draw from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ObjectSet {
+    Train,
+    Test,
+}
+
+/// Simulator and camera constants. Units: metres, radians.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Scene kind. Default `single`.
+    pub scene: Scene,
+    /// Objects in a multi-object scene, 2..=8. Default 5 (as dql_grasping).
+    pub multi_objects: u32,
+    /// Object set. Default `train`.
+    pub objects: ObjectSet,
+    /// Episode step limit T_max, 1..=64. Default 15 (dql_grasping).
+    pub t_max: u32,
+    /// Metres per unit of dx, dy, dz, (0, 0.2]. Default 0.06 (dql_grasping).
+    pub move_scale: f32,
+    /// Radians per unit of dphi, (0, 1]. Default 0.25 (dql_grasping).
+    pub rot_scale: f32,
+    /// Fingertip height above the floor at the start of an episode, [0.1, 0.6]. Default 0.30.
+    pub start_height: f32,
+    /// The gripper closes when the fingertips are at or below this height, [0, start_height). Default 0.05.
+    pub grasp_height: f32,
+    /// Half side of the square bin floor, [0.1, 0.5]. Default 0.25.
+    pub bin_half: f32,
+    /// Bin wall height, [0, 0.5]. Default 0.12.
+    pub wall_height: f32,
+    /// Half side of the square spawn area, (0, bin_half). Default 0.15 (jitter 0.3 as dql_grasping).
+    pub spawn_half: f32,
+    /// Inner gap between the open fingers, [0.02, 0.2]. Default 0.085 (a Robotiq-85-like jaw).
+    pub opening: f32,
+    /// Finger radius (fingers are vertical cylinders), [0.002, 0.03]. Default 0.008.
+    pub finger_radius: f32,
+    /// Finger length below the palm, [0.01, 0.2]. Default 0.05.
+    pub finger_length: f32,
+    /// Half depth of the palm across the closing axis, [0.002, 0.05]. Default 0.015.
+    pub palm_half_depth: f32,
+    /// Probability that a geometrically good grasp slips, [0, 1]. Default 0.02.
+    pub slip_prob: f32,
+    /// The closing line must pass within this fraction of the object's half extent
+    /// across the closing axis from its centre, (0, 1]. Default 0.5.
+    pub center_tolerance: f32,
+    /// The fingertips must reach this fraction of the object height below its top, [0, 1]. Default 0.3.
+    pub depth_fraction: f32,
+    /// Smallest object extent along the closing axis the jaw can hold, [0, opening). Default 0.01.
+    pub min_width: f32,
+    /// Camera height above the fingertips, [0.06, 0.5]. Default 0.15.
+    pub camera_height: f32,
+    /// Vertical = horizontal field of view of the square image in degrees, [20, 120]. Default 70.
+    pub fov_deg: f32,
+    /// Image side in pixels, 16..=256. Default 64.
+    pub resolution: u32,
+    /// Depth is stored as z-depth / depth_max clamped to [0, 1], (0, 10]. Default 1.0.
+    pub depth_max: f32,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            scene: Scene::Single,
+            multi_objects: 5,
+            objects: ObjectSet::Train,
+            t_max: 15,
+            move_scale: 0.06,
+            rot_scale: 0.25,
+            start_height: 0.30,
+            grasp_height: 0.05,
+            bin_half: 0.25,
+            wall_height: 0.12,
+            spawn_half: 0.15,
+            opening: 0.085,
+            finger_radius: 0.008,
+            finger_length: 0.05,
+            palm_half_depth: 0.015,
+            slip_prob: 0.02,
+            center_tolerance: 0.5,
+            depth_fraction: 0.3,
+            min_width: 0.01,
+            camera_height: 0.15,
+            fov_deg: 70.0,
+            resolution: 64,
+            depth_max: 1.0,
+        }
+    }
+}
+
+/// Most objects one env may hold (sizes the object buffer).
+pub const MAX_OBJECTS: u32 = 8;
+
+fn check_range_f(key: &str, v: f32, lo: f32, hi: f32, lo_open: bool, hi_open: bool) -> Result<()> {
+    let ok = v.is_finite()
+        && (if lo_open { v > lo } else { v >= lo })
+        && (if hi_open { v < hi } else { v <= hi });
+    if ok {
+        Ok(())
+    } else {
+        let l = if lo_open { "(" } else { "[" };
+        let r = if hi_open { ")" } else { "]" };
+        Err(Error::invalid(key, v, &format!("{l}{lo}, {hi}{r}")))
+    }
+}
+
+fn check_range_u(key: &str, v: u32, lo: u32, hi: u32) -> Result<()> {
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(Error::invalid(key, v, &format!("{lo}..={hi}")))
+    }
+}
+
+impl SimConfig {
+    /// Number of objects per env for the configured scene.
+    pub fn n_objects(&self) -> u32 {
+        match self.scene {
+            Scene::Single => 1,
+            Scene::Multi => self.multi_objects,
+        }
+    }
+
+    /// Check every value; the error names the key and its allowed range.
+    pub fn validate(&self) -> Result<()> {
+        check_range_u("sim.multi_objects", self.multi_objects, 2, MAX_OBJECTS)?;
+        check_range_u("sim.t_max", self.t_max, 1, 64)?;
+        check_range_f("sim.move_scale", self.move_scale, 0.0, 0.2, true, false)?;
+        check_range_f("sim.rot_scale", self.rot_scale, 0.0, 1.0, true, false)?;
+        check_range_f("sim.start_height", self.start_height, 0.1, 0.6, false, false)?;
+        check_range_f("sim.grasp_height", self.grasp_height, 0.0, self.start_height, false, true)?;
+        check_range_f("sim.bin_half", self.bin_half, 0.1, 0.5, false, false)?;
+        check_range_f("sim.wall_height", self.wall_height, 0.0, 0.5, false, false)?;
+        check_range_f("sim.spawn_half", self.spawn_half, 0.0, self.bin_half, true, true)?;
+        check_range_f("sim.opening", self.opening, 0.02, 0.2, false, false)?;
+        check_range_f("sim.finger_radius", self.finger_radius, 0.002, 0.03, false, false)?;
+        check_range_f("sim.finger_length", self.finger_length, 0.01, 0.2, false, false)?;
+        check_range_f("sim.palm_half_depth", self.palm_half_depth, 0.002, 0.05, false, false)?;
+        check_range_f("sim.slip_prob", self.slip_prob, 0.0, 1.0, false, false)?;
+        check_range_f("sim.center_tolerance", self.center_tolerance, 0.0, 1.0, true, false)?;
+        check_range_f("sim.depth_fraction", self.depth_fraction, 0.0, 1.0, false, false)?;
+        check_range_f("sim.min_width", self.min_width, 0.0, self.opening, false, true)?;
+        check_range_f("sim.camera_height", self.camera_height, 0.06, 0.5, false, false)?;
+        check_range_f("sim.fov_deg", self.fov_deg, 20.0, 120.0, false, false)?;
+        check_range_u("sim.resolution", self.resolution, 16, 256)?;
+        check_range_f("sim.depth_max", self.depth_max, 0.0, 10.0, true, false)?;
+        Ok(())
+    }
+}
+
+/// A whole config file. Later issues add `[collect]`, `[train]`, ... tables.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FileConfig {
+    pub sim: SimConfig,
+}
+
+impl FileConfig {
+    /// Read and validate a TOML config file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::parse(&text, path)
+    }
+
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let cfg: FileConfig = toml::from_str(text).map_err(|e| Error::Config {
+            path: path.to_path_buf(),
+            message: e.message().to_string()
+                + &e.span()
+                    .map(|s| format!(" (at byte {})", s.start))
+                    .unwrap_or_default(),
+        })?;
+        cfg.sim.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate() {
+        SimConfig::default().validate().unwrap();
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let e = FileConfig::parse("[sim]\nresolutoin = 64\n", Path::new("x.toml")).unwrap_err();
+        assert!(e.to_string().contains("resolutoin"), "{e}");
+    }
+
+    #[test]
+    fn bad_value_names_key_and_range() {
+        let e = FileConfig::parse("[sim]\nresolution = 8\n", Path::new("x.toml")).unwrap_err();
+        let s = e.to_string();
+        assert!(s.contains("sim.resolution") && s.contains("16..=256"), "{s}");
+    }
+
+    #[test]
+    fn round_trip() {
+        let c = FileConfig::default();
+        let back = FileConfig::parse(&c.to_toml(), Path::new("x")).unwrap();
+        assert_eq!(c, back);
+    }
+}

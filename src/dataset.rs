@@ -1,0 +1,495 @@
+//! The offline dataset format (see `docs/dataset-format.md`): safetensors shards of
+//! whole trajectories plus a `manifest.json`; a memory-mapped reader that samples uniform
+//! minibatches of transitions (s, a, r, s', done, t); dataset statistics.
+
+use crate::error::{Error, Result};
+use crate::io::write_atomic;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST: &str = "manifest.json";
+
+/// Trajectories of one shard, in the order they are stored.
+#[derive(Clone, Debug, Default)]
+pub struct ShardData {
+    pub resolution: u32,
+    /// [T, 3, H, W] u8
+    pub obs_rgb: Vec<u8>,
+    /// [T, H, W] u16
+    pub obs_depth: Vec<u16>,
+    /// [T, 4]
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub done: Vec<u8>,
+    pub timestep: Vec<i32>,
+    /// Global trajectory id of each transition.
+    pub episode: Vec<i64>,
+    /// [K, 3, H, W] u8 / [K, H, W] u16: the observation after each trajectory's last step.
+    pub final_rgb: Vec<u8>,
+    pub final_depth: Vec<u16>,
+    pub traj_id: Vec<i64>,
+    pub traj_start: Vec<i64>,
+    pub traj_len: Vec<i32>,
+    pub success: Vec<u8>,
+}
+
+impl ShardData {
+    pub fn transitions(&self) -> usize {
+        self.reward.len()
+    }
+    pub fn trajectories(&self) -> usize {
+        self.traj_id.len()
+    }
+
+    /// Serialise to safetensors bytes (deterministic: tensors sorted by the format).
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let r = self.resolution as usize;
+        let t = self.transitions();
+        let k = self.trajectories();
+        let b = |v: &[u8]| v.to_vec();
+        let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+            ("obs_rgb", Dtype::U8, vec![t, 3, r, r], b(&self.obs_rgb)),
+            ("obs_depth", Dtype::U16, vec![t, r, r], bytemuck::cast_slice(&self.obs_depth).to_vec()),
+            ("action", Dtype::F32, vec![t, 4], bytemuck::cast_slice(&self.action).to_vec()),
+            ("reward", Dtype::F32, vec![t], bytemuck::cast_slice(&self.reward).to_vec()),
+            ("done", Dtype::U8, vec![t], b(&self.done)),
+            ("timestep", Dtype::I32, vec![t], bytemuck::cast_slice(&self.timestep).to_vec()),
+            ("episode", Dtype::I64, vec![t], bytemuck::cast_slice(&self.episode).to_vec()),
+            ("final_rgb", Dtype::U8, vec![k, 3, r, r], b(&self.final_rgb)),
+            ("final_depth", Dtype::U16, vec![k, r, r], bytemuck::cast_slice(&self.final_depth).to_vec()),
+            ("traj_id", Dtype::I64, vec![k], bytemuck::cast_slice(&self.traj_id).to_vec()),
+            ("traj_start", Dtype::I64, vec![k], bytemuck::cast_slice(&self.traj_start).to_vec()),
+            ("traj_len", Dtype::I32, vec![k], bytemuck::cast_slice(&self.traj_len).to_vec()),
+            ("success", Dtype::U8, vec![k], b(&self.success)),
+        ];
+        let views: Vec<(String, TensorView)> = tensors
+            .iter()
+            .map(|(n, d, s, bytes)| {
+                TensorView::new(*d, s.clone(), bytes)
+                    .map(|v| (n.to_string(), v))
+                    .map_err(|e| Error::Other(format!("shard tensor {n}: {e}")))
+            })
+            .collect::<Result<_>>()?;
+        let mut meta = std::collections::HashMap::new();
+        meta.insert("format".to_string(), "grasplab".to_string());
+        meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
+        safetensors::serialize(views, Some(meta)).map_err(|e| Error::Other(format!("safetensors: {e}")))
+    }
+}
+
+/// One shard's entry in the manifest.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardEntry {
+    pub file: String,
+    pub index: u32,
+    pub first_trajectory: u64,
+    pub trajectories: u64,
+    pub transitions: u64,
+    pub successes: u64,
+    pub bytes: u64,
+    /// CRC-32 (IEEE) of the whole file, lower-case hex.
+    pub crc32: String,
+}
+
+/// `manifest.json` of a dataset (or of one `--shard k/n` part).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    /// What was collected: identical for all parts of one dataset.
+    pub spec: serde_json::Value,
+    /// Which parts this manifest covers ("all" or "k/n", or "merged").
+    pub part: String,
+    pub total_shards: u32,
+    pub shards: Vec<ShardEntry>,
+    pub trajectories: u64,
+    pub transitions: u64,
+    pub device: String,
+}
+
+pub fn crc32_file(path: &Path) -> Result<(String, u64)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    Ok((format!("{:08x}", crc32fast::hash(&bytes)), bytes.len() as u64))
+}
+
+impl Manifest {
+    pub fn load(dir: &Path) -> Result<Self> {
+        let path = dir.join(MANIFEST);
+        if !dir.is_dir() {
+            return Err(Error::Other(format!("{}: no such dataset directory", dir.display())));
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::Config {
+            path: path.clone(),
+            message: format!("not a grasplab manifest: {e}"),
+        })?;
+        if m.format != "grasplab" || m.format_version != FORMAT_VERSION {
+            return Err(Error::Config {
+                path,
+                message: format!("format {} v{} (this build reads grasplab v{FORMAT_VERSION})", m.format, m.format_version),
+            });
+        }
+        let t: u64 = m.shards.iter().map(|s| s.transitions).sum();
+        if t != m.transitions {
+            return Err(Error::Config {
+                path,
+                message: format!("shards hold {t} transitions but the manifest says {}", m.transitions),
+            });
+        }
+        Ok(m)
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        write_atomic(&dir.join(MANIFEST), serde_json::to_string_pretty(self).expect("json").as_bytes())
+    }
+
+    /// Check every shard's size and checksum against the manifest.
+    pub fn verify(&self, dir: &Path) -> Result<()> {
+        for s in &self.shards {
+            let p = dir.join(&s.file);
+            let (crc, bytes) = crc32_file(&p)?;
+            if bytes != s.bytes || crc != s.crc32 {
+                return Err(Error::Config {
+                    path: p,
+                    message: format!(
+                        "checksum mismatch: file has {bytes} bytes crc32 {crc}, manifest says {} bytes crc32 {} (truncated or corrupted shard)",
+                        s.bytes, s.crc32
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Parse and check one shard file; returns (transitions, trajectories, successes).
+pub fn check_shard_file(path: &Path, resolution: u32) -> Result<(u64, u64, u64)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Config {
+        path: path.to_path_buf(),
+        message: format!("not a readable safetensors shard: {e}"),
+    })?;
+    let shard = ShardView::from_tensors(&st, path, resolution)?;
+    Ok((shard.t as u64, shard.k as u64, shard.successes))
+}
+
+struct ShardView {
+    t: usize,
+    k: usize,
+    successes: u64,
+}
+
+impl ShardView {
+    fn from_tensors(st: &SafeTensors, path: &Path, res: u32) -> Result<Self> {
+        let bad = |m: String| Error::Config {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        let get = |n: &str| st.tensor(n).map_err(|e| bad(format!("tensor `{n}`: {e}")));
+        let r = res as usize;
+        let reward = get("reward")?;
+        let t = reward.shape()[0];
+        let traj = get("traj_id")?;
+        let k = traj.shape()[0];
+        let want: [(&str, Dtype, Vec<usize>); 13] = [
+            ("obs_rgb", Dtype::U8, vec![t, 3, r, r]),
+            ("obs_depth", Dtype::U16, vec![t, r, r]),
+            ("action", Dtype::F32, vec![t, 4]),
+            ("reward", Dtype::F32, vec![t]),
+            ("done", Dtype::U8, vec![t]),
+            ("timestep", Dtype::I32, vec![t]),
+            ("episode", Dtype::I64, vec![t]),
+            ("final_rgb", Dtype::U8, vec![k, 3, r, r]),
+            ("final_depth", Dtype::U16, vec![k, r, r]),
+            ("traj_id", Dtype::I64, vec![k]),
+            ("traj_start", Dtype::I64, vec![k]),
+            ("traj_len", Dtype::I32, vec![k]),
+            ("success", Dtype::U8, vec![k]),
+        ];
+        for (n, d, s) in want {
+            let v = get(n)?;
+            if v.dtype() != d || v.shape() != s.as_slice() {
+                return Err(bad(format!(
+                    "tensor `{n}` is {:?} {:?}, expected {d:?} {s:?}",
+                    v.dtype(),
+                    v.shape()
+                )));
+            }
+        }
+        let successes = get("success")?.data().iter().map(|&b| b as u64).sum();
+        Ok(ShardView { t, k, successes })
+    }
+}
+
+/// A minibatch of transitions on the host. Images as f32 [B, 4, H, W] in [0, 1].
+#[derive(Clone, Debug, Default)]
+pub struct Batch {
+    pub size: usize,
+    pub resolution: u32,
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub done: Vec<f32>,
+    pub timestep: Vec<f32>,
+}
+
+/// Memory-mapped reader over all shards of a dataset.
+pub struct DatasetReader {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    pub resolution: u32,
+    maps: Vec<memmap2::Mmap>,
+    /// per shard: tensor name -> byte range inside its map (parsed once at open)
+    ranges: Vec<std::collections::HashMap<String, (usize, usize)>>,
+    /// cumulative transition counts, for global index -> (shard, local)
+    starts: Vec<u64>,
+}
+
+
+impl DatasetReader {
+    /// Open a dataset: manifest, checksums, shard headers. Nothing is loaded into memory.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let manifest = Manifest::load(dir)?;
+        manifest.verify(dir)?;
+        let resolution = manifest.spec["sim"]["resolution"].as_u64().unwrap_or(64) as u32;
+        let mut maps = Vec::new();
+        let mut ranges = Vec::new();
+        let mut starts = vec![0u64];
+        for s in &manifest.shards {
+            let p = dir.join(&s.file);
+            let f = std::fs::File::open(&p).map_err(|e| Error::io(&p, e))?;
+            // SAFETY: shards are immutable once renamed into place; the map is read-only.
+            let m = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| Error::io(&p, e))?;
+            let st = SafeTensors::deserialize(&m).map_err(|e| Error::Config {
+                path: p.clone(),
+                message: format!("not a readable safetensors shard: {e}"),
+            })?;
+            let v = ShardView::from_tensors(&st, &p, resolution)?;
+            if v.t as u64 != s.transitions {
+                return Err(Error::Config {
+                    path: p,
+                    message: format!("shard holds {} transitions, manifest says {}", v.t, s.transitions),
+                });
+            }
+            let base = m.as_ptr() as usize;
+            let ranges_s = st
+                .tensors()
+                .into_iter()
+                .map(|(n, t)| {
+                    let start = t.data().as_ptr() as usize - base;
+                    (n, (start, start + t.data().len()))
+                })
+                .collect();
+            drop(st);
+            ranges.push(ranges_s);
+            maps.push(m);
+            starts.push(starts.last().unwrap() + s.transitions);
+        }
+        Ok(DatasetReader {
+            dir: dir.to_path_buf(),
+            manifest,
+            resolution,
+            maps,
+            ranges,
+            starts,
+        })
+    }
+
+    pub fn len(&self) -> u64 {
+        *self.starts.last().unwrap()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn bytes(&self, s: usize, name: &str) -> &[u8] {
+        match self.ranges[s].get(name) {
+            Some(&(a, b)) => &self.maps[s][a..b],
+            None => &[],
+        }
+    }
+
+    fn locate(&self, i: u64) -> (usize, usize) {
+        let s = self.starts.partition_point(|&x| x <= i) - 1;
+        (s, (i - self.starts[s]) as usize)
+    }
+
+    /// Gather transitions by global index into a host batch.
+    pub fn gather(&self, idx: &[u64]) -> Batch {
+        let r = self.resolution as usize;
+        let hw = r * r;
+        let b = idx.len();
+        let mut out = Batch {
+            size: b,
+            resolution: self.resolution,
+            obs: vec![0.0; b * 4 * hw],
+            next_obs: vec![0.0; b * 4 * hw],
+            action: vec![0.0; b * 4],
+            reward: vec![0.0; b],
+            done: vec![0.0; b],
+            timestep: vec![0.0; b],
+        };
+        let put = |dst: &mut [f32], rgb: &[u8], depth: &[u8]| {
+            for (d, &v) in dst[..3 * hw].iter_mut().zip(rgb) {
+                *d = v as f32 / 255.0;
+            }
+            for (j, d) in dst[3 * hw..4 * hw].iter_mut().enumerate() {
+                *d = u16::from_le_bytes([depth[2 * j], depth[2 * j + 1]]) as f32 / 65535.0;
+            }
+        };
+        for (n, &gi) in idx.iter().enumerate() {
+            let (s, li) = self.locate(gi);
+            let rgb = self.bytes(s, "obs_rgb");
+            let depth = self.bytes(s, "obs_depth");
+            let f32_at = |name: &str, k: usize| {
+                let d = self.bytes(s, name);
+                f32::from_le_bytes([d[4 * k], d[4 * k + 1], d[4 * k + 2], d[4 * k + 3]])
+            };
+            put(&mut out.obs[n * 4 * hw..(n + 1) * 4 * hw], &rgb[li * 3 * hw..(li + 1) * 3 * hw], &depth[li * 2 * hw..(li + 1) * 2 * hw]);
+            for c in 0..4 {
+                out.action[n * 4 + c] = f32_at("action", li * 4 + c);
+            }
+            out.reward[n] = f32_at("reward", li);
+            let done = self.bytes(s, "done")[li];
+            out.done[n] = done as f32;
+            let ts = self.bytes(s, "timestep");
+            out.timestep[n] = i32::from_le_bytes([ts[4 * li], ts[4 * li + 1], ts[4 * li + 2], ts[4 * li + 3]]) as f32;
+            let dst = &mut out.next_obs[n * 4 * hw..(n + 1) * 4 * hw];
+            if done != 0 {
+                let ep = self.bytes(s, "episode");
+                let id = i64::from_le_bytes(ep[8 * li..8 * li + 8].try_into().unwrap());
+                let k = (id as u64 - self.manifest.shards[s].first_trajectory) as usize;
+                let frgb = self.bytes(s, "final_rgb");
+                let fdep = self.bytes(s, "final_depth");
+                put(dst, &frgb[k * 3 * hw..(k + 1) * 3 * hw], &fdep[k * 2 * hw..(k + 1) * 2 * hw]);
+            } else {
+                let j = li + 1;
+                put(dst, &rgb[j * 3 * hw..(j + 1) * 3 * hw], &depth[j * 2 * hw..(j + 1) * 2 * hw]);
+            }
+        }
+        out
+    }
+
+    /// A uniform minibatch of `b` transitions drawn with `rng`.
+    pub fn sample(&self, b: usize, rng: &mut impl rand::Rng) -> Batch {
+        let n = self.len();
+        let idx: Vec<u64> = (0..b).map(|_| rng.random_range(0..n)).collect();
+        self.gather(&idx)
+    }
+
+    /// Per-trajectory records (id, length, success) of every shard.
+    pub fn trajectories(&self) -> Vec<(i64, i32, u8)> {
+        let mut out = Vec::new();
+        for s in 0..self.maps.len() {
+            let ids: Vec<i64> = bytemuck::pod_collect_to_vec(self.bytes(s, "traj_id"));
+            let lens: Vec<i32> = bytemuck::pod_collect_to_vec(self.bytes(s, "traj_len"));
+            let succ = self.bytes(s, "success");
+            for k in 0..ids.len() {
+                out.push((ids[k], lens[k], succ[k]));
+            }
+        }
+        out
+    }
+
+    /// All actions [T, 4] and rewards [T] (for statistics).
+    pub fn actions_rewards(&self) -> (Vec<f32>, Vec<f32>) {
+        let (mut a, mut r) = (Vec::new(), Vec::new());
+        for s in 0..self.maps.len() {
+            a.extend(bytemuck::pod_collect_to_vec::<u8, f32>(self.bytes(s, "action")));
+            r.extend(bytemuck::pod_collect_to_vec::<u8, f32>(self.bytes(s, "reward")));
+        }
+        (a, r)
+    }
+
+    /// Frames [4, H, W] f32 of trajectory `k` of shard `s`: its observations then the final one.
+    pub fn trajectory_frames(&self, s: usize, k: usize) -> Vec<f32> {
+        let hw = (self.resolution * self.resolution) as usize;
+        let starts: Vec<i64> = bytemuck::pod_collect_to_vec(self.bytes(s, "traj_start"));
+        let lens: Vec<i32> = bytemuck::pod_collect_to_vec(self.bytes(s, "traj_len"));
+        let rgb = self.bytes(s, "obs_rgb");
+        let depth = self.bytes(s, "obs_depth");
+        let mut out = Vec::new();
+        let mut push = |rgb: &[u8], depth: &[u8]| {
+            out.extend(rgb.iter().map(|&v| v as f32 / 255.0));
+            out.extend((0..hw).map(|j| u16::from_le_bytes([depth[2 * j], depth[2 * j + 1]]) as f32 / 65535.0));
+        };
+        for i in starts[k] as usize..(starts[k] + lens[k] as i64) as usize {
+            push(&rgb[i * 3 * hw..(i + 1) * 3 * hw], &depth[i * 2 * hw..(i + 1) * 2 * hw]);
+        }
+        let frgb = self.bytes(s, "final_rgb");
+        let fdep = self.bytes(s, "final_depth");
+        push(&frgb[k * 3 * hw..(k + 1) * 3 * hw], &fdep[k * 2 * hw..(k + 1) * 2 * hw]);
+        out
+    }
+
+    pub fn shard_count(&self) -> usize {
+        self.maps.len()
+    }
+}
+
+/// `dataset stats`: the paper's Table 1 columns and more.
+#[derive(Clone, Debug, Serialize)]
+pub struct Stats {
+    pub trajectories: u64,
+    pub transitions: u64,
+    pub average_trajectory_steps: f64,
+    pub success_rate: f64,
+    pub success_ci95: (f64, f64),
+    pub reward_sum: f64,
+    pub action_mean: [f64; 4],
+    pub action_std: [f64; 4],
+    pub bytes: u64,
+    pub bytes_per_transition: f64,
+    pub shards: usize,
+    pub policy: serde_json::Value,
+    pub scene: serde_json::Value,
+    pub length_histogram: BTreeMap<i32, u64>,
+}
+
+pub fn stats(r: &DatasetReader) -> Stats {
+    let trajs = r.trajectories();
+    let (a, rew) = r.actions_rewards();
+    let t = rew.len().max(1) as f64;
+    let mut mean = [0f64; 4];
+    let mut var = [0f64; 4];
+    for row in a.chunks(4) {
+        for c in 0..4 {
+            mean[c] += row[c] as f64 / t;
+        }
+    }
+    for row in a.chunks(4) {
+        for c in 0..4 {
+            var[c] += (row[c] as f64 - mean[c]).powi(2) / t;
+        }
+    }
+    let succ: u64 = trajs.iter().map(|x| x.2 as u64).sum();
+    let steps: u64 = trajs.iter().map(|x| x.1 as u64).sum();
+    let mut hist = BTreeMap::new();
+    for x in &trajs {
+        *hist.entry(x.1).or_insert(0u64) += 1;
+    }
+    let bytes: u64 = r.manifest.shards.iter().map(|s| s.bytes).sum();
+    Stats {
+        trajectories: trajs.len() as u64,
+        transitions: rew.len() as u64,
+        average_trajectory_steps: steps as f64 / trajs.len().max(1) as f64,
+        success_rate: succ as f64 / trajs.len().max(1) as f64,
+        success_ci95: crate::sim::wilson95(succ, trajs.len() as u64),
+        reward_sum: rew.iter().map(|&v| v as f64).sum(),
+        action_mean: mean,
+        action_std: var.map(f64::sqrt),
+        bytes,
+        bytes_per_transition: bytes as f64 / t,
+        shards: r.shard_count(),
+        policy: r.manifest.spec["policy"].clone(),
+        scene: r.manifest.spec["sim"]["scene"].clone(),
+        length_histogram: hist,
+    }
+}

@@ -1,0 +1,60 @@
+//! Typed errors of the library; `main` maps them to a message and a non-zero exit.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("invalid value for `{key}`: {value} (allowed: {allowed})")]
+    InvalidValue {
+        key: String,
+        value: String,
+        allowed: String,
+    },
+    #[error("config file {path}: {message}")]
+    Config { path: PathBuf, message: String },
+    #[error("no GPU adapter found{detail}. Install a Vulkan driver (on Debian/Ubuntu a software one: `apt-get install mesa-vulkan-drivers`) or run with `--device cpu`")]
+    NoAdapter { detail: String },
+    #[error("adapter `{wanted}` not found; available adapters: {available}")]
+    AdapterNotFound { wanted: String, available: String },
+    #[error("could not create the wgpu device: {0}")]
+    RequestDevice(String),
+    #[error("{what} needs {needed} but the device limit `{limit}` is {allowed}")]
+    DeviceLimit {
+        what: String,
+        limit: &'static str,
+        needed: u64,
+        allowed: u64,
+    },
+    #[error("GPU error: {0}")]
+    Gpu(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: output already exists (use a new directory or --force)")]
+    OutputExists { path: PathBuf },
+    #[error("image encoding failed for {path}: {message}")]
+    Image { path: PathBuf, message: String },
+    #[error("{0}")]
+    Other(String),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+    pub fn invalid(key: &str, value: impl std::fmt::Display, allowed: &str) -> Self {
+        Error::InvalidValue {
+            key: key.to_string(),
+            value: value.to_string(),
+            allowed: allowed.to_string(),
+        }
+    }
+}

@@ -1,0 +1,203 @@
+//! The one place that creates the wgpu device. The simulator's buffers and burn's
+//! tensors live on this same device: [`GpuContext::burn_device`] registers the
+//! instance/adapter/device/queue with burn's wgpu runtime (cubecl) once.
+
+use crate::error::{Error, Result};
+use serde::Serialize;
+use std::sync::OnceLock;
+
+/// Environment variable that forces an adapter by (case-insensitive) name substring.
+pub const ADAPTER_ENV: &str = "GRASPLAB_ADAPTER";
+
+pub struct GpuContext {
+    pub instance: wgpu::Instance,
+    pub adapter: wgpu::Adapter,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    burn: OnceLock<std::result::Result<burn::tensor::Device, String>>,
+}
+
+/// What `grasplab info` prints.
+#[derive(Clone, Debug, Serialize)]
+pub struct AdapterReport {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+    pub software: bool,
+    pub max_buffer_size: u64,
+    pub max_storage_buffer_binding_size: u64,
+    pub max_storage_buffers_per_shader_stage: u32,
+    pub max_compute_workgroups_per_dimension: u32,
+    pub max_compute_invocations_per_workgroup: u32,
+    pub max_compute_workgroup_size_x: u32,
+    pub min_storage_buffer_offset_alignment: u32,
+}
+
+fn rank(info: &wgpu::AdapterInfo) -> u32 {
+    let t = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    };
+    let b = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        _ => 1,
+    };
+    t * 2 + b
+}
+
+impl GpuContext {
+    /// Pick an adapter (the forced one, else the best hardware one, else a software one)
+    /// and create the device with the adapter's own limits.
+    pub fn new(forced: Option<&str>) -> Result<Self> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        desc.backends = wgpu::Backends::PRIMARY;
+        let instance = wgpu::Instance::new(desc);
+        let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::PRIMARY));
+        if adapters.is_empty() {
+            return Err(Error::NoAdapter {
+                detail: " (wgpu saw no Vulkan, Metal or DX12 adapter)".into(),
+            });
+        }
+        let env_forced = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
+        let forced = forced.map(str::to_string).or(env_forced);
+        adapters.sort_by_key(|a| rank(&a.get_info()));
+        let adapter = match &forced {
+            Some(name) => {
+                let want = name.to_lowercase();
+                let pos = adapters
+                    .iter()
+                    .position(|a| a.get_info().name.to_lowercase().contains(&want));
+                match pos {
+                    Some(i) => adapters.swap_remove(i),
+                    None => {
+                        return Err(Error::AdapterNotFound {
+                            wanted: name.clone(),
+                            available: adapters
+                                .iter()
+                                .map(|a| {
+                                    let i = a.get_info();
+                                    format!("{} ({:?})", i.name, i.backend)
+                                })
+                                .collect::<Vec<_>>()
+                                .join(", "),
+                        });
+                    }
+                }
+            }
+            None => adapters.swap_remove(0),
+        };
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("grasplab"),
+            required_features: adapter.features().difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
+            required_limits: limits.clone(),
+            memory_hints: wgpu::MemoryHints::MemoryUsage,
+            trace: wgpu::Trace::Off,
+            // cubecl requests the same; needed so burn accepts the device as its own.
+            experimental_features: unsafe { wgpu::ExperimentalFeatures::enabled() },
+        }))
+        .map_err(|e| Error::RequestDevice(e.to_string()))?;
+        if info.device_type == wgpu::DeviceType::Cpu {
+            eprintln!(
+                "grasplab: using software adapter `{}` ({:?}); expect CPU speed",
+                info.name, info.backend
+            );
+        }
+        Ok(GpuContext {
+            instance,
+            adapter,
+            device,
+            queue,
+            info,
+            limits,
+            burn: OnceLock::new(),
+        })
+    }
+
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    pub fn report(&self) -> AdapterReport {
+        let l = &self.limits;
+        AdapterReport {
+            name: self.info.name.clone(),
+            backend: format!("{:?}", self.info.backend),
+            device_type: format!("{:?}", self.info.device_type),
+            driver: self.info.driver.clone(),
+            driver_info: self.info.driver_info.clone(),
+            software: self.is_software(),
+            max_buffer_size: l.max_buffer_size,
+            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size as u64,
+            max_storage_buffers_per_shader_stage: l.max_storage_buffers_per_shader_stage,
+            max_compute_workgroups_per_dimension: l.max_compute_workgroups_per_dimension,
+            max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
+            max_compute_workgroup_size_x: l.max_compute_workgroup_size_x,
+            min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
+        }
+    }
+
+    /// burn's device for this very wgpu device (registered on first use).
+    pub fn burn_device(&self) -> Result<burn::tensor::Device> {
+        self.burn
+            .get_or_init(|| {
+                let setup = burn::tensor::wgpu::WgpuSetup {
+                    instance: self.instance.clone(),
+                    adapter: self.adapter.clone(),
+                    device: self.device.clone(),
+                    queue: self.queue.clone(),
+                    backend: self.info.backend,
+                };
+                burn::tensor::Device::wgpu_options()
+                    .setup(setup)
+                    .init()
+                    .map_err(|e| format!("{e:?}"))
+            })
+            .clone()
+            .map_err(Error::Gpu)
+    }
+
+    /// Block until all submitted work is done.
+    pub fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| Error::Gpu(e.to_string()))
+    }
+
+    /// Copy `size` bytes of `src` (from `offset`) to the host.
+    pub fn read_buffer(&self, src: &wgpu::Buffer, offset: u64, size: u64) -> Result<Vec<u8>> {
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(src, offset, &staging, 0, size);
+        self.queue.submit([enc.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|e| Error::Gpu(e.to_string()))?
+            .map_err(|e| Error::Gpu(e.to_string()))?;
+        let data = staging
+            .slice(..)
+            .get_mapped_range()
+            .map_err(|e| Error::Gpu(e.to_string()))?
+            .to_vec();
+        staging.unmap();
+        Ok(data)
+    }
+}

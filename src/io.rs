@@ -1,0 +1,79 @@
+//! Output files: written under a temporary name and renamed when complete, so an
+//! interrupted or failed command never leaves a partial file behind.
+
+use crate::error::{Error, Result};
+use std::path::{Path, PathBuf};
+
+fn tmp_name(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(format!(".{}.tmp", std::process::id()));
+    PathBuf::from(s)
+}
+
+/// Write `bytes` to `path` atomically (temp file + rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = tmp_name(path);
+    std::fs::write(&tmp, bytes).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(&tmp, e)
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(path, e)
+    })
+}
+
+/// Encode an 8-bit RGB (channels = 3) or grey (channels = 1) PNG, atomically.
+pub fn write_png(path: &Path, width: u32, height: u32, channels: u32, data: &[u8]) -> Result<()> {
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, width, height);
+        enc.set_color(if channels == 3 {
+            png::ColorType::Rgb
+        } else {
+            png::ColorType::Grayscale
+        });
+        enc.set_depth(png::BitDepth::Eight);
+        let img = |e: png::EncodingError| Error::Image {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        let mut w = enc.write_header().map_err(img)?;
+        w.write_image_data(data).map_err(img)?;
+    }
+    write_atomic(path, &bytes)
+}
+
+/// Create an output directory (parents too).
+pub fn ensure_dir(path: &Path) -> Result<()> {
+    std::fs::create_dir_all(path).map_err(|e| Error::io(path, e))
+}
+
+/// Tile observations [N, 4, H, W] into an RGB grid and a depth grid (8-bit), `cols` wide,
+/// with a 2-pixel separator. Returns (width, height, rgb, depth).
+pub fn obs_grid(obs: &[f32], n: usize, res: usize, cols: usize) -> (u32, u32, Vec<u8>, Vec<u8>) {
+    let cols = cols.min(n).max(1);
+    let rows = n.div_ceil(cols);
+    let pad = 2;
+    let w = cols * (res + pad) + pad;
+    let h = rows * (res + pad) + pad;
+    let mut rgb = vec![255u8; w * h * 3];
+    let mut depth = vec![255u8; w * h];
+    let hw = res * res;
+    for e in 0..n {
+        let ox = pad + (e % cols) * (res + pad);
+        let oy = pad + (e / cols) * (res + pad);
+        let base = e * 4 * hw;
+        for y in 0..res {
+            for x in 0..res {
+                let i = y * res + x;
+                let o = (oy + y) * w + ox + x;
+                for c in 0..3 {
+                    rgb[o * 3 + c] = (obs[base + c * hw + i].clamp(0.0, 1.0) * 255.0).round() as u8;
+                }
+                depth[o] = (obs[base + 3 * hw + i].clamp(0.0, 1.0) * 255.0).round() as u8;
+            }
+        }
+    }
+    (w as u32, h as u32, rgb, depth)
+}

@@ -1,0 +1,667 @@
+//! The CPU reference of the simulator: reset, step, grasp outcome, camera and the
+//! behaviour policies, one env at a time. `shaders/common.wgsl`, `sim_step.wgsl`,
+//! `render.wgsl` and `policy.wgsl` are line-for-line transliterations of these
+//! functions (same f32 operations in the same order), so outcomes match across
+//! devices. The model is documented in `docs/sim-model.md`.
+
+use super::types::*;
+use crate::rng::{DRAW_GRASP, DRAW_POLICY, draw_normal, draw_range, draw_unit, stream_key};
+use std::f32::consts::PI;
+
+/// Sub-steps in which a horizontal move / turn is checked for contact.
+pub const MOVE_SUBSTEPS: u32 = 4;
+/// Sample discs along the palm for the palm contact.
+pub const PALM_SAMPLES: i32 = 7;
+/// Retries of the object placement before an overlap is accepted.
+pub const PLACE_TRIES: u32 = 8;
+
+pub const POLICY_UNIFORM: u32 = 0;
+pub const POLICY_HEURISTIC: u32 = 1;
+pub const POLICY_EXPERT: u32 = 2;
+pub const POLICY_MIXED: u32 = 3;
+
+#[inline]
+fn clampf(v: f32, lo: f32, hi: f32) -> f32 {
+    v.max(lo).min(hi)
+}
+
+pub fn key_of(p: &SimParams, env: u32, episode: u32) -> u32 {
+    stream_key(
+        (p.seed_lo as u64) | ((p.seed_hi as u64) << 32),
+        p.env_base.wrapping_add(env),
+        episode,
+    )
+}
+
+/// Spawn the objects of `(env, episode)` and put the gripper at its start pose.
+pub fn reset_env(
+    p: &SimParams,
+    templates: &[Template],
+    env: u32,
+    episode: u32,
+    st: &mut EnvState,
+    objs: &mut [Object],
+) {
+    let key = key_of(p, env, episode);
+    st.x = 0.0;
+    st.y = 0.0;
+    st.z = p.start_z;
+    st.phi = 0.0;
+    st.t = 0;
+    st.episode = episode;
+    st.flags = 0;
+    st.policy = p.policy;
+    if p.policy == POLICY_MIXED {
+        st.policy = if draw_unit(key, DRAW_POLICY + 14) < p.expert_frac {
+            POLICY_EXPERT
+        } else {
+            POLICY_HEURISTIC
+        };
+    }
+    let n = p.n_objects as usize;
+    for j in 0..n {
+        let base = (j as u32) * 32;
+        let ti = ((draw_unit(key, base) * p.tmpl_count as f32) as u32).min(p.tmpl_count - 1);
+        let tp = templates[(p.tmpl_offset + ti) as usize];
+        let mut o = Object {
+            kind: tp.kind,
+            sa: draw_range(key, base + 1, tp.min_a, tp.max_a),
+            sb: draw_range(key, base + 2, tp.min_b, tp.max_b),
+            sc: draw_range(key, base + 3, tp.min_c, tp.max_c),
+            yaw: draw_range(key, base + 4, -PI, PI),
+            r: clampf(tp.r + draw_range(key, base + 5, -0.08, 0.08), 0.0, 1.0),
+            g: clampf(tp.g + draw_range(key, base + 6, -0.08, 0.08), 0.0, 1.0),
+            b: clampf(tp.b + draw_range(key, base + 7, -0.08, 0.08), 0.0, 1.0),
+            ..Default::default()
+        };
+        if o.kind == KIND_BOX {
+            o.top = 2.0 * o.sc;
+            o.bound = (o.sa * o.sa + o.sb * o.sb).sqrt();
+        } else if o.kind == KIND_CYLINDER {
+            o.top = 2.0 * o.sb;
+            o.bound = o.sa;
+        } else if o.kind == KIND_SPHERE {
+            o.top = 2.0 * o.sa;
+            o.bound = o.sa;
+        } else {
+            o.top = 2.0 * o.sa;
+            o.bound = o.sa + o.sb;
+        }
+        for k in 0..PLACE_TRIES {
+            o.x = draw_range(key, base + 8 + 2 * k, -p.spawn_half, p.spawn_half);
+            o.y = draw_range(key, base + 9 + 2 * k, -p.spawn_half, p.spawn_half);
+            let mut free = true;
+            for q in objs.iter().take(j) {
+                let dx = o.x - q.x;
+                let dy = o.y - q.y;
+                let rr = o.bound + q.bound + 0.005;
+                if dx * dx + dy * dy < rr * rr {
+                    free = false;
+                }
+            }
+            if free {
+                break;
+            }
+        }
+        objs[j] = o;
+    }
+}
+
+/// Height of an object's surface under a disc of radius `r` centred at (px, py);
+/// 0 when the disc misses the object's footprint.
+pub fn obj_support(o: &Object, px: f32, py: f32, r: f32) -> f32 {
+    let dx = px - o.x;
+    let dy = py - o.y;
+    if o.kind == KIND_BOX {
+        let c = o.yaw.cos();
+        let s = o.yaw.sin();
+        let lx = c * dx + s * dy;
+        let ly = -s * dx + c * dy;
+        let qx = (lx.abs() - o.sa).max(0.0);
+        let qy = (ly.abs() - o.sb).max(0.0);
+        if (qx * qx + qy * qy).sqrt() <= r {
+            return o.top;
+        }
+        0.0
+    } else if o.kind == KIND_CYLINDER {
+        if (dx * dx + dy * dy).sqrt() - o.sa <= r {
+            return o.top;
+        }
+        0.0
+    } else {
+        // Sphere, or a capsule lying along its yaw: round cross-section of radius sa.
+        let mut ex = dx;
+        let mut ey = dy;
+        if o.kind == KIND_CAPSULE {
+            let c = o.yaw.cos();
+            let s = o.yaw.sin();
+            let t = clampf(dx * c + dy * s, -o.sb, o.sb);
+            ex = dx - t * c;
+            ey = dy - t * s;
+        }
+        let dc = ((ex * ex + ey * ey).sqrt() - r).max(0.0);
+        if dc < o.sa {
+            return o.sa + (o.sa * o.sa - dc * dc).sqrt();
+        }
+        0.0
+    }
+}
+
+pub fn support(objs: &[Object], px: f32, py: f32, r: f32) -> f32 {
+    let mut h = 0.0f32;
+    for o in objs {
+        h = h.max(obj_support(o, px, py, r));
+    }
+    h
+}
+
+/// Distance of each finger's axis from the gripper centre along the closing axis.
+#[inline]
+pub fn finger_offset(p: &SimParams) -> f32 {
+    0.5 * p.opening + p.finger_r
+}
+
+/// The lowest fingertip height allowed at pose (x, y, phi): fingers and palm rest on
+/// the floor or on the highest object surface under them.
+pub fn min_tip_z(p: &SimParams, objs: &[Object], x: f32, y: f32, phi: f32) -> f32 {
+    let ux = phi.cos();
+    let uy = phi.sin();
+    let fo = finger_offset(p);
+    let mut h = support(objs, x + fo * ux, y + fo * uy, p.finger_r);
+    h = h.max(support(objs, x - fo * ux, y - fo * uy, p.finger_r));
+    let half = (PALM_SAMPLES / 2) as f32;
+    for k in -(PALM_SAMPLES / 2)..=(PALM_SAMPLES / 2) {
+        let f = fo * (k as f32) / half;
+        h = h.max(support(objs, x + f * ux, y + f * uy, p.palm_hd) - p.finger_len);
+    }
+    h.max(0.0)
+}
+
+/// Half extents of an object along the closing axis (angle phi) and across it.
+pub fn half_extents(o: &Object, phi: f32) -> (f32, f32) {
+    let th = phi - o.yaw;
+    let c = th.cos().abs();
+    let s = th.sin().abs();
+    if o.kind == KIND_BOX {
+        (o.sa * c + o.sb * s, o.sa * s + o.sb * c)
+    } else if o.kind == KIND_CAPSULE {
+        (o.sb * c + o.sa, o.sb * s + o.sa)
+    } else {
+        (o.sa, o.sa)
+    }
+}
+
+/// The one function that decides a grasp, from geometry (see docs/sim-model.md).
+pub fn grasp_success(p: &SimParams, st: &EnvState, objs: &[Object], slip_u: f32) -> bool {
+    let ux = st.phi.cos();
+    let uy = st.phi.sin();
+    let fo = finger_offset(p);
+    // A finger standing on an object (of any kind) cannot close around anything.
+    let sf = support(objs, st.x + fo * ux, st.y + fo * uy, p.finger_r)
+        .max(support(objs, st.x - fo * ux, st.y - fo * uy, p.finger_r));
+    if sf > 1e-4 && sf >= st.z - 1e-4 {
+        return false;
+    }
+    let mut held = false;
+    for o in objs {
+        let rx = o.x - st.x;
+        let ry = o.y - st.y;
+        let a = rx * ux + ry * uy;
+        let b = -rx * uy + ry * ux;
+        let (ea, eb) = half_extents(o, st.phi);
+        let fits = a.abs() + ea <= 0.5 * p.opening;
+        let wide = 2.0 * ea >= p.min_width;
+        let centred = b.abs() <= p.center_tol * eb;
+        let deep = st.z <= o.top * (1.0 - p.depth_frac);
+        if fits && wide && centred && deep {
+            held = true;
+        }
+    }
+    held && slip_u >= p.slip_prob
+}
+
+/// Apply one action to one env. Returns what happened; a finished env is left alone.
+pub fn step_env(
+    p: &SimParams,
+    env: u32,
+    st: &mut EnvState,
+    objs: &[Object],
+    action: [f32; 4],
+) -> StepInfo {
+    let mut info = StepInfo {
+        episode: st.episode,
+        length: st.t,
+        ..Default::default()
+    };
+    if st.flags & FLAG_DONE != 0 {
+        return info;
+    }
+    let mut flags = 0u32;
+    let mut a = [0.0f32; 4];
+    for k in 0..4 {
+        let v = action[k];
+        if !v.is_finite() {
+            flags |= FLAG_NONFINITE;
+        } else if v.abs() > 1.0 {
+            flags |= FLAG_CLAMPED;
+            a[k] = clampf(v, -1.0, 1.0);
+        } else {
+            a[k] = v;
+        }
+    }
+    let lim = p.bin_half - finger_offset(p) - p.finger_r;
+    let x0 = st.x;
+    let y0 = st.y;
+    let phi0 = st.phi;
+    let tx = clampf(x0 + a[0] * p.move_scale, -lim, lim);
+    let ty = clampf(y0 + a[1] * p.move_scale, -lim, lim);
+    let tphi = clampf(phi0 + a[3] * p.rot_scale, -PI, PI);
+    for k in 1..=MOVE_SUBSTEPS {
+        let f = k as f32 / MOVE_SUBSTEPS as f32;
+        let cx = x0 + f * (tx - x0);
+        let cy = y0 + f * (ty - y0);
+        let cphi = phi0 + f * (tphi - phi0);
+        if min_tip_z(p, objs, cx, cy, cphi) > st.z + 1e-5 {
+            flags |= FLAG_BLOCKED;
+            break;
+        }
+        st.x = cx;
+        st.y = cy;
+        st.phi = cphi;
+    }
+    let floor_z = min_tip_z(p, objs, st.x, st.y, st.phi);
+    st.z = (st.z + a[2] * p.move_scale).min(p.start_z).max(floor_z);
+    st.t += 1;
+    info.length = st.t;
+    info.flags = flags;
+    if st.z <= p.grasp_z + 1e-6 || st.t >= p.t_max {
+        let key = key_of(p, env, st.episode);
+        let ok = grasp_success(p, st, objs, draw_unit(key, DRAW_GRASP));
+        info.done = 1;
+        info.success = ok as u32;
+        info.reward = if ok { 1.0 } else { 0.0 };
+        st.flags |= FLAG_DONE;
+        st.ep_count += 1;
+        st.succ_count += ok as u32;
+        st.len_sum += st.t;
+    }
+    st.flags = (st.flags & FLAG_DONE) | flags;
+    info
+}
+
+// ---------------------------------------------------------------- camera
+
+#[derive(Clone, Copy)]
+struct Hit {
+    t: f32,
+    n: [f32; 3],
+    c: [f32; 3],
+}
+
+#[inline]
+fn dot3(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn hit_object(o: &Object, ro: [f32; 3], rd: [f32; 3], best: &mut Hit) {
+    let col = [o.r, o.g, o.b];
+    if o.kind == KIND_BOX {
+        let c = o.yaw.cos();
+        let s = o.yaw.sin();
+        let ox = ro[0] - o.x;
+        let oy = ro[1] - o.y;
+        let lo = [c * ox + s * oy, -s * ox + c * oy, ro[2] - o.sc];
+        let ld = [c * rd[0] + s * rd[1], -s * rd[0] + c * rd[1], rd[2]];
+        let h = [o.sa, o.sb, o.sc];
+        let mut tn = -1e30f32;
+        let mut tf = 1e30f32;
+        let mut axis = 0usize;
+        for k in 0..3 {
+            let inv = 1.0 / ld[k];
+            let t1 = (-h[k] - lo[k]) * inv;
+            let t2 = (h[k] - lo[k]) * inv;
+            let tmin = t1.min(t2);
+            let tmax = t1.max(t2);
+            if tmin > tn {
+                tn = tmin;
+                axis = k;
+            }
+            tf = tf.min(tmax);
+        }
+        if tn <= tf && tn > 0.0 && tn < best.t {
+            let sg = if ld[axis] > 0.0 { -1.0 } else { 1.0 };
+            let mut ln = [0.0f32; 3];
+            ln[axis] = sg;
+            best.t = tn;
+            best.n = [c * ln[0] - s * ln[1], s * ln[0] + c * ln[1], ln[2]];
+            best.c = col;
+        }
+    } else if o.kind == KIND_CYLINDER {
+        hit_vcylinder(o.x, o.y, o.sa, 0.0, o.top, col, ro, rd, best);
+    } else if o.kind == KIND_SPHERE {
+        let oc = [ro[0] - o.x, ro[1] - o.y, ro[2] - o.sa];
+        let b = dot3(oc, rd);
+        let cc = dot3(oc, oc) - o.sa * o.sa;
+        let h = b * b - cc;
+        if h >= 0.0 {
+            let t = -b - h.sqrt();
+            if t > 0.0 && t < best.t {
+                best.t = t;
+                best.n = [
+                    (oc[0] + t * rd[0]) / o.sa,
+                    (oc[1] + t * rd[1]) / o.sa,
+                    (oc[2] + t * rd[2]) / o.sa,
+                ];
+                best.c = col;
+            }
+        }
+    } else {
+        // Capsule lying along its yaw (Inigo Quilez's ray-capsule intersection).
+        let cx = o.yaw.cos() * o.sb;
+        let cy = o.yaw.sin() * o.sb;
+        let pa = [o.x - cx, o.y - cy, o.sa];
+        let pb = [o.x + cx, o.y + cy, o.sa];
+        let ba = [pb[0] - pa[0], pb[1] - pa[1], 0.0];
+        let oa = [ro[0] - pa[0], ro[1] - pa[1], ro[2] - pa[2]];
+        let baba = dot3(ba, ba);
+        let bard = dot3(ba, rd);
+        let baoa = dot3(ba, oa);
+        let rdoa = dot3(rd, oa);
+        let oaoa = dot3(oa, oa);
+        let a = baba - bard * bard;
+        let b = baba * rdoa - baoa * bard;
+        let c = baba * oaoa - baoa * baoa - o.sa * o.sa * baba;
+        let h = b * b - a * c;
+        let mut t = -1.0f32;
+        if h >= 0.0 {
+            t = (-b - h.sqrt()) / a;
+            let y = baoa + t * bard;
+            if !(y > 0.0 && y < baba) {
+                let oc = if y <= 0.0 {
+                    oa
+                } else {
+                    [ro[0] - pb[0], ro[1] - pb[1], ro[2] - pb[2]]
+                };
+                let b2 = dot3(rd, oc);
+                let c2 = dot3(oc, oc) - o.sa * o.sa;
+                let h2 = b2 * b2 - c2;
+                t = if h2 > 0.0 { -b2 - h2.sqrt() } else { -1.0 };
+            }
+        }
+        if t > 0.0 && t < best.t {
+            let px = ro[0] + t * rd[0];
+            let py = ro[1] + t * rd[1];
+            let pz = ro[2] + t * rd[2];
+            let s = clampf(((px - pa[0]) * ba[0] + (py - pa[1]) * ba[1]) / baba, 0.0, 1.0);
+            best.t = t;
+            best.n = [
+                (px - pa[0] - s * ba[0]) / o.sa,
+                (py - pa[1] - s * ba[1]) / o.sa,
+                (pz - pa[2]) / o.sa,
+            ];
+            best.c = col;
+        }
+    }
+}
+
+/// Vertical cylinder (axis z) from z0 to z1 with a top cap.
+#[allow(clippy::too_many_arguments)]
+fn hit_vcylinder(
+    cx: f32,
+    cy: f32,
+    r: f32,
+    z0: f32,
+    z1: f32,
+    col: [f32; 3],
+    ro: [f32; 3],
+    rd: [f32; 3],
+    best: &mut Hit,
+) {
+    // top cap
+    if rd[2] < 0.0 {
+        let t = (z1 - ro[2]) / rd[2];
+        let px = ro[0] + t * rd[0] - cx;
+        let py = ro[1] + t * rd[1] - cy;
+        if t > 0.0 && t < best.t && px * px + py * py <= r * r {
+            best.t = t;
+            best.n = [0.0, 0.0, 1.0];
+            best.c = col;
+        }
+    }
+    let ox = ro[0] - cx;
+    let oy = ro[1] - cy;
+    let a = rd[0] * rd[0] + rd[1] * rd[1];
+    let b = ox * rd[0] + oy * rd[1];
+    let c = ox * ox + oy * oy - r * r;
+    let h = b * b - a * c;
+    if h >= 0.0 && a > 1e-12 {
+        let t = (-b - h.sqrt()) / a;
+        let z = ro[2] + t * rd[2];
+        if t > 0.0 && t < best.t && z >= z0 && z <= z1 {
+            best.t = t;
+            best.n = [(ox + t * rd[0]) / r, (oy + t * rd[1]) / r, 0.0];
+            best.c = col;
+        }
+    }
+}
+
+pub const FLOOR_RGB: [f32; 3] = [0.55, 0.50, 0.42];
+pub const TABLE_RGB: [f32; 3] = [0.22, 0.24, 0.28];
+pub const WALL_RGB: [f32; 3] = [0.72, 0.70, 0.64];
+pub const FINGER_RGB: [f32; 3] = [0.30, 0.30, 0.34];
+pub const TIP_RGB: [f32; 3] = [0.95, 0.55, 0.10];
+/// Height of the brightly coloured fingertip band.
+pub const TIP_BAND: f32 = 0.012;
+
+/// Ray direction of pixel (col, row) for a camera with yaw phi (looking down).
+pub fn pixel_ray(p: &SimParams, phi: f32, col: u32, row: u32) -> [f32; 3] {
+    let res = p.resolution as f32;
+    let px = ((col as f32 + 0.5) / res) * 2.0 - 1.0;
+    let py = ((row as f32 + 0.5) / res) * 2.0 - 1.0;
+    let ux = phi.cos();
+    let uy = phi.sin();
+    // image right = closing axis u; image down = -v, v = (-uy, ux)
+    let dx = p.tan_half_fov * (px * ux + py * uy);
+    let dy = p.tan_half_fov * (px * uy - py * ux);
+    let inv = 1.0 / (dx * dx + dy * dy + 1.0).sqrt();
+    [dx * inv, dy * inv, -inv]
+}
+
+/// Shade one pixel: (r, g, b, depth) with depth = z-depth / depth_max in [0, 1].
+pub fn render_pixel(p: &SimParams, st: &EnvState, objs: &[Object], col: u32, row: u32) -> [f32; 4] {
+    let rd = pixel_ray(p, st.phi, col, row);
+    let ro = [st.x, st.y, st.z + p.cam_h];
+    let mut best = Hit {
+        t: 1e30,
+        n: [0.0, 0.0, 1.0],
+        c: TABLE_RGB,
+    };
+    // floor (z = 0): bin floor inside the walls, table outside
+    if rd[2] < 0.0 {
+        let t = -ro[2] / rd[2];
+        let fx = ro[0] + t * rd[0];
+        let fy = ro[1] + t * rd[1];
+        best.t = t;
+        best.c = if fx.abs() <= p.bin_half && fy.abs() <= p.bin_half {
+            FLOOR_RGB
+        } else {
+            TABLE_RGB
+        };
+    }
+    // walls: planes x = +-B and y = +-B, 0 <= z <= wall_h
+    for k in 0..4u32 {
+        let axis = (k / 2) as usize; // 0: x wall, 1: y wall
+        let sgn = if k % 2 == 0 { 1.0f32 } else { -1.0f32 };
+        let d = rd[axis];
+        if d.abs() > 1e-9 {
+            let t = (sgn * p.bin_half - ro[axis]) / d;
+            let other = ro[1 - axis] + t * rd[1 - axis];
+            let z = ro[2] + t * rd[2];
+            if t > 0.0 && t < best.t && other.abs() <= p.bin_half && z >= 0.0 && z <= p.wall_h {
+                let mut n = [0.0f32; 3];
+                n[axis] = if d > 0.0 { -1.0 } else { 1.0 };
+                best.t = t;
+                best.n = n;
+                best.c = WALL_RGB;
+            }
+        }
+    }
+    for o in objs {
+        hit_object(o, ro, rd, &mut best);
+    }
+    // fingers: vertical cylinders, a bright band at the tips
+    let fo = finger_offset(p);
+    let ux = st.phi.cos();
+    let uy = st.phi.sin();
+    for k in 0..2 {
+        let sg = if k == 0 { 1.0f32 } else { -1.0f32 };
+        let before = best.t;
+        hit_vcylinder(
+            st.x + sg * fo * ux,
+            st.y + sg * fo * uy,
+            p.finger_r,
+            st.z,
+            st.z + p.finger_len,
+            FINGER_RGB,
+            ro,
+            rd,
+            &mut best,
+        );
+        if best.t < before && ro[2] + best.t * rd[2] < st.z + TIP_BAND {
+            best.c = TIP_RGB;
+        }
+    }
+    let l = [0.29814240, -0.19876160, 0.93360090]; // normalize(0.3, -0.2, 0.94)
+    let shade = 0.35 + 0.65 * dot3(best.n, l).max(0.0);
+    let depth = clampf(best.t * (-rd[2]) / p.depth_max, 0.0, 1.0);
+    [best.c[0] * shade, best.c[1] * shade, best.c[2] * shade, depth]
+}
+
+/// Render one env into `out` laid out [4, H, W] (RGB then depth).
+pub fn render_env(p: &SimParams, st: &EnvState, objs: &[Object], out: &mut [f32]) {
+    let res = p.resolution;
+    let hw = (res * res) as usize;
+    for row in 0..res {
+        for col in 0..res {
+            let px = render_pixel(p, st, objs, col, row);
+            let i = (row * res + col) as usize;
+            for (c, v) in px.iter().enumerate() {
+                out[c * hw + i] = *v;
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------- policies
+
+#[inline]
+fn wrap_half_pi(a: f32) -> f32 {
+    // wrap into [-pi/2, pi/2): the parallel jaw is symmetric under a half turn
+    a - PI * ((a + 0.5 * PI) / PI).floor()
+}
+
+/// The expert's grasp plan: target object centre and jaw yaw, or none.
+pub fn expert_plan(p: &SimParams, st: &EnvState, objs: &[Object]) -> (f32, f32, f32) {
+    let fo = finger_offset(p);
+    let mut best_cost = 1e30f32;
+    let mut best = (0.0f32, 0.0f32, st.phi);
+    for o in objs {
+        // narrow orientation of the closing axis
+        let mut base = st.phi;
+        if o.kind == KIND_BOX {
+            base = if o.sa <= o.sb { o.yaw } else { o.yaw + 0.5 * PI };
+        } else if o.kind == KIND_CAPSULE {
+            base = o.yaw + 0.5 * PI;
+        }
+        for m in 0..2 {
+            let cand = base + 0.5 * PI * m as f32;
+            let mut target = st.phi + wrap_half_pi(cand - st.phi);
+            if target > PI {
+                target -= PI;
+            }
+            if target < -PI {
+                target += PI;
+            }
+            let (ea, _) = half_extents(o, target);
+            let ux = target.cos();
+            let uy = target.sin();
+            let mut clear = 2.0 * ea >= p.min_width && ea <= 0.5 * p.opening - 0.006;
+            let r = p.finger_r + 0.004;
+            for other in objs {
+                let s = obj_support(other, o.x + fo * ux, o.y + fo * uy, r)
+                    .max(obj_support(other, o.x - fo * ux, o.y - fo * uy, r));
+                if s > 0.0 {
+                    clear = false;
+                }
+            }
+            let ddx = o.x - st.x;
+            let ddy = o.y - st.y;
+            let dist = (ddx * ddx + ddy * ddy).sqrt();
+            let mut cost = (target - st.phi).abs() / p.rot_scale + dist / p.move_scale;
+            if !clear {
+                cost += 1000.0;
+            }
+            if cost < best_cost {
+                best_cost = cost;
+                best = (o.x, o.y, target);
+            }
+        }
+    }
+    best
+}
+
+/// The behaviour policies (privileged state, not the image). `kind` is POLICY_*.
+pub fn policy_action(p: &SimParams, env: u32, st: &EnvState, objs: &[Object]) -> [f32; 4] {
+    let key = key_of(p, env, st.episode);
+    let idx = DRAW_POLICY + 16 * (st.t + 1);
+    let kind = st.policy;
+    if kind == POLICY_UNIFORM {
+        return [
+            draw_range(key, idx, -1.0, 1.0),
+            draw_range(key, idx + 1, -1.0, 1.0),
+            draw_range(key, idx + 2, -1.0, 1.0),
+            draw_range(key, idx + 3, -1.0, 1.0),
+        ];
+    }
+    if kind == POLICY_HEURISTIC {
+        let n = p.n_objects;
+        let j = ((draw_unit(key, DRAW_POLICY) * n as f32) as u32).min(n - 1) as usize;
+        let o = &objs[j];
+        let nx = draw_normal(key, idx) * p.heur_noise;
+        let ny = draw_normal(key, idx + 2) * p.heur_noise;
+        let ax = clampf((o.x + nx - st.x) / p.move_scale, -1.0, 1.0);
+        let ay = clampf((o.y + ny - st.y) / p.move_scale, -1.0, 1.0);
+        let az = if draw_unit(key, idx + 4) < p.p_down {
+            -1.0
+        } else {
+            draw_range(key, idx + 5, -1.0, 1.0)
+        };
+        let ap = draw_range(key, idx + 6, -1.0, 1.0);
+        return [ax, ay, az, ap];
+    }
+    // expert
+    let (tx, ty, tphi) = expert_plan(p, st, objs);
+    let mut ax = (tx - st.x) / p.move_scale;
+    let mut ay = (ty - st.y) / p.move_scale;
+    let mut ap = (tphi - st.phi) / p.rot_scale;
+    if p.expert_noise > 0.0 {
+        ax += draw_normal(key, idx) * p.expert_noise;
+        ay += draw_normal(key, idx + 2) * p.expert_noise;
+        ap += draw_normal(key, idx + 4) * p.expert_noise;
+    }
+    ax = clampf(ax, -1.0, 1.0);
+    ay = clampf(ay, -1.0, 1.0);
+    ap = clampf(ap, -1.0, 1.0);
+    let nx = st.x + ax * p.move_scale;
+    let ny = st.y + ay * p.move_scale;
+    let nphi = st.phi + ap * p.rot_scale;
+    let aligned = (nx - tx).abs() < 0.004 && (ny - ty).abs() < 0.004 && (nphi - tphi).abs() < 0.03;
+    let mut top = 0.0f32;
+    for o in objs {
+        top = top.max(o.top);
+    }
+    let safe = (top + 0.015).max(p.grasp_z + 0.01);
+    let goal = if aligned { 0.0 } else { (st.z - p.move_scale).max(safe) };
+    let az = clampf((goal - st.z) / p.move_scale, -1.0, 1.0);
+    [ax, ay, az, ap]
+}

@@ -1,0 +1,139 @@
+//! Smoke tests of every subcommand with tiny budgets, and bad-input handling.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn grasplab(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_grasplab"))
+        .args(args)
+        .output()
+        .expect("run grasplab")
+}
+
+fn ok_json(args: &[&str]) -> serde_json::Value {
+    let out = grasplab(args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{args:?} failed: {stderr}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{args:?}: not one JSON object ({e}): {stdout}"))
+}
+
+fn fails_with(args: &[&str], needles: &[&str]) {
+    let out = grasplab(args);
+    assert_eq!(out.status.code(), Some(2), "{args:?} should fail with exit 2");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    for n in needles {
+        assert!(stderr.contains(n), "{args:?}: stderr lacks `{n}`: {stderr}");
+    }
+}
+
+fn gpu_skipped() -> bool {
+    std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1")
+}
+
+#[test]
+fn info_reports_the_adapter() {
+    if gpu_skipped() {
+        return;
+    }
+    let v = ok_json(&["info", "--json"]);
+    assert!(v["name"].as_str().is_some_and(|s| !s.is_empty()));
+    assert!(v["max_storage_buffer_binding_size"].as_u64().unwrap() > 0);
+    assert!(v["software"].is_boolean());
+}
+
+#[test]
+fn render_writes_png_grids_and_the_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut devices = vec!["cpu"];
+    if !gpu_skipped() {
+        devices.push("gpu");
+    }
+    for device in devices {
+        let out = dir.path().join(device);
+        let o = out.to_str().unwrap();
+        let v = ok_json(&[
+            "render", "--device", device, "--scene", "multi", "--envs", "3", "--steps", "1", "--resolution", "16",
+            "--out", o, "--json",
+        ]);
+        assert_eq!(v["files"].as_array().unwrap().len(), 4);
+        let png = std::fs::read(out.join("rgb_step01.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let cfg = std::fs::read_to_string(out.join("config.toml")).unwrap();
+        assert!(cfg.contains("resolution = 16") && cfg.contains("scene = \"multi\""), "{cfg}");
+        // no temporary files left behind
+        for e in std::fs::read_dir(&out).unwrap() {
+            let name = e.unwrap().file_name().into_string().unwrap();
+            assert!(!name.ends_with(".tmp"), "{name}");
+        }
+    }
+}
+
+#[test]
+fn bench_sim_reports_both_paths_and_their_ratio() {
+    let dev = if gpu_skipped() { "cpu" } else { "gpu" };
+    let v = ok_json(&[
+        "bench", "sim", "--device", dev, "--envs", "33", "--steps", "2", "--cpu-envs", "5", "--cpu-steps", "1",
+        "--resolution", "16", "--json",
+    ]);
+    assert!(v["cpu"]["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    if dev == "gpu" {
+        assert!(v["gpu"]["env_steps_per_s"].as_f64().unwrap() > 0.0);
+        assert!(v["speedup"].as_f64().unwrap() > 0.0);
+    }
+}
+
+#[test]
+fn policy_table_has_six_rows_with_intervals() {
+    let v = ok_json(&["policy-table", "--device", "cpu", "--episodes", "40", "--batch", "17", "--json"]);
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 6);
+    for r in rows {
+        assert_eq!(r["episodes"], 40);
+        let p = r["success_rate"].as_f64().unwrap();
+        let lo = r["ci95"][0].as_f64().unwrap();
+        let hi = r["ci95"][1].as_f64().unwrap();
+        assert!(lo <= p && p <= hi);
+    }
+}
+
+#[test]
+fn quickstart_runs_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("qs");
+    let mut args = vec!["quickstart", "--out", out.to_str().unwrap(), "--json"];
+    if gpu_skipped() {
+        args.extend(["--device", "cpu"]);
+    }
+    let v = ok_json(&args);
+    assert!(v["policy_table"]["rows"].as_array().unwrap().len() == 6);
+    assert!(out.join("render_multi").join("rgb_step06.png").exists());
+    assert!(out.join("run.json").exists());
+}
+
+fn assert_absent(p: &Path) {
+    assert!(!p.exists(), "{} must not be created on bad input", p.display());
+}
+
+#[test]
+fn bad_values_give_clear_errors_and_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r");
+    let o = out.to_str().unwrap();
+    fails_with(&["render", "--device", "cpu", "--resolution", "8", "--out", o], &["sim.resolution", "16..=256"]);
+    assert_absent(&out);
+    fails_with(&["render", "--device", "cpu", "--envs", "0", "--out", o], &["envs", "1..=1024"]);
+    assert_absent(&out);
+    let cfg = dir.path().join("bad.toml");
+    std::fs::write(&cfg, "[sim]\nt_maxx = 3\n").unwrap();
+    fails_with(&["render", "--device", "cpu", "--config", cfg.to_str().unwrap(), "--out", o], &["t_maxx"]);
+    assert_absent(&out);
+    std::fs::write(&cfg, "[sim]\nmove_scale = -1.0\n").unwrap();
+    fails_with(&["render", "--device", "cpu", "--config", cfg.to_str().unwrap(), "--out", o], &["sim.move_scale", "(0, 0.2]"]);
+    assert_absent(&out);
+    fails_with(&["render", "--device", "cpu", "--config", "/nonexistent/x.toml", "--out", o], &["/nonexistent/x.toml"]);
+    fails_with(&["bench", "sim", "--device", "cpu", "--envs", "0"], &["envs"]);
+    if !gpu_skipped() {
+        fails_with(&["info", "--adapter", "no-such-adapter-xyz"], &["no-such-adapter-xyz", "available"]);
+    }
+}
