@@ -23,16 +23,16 @@ fn expert_plan(env: u32, st: EnvState) -> vec3<f32> {
         }
         for (var m = 0u; m < 2u; m = m + 1u) {
             let cand = base + 0.5 * PI * f32(m);
-            var target = st.phi + wrap_half_pi(cand - st.phi);
-            if (target > PI) {
-                target = target - PI;
+            var goal_phi = st.phi + wrap_half_pi(cand - st.phi);
+            if (goal_phi > PI) {
+                goal_phi = goal_phi - PI;
             }
-            if (target < -PI) {
-                target = target + PI;
+            if (goal_phi < -PI) {
+                goal_phi = goal_phi + PI;
             }
-            let e = half_extents(o, target);
-            let ux = cos(target);
-            let uy = sin(target);
+            let e = half_extents(o, goal_phi);
+            let ux = cos(goal_phi);
+            let uy = sin(goal_phi);
             var clear = 2.0 * e.x >= P.min_width && e.x <= 0.5 * P.opening - 0.006;
             let r = P.finger_r + 0.004;
             for (var q = 0u; q < P.n_objects; q = q + 1u) {
@@ -46,13 +46,13 @@ fn expert_plan(env: u32, st: EnvState) -> vec3<f32> {
             let ddx = o.x - st.x;
             let ddy = o.y - st.y;
             let dist = sqrt(ddx * ddx + ddy * ddy);
-            var cost = abs(target - st.phi) / P.rot_scale + dist / P.move_scale;
+            var cost = abs(goal_phi - st.phi) / P.rot_scale + dist / P.move_scale;
             if (!clear) {
                 cost = cost + 1000.0;
             }
             if (cost < best_cost) {
                 best_cost = cost;
-                best = vec3<f32>(o.x, o.y, target);
+                best = vec3<f32>(o.x, o.y, goal_phi);
             }
         }
     }

@@ -11,6 +11,7 @@ const WALL_RGB = vec3<f32>(0.72, 0.70, 0.64);
 const FINGER_RGB = vec3<f32>(0.30, 0.30, 0.34);
 const TIP_RGB = vec3<f32>(0.95, 0.55, 0.10);
 const TIP_BAND: f32 = 0.012;
+const TIP_GLOW: f32 = 0.85;
 
 struct Hit {
     t: f32,
@@ -192,6 +193,7 @@ fn render_pixel(env: u32, st: EnvState, col: u32, row: u32) -> vec4<f32> {
     let fo = finger_offset(P);
     let ux = cos(st.phi);
     let uy = sin(st.phi);
+    var tip = false;
     for (var k = 0u; k < 2u; k = k + 1u) {
         let sg = select(-1.0, 1.0, k == 0u);
         let before = best.t;
@@ -199,10 +201,16 @@ fn render_pixel(env: u32, st: EnvState, col: u32, row: u32) -> vec4<f32> {
                       st.z + P.finger_len, FINGER_RGB, ro, rd, &best);
         if (best.t < before && ro.z + best.t * rd.z < st.z + TIP_BAND) {
             best.c = TIP_RGB;
+            tip = true;
+        } else if (best.t < before) {
+            tip = false;
         }
     }
     let l = vec3<f32>(0.29814240, -0.19876160, 0.93360090);
-    let shade = 0.35 + 0.65 * max(dot3(best.n, l), 0.0);
+    var shade = 0.35 + 0.65 * max(dot3(best.n, l), 0.0);
+    if (tip) {
+        shade = max(shade, TIP_GLOW);
+    }
     let depth = clamp(best.t * (-rd.z) / P.depth_max, 0.0, 1.0);
     return vec4<f32>(best.c.x * shade, best.c.y * shade, best.c.z * shade, depth);
 }

@@ -75,7 +75,9 @@ fn empty_bin_depth_is_camera_height() {
     let d = pix(&out, 32, 0, 3, 16, 16);
     assert!((d - want).abs() < 1e-5, "depth {d}, want {want}");
     // top-centre pixel also sees the floor (fingers sit left and right)
-    assert!((pix(&out, 32, 0, 3, 2, 16) - want).abs() < 1e-5);
+    assert!((pix(&out, 32, 0, 3, 8, 16) - want).abs() < 1e-5);
+    // the outer rows see the walls, nearer than the floor
+    assert!(pix(&out, 32, 0, 3, 0, 16) < want - 0.01);
     // the floor colour, shaded by the fixed light
     let shade = 0.35 + 0.65 * 0.9336009;
     assert!((pix(&out, 32, 0, 0, 16, 16) - model::FLOOR_RGB[0] * shade).abs() < 1e-4);
@@ -140,7 +142,8 @@ fn turning_the_gripper_rotates_the_image() {
     let mut b = vec![0.0; 4 * res * res];
     render_env(&p, &st0, &[bx], &mut a);
     render_env(&p, &st1, &[bx], &mut b);
-    let finger_depth = (p.cam_h - p.finger_len + 0.01) / p.depth_max;
+    // the fingers are the only things nearer than the fingertips (cam_h below the camera)
+    let finger_depth = (p.cam_h + 0.002) / p.depth_max;
     let (mut same, mut total) = (0, 0);
     for row in 0..res {
         for col in 0..res {
@@ -175,7 +178,7 @@ fn fingertips_are_visible() {
     let mut orange = 0;
     for col in 0..res {
         let (r, g, b) = (pix(&out, res, 0, 0, row, col), pix(&out, res, 0, 1, row, col), pix(&out, res, 0, 2, row, col));
-        if r > 0.7 && g > 0.35 && g < 0.6 && b < 0.15 {
+        if r > 0.6 && r > 1.4 * g && g > 2.5 * b {
             orange += 1;
             assert!(col < res / 2 - 4 || col > res / 2 + 4, "tip at column {col}");
         }
@@ -249,6 +252,7 @@ fn descent_stops_on_objects_and_floor() {
     };
     let mut st = start_state(&p);
     st.z = 0.01;
+    st.y = 0.04;
     let info = model::step_env(&p, 0, &mut st, &[wall], [0.0, 1.0, 1.0, 0.0]);
     assert!(info.flags & FLAG_BLOCKED != 0);
     assert!(st.y < 0.1 - 0.01 - p.finger_r, "stopped before the object, y {}", st.y);

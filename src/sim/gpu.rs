@@ -189,7 +189,8 @@ impl GpuSim {
         let res = setup.sim.resolution;
         Self::check_limits(&ctx.limits, n, res)?;
         let dev = &ctx.device;
-        let scope = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let oom = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let invalid = dev.push_error_scope(wgpu::ErrorFilter::Validation);
         let params = setup.params(n);
         let storage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
         let mk = |label: &str, size: u64| {
@@ -280,7 +281,10 @@ impl GpuSim {
         };
         let obs_pages = make_pages(0, "obs");
         let final_pages = make_pages(1, "final_obs");
-        if let Some(e) = pollster::block_on(scope.pop()) {
+        if let Some(e) = pollster::block_on(invalid.pop()) {
+            return Err(Error::Gpu(format!("simulator setup failed validation: {e}")));
+        }
+        if let Some(e) = pollster::block_on(oom.pop()) {
             return Err(Error::Gpu(format!(
                 "allocating {n} envs at {res}x{res} ({} MiB of observations): {e}",
                 2 * nn * Self::obs_bytes_per_env(res) >> 20

@@ -452,6 +452,8 @@ pub const FINGER_RGB: [f32; 3] = [0.30, 0.30, 0.34];
 pub const TIP_RGB: [f32; 3] = [0.95, 0.55, 0.10];
 /// Height of the brightly coloured fingertip band.
 pub const TIP_BAND: f32 = 0.012;
+/// Least shading of the fingertip band.
+pub const TIP_GLOW: f32 = 0.85;
 
 /// Ray direction of pixel (col, row) for a camera with yaw phi (looking down).
 pub fn pixel_ray(p: &SimParams, phi: f32, col: u32, row: u32) -> [f32; 3] {
@@ -513,6 +515,7 @@ pub fn render_pixel(p: &SimParams, st: &EnvState, objs: &[Object], col: u32, row
     let fo = finger_offset(p);
     let ux = st.phi.cos();
     let uy = st.phi.sin();
+    let mut tip = false;
     for k in 0..2 {
         let sg = if k == 0 { 1.0f32 } else { -1.0f32 };
         let before = best.t;
@@ -529,10 +532,16 @@ pub fn render_pixel(p: &SimParams, st: &EnvState, objs: &[Object], col: u32, row
         );
         if best.t < before && ro[2] + best.t * rd[2] < st.z + TIP_BAND {
             best.c = TIP_RGB;
+            tip = true;
+        } else if best.t < before {
+            tip = false;
         }
     }
     let l = [0.29814240, -0.19876160, 0.93360090]; // normalize(0.3, -0.2, 0.94)
-    let shade = 0.35 + 0.65 * dot3(best.n, l).max(0.0);
+    let mut shade = 0.35 + 0.65 * dot3(best.n, l).max(0.0);
+    if tip {
+        shade = shade.max(TIP_GLOW); // a bright marker, visible from above whatever the light
+    }
     let depth = clampf(best.t * (-rd[2]) / p.depth_max, 0.0, 1.0);
     [best.c[0] * shade, best.c[1] * shade, best.c[2] * shade, depth]
 }
