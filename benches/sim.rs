@@ -9,7 +9,10 @@ use grasplab::sim::{PolicyKind, SimSetup};
 use std::sync::Arc;
 
 fn env_u32(k: &str, d: u32) -> u32 {
-    std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d)
+    std::env::var(k)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(d)
 }
 
 fn main() {
@@ -22,7 +25,10 @@ fn main() {
     };
     let setup = SimSetup::new(sim, PolicyKind::Random, 0);
     let cpu = bench_cpu(&setup, envs.min(256), steps.min(5));
-    println!("cpu reference: {:.0} env-steps/s ({} envs)", cpu.env_steps_per_s, cpu.envs);
+    println!(
+        "cpu reference: {:.0} env-steps/s ({} envs)",
+        cpu.env_steps_per_s, cpu.envs
+    );
     match GpuContext::new(None) {
         Ok(ctx) => {
             let name = ctx.info.name.clone();

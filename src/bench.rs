@@ -3,9 +3,9 @@
 
 use crate::error::Result;
 use crate::gpu::GpuContext;
+use crate::sim::SimSetup;
 use crate::sim::cpu::CpuSim;
 use crate::sim::gpu::GpuSim;
-use crate::sim::SimSetup;
 use serde::Serialize;
 use std::sync::Arc;
 use std::time::Instant;
@@ -42,9 +42,11 @@ pub fn peak_rss_bytes() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok()))
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<u64>().ok())
+            })
         })
         .map(|kb| kb * 1024)
         .unwrap_or(0)
@@ -62,7 +64,12 @@ fn rate(envs: u32, steps: u32, seconds: f64) -> PathRate {
 }
 
 /// Time `steps` policy steps (with rendering) on the GPU path.
-pub fn bench_gpu(ctx: Arc<GpuContext>, setup: &SimSetup, envs: u32, steps: u32) -> Result<(PathRate, u64)> {
+pub fn bench_gpu(
+    ctx: Arc<GpuContext>,
+    setup: &SimSetup,
+    envs: u32,
+    steps: u32,
+) -> Result<(PathRate, u64)> {
     let sim = GpuSim::new(ctx.clone(), setup, envs)?;
     sim.step_policy_n(2); // warm-up: pipelines, first dispatches
     ctx.wait()?;

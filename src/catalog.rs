@@ -52,7 +52,9 @@ impl Catalog {
         };
         let f: File = toml::from_str(text).map_err(|e| bad(e.message().to_string()))?;
         if f.train.is_empty() || f.test.is_empty() {
-            return Err(bad("both [[train]] and [[test]] need at least one object".into()));
+            return Err(bad(
+                "both [[train]] and [[test]] need at least one object".into()
+            ));
         }
         let mut templates = Vec::new();
         let mut names = Vec::new();
@@ -75,7 +77,8 @@ impl Catalog {
                 _ => 2,
             };
             for i in 0..used {
-                if !(e.size_min[i] > 0.0 && e.size_min[i] <= e.size_max[i] && e.size_max[i] <= 0.1) {
+                if !(e.size_min[i] > 0.0 && e.size_min[i] <= e.size_max[i] && e.size_max[i] <= 0.1)
+                {
                     return Err(bad(format!(
                         "object `{}`: size_min[{i}] = {}, size_max[{i}] = {} (allowed: 0 < min <= max <= 0.1)",
                         e.name, e.size_min[i], e.size_max[i]
@@ -83,7 +86,10 @@ impl Catalog {
                 }
             }
             if e.color.iter().any(|c| !(0.0..=1.0).contains(c)) {
-                return Err(bad(format!("object `{}`: color (allowed: each in [0, 1])", e.name)));
+                return Err(bad(format!(
+                    "object `{}`: color (allowed: each in [0, 1])",
+                    e.name
+                )));
             }
             templates.push(Template {
                 kind,

@@ -8,11 +8,13 @@
 //! complete shards and collects the rest, giving the same bytes as an uninterrupted run.
 
 use crate::config::SimConfig;
-use crate::dataset::{check_shard_file, crc32_file, Manifest, ShardData, ShardEntry, FORMAT_VERSION, MANIFEST};
+use crate::dataset::{
+    FORMAT_VERSION, MANIFEST, Manifest, ShardData, ShardEntry, check_shard_file, crc32_file,
+};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
-use crate::sim::pack::{pack_cpu, Packer};
+use crate::sim::pack::{Packer, pack_cpu};
 use crate::sim::{AnySim, PolicyConfig, PolicyKind, SimSetup};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -67,10 +69,18 @@ impl CollectSpec {
         self.sim.validate()?;
         self.policy_cfg.validate()?;
         if !(1..=100_000_000).contains(&self.trajectories) {
-            return Err(Error::invalid("trajectories", self.trajectories, "1..=100000000"));
+            return Err(Error::invalid(
+                "trajectories",
+                self.trajectories,
+                "1..=100000000",
+            ));
         }
         if !(1..=1_000_000).contains(&self.shard_trajectories) {
-            return Err(Error::invalid("shard-trajectories", self.shard_trajectories, "1..=1000000"));
+            return Err(Error::invalid(
+                "shard-trajectories",
+                self.shard_trajectories,
+                "1..=1000000",
+            ));
         }
         Ok(())
     }
@@ -81,7 +91,10 @@ impl CollectSpec {
 
     fn shard_range(&self, s: u32) -> (u64, u64) {
         let a = s as u64 * self.shard_trajectories as u64;
-        (a, (a + self.shard_trajectories as u64).min(self.trajectories))
+        (
+            a,
+            (a + self.shard_trajectories as u64).min(self.trajectories),
+        )
     }
 }
 
@@ -98,14 +111,21 @@ pub fn parse_shard(s: &str) -> Result<(u32, u32)> {
 }
 
 fn part_name(shard: (u32, u32)) -> String {
-    if shard.1 == 1 { "all".into() } else { format!("{}/{}", shard.0, shard.1) }
+    if shard.1 == 1 {
+        "all".into()
+    } else {
+        format!("{}/{}", shard.0, shard.1)
+    }
 }
 
 /// Prepare the output directory; returns the shard indices already complete.
 fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> {
     let out = &opts.out;
     if out.exists() && !out.is_dir() {
-        return Err(Error::Other(format!("{}: exists and is not a directory", out.display())));
+        return Err(Error::Other(format!(
+            "{}: exists and is not a directory",
+            out.display()
+        )));
     }
     if out.is_dir() {
         let spec_path = out.join(SPEC_FILE);
@@ -115,15 +135,20 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
             .collect();
         if spec_path.exists() {
             let text = std::fs::read_to_string(&spec_path).map_err(|e| Error::io(&spec_path, e))?;
-            let old: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
-                path: spec_path.clone(),
-                message: e.to_string(),
-            })?;
+            let old: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| Error::Config {
+                    path: spec_path.clone(),
+                    message: e.to_string(),
+                })?;
             let same = &old == spec_json;
             if opts.force {
                 for e in &entries {
                     let name = e.file_name().to_string_lossy().to_string();
-                    if name.starts_with("shard-") || name == MANIFEST || name == SPEC_FILE || name.ends_with(".tmp") {
+                    if name.starts_with("shard-")
+                        || name == MANIFEST
+                        || name == SPEC_FILE
+                        || name.ends_with(".tmp")
+                    {
                         let _ = std::fs::remove_file(e.path());
                     }
                 }
@@ -136,7 +161,11 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
                 return Err(Error::Other(format!(
                     "{}: already holds this dataset{}; use --resume to continue it or --force to start over",
                     out.display(),
-                    if out.join(MANIFEST).exists() { "" } else { " (interrupted)" }
+                    if out.join(MANIFEST).exists() {
+                        ""
+                    } else {
+                        " (interrupted)"
+                    }
                 )));
             }
         } else if !entries.is_empty() {
@@ -147,7 +176,12 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
         }
     }
     ensure_dir(out)?;
-    write_atomic(&out.join(SPEC_FILE), serde_json::to_string_pretty(spec_json).expect("json").as_bytes())
+    write_atomic(
+        &out.join(SPEC_FILE),
+        serde_json::to_string_pretty(spec_json)
+            .expect("json")
+            .as_bytes(),
+    )
 }
 
 /// Run one batch of consecutive trajectories `first..first + n` to the end.
@@ -241,14 +275,20 @@ fn build_shard(spec: &CollectSpec, first: u64, trajs: Vec<Traj>) -> ShardData {
 }
 
 /// Collect this worker's shards and write its manifest.
-pub fn collect(spec: &CollectSpec, opts: &CollectOpts, ctx: Option<Arc<GpuContext>>) -> Result<Manifest> {
+pub fn collect(
+    spec: &CollectSpec,
+    opts: &CollectOpts,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<Manifest> {
     spec.validate()?;
     if opts.envs == 0 || opts.envs > 1 << 20 {
         return Err(Error::invalid("envs", opts.envs, "1..=1048576"));
     }
     let (k, nparts) = opts.shard;
     let m = spec.total_shards();
-    let mine: Vec<u32> = ((k as u64 * m as u64 / nparts as u64) as u32..((k as u64 + 1) * m as u64 / nparts as u64) as u32).collect();
+    let mine: Vec<u32> = ((k as u64 * m as u64 / nparts as u64) as u32
+        ..((k as u64 + 1) * m as u64 / nparts as u64) as u32)
+        .collect();
     let spec_json = serde_json::json!({
         "format": "grasplab", "format_version": FORMAT_VERSION,
         "sim": spec.sim, "policy": spec.policy, "policy_cfg": spec.policy_cfg,
@@ -266,7 +306,13 @@ pub fn collect(spec: &CollectSpec, opts: &CollectOpts, ctx: Option<Arc<GpuContex
             pending.push(s);
         }
     }
-    let todo: u64 = pending.iter().map(|&s| { let (a, b) = spec.shard_range(s); b - a }).sum();
+    let todo: u64 = pending
+        .iter()
+        .map(|&s| {
+            let (a, b) = spec.shard_range(s);
+            b - a
+        })
+        .sum();
     let pb = if opts.progress {
         let pb = indicatif::ProgressBar::new(todo);
         pb.set_style(
@@ -303,7 +349,10 @@ pub fn collect(spec: &CollectSpec, opts: &CollectOpts, ctx: Option<Arc<GpuContex
             }
             next += n as u64;
             pb.set_position(pb.position() + n as u64);
-            pb.set_message(format!("{:.0} transitions/s", transitions as f64 / t0.elapsed().as_secs_f64()));
+            pb.set_message(format!(
+                "{:.0} transitions/s",
+                transitions as f64 / t0.elapsed().as_secs_f64()
+            ));
             // write every shard whose trajectories are all present
             while next_shard <= j {
                 let s = pending[next_shard];
@@ -311,7 +360,9 @@ pub fn collect(spec: &CollectSpec, opts: &CollectOpts, ctx: Option<Arc<GpuContex
                 if next < b {
                     break;
                 }
-                let trs: Vec<Traj> = (a..b).map(|id| done_trajs.remove(&id).expect("collected")).collect();
+                let trs: Vec<Traj> = (a..b)
+                    .map(|id| done_trajs.remove(&id).expect("collected"))
+                    .collect();
                 let data = build_shard(spec, a, trs);
                 write_atomic(&out.join(shard_file(s)), &data.to_bytes()?)?;
                 next_shard += 1;
@@ -346,7 +397,9 @@ pub fn collect(spec: &CollectSpec, opts: &CollectOpts, ctx: Option<Arc<GpuContex
         trajectories: shards.iter().map(|s| s.trajectories).sum(),
         transitions: shards.iter().map(|s| s.transitions).sum(),
         shards,
-        device: ctx.as_ref().map_or("cpu".to_string(), |c| c.info.name.clone()),
+        device: ctx
+            .as_ref()
+            .map_or("cpu".to_string(), |c| c.info.name.clone()),
     };
     manifest.save(out)?;
     Ok(manifest)
@@ -356,9 +409,14 @@ pub fn collect(spec: &CollectSpec, opts: &CollectOpts, ctx: Option<Arc<GpuContex
 /// (shard files are hard-linked, or copied across file systems).
 pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     if parts.is_empty() {
-        return Err(Error::Other("dataset merge needs at least one part directory".into()));
+        return Err(Error::Other(
+            "dataset merge needs at least one part directory".into(),
+        ));
     }
-    let ms: Vec<Manifest> = parts.iter().map(|p| Manifest::load(p)).collect::<Result<_>>()?;
+    let ms: Vec<Manifest> = parts
+        .iter()
+        .map(|p| Manifest::load(p))
+        .collect::<Result<_>>()?;
     let strip = |v: &serde_json::Value| {
         let mut v = v.clone();
         v.as_object_mut().map(|o| o.remove("part"));
@@ -367,7 +425,10 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     let spec = strip(&ms[0].spec);
     for (p, m) in parts.iter().zip(&ms) {
         if strip(&m.spec) != spec {
-            return Err(Error::Other(format!("{}: a part of a different dataset", p.display())));
+            return Err(Error::Other(format!(
+                "{}: a part of a different dataset",
+                p.display()
+            )));
         }
         m.verify(p)?;
     }
@@ -375,17 +436,26 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     for (p, m) in parts.iter().zip(&ms) {
         for s in &m.shards {
             if by_index.insert(s.index, (p.clone(), s.clone())).is_some() {
-                return Err(Error::Other(format!("shard {} appears in more than one part", s.index)));
+                return Err(Error::Other(format!(
+                    "shard {} appears in more than one part",
+                    s.index
+                )));
             }
         }
     }
     let total = ms[0].total_shards;
     if by_index.len() as u32 != total {
         let missing: Vec<u32> = (0..total).filter(|i| !by_index.contains_key(i)).collect();
-        return Err(Error::Other(format!("parts cover {} of {total} shards; missing {:?}", by_index.len(), missing)));
+        return Err(Error::Other(format!(
+            "parts cover {} of {total} shards; missing {:?}",
+            by_index.len(),
+            missing
+        )));
     }
     if out.join(MANIFEST).exists() && !force {
-        return Err(Error::OutputExists { path: out.to_path_buf() });
+        return Err(Error::OutputExists {
+            path: out.to_path_buf(),
+        });
     }
     ensure_dir(out)?;
     let mut shards = Vec::new();
@@ -410,9 +480,18 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
         trajectories: shards.iter().map(|s| s.trajectories).sum(),
         transitions: shards.iter().map(|s| s.transitions).sum(),
         shards,
-        device: ms.iter().map(|m| m.device.clone()).collect::<Vec<_>>().join(", "),
+        device: ms
+            .iter()
+            .map(|m| m.device.clone())
+            .collect::<Vec<_>>()
+            .join(", "),
     };
-    write_atomic(&out.join(SPEC_FILE), serde_json::to_string_pretty(&spec_out).expect("json").as_bytes())?;
+    write_atomic(
+        &out.join(SPEC_FILE),
+        serde_json::to_string_pretty(&spec_out)
+            .expect("json")
+            .as_bytes(),
+    )?;
     m.save(out)?;
     Ok(m)
 }

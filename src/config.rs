@@ -147,20 +147,90 @@ impl SimConfig {
         check_range_u("sim.t_max", self.t_max, 1, 64)?;
         check_range_f("sim.move_scale", self.move_scale, 0.0, 0.2, true, false)?;
         check_range_f("sim.rot_scale", self.rot_scale, 0.0, 1.0, true, false)?;
-        check_range_f("sim.start_height", self.start_height, 0.1, 0.6, false, false)?;
-        check_range_f("sim.grasp_height", self.grasp_height, 0.0, self.start_height, false, true)?;
+        check_range_f(
+            "sim.start_height",
+            self.start_height,
+            0.1,
+            0.6,
+            false,
+            false,
+        )?;
+        check_range_f(
+            "sim.grasp_height",
+            self.grasp_height,
+            0.0,
+            self.start_height,
+            false,
+            true,
+        )?;
         check_range_f("sim.bin_half", self.bin_half, 0.1, 0.5, false, false)?;
         check_range_f("sim.wall_height", self.wall_height, 0.0, 0.5, false, false)?;
-        check_range_f("sim.spawn_half", self.spawn_half, 0.0, self.bin_half, true, true)?;
+        check_range_f(
+            "sim.spawn_half",
+            self.spawn_half,
+            0.0,
+            self.bin_half,
+            true,
+            true,
+        )?;
         check_range_f("sim.opening", self.opening, 0.02, 0.2, false, false)?;
-        check_range_f("sim.finger_radius", self.finger_radius, 0.002, 0.03, false, false)?;
-        check_range_f("sim.finger_length", self.finger_length, 0.01, 0.2, false, false)?;
-        check_range_f("sim.palm_half_depth", self.palm_half_depth, 0.002, 0.05, false, false)?;
+        check_range_f(
+            "sim.finger_radius",
+            self.finger_radius,
+            0.002,
+            0.03,
+            false,
+            false,
+        )?;
+        check_range_f(
+            "sim.finger_length",
+            self.finger_length,
+            0.01,
+            0.2,
+            false,
+            false,
+        )?;
+        check_range_f(
+            "sim.palm_half_depth",
+            self.palm_half_depth,
+            0.002,
+            0.05,
+            false,
+            false,
+        )?;
         check_range_f("sim.slip_prob", self.slip_prob, 0.0, 1.0, false, false)?;
-        check_range_f("sim.center_tolerance", self.center_tolerance, 0.0, 1.0, true, false)?;
-        check_range_f("sim.depth_fraction", self.depth_fraction, 0.0, 1.0, false, false)?;
-        check_range_f("sim.min_width", self.min_width, 0.0, self.opening, false, true)?;
-        check_range_f("sim.camera_height", self.camera_height, 0.06, 0.5, false, false)?;
+        check_range_f(
+            "sim.center_tolerance",
+            self.center_tolerance,
+            0.0,
+            1.0,
+            true,
+            false,
+        )?;
+        check_range_f(
+            "sim.depth_fraction",
+            self.depth_fraction,
+            0.0,
+            1.0,
+            false,
+            false,
+        )?;
+        check_range_f(
+            "sim.min_width",
+            self.min_width,
+            0.0,
+            self.opening,
+            false,
+            true,
+        )?;
+        check_range_f(
+            "sim.camera_height",
+            self.camera_height,
+            0.06,
+            0.5,
+            false,
+            false,
+        )?;
         check_range_f("sim.fov_deg", self.fov_deg, 20.0, 120.0, false, false)?;
         check_range_u("sim.resolution", self.resolution, 16, 256)?;
         check_range_f("sim.depth_max", self.depth_max, 0.0, 10.0, true, false)?;
@@ -168,11 +238,12 @@ impl SimConfig {
     }
 }
 
-/// A whole config file. Later issues add `[collect]`, `[train]`, ... tables.
+/// A whole config file: `[sim]` and `[policy]` tables.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FileConfig {
     pub sim: SimConfig,
+    pub policy: crate::sim::PolicyConfig,
 }
 
 impl FileConfig {
@@ -191,6 +262,7 @@ impl FileConfig {
                     .unwrap_or_default(),
         })?;
         cfg.sim.validate()?;
+        cfg.policy.validate()?;
         Ok(cfg)
     }
 
@@ -218,7 +290,10 @@ mod tests {
     fn bad_value_names_key_and_range() {
         let e = FileConfig::parse("[sim]\nresolution = 8\n", Path::new("x.toml")).unwrap_err();
         let s = e.to_string();
-        assert!(s.contains("sim.resolution") && s.contains("16..=256"), "{s}");
+        assert!(
+            s.contains("sim.resolution") && s.contains("16..=256"),
+            "{s}"
+        );
     }
 
     #[test]

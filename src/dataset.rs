@@ -52,17 +52,62 @@ impl ShardData {
         let b = |v: &[u8]| v.to_vec();
         let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
             ("obs_rgb", Dtype::U8, vec![t, 3, r, r], b(&self.obs_rgb)),
-            ("obs_depth", Dtype::U16, vec![t, r, r], bytemuck::cast_slice(&self.obs_depth).to_vec()),
-            ("action", Dtype::F32, vec![t, 4], bytemuck::cast_slice(&self.action).to_vec()),
-            ("reward", Dtype::F32, vec![t], bytemuck::cast_slice(&self.reward).to_vec()),
+            (
+                "obs_depth",
+                Dtype::U16,
+                vec![t, r, r],
+                bytemuck::cast_slice(&self.obs_depth).to_vec(),
+            ),
+            (
+                "action",
+                Dtype::F32,
+                vec![t, 4],
+                bytemuck::cast_slice(&self.action).to_vec(),
+            ),
+            (
+                "reward",
+                Dtype::F32,
+                vec![t],
+                bytemuck::cast_slice(&self.reward).to_vec(),
+            ),
             ("done", Dtype::U8, vec![t], b(&self.done)),
-            ("timestep", Dtype::I32, vec![t], bytemuck::cast_slice(&self.timestep).to_vec()),
-            ("episode", Dtype::I64, vec![t], bytemuck::cast_slice(&self.episode).to_vec()),
+            (
+                "timestep",
+                Dtype::I32,
+                vec![t],
+                bytemuck::cast_slice(&self.timestep).to_vec(),
+            ),
+            (
+                "episode",
+                Dtype::I64,
+                vec![t],
+                bytemuck::cast_slice(&self.episode).to_vec(),
+            ),
             ("final_rgb", Dtype::U8, vec![k, 3, r, r], b(&self.final_rgb)),
-            ("final_depth", Dtype::U16, vec![k, r, r], bytemuck::cast_slice(&self.final_depth).to_vec()),
-            ("traj_id", Dtype::I64, vec![k], bytemuck::cast_slice(&self.traj_id).to_vec()),
-            ("traj_start", Dtype::I64, vec![k], bytemuck::cast_slice(&self.traj_start).to_vec()),
-            ("traj_len", Dtype::I32, vec![k], bytemuck::cast_slice(&self.traj_len).to_vec()),
+            (
+                "final_depth",
+                Dtype::U16,
+                vec![k, r, r],
+                bytemuck::cast_slice(&self.final_depth).to_vec(),
+            ),
+            (
+                "traj_id",
+                Dtype::I64,
+                vec![k],
+                bytemuck::cast_slice(&self.traj_id).to_vec(),
+            ),
+            (
+                "traj_start",
+                Dtype::I64,
+                vec![k],
+                bytemuck::cast_slice(&self.traj_start).to_vec(),
+            ),
+            (
+                "traj_len",
+                Dtype::I32,
+                vec![k],
+                bytemuck::cast_slice(&self.traj_len).to_vec(),
+            ),
             ("success", Dtype::U8, vec![k], b(&self.success)),
         ];
         let views: Vec<(String, TensorView)> = tensors
@@ -76,7 +121,8 @@ impl ShardData {
         let mut meta = std::collections::HashMap::new();
         meta.insert("format".to_string(), "grasplab".to_string());
         meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
-        safetensors::serialize(views, Some(meta)).map_err(|e| Error::Other(format!("safetensors: {e}")))
+        safetensors::serialize(views, Some(meta))
+            .map_err(|e| Error::Other(format!("safetensors: {e}")))
     }
 }
 
@@ -114,14 +160,20 @@ pub struct Manifest {
 
 pub fn crc32_file(path: &Path) -> Result<(String, u64)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    Ok((format!("{:08x}", crc32fast::hash(&bytes)), bytes.len() as u64))
+    Ok((
+        format!("{:08x}", crc32fast::hash(&bytes)),
+        bytes.len() as u64,
+    ))
 }
 
 impl Manifest {
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
         if !dir.is_dir() {
-            return Err(Error::Other(format!("{}: no such dataset directory", dir.display())));
+            return Err(Error::Other(format!(
+                "{}: no such dataset directory",
+                dir.display()
+            )));
         }
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
         let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::Config {
@@ -131,21 +183,30 @@ impl Manifest {
         if m.format != "grasplab" || m.format_version != FORMAT_VERSION {
             return Err(Error::Config {
                 path,
-                message: format!("format {} v{} (this build reads grasplab v{FORMAT_VERSION})", m.format, m.format_version),
+                message: format!(
+                    "format {} v{} (this build reads grasplab v{FORMAT_VERSION})",
+                    m.format, m.format_version
+                ),
             });
         }
         let t: u64 = m.shards.iter().map(|s| s.transitions).sum();
         if t != m.transitions {
             return Err(Error::Config {
                 path,
-                message: format!("shards hold {t} transitions but the manifest says {}", m.transitions),
+                message: format!(
+                    "shards hold {t} transitions but the manifest says {}",
+                    m.transitions
+                ),
             });
         }
         Ok(m)
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        write_atomic(&dir.join(MANIFEST), serde_json::to_string_pretty(self).expect("json").as_bytes())
+        write_atomic(
+            &dir.join(MANIFEST),
+            serde_json::to_string_pretty(self).expect("json").as_bytes(),
+        )
     }
 
     /// Check every shard's size and checksum against the manifest.
@@ -251,7 +312,6 @@ pub struct DatasetReader {
     starts: Vec<u64>,
 }
 
-
 impl DatasetReader {
     /// Open a dataset: manifest, checksums, shard headers. Nothing is loaded into memory.
     pub fn open(dir: &Path) -> Result<Self> {
@@ -274,7 +334,10 @@ impl DatasetReader {
             if v.t as u64 != s.transitions {
                 return Err(Error::Config {
                     path: p,
-                    message: format!("shard holds {} transitions, manifest says {}", v.t, s.transitions),
+                    message: format!(
+                        "shard holds {} transitions, manifest says {}",
+                        v.t, s.transitions
+                    ),
                 });
             }
             let base = m.as_ptr() as usize;
@@ -352,7 +415,11 @@ impl DatasetReader {
                 let d = self.bytes(s, name);
                 f32::from_le_bytes([d[4 * k], d[4 * k + 1], d[4 * k + 2], d[4 * k + 3]])
             };
-            put(&mut out.obs[n * 4 * hw..(n + 1) * 4 * hw], &rgb[li * 3 * hw..(li + 1) * 3 * hw], &depth[li * 2 * hw..(li + 1) * 2 * hw]);
+            put(
+                &mut out.obs[n * 4 * hw..(n + 1) * 4 * hw],
+                &rgb[li * 3 * hw..(li + 1) * 3 * hw],
+                &depth[li * 2 * hw..(li + 1) * 2 * hw],
+            );
             for c in 0..4 {
                 out.action[n * 4 + c] = f32_at("action", li * 4 + c);
             }
@@ -360,7 +427,9 @@ impl DatasetReader {
             let done = self.bytes(s, "done")[li];
             out.done[n] = done as f32;
             let ts = self.bytes(s, "timestep");
-            out.timestep[n] = i32::from_le_bytes([ts[4 * li], ts[4 * li + 1], ts[4 * li + 2], ts[4 * li + 3]]) as f32;
+            out.timestep[n] =
+                i32::from_le_bytes([ts[4 * li], ts[4 * li + 1], ts[4 * li + 2], ts[4 * li + 3]])
+                    as f32;
             let dst = &mut out.next_obs[n * 4 * hw..(n + 1) * 4 * hw];
             if done != 0 {
                 let ep = self.bytes(s, "episode");
@@ -368,10 +437,18 @@ impl DatasetReader {
                 let k = (id as u64 - self.manifest.shards[s].first_trajectory) as usize;
                 let frgb = self.bytes(s, "final_rgb");
                 let fdep = self.bytes(s, "final_depth");
-                put(dst, &frgb[k * 3 * hw..(k + 1) * 3 * hw], &fdep[k * 2 * hw..(k + 1) * 2 * hw]);
+                put(
+                    dst,
+                    &frgb[k * 3 * hw..(k + 1) * 3 * hw],
+                    &fdep[k * 2 * hw..(k + 1) * 2 * hw],
+                );
             } else {
                 let j = li + 1;
-                put(dst, &rgb[j * 3 * hw..(j + 1) * 3 * hw], &depth[j * 2 * hw..(j + 1) * 2 * hw]);
+                put(
+                    dst,
+                    &rgb[j * 3 * hw..(j + 1) * 3 * hw],
+                    &depth[j * 2 * hw..(j + 1) * 2 * hw],
+                );
             }
         }
         out
@@ -402,8 +479,12 @@ impl DatasetReader {
     pub fn actions_rewards(&self) -> (Vec<f32>, Vec<f32>) {
         let (mut a, mut r) = (Vec::new(), Vec::new());
         for s in 0..self.maps.len() {
-            a.extend(bytemuck::pod_collect_to_vec::<u8, f32>(self.bytes(s, "action")));
-            r.extend(bytemuck::pod_collect_to_vec::<u8, f32>(self.bytes(s, "reward")));
+            a.extend(bytemuck::pod_collect_to_vec::<u8, f32>(
+                self.bytes(s, "action"),
+            ));
+            r.extend(bytemuck::pod_collect_to_vec::<u8, f32>(
+                self.bytes(s, "reward"),
+            ));
         }
         (a, r)
     }
@@ -418,14 +499,23 @@ impl DatasetReader {
         let mut out = Vec::new();
         let mut push = |rgb: &[u8], depth: &[u8]| {
             out.extend(rgb.iter().map(|&v| v as f32 / 255.0));
-            out.extend((0..hw).map(|j| u16::from_le_bytes([depth[2 * j], depth[2 * j + 1]]) as f32 / 65535.0));
+            out.extend(
+                (0..hw)
+                    .map(|j| u16::from_le_bytes([depth[2 * j], depth[2 * j + 1]]) as f32 / 65535.0),
+            );
         };
         for i in starts[k] as usize..(starts[k] + lens[k] as i64) as usize {
-            push(&rgb[i * 3 * hw..(i + 1) * 3 * hw], &depth[i * 2 * hw..(i + 1) * 2 * hw]);
+            push(
+                &rgb[i * 3 * hw..(i + 1) * 3 * hw],
+                &depth[i * 2 * hw..(i + 1) * 2 * hw],
+            );
         }
         let frgb = self.bytes(s, "final_rgb");
         let fdep = self.bytes(s, "final_depth");
-        push(&frgb[k * 3 * hw..(k + 1) * 3 * hw], &fdep[k * 2 * hw..(k + 1) * 2 * hw]);
+        push(
+            &frgb[k * 3 * hw..(k + 1) * 3 * hw],
+            &fdep[k * 2 * hw..(k + 1) * 2 * hw],
+        );
         out
     }
 

@@ -12,7 +12,9 @@ pub enum Error {
     },
     #[error("config file {path}: {message}")]
     Config { path: PathBuf, message: String },
-    #[error("no GPU adapter found{detail}. Install a Vulkan driver (on Debian/Ubuntu a software one: `apt-get install mesa-vulkan-drivers`) or run with `--device cpu`")]
+    #[error(
+        "no GPU adapter found{detail}. Install a Vulkan driver (on Debian/Ubuntu a software one: `apt-get install mesa-vulkan-drivers`) or run with `--device cpu`"
+    )]
     NoAdapter { detail: String },
     #[error("adapter `{wanted}` not found; available adapters: {available}")]
     AdapterNotFound { wanted: String, available: String },

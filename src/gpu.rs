@@ -95,15 +95,19 @@ impl GpuContext {
         };
         let info = adapter.get_info();
         let limits = adapter.limits();
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("grasplab"),
-            required_features: adapter.features().difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
-            required_limits: limits.clone(),
-            memory_hints: wgpu::MemoryHints::MemoryUsage,
-            trace: wgpu::Trace::Off,
-            // cubecl requests the same; needed so burn accepts the device as its own.
-            experimental_features: unsafe { wgpu::ExperimentalFeatures::enabled() },
-        }))
+        let (device, queue) = pollster::block_on(
+            adapter.request_device(&wgpu::DeviceDescriptor {
+                label: Some("grasplab"),
+                required_features: adapter
+                    .features()
+                    .difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
+                required_limits: limits.clone(),
+                memory_hints: wgpu::MemoryHints::MemoryUsage,
+                trace: wgpu::Trace::Off,
+                // cubecl requests the same; needed so burn accepts the device as its own.
+                experimental_features: unsafe { wgpu::ExperimentalFeatures::enabled() },
+            }),
+        )
         .map_err(|e| Error::RequestDevice(e.to_string()))?;
         if info.device_type == wgpu::DeviceType::Cpu {
             eprintln!(
@@ -136,7 +140,7 @@ impl GpuContext {
             driver_info: self.info.driver_info.clone(),
             software: self.is_software(),
             max_buffer_size: l.max_buffer_size,
-            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size as u64,
+            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size,
             max_storage_buffers_per_shader_stage: l.max_storage_buffers_per_shader_stage,
             max_compute_workgroups_per_dimension: l.max_compute_workgroups_per_dimension,
             max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,

@@ -44,7 +44,13 @@ pub fn obs_tensor(sim: &GpuSim, dev: &Device) -> Result<Tensor<4>> {
     dev.flush().map_err(|e| Error::Gpu(format!("{e:?}")))?;
     let mut enc = sim.ctx.device.create_command_encoder(&Default::default());
     for p in &sim.obs_pages {
-        enc.copy_buffer_to_buffer(&p.buffer, 0, &buf, off + p.first as u64 * per, Some(p.envs as u64 * per));
+        enc.copy_buffer_to_buffer(
+            &p.buffer,
+            0,
+            &buf,
+            off + p.first as u64 * per,
+            Some(p.envs as u64 * per),
+        );
     }
     sim.ctx.queue.submit([enc.finish()]);
     Ok(obs)

@@ -1,12 +1,12 @@
 //! The `grasplab` command line. Library errors map to one message and exit code 2.
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use grasplab::bench::{bench_cpu, bench_gpu, peak_rss_bytes, SimBench};
+use grasplab::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
 use grasplab::config::{FileConfig, ObjectSet, Scene};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
 use grasplab::io::{ensure_dir, obs_grid, write_atomic, write_png};
-use grasplab::sim::{run_episodes, wilson95, AnySim, PolicyKind, SimSetup};
+use grasplab::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -21,7 +21,11 @@ enum DeviceChoice {
 }
 
 #[derive(Parser)]
-#[command(name = "grasplab", version, about = "GPU-batched grasping simulator, datasets and offline QT-Opt")]
+#[command(
+    name = "grasplab",
+    version,
+    about = "GPU-batched grasping simulator, datasets and offline QT-Opt"
+)]
 struct Cli {
     #[command(flatten)]
     global: Global,
@@ -190,13 +194,13 @@ fn save_config(out: &Path, cfg: &FileConfig, extra: &serde_json::Value) -> Resul
     write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
     write_atomic(
         &out.join("run.json"),
-        serde_json::to_string_pretty(extra).expect("json").as_bytes(),
+        serde_json::to_string_pretty(extra)
+            .expect("json")
+            .as_bytes(),
     )
 }
 
-#[allow(clippy::too_many_arguments)]
 fn do_render(
-    g: &Global,
     cfg: &FileConfig,
     seed: u64,
     envs: u32,
@@ -207,7 +211,8 @@ fn do_render(
 ) -> Result<serde_json::Value> {
     check_range("envs", envs, 1, 1024)?;
     check_range("steps", steps, 0, 64)?;
-    let setup = SimSetup::new(cfg.sim.clone(), policy, seed);
+    let mut setup = SimSetup::new(cfg.sim.clone(), policy, seed);
+    setup.policy_cfg = cfg.policy.clone();
     let mut sim = AnySim::new(&setup, envs, ctx)?;
     ensure_dir(out)?;
     let res = cfg.sim.resolution as usize;
@@ -232,25 +237,37 @@ fn do_render(
         "files": files,
     });
     save_config(out, cfg, &v)?;
-    let _ = g;
     Ok(v)
 }
 
-fn do_bench_sim(
-    cfg: &FileConfig,
-    seed: u64,
+/// Sizes of one `bench sim` run.
+struct SimBenchArgs {
     envs: u32,
     steps: u32,
     cpu_envs: u32,
     cpu_steps: u32,
     policy: PolicyKind,
+}
+
+fn do_bench_sim(
+    cfg: &FileConfig,
+    seed: u64,
+    a: SimBenchArgs,
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<SimBench> {
+    let SimBenchArgs {
+        envs,
+        steps,
+        cpu_envs,
+        cpu_steps,
+        policy,
+    } = a;
     check_range("envs", envs, 1, 1 << 22)?;
     check_range("steps", steps, 1, 100_000)?;
     check_range("cpu-envs", cpu_envs, 1, 1 << 20)?;
     check_range("cpu-steps", cpu_steps, 1, 100_000)?;
-    let setup = SimSetup::new(cfg.sim.clone(), policy, seed);
+    let mut setup = SimSetup::new(cfg.sim.clone(), policy, seed);
+    setup.policy_cfg = cfg.policy.clone();
     setup.validate(envs)?;
     let (gpu, bytes, adapter, software) = match &ctx {
         Some(c) => {
@@ -260,7 +277,9 @@ fn do_bench_sim(
         None => (None, None, "none (--device cpu)".to_string(), false),
     };
     let cpu = bench_cpu(&setup, cpu_envs, cpu_steps);
-    let speedup = gpu.as_ref().map(|g| g.env_steps_per_s / cpu.env_steps_per_s);
+    let speedup = gpu
+        .as_ref()
+        .map(|g| g.env_steps_per_s / cpu.env_steps_per_s);
     Ok(SimBench {
         adapter,
         software_adapter: software,
@@ -272,7 +291,9 @@ fn do_bench_sim(
         speedup,
         gpu_buffer_bytes: bytes,
         peak_rss_bytes: peak_rss_bytes(),
-        cpu_threads: std::thread::available_parallelism().map(|v| v.get()).unwrap_or(1),
+        cpu_threads: std::thread::available_parallelism()
+            .map(|v| v.get())
+            .unwrap_or(1),
     })
 }
 
@@ -310,15 +331,18 @@ fn do_policy_table(
     let mut rows = Vec::new();
     let pb = indicatif::ProgressBar::new(6);
     pb.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} runs, {per_sec}, ETA {eta} {msg}")
-            .expect("template"),
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} runs, {per_sec}, ETA {eta} {msg}",
+        )
+        .expect("template"),
     );
     for scene in [Scene::Single, Scene::Multi] {
         for policy in [PolicyKind::Uniform, PolicyKind::Random, PolicyKind::Expert] {
             let mut sim = cfg.sim.clone();
             sim.scene = scene;
             pb.set_message(format!("{scene:?}/{}", policy.name()));
-            let setup = SimSetup::new(sim, policy, seed);
+            let mut setup = SimSetup::new(sim, policy, seed);
+            setup.policy_cfg = cfg.policy.clone();
             let st = run_episodes(&setup, episodes, batch, ctx.clone())?;
             let (lo, hi) = wilson95(st.successes, st.episodes);
             rows.push(json!({
@@ -365,8 +389,16 @@ fn run(cli: Cli) -> Result<()> {
             check_range("envs", envs, 1, 1024)?;
             check_range("steps", steps, 0, 64)?;
             let ctx = context(g)?;
-            let v = do_render(g, &cfg, sim.seed, envs, steps, policy, &out, ctx)?;
-            emit(g, &v, &format!("wrote {} PNGs to {}", v["files"].as_array().map_or(0, |f| f.len()), out.display()));
+            let v = do_render(&cfg, sim.seed, envs, steps, policy, &out, ctx)?;
+            emit(
+                g,
+                &v,
+                &format!(
+                    "wrote {} PNGs to {}",
+                    v["files"].as_array().map_or(0, |f| f.len()),
+                    out.display()
+                ),
+            );
             Ok(())
         }
         Cmd::Bench {
@@ -382,20 +414,26 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let cfg = load_config(g, &sim)?;
             let ctx = context(g)?;
-            let b = do_bench_sim(
-                &cfg,
-                sim.seed,
+            let args = SimBenchArgs {
                 envs,
                 steps,
-                cpu_envs.unwrap_or(envs.min(256)),
-                cpu_steps.unwrap_or(steps.min(10)),
+                cpu_envs: cpu_envs.unwrap_or(envs.min(256)),
+                cpu_steps: cpu_steps.unwrap_or(steps.min(10)),
                 policy,
-                ctx,
-            )?;
-            emit(g, &serde_json::to_value(&b).expect("json"), &bench_human(&b));
+            };
+            let b = do_bench_sim(&cfg, sim.seed, args, ctx)?;
+            emit(
+                g,
+                &serde_json::to_value(&b).expect("json"),
+                &bench_human(&b),
+            );
             Ok(())
         }
-        Cmd::PolicyTable { sim, episodes, batch } => {
+        Cmd::PolicyTable {
+            sim,
+            episodes,
+            batch,
+        } => {
             let cfg = load_config(g, &sim)?;
             let ctx = context(g)?;
             let v = do_policy_table(&cfg, sim.seed, episodes, batch, ctx)?;
@@ -418,13 +456,28 @@ fn run(cli: Cli) -> Result<()> {
                 let mut c = cfg.clone();
                 c.sim.scene = scene;
                 let dir = out.join(format!("render_{}", format!("{scene:?}").to_lowercase()));
-                renders.push(do_render(g, &c, seed, 16, 6, PolicyKind::Expert, &dir, ctx.clone())?);
+                renders.push(do_render(
+                    &c,
+                    seed,
+                    16,
+                    6,
+                    PolicyKind::Expert,
+                    &dir,
+                    ctx.clone(),
+                )?);
             }
             eprintln!("[2/3] behaviour-policy success rates (1000 episodes each)");
             let table = do_policy_table(&cfg, seed, 1000, 1000, ctx.clone())?;
             eprintln!("{}", table_human(&table));
             eprintln!("[3/3] simulator benchmark (256 envs x 10 steps)");
-            let b = do_bench_sim(&cfg, seed, 256, 10, 64, 3, PolicyKind::Random, ctx)?;
+            let args = SimBenchArgs {
+                envs: 256,
+                steps: 10,
+                cpu_envs: 64,
+                cpu_steps: 3,
+                policy: PolicyKind::Random,
+            };
+            let b = do_bench_sim(&cfg, seed, args, ctx)?;
             eprintln!("{}", bench_human(&b));
             let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "bench_sim": b});
             save_config(&out, &cfg, &v)?;

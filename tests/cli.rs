@@ -15,12 +15,17 @@ fn ok_json(args: &[&str]) -> serde_json::Value {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{args:?} failed: {stderr}");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{args:?}: not one JSON object ({e}): {stdout}"))
+    serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("{args:?}: not one JSON object ({e}): {stdout}"))
 }
 
 fn fails_with(args: &[&str], needles: &[&str]) {
     let out = grasplab(args);
-    assert_eq!(out.status.code(), Some(2), "{args:?} should fail with exit 2");
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{args:?} should fail with exit 2"
+    );
     let stderr = String::from_utf8_lossy(&out.stderr);
     for n in needles {
         assert!(stderr.contains(n), "{args:?}: stderr lacks `{n}`: {stderr}");
@@ -53,14 +58,29 @@ fn render_writes_png_grids_and_the_config() {
         let out = dir.path().join(device);
         let o = out.to_str().unwrap();
         let v = ok_json(&[
-            "render", "--device", device, "--scene", "multi", "--envs", "3", "--steps", "1", "--resolution", "16",
-            "--out", o, "--json",
+            "render",
+            "--device",
+            device,
+            "--scene",
+            "multi",
+            "--envs",
+            "3",
+            "--steps",
+            "1",
+            "--resolution",
+            "16",
+            "--out",
+            o,
+            "--json",
         ]);
         assert_eq!(v["files"].as_array().unwrap().len(), 4);
         let png = std::fs::read(out.join("rgb_step01.png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");
         let cfg = std::fs::read_to_string(out.join("config.toml")).unwrap();
-        assert!(cfg.contains("resolution = 16") && cfg.contains("scene = \"multi\""), "{cfg}");
+        assert!(
+            cfg.contains("resolution = 16") && cfg.contains("scene = \"multi\""),
+            "{cfg}"
+        );
         // no temporary files left behind
         for e in std::fs::read_dir(&out).unwrap() {
             let name = e.unwrap().file_name().into_string().unwrap();
@@ -73,8 +93,21 @@ fn render_writes_png_grids_and_the_config() {
 fn bench_sim_reports_both_paths_and_their_ratio() {
     let dev = if gpu_skipped() { "cpu" } else { "gpu" };
     let v = ok_json(&[
-        "bench", "sim", "--device", dev, "--envs", "33", "--steps", "2", "--cpu-envs", "5", "--cpu-steps", "1",
-        "--resolution", "16", "--json",
+        "bench",
+        "sim",
+        "--device",
+        dev,
+        "--envs",
+        "33",
+        "--steps",
+        "2",
+        "--cpu-envs",
+        "5",
+        "--cpu-steps",
+        "1",
+        "--resolution",
+        "16",
+        "--json",
     ]);
     assert!(v["cpu"]["env_steps_per_s"].as_f64().unwrap() > 0.0);
     if dev == "gpu" {
@@ -85,7 +118,16 @@ fn bench_sim_reports_both_paths_and_their_ratio() {
 
 #[test]
 fn policy_table_has_six_rows_with_intervals() {
-    let v = ok_json(&["policy-table", "--device", "cpu", "--episodes", "40", "--batch", "17", "--json"]);
+    let v = ok_json(&[
+        "policy-table",
+        "--device",
+        "cpu",
+        "--episodes",
+        "40",
+        "--batch",
+        "17",
+        "--json",
+    ]);
     let rows = v["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 6);
     for r in rows {
@@ -112,7 +154,11 @@ fn quickstart_runs_end_to_end() {
 }
 
 fn assert_absent(p: &Path) {
-    assert!(!p.exists(), "{} must not be created on bad input", p.display());
+    assert!(
+        !p.exists(),
+        "{} must not be created on bad input",
+        p.display()
+    );
 }
 
 #[test]
@@ -120,20 +166,65 @@ fn bad_values_give_clear_errors_and_no_output() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("r");
     let o = out.to_str().unwrap();
-    fails_with(&["render", "--device", "cpu", "--resolution", "8", "--out", o], &["sim.resolution", "16..=256"]);
+    fails_with(
+        &["render", "--device", "cpu", "--resolution", "8", "--out", o],
+        &["sim.resolution", "16..=256"],
+    );
     assert_absent(&out);
-    fails_with(&["render", "--device", "cpu", "--envs", "0", "--out", o], &["envs", "1..=1024"]);
+    fails_with(
+        &["render", "--device", "cpu", "--envs", "0", "--out", o],
+        &["envs", "1..=1024"],
+    );
     assert_absent(&out);
     let cfg = dir.path().join("bad.toml");
     std::fs::write(&cfg, "[sim]\nt_maxx = 3\n").unwrap();
-    fails_with(&["render", "--device", "cpu", "--config", cfg.to_str().unwrap(), "--out", o], &["t_maxx"]);
+    fails_with(
+        &[
+            "render",
+            "--device",
+            "cpu",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            o,
+        ],
+        &["t_maxx"],
+    );
     assert_absent(&out);
     std::fs::write(&cfg, "[sim]\nmove_scale = -1.0\n").unwrap();
-    fails_with(&["render", "--device", "cpu", "--config", cfg.to_str().unwrap(), "--out", o], &["sim.move_scale", "(0, 0.2]"]);
+    fails_with(
+        &[
+            "render",
+            "--device",
+            "cpu",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            o,
+        ],
+        &["sim.move_scale", "(0, 0.2]"],
+    );
     assert_absent(&out);
-    fails_with(&["render", "--device", "cpu", "--config", "/nonexistent/x.toml", "--out", o], &["/nonexistent/x.toml"]);
-    fails_with(&["bench", "sim", "--device", "cpu", "--envs", "0"], &["envs"]);
+    fails_with(
+        &[
+            "render",
+            "--device",
+            "cpu",
+            "--config",
+            "/nonexistent/x.toml",
+            "--out",
+            o,
+        ],
+        &["/nonexistent/x.toml"],
+    );
+    fails_with(
+        &["bench", "sim", "--device", "cpu", "--envs", "0"],
+        &["envs"],
+    );
     if !gpu_skipped() {
-        fails_with(&["info", "--adapter", "no-such-adapter-xyz"], &["no-such-adapter-xyz", "available"]);
+        fails_with(
+            &["info", "--adapter", "no-such-adapter-xyz"],
+            &["no-such-adapter-xyz", "available"],
+        );
     }
 }

@@ -111,7 +111,10 @@ fn object_below_appears_at_image_centre() {
         let l = pix(&out, 33, 0, 3, 16, 16 - k);
         let r = pix(&out, 33, 0, 3, 16, 16 + k);
         let u = pix(&out, 33, 0, 3, 16 - k, 16);
-        assert!((l - r).abs() < 1e-4 && (l - u).abs() < 1e-4, "k {k}: {l} {r} {u}");
+        assert!(
+            (l - r).abs() < 1e-4 && (l - u).abs() < 1e-4,
+            "k {k}: {l} {r} {u}"
+        );
     }
 }
 
@@ -155,14 +158,20 @@ fn turning_the_gripper_rotates_the_image() {
                 continue; // fingers turn with the camera
             }
             total += 1;
-            let close = (0..4).all(|c| (pix(&a, res, 0, c, r0, c0) - pix(&b, res, 0, c, row, col)).abs() < 1e-3);
+            let close = (0..4)
+                .all(|c| (pix(&a, res, 0, c, r0, c0) - pix(&b, res, 0, c, row, col)).abs() < 1e-3);
             same += close as usize;
         }
     }
     assert!(total > res * res * 3 / 4);
-    assert!(same as f64 >= 0.99 * total as f64, "{same} of {total} pixels match");
+    assert!(
+        same as f64 >= 0.99 * total as f64,
+        "{same} of {total} pixels match"
+    );
     // and the object is actually visible (red pixels exist)
-    let red = (0..res * res).filter(|&i| a[i] > 0.5 && a[res * res + i] < 0.2).count();
+    let red = (0..res * res)
+        .filter(|&i| a[i] > 0.5 && a[res * res + i] < 0.2)
+        .count();
     assert!(red > 10, "{red} red pixels");
 }
 
@@ -177,13 +186,23 @@ fn fingertips_are_visible() {
     let row = res / 2;
     let mut orange = 0;
     for col in 0..res {
-        let (r, g, b) = (pix(&out, res, 0, 0, row, col), pix(&out, res, 0, 1, row, col), pix(&out, res, 0, 2, row, col));
+        let (r, g, b) = (
+            pix(&out, res, 0, 0, row, col),
+            pix(&out, res, 0, 1, row, col),
+            pix(&out, res, 0, 2, row, col),
+        );
         if r > 0.6 && r > 1.4 * g && g > 2.5 * b {
             orange += 1;
-            assert!(col < res / 2 - 4 || col > res / 2 + 4, "tip at column {col}");
+            assert!(
+                col < res / 2 - 4 || col > res / 2 + 4,
+                "tip at column {col}"
+            );
         }
     }
-    assert!(orange >= 2, "fingertip band visible on the centre row: {orange} px");
+    assert!(
+        orange >= 2,
+        "fingertip band visible on the centre row: {orange} px"
+    );
 }
 
 // ------------------------------------------------------------ dynamics (CPU)
@@ -228,7 +247,11 @@ fn descent_stops_on_objects_and_floor() {
     for _ in 0..p.t_max {
         last = model::step_env(&p, 0, &mut st, &[bx], [0.0, 0.0, -1.0, 0.0]);
     }
-    assert!((st.z - 0.06).abs() < 1e-6, "finger rests on the box top: z {}", st.z);
+    assert!(
+        (st.z - 0.06).abs() < 1e-6,
+        "finger rests on the box top: z {}",
+        st.z
+    );
     // the tip never reached the grasp height: the episode ended at T_max, and failed
     assert_eq!(st.t, p.t_max);
     assert_eq!((last.done, last.success), (1, 0));
@@ -255,7 +278,11 @@ fn descent_stops_on_objects_and_floor() {
     st.y = 0.04;
     let info = model::step_env(&p, 0, &mut st, &[wall], [0.0, 1.0, 1.0, 0.0]);
     assert!(info.flags & FLAG_BLOCKED != 0);
-    assert!(st.y < 0.1 - 0.01 - p.finger_r, "stopped before the object, y {}", st.y);
+    assert!(
+        st.y < 0.1 - 0.01 - p.finger_r,
+        "stopped before the object, y {}",
+        st.y
+    );
 }
 
 #[test]
@@ -337,7 +364,10 @@ fn cpu_gpu_episode_outcomes_match_on_2000_episodes() {
         }
     }
     assert_eq!(total, 2000);
-    assert!(same as f64 >= 0.999 * total as f64, "{same} of {total} episodes identical");
+    assert!(
+        same as f64 >= 0.999 * total as f64,
+        "{same} of {total} episodes identical"
+    );
 }
 
 fn image_diff(a: &[f32], b: &[f32]) -> (f64, f64) {
@@ -366,11 +396,20 @@ fn cpu_gpu_images_match_on_awkward_counts() {
         gpu.step_policy_n(3);
         let (mean, frac) = image_diff(&cpu.obs, &gpu.read_obs().unwrap());
         // differences come only from pixels on silhouette edges (ulp-level ray differences)
-        assert!(mean < 1e-3 && frac < 0.01, "n {n}: mean abs diff {mean}, differing fraction {frac}");
+        assert!(
+            mean < 1e-3 && frac < 0.01,
+            "n {n}: mean abs diff {mean}, differing fraction {frac}"
+        );
         let (fm, _) = image_diff(&cpu.final_obs, &gpu.read_final_obs().unwrap());
         assert!(fm < 1e-3, "final obs mean diff {fm}");
-        assert_eq!(cpu.states.iter().map(|s| s.episode).collect::<Vec<_>>(),
-                   gpu.read_states().unwrap().iter().map(|s| s.episode).collect::<Vec<_>>());
+        assert_eq!(
+            cpu.states.iter().map(|s| s.episode).collect::<Vec<_>>(),
+            gpu.read_states()
+                .unwrap()
+                .iter()
+                .map(|s| s.episode)
+                .collect::<Vec<_>>()
+        );
     }
 }
 
@@ -381,18 +420,34 @@ fn gpu_is_deterministic_and_env_independent_of_count() {
     let run = |n: u32| {
         let sim = GpuSim::new(c.clone(), &s, n).unwrap();
         sim.step_policy_n(4);
-        (sim.read_states().unwrap(), sim.read_objects().unwrap(), sim.read_obs().unwrap())
+        (
+            sim.read_states().unwrap(),
+            sim.read_objects().unwrap(),
+            sim.read_obs().unwrap(),
+        )
     };
     let (s7, o7, i7) = run(7);
     let (s7b, o7b, i7b) = run(7);
-    assert_eq!(bytemuck::cast_slice::<_, u8>(&s7), bytemuck::cast_slice::<_, u8>(&s7b));
-    assert_eq!(bytemuck::cast_slice::<_, u8>(&i7), bytemuck::cast_slice::<_, u8>(&i7b));
+    assert_eq!(
+        bytemuck::cast_slice::<_, u8>(&s7),
+        bytemuck::cast_slice::<_, u8>(&s7b)
+    );
+    assert_eq!(
+        bytemuck::cast_slice::<_, u8>(&i7),
+        bytemuck::cast_slice::<_, u8>(&i7b)
+    );
     assert_eq!(o7, o7b);
     let (s300, o300, i300) = run(300);
     let per = 4 * 24 * 24;
     assert_eq!(s7[3], s300[3]);
-    assert_eq!(o7[3 * OBJ_SLOTS..4 * OBJ_SLOTS], o300[3 * OBJ_SLOTS..4 * OBJ_SLOTS]);
-    assert_eq!(bytemuck::cast_slice::<_, u8>(&i7[3 * per..4 * per]), bytemuck::cast_slice::<_, u8>(&i300[3 * per..4 * per]));
+    assert_eq!(
+        o7[3 * OBJ_SLOTS..4 * OBJ_SLOTS],
+        o300[3 * OBJ_SLOTS..4 * OBJ_SLOTS]
+    );
+    assert_eq!(
+        bytemuck::cast_slice::<_, u8>(&i7[3 * per..4 * per]),
+        bytemuck::cast_slice::<_, u8>(&i300[3 * per..4 * per])
+    );
     // the CPU reference puts env 3 in the same place whatever the count
     let mut c7 = CpuSim::new(&s, 7);
     let mut c300 = CpuSim::new(&s, 300);
@@ -424,7 +479,10 @@ fn reset_semantics_on_both_paths() {
     assert_eq!(cpu.states[i].t, 0);
     assert_eq!(cpu.info[i].episode, 0);
     let per = 4 * 16 * 16;
-    assert_ne!(cpu.final_obs[i * per..(i + 1) * per], cpu.obs[i * per..(i + 1) * per]);
+    assert_ne!(
+        cpu.final_obs[i * per..(i + 1) * per],
+        cpu.obs[i * per..(i + 1) * per]
+    );
     // the final frame shows the gripper low: its depth at the centre is small
     let centre = i * per + 3 * 256 + 8 * 16 + 8;
     assert!(cpu.final_obs[centre] < cpu.obs[centre]);
@@ -453,9 +511,9 @@ fn reset_semantics_on_both_paths() {
     gpu.reset(&mask);
     cpu2.reset(&mask);
     let g = gpu.read_states().unwrap();
-    for k in 0..n as usize {
-        assert_eq!(g[k].episode, cpu2.states[k].episode, "env {k}");
-        assert_eq!(g[k].t, cpu2.states[k].t, "env {k}");
+    for (k, (a, b)) in g.iter().zip(&cpu2.states).enumerate() {
+        assert_eq!(a.episode, b.episode, "env {k}");
+        assert_eq!(a.t, b.t, "env {k}");
     }
     // without auto-reset a finished env stays finished
     let mut s2 = s.clone();
@@ -491,15 +549,19 @@ fn gpu_known_answers_match_cpu() {
 fn limits_are_checked_with_the_limit_named() {
     let mut l = wgpu::Limits::downlevel_defaults();
     l.max_compute_workgroups_per_dimension = 100;
-    let e = GpuSim::check_limits(&l, 100 * 64 + 1, 64).unwrap_err().to_string();
+    let e = GpuSim::check_limits(&l, 100 * 64 + 1, 64)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("max_compute_workgroups_per_dimension"), "{e}");
     let l = wgpu::Limits::default();
-    let e = GpuSim::check_limits(&l, 1 << 22, 64).unwrap_err().to_string();
+    let e = GpuSim::check_limits(&l, 1 << 22, 64)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("max_storage_buffer_binding_size"), "{e}");
     // pages split large counts to fit the binding limit
     let per = GpuSim::envs_per_page(&l, 64);
-    assert!(per > 0 && per % 16 == 0);
-    assert!(per as u64 * GpuSim::obs_bytes_per_env(64) <= l.max_storage_buffer_binding_size as u64);
+    assert!(per > 0 && per.is_multiple_of(16));
+    assert!(per as u64 * GpuSim::obs_bytes_per_env(64) <= l.max_storage_buffer_binding_size);
 }
 
 #[test]
@@ -524,7 +586,12 @@ fn sixteen_thousand_envs_step_and_render() {
     let mut cpu = vec![0.0; per];
     let objs = sim.read_objects().unwrap();
     let k = n as usize - 1;
-    render_env(&sim.params, &st[k], &objs[k * OBJ_SLOTS..k * OBJ_SLOTS + 1], &mut cpu);
+    render_env(
+        &sim.params,
+        &st[k],
+        &objs[k * OBJ_SLOTS..k * OBJ_SLOTS + 1],
+        &mut cpu,
+    );
     let (mean, _) = image_diff(last, &cpu);
     assert!(mean < 1e-3, "last env differs by {mean}");
 }
@@ -549,8 +616,11 @@ fn rendered_buffer_becomes_a_burn_tensor_on_the_same_device() {
 
 #[test]
 fn gpu_pack_matches_cpu_reference_on_odd_sizes() {
-    use grasplab::sim::pack::{pack_cpu, q16, q8, Packer};
-    assert_eq!((q8(0.0), q8(1.0), q8(0.5), q8(2.0), q8(-1.0)), (0, 255, 128, 255, 0));
+    use grasplab::sim::pack::{Packer, pack_cpu, q8, q16};
+    assert_eq!(
+        (q8(0.0), q8(1.0), q8(0.5), q8(2.0), q8(-1.0)),
+        (0, 255, 128, 255, 0)
+    );
     assert_eq!((q16(0.0), q16(1.0)), (0, 65535));
     let Some(c) = ctx() else { return };
     for (n, res) in [(7u32, 17u32), (3, 16)] {
@@ -559,7 +629,8 @@ fn gpu_pack_matches_cpu_reference_on_odd_sizes() {
         sim.step_policy_n(2);
         let packer = Packer::new(&c.device);
         let (rgb, depth) = packer.pack(&sim, false).unwrap();
-        let (rgb_ref, depth_ref) = pack_cpu(&sim.read_obs().unwrap(), n as usize, (res * res) as usize);
+        let (rgb_ref, depth_ref) =
+            pack_cpu(&sim.read_obs().unwrap(), n as usize, (res * res) as usize);
         assert_eq!(rgb.len(), (n * 3 * res * res) as usize);
         assert_eq!(rgb, rgb_ref);
         assert_eq!(depth, depth_ref);

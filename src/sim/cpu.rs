@@ -56,7 +56,9 @@ impl CpuSim {
             obs: vec![0.0; n * 4 * hw],
             final_obs: vec![0.0; n * 4 * hw],
             info: vec![StepInfo::default(); n],
-            threads: std::thread::available_parallelism().map(|v| v.get()).unwrap_or(1),
+            threads: std::thread::available_parallelism()
+                .map(|v| v.get())
+                .unwrap_or(1),
             render: setup.render,
         };
         let p = sim.params;
@@ -88,7 +90,12 @@ impl CpuSim {
         let objs = &self.objs;
         let no = p.n_objects as usize;
         par_chunks(&mut self.obs, per, self.threads, |i, out| {
-            render_env(&p, &states[i], &objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no], out);
+            render_env(
+                &p,
+                &states[i],
+                &objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no],
+                out,
+            );
         });
     }
 
@@ -111,7 +118,14 @@ impl CpuSim {
         let p = self.params;
         let no = p.n_objects as usize;
         (0..self.states.len())
-            .map(|i| policy_action(&p, i as u32, &self.states[i], &self.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no]))
+            .map(|i| {
+                policy_action(
+                    &p,
+                    i as u32,
+                    &self.states[i],
+                    &self.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no],
+                )
+            })
             .collect()
     }
 
@@ -120,9 +134,9 @@ impl CpuSim {
         let p = self.params;
         let no = p.n_objects as usize;
         let per = 4 * self.hw();
-        for i in 0..self.states.len() {
+        for (i, (st, a)) in self.states.iter_mut().zip(actions).enumerate() {
             let objs = &self.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no];
-            self.info[i] = step_env(&p, i as u32, &mut self.states[i], objs, actions[i]);
+            self.info[i] = step_env(&p, i as u32, st, objs, *a);
         }
         // final observations of the finished envs
         if self.render {
@@ -131,7 +145,12 @@ impl CpuSim {
             let objs = &self.objs;
             par_chunks(&mut self.final_obs, per, self.threads, |i, out| {
                 if info[i].done != 0 {
-                    render_env(&p, &states[i], &objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no], out);
+                    render_env(
+                        &p,
+                        &states[i],
+                        &objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no],
+                        out,
+                    );
                 }
             });
         }

@@ -131,19 +131,31 @@ impl GpuSim {
 
     /// Most envs per observation page on this device (a multiple of 16).
     pub fn envs_per_page(limits: &wgpu::Limits, resolution: u32) -> u32 {
-        let max_bind = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let max_bind = limits
+            .max_storage_buffer_binding_size
+            .min(limits.max_buffer_size);
         let by_bytes = max_bind / Self::obs_bytes_per_env(resolution);
         let by_dispatch = limits.max_compute_workgroups_per_dimension as u64;
         let e = by_bytes.min(by_dispatch);
-        if e >= 16 { (e / 16 * 16) as u32 } else { e as u32 }
+        if e >= 16 {
+            (e / 16 * 16) as u32
+        } else {
+            e as u32
+        }
     }
 
     /// Check an env count against the device limits; the error names the limit.
     pub fn check_limits(limits: &wgpu::Limits, n: u32, resolution: u32) -> Result<()> {
-        let max_bind = limits.max_storage_buffer_binding_size as u64;
+        let max_bind = limits.max_storage_buffer_binding_size;
         let need = [
-            ("env states", n as u64 * std::mem::size_of::<EnvState>() as u64),
-            ("objects", n as u64 * (OBJ_SLOTS * std::mem::size_of::<Object>()) as u64),
+            (
+                "env states",
+                n as u64 * std::mem::size_of::<EnvState>() as u64,
+            ),
+            (
+                "objects",
+                n as u64 * (OBJ_SLOTS * std::mem::size_of::<Object>()) as u64,
+            ),
         ];
         for (what, bytes) in need {
             if bytes > max_bind {
@@ -192,7 +204,9 @@ impl GpuSim {
         let oom = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let invalid = dev.push_error_scope(wgpu::ErrorFilter::Validation);
         let params = setup.params(n);
-        let storage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
+        let storage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_SRC
+            | wgpu::BufferUsages::COPY_DST;
         let mk = |label: &str, size: u64| {
             dev.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(label),
@@ -208,8 +222,11 @@ impl GpuSim {
         let info = mk("info", nn * 32);
         let reset_mask = mk("reset_mask", nn * 4);
         let templates = mk("templates", (setup.catalog.templates.len() * 48) as u64);
-        ctx.queue
-            .write_buffer(&templates, 0, bytemuck::cast_slice(&setup.catalog.templates));
+        ctx.queue.write_buffer(
+            &templates,
+            0,
+            bytemuck::cast_slice(&setup.catalog.templates),
+        );
         let uniform = |p: &SimParams| {
             let b = dev.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("params"),
@@ -250,7 +267,15 @@ impl GpuSim {
         let step_bg = bind(
             dev,
             &step_layout,
-            &[&main_u, &states, &objs, &templates, &actions, &info, &reset_mask],
+            &[
+                &main_u,
+                &states,
+                &objs,
+                &templates,
+                &actions,
+                &info,
+                &reset_mask,
+            ],
         );
         let policy_bg = bind(dev, &out_layout, &[&main_u, &states, &objs, &actions]);
 
@@ -282,12 +307,14 @@ impl GpuSim {
         let obs_pages = make_pages(0, "obs");
         let final_pages = make_pages(1, "final_obs");
         if let Some(e) = pollster::block_on(invalid.pop()) {
-            return Err(Error::Gpu(format!("simulator setup failed validation: {e}")));
+            return Err(Error::Gpu(format!(
+                "simulator setup failed validation: {e}"
+            )));
         }
         if let Some(e) = pollster::block_on(oom.pop()) {
             return Err(Error::Gpu(format!(
                 "allocating {n} envs at {res}x{res} ({} MiB of observations): {e}",
-                2 * nn * Self::obs_bytes_per_env(res) >> 20
+                (2 * nn * Self::obs_bytes_per_env(res)) >> 20
             )));
         }
         let sim = GpuSim {
@@ -310,9 +337,11 @@ impl GpuSim {
             render: setup.render,
             _uniforms: uniforms,
         };
-        sim.ctx
-            .queue
-            .write_buffer(&sim.reset_mask, 0, bytemuck::cast_slice(&vec![2u32; n as usize]));
+        sim.ctx.queue.write_buffer(
+            &sim.reset_mask,
+            0,
+            bytemuck::cast_slice(&vec![2u32; n as usize]),
+        );
         let mut enc = sim.ctx.device.create_command_encoder(&Default::default());
         sim.encode_reset_render(&mut enc);
         sim.ctx.queue.submit([enc.finish()]);
@@ -323,7 +352,14 @@ impl GpuSim {
         self.n
     }
 
-    fn dispatch(&self, enc: &mut wgpu::CommandEncoder, pl: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, x: u32, y: u32) {
+    fn dispatch(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        pl: &wgpu::ComputePipeline,
+        bg: &wgpu::BindGroup,
+        x: u32,
+        y: u32,
+    ) {
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: None,
             timestamp_writes: None,

@@ -59,7 +59,7 @@ impl PolicyKind {
 pub struct PolicyConfig {
     /// Heuristic random: probability that dz = -1, [0, 1]. Default 0.9 (dql_grasping).
     pub p_down: f32,
-    /// Heuristic random: std of the noise on the aimed-at position (m), [0, 0.5]. Default 0.04.
+    /// Heuristic random: std of the noise on the aimed-at position (m), [0, 0.5]. Default 0.02.
     pub random_noise: f32,
     /// Expert: std of Gaussian noise on dx, dy, dphi, [0, 2]. Default 0.
     pub expert_noise: f32,
@@ -71,7 +71,7 @@ impl Default for PolicyConfig {
     fn default() -> Self {
         PolicyConfig {
             p_down: 0.9,
-            random_noise: 0.04,
+            random_noise: 0.02,
             expert_noise: 0.0,
             expert_fraction: 0.5,
         }

@@ -197,8 +197,12 @@ pub fn grasp_success(p: &SimParams, st: &EnvState, objs: &[Object], slip_u: f32)
     let uy = st.phi.sin();
     let fo = finger_offset(p);
     // A finger standing on an object (of any kind) cannot close around anything.
-    let sf = support(objs, st.x + fo * ux, st.y + fo * uy, p.finger_r)
-        .max(support(objs, st.x - fo * ux, st.y - fo * uy, p.finger_r));
+    let sf = support(objs, st.x + fo * ux, st.y + fo * uy, p.finger_r).max(support(
+        objs,
+        st.x - fo * ux,
+        st.y - fo * uy,
+        p.finger_r,
+    ));
     if sf > 1e-4 && sf >= st.z - 1e-4 {
         return false;
     }
@@ -392,7 +396,11 @@ fn hit_object(o: &Object, ro: [f32; 3], rd: [f32; 3], best: &mut Hit) {
             let px = ro[0] + t * rd[0];
             let py = ro[1] + t * rd[1];
             let pz = ro[2] + t * rd[2];
-            let s = clampf(((px - pa[0]) * ba[0] + (py - pa[1]) * ba[1]) / baba, 0.0, 1.0);
+            let s = clampf(
+                ((px - pa[0]) * ba[0] + (py - pa[1]) * ba[1]) / baba,
+                0.0,
+                1.0,
+            );
             best.t = t;
             best.n = [
                 (px - pa[0] - s * ba[0]) / o.sa,
@@ -537,13 +545,18 @@ pub fn render_pixel(p: &SimParams, st: &EnvState, objs: &[Object], col: u32, row
             tip = false;
         }
     }
-    let l = [0.29814240, -0.19876160, 0.93360090]; // normalize(0.3, -0.2, 0.94)
+    let l = [0.298_142_4, -0.198_761_6, 0.933_600_9]; // normalize(0.3, -0.2, 0.94)
     let mut shade = 0.35 + 0.65 * dot3(best.n, l).max(0.0);
     if tip {
         shade = shade.max(TIP_GLOW); // a bright marker, visible from above whatever the light
     }
     let depth = clampf(best.t * (-rd[2]) / p.depth_max, 0.0, 1.0);
-    [best.c[0] * shade, best.c[1] * shade, best.c[2] * shade, depth]
+    [
+        best.c[0] * shade,
+        best.c[1] * shade,
+        best.c[2] * shade,
+        depth,
+    ]
 }
 
 /// Render one env into `out` laid out [4, H, W] (RGB then depth).
@@ -578,7 +591,11 @@ pub fn expert_plan(p: &SimParams, st: &EnvState, objs: &[Object]) -> (f32, f32, 
         // narrow orientation of the closing axis
         let mut base = st.phi;
         if o.kind == KIND_BOX {
-            base = if o.sa <= o.sb { o.yaw } else { o.yaw + 0.5 * PI };
+            base = if o.sa <= o.sb {
+                o.yaw
+            } else {
+                o.yaw + 0.5 * PI
+            };
         } else if o.kind == KIND_CAPSULE {
             base = o.yaw + 0.5 * PI;
         }
@@ -597,8 +614,12 @@ pub fn expert_plan(p: &SimParams, st: &EnvState, objs: &[Object]) -> (f32, f32, 
             let mut clear = 2.0 * ea >= p.min_width && ea <= 0.5 * p.opening - 0.006;
             let r = p.finger_r + 0.004;
             for other in objs {
-                let s = obj_support(other, o.x + fo * ux, o.y + fo * uy, r)
-                    .max(obj_support(other, o.x - fo * ux, o.y - fo * uy, r));
+                let s = obj_support(other, o.x + fo * ux, o.y + fo * uy, r).max(obj_support(
+                    other,
+                    o.x - fo * ux,
+                    o.y - fo * uy,
+                    r,
+                ));
                 if s > 0.0 {
                     clear = false;
                 }
@@ -670,7 +691,11 @@ pub fn policy_action(p: &SimParams, env: u32, st: &EnvState, objs: &[Object]) ->
         top = top.max(o.top);
     }
     let safe = (top + 0.015).max(p.grasp_z + 0.01);
-    let goal = if aligned { 0.0 } else { (st.z - p.move_scale).max(safe) };
+    let goal = if aligned {
+        0.0
+    } else {
+        (st.z - p.move_scale).max(safe)
+    };
     let az = clampf((goal - st.z) / p.move_scale, -1.0, 1.0);
     [ax, ay, az, ap]
 }

@@ -103,7 +103,11 @@ impl Packer {
         let ctx = &sim.ctx;
         let dev = &ctx.device;
         let hw = (sim.params.resolution * sim.params.resolution) as usize;
-        let pages = if final_frames { &sim.final_pages } else { &sim.obs_pages };
+        let pages = if final_frames {
+            &sim.final_pages
+        } else {
+            &sim.obs_pages
+        };
         let mut rgb = Vec::with_capacity(sim.num_envs() as usize * 3 * hw);
         let mut depth = Vec::with_capacity(sim.num_envs() as usize * hw);
         for page in pages {
@@ -135,17 +139,32 @@ impl Packer {
                 label: None,
                 layout: &self.layout,
                 entries: &[
-                    wgpu::BindGroupEntry { binding: 0, resource: ub.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 1, resource: page.buffer.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 2, resource: rb.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 3, resource: db.as_entire_binding() },
+                    wgpu::BindGroupEntry {
+                        binding: 0,
+                        resource: ub.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 1,
+                        resource: page.buffer.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 2,
+                        resource: rb.as_entire_binding(),
+                    },
+                    wgpu::BindGroupEntry {
+                        binding: 3,
+                        resource: db.as_entire_binding(),
+                    },
                 ],
             });
             let mut enc = dev.create_command_encoder(&Default::default());
             {
                 let mut pass = enc.begin_compute_pass(&Default::default());
                 pass.set_bind_group(0, &bg, &[]);
-                for (pipe, words) in [(&self.pipe_rgb, q.rgb_words), (&self.pipe_depth, q.depth_words)] {
+                for (pipe, words) in [
+                    (&self.pipe_rgb, q.rgb_words),
+                    (&self.pipe_depth, q.depth_words),
+                ] {
                     let groups = words.div_ceil(64);
                     pass.set_pipeline(pipe);
                     pass.dispatch_workgroups(groups.min(65535), groups.div_ceil(65535), 1);
