@@ -9,6 +9,7 @@ const FLAG_NONFINITE: u32 = 1u;
 const FLAG_CLAMPED: u32 = 2u;
 const FLAG_BLOCKED: u32 = 4u;
 const FLAG_DONE: u32 = 8u;
+const FLAG_IDLE: u32 = 16u;
 const KIND_BOX: u32 = 0u;
 const KIND_CYLINDER: u32 = 1u;
 const KIND_SPHERE: u32 = 2u;

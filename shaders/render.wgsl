@@ -226,7 +226,9 @@ fn render(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let env = P.env_offset + local;
     let st = states[env];
-    if (P.mode == 1u && (st.flags & FLAG_DONE) == 0u) {
+    // mode 1: only envs that finished in this step; mode 0: all but idle ones (whose
+    // buffer already holds their terminal frame)
+    if ((st.flags & FLAG_IDLE) != 0u || (P.mode == 1u && (st.flags & FLAG_DONE) == 0u)) {
         return;
     }
     let row = pix / res;

@@ -131,6 +131,7 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>) {
     inf.episode = st.episode;
     inf.length = st.t;
     if ((st.flags & FLAG_DONE) != 0u) {
+        states[env].flags = st.flags | FLAG_IDLE;
         info[env] = inf;
         return;
     }

@@ -135,12 +135,8 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
             .collect();
         if spec_path.exists() {
             let text = std::fs::read_to_string(&spec_path).map_err(|e| Error::io(&spec_path, e))?;
-            let old: serde_json::Value =
-                serde_json::from_str(&text).map_err(|e| Error::Config {
-                    path: spec_path.clone(),
-                    message: e.to_string(),
-                })?;
-            let same = &old == spec_json;
+            // compared as text: a float parsed back from JSON may differ in its last bit
+            let same = text == serde_json::to_string_pretty(spec_json).expect("json");
             if opts.force {
                 for e in &entries {
                     let name = e.file_name().to_string_lossy().to_string();
@@ -157,7 +153,14 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
                     "{}: holds a different dataset (its {SPEC_FILE} differs); use another directory or --force",
                     out.display()
                 )));
-            } else if !opts.resume {
+            } else if opts.resume {
+                // temporary files of the interrupted run are incomplete by construction
+                for e in &entries {
+                    if e.file_name().to_string_lossy().ends_with(".tmp") {
+                        let _ = std::fs::remove_file(e.path());
+                    }
+                }
+            } else {
                 return Err(Error::Other(format!(
                     "{}: already holds this dataset{}; use --resume to continue it or --force to start over",
                     out.display(),

@@ -118,9 +118,9 @@ impl ShardData {
                     .map_err(|e| Error::Other(format!("shard tensor {n}: {e}")))
             })
             .collect::<Result<_>>()?;
+        // One key only: safetensors writes metadata from a HashMap, whose order is random.
         let mut meta = std::collections::HashMap::new();
-        meta.insert("format".to_string(), "grasplab".to_string());
-        meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
+        meta.insert("format".to_string(), format!("grasplab/{FORMAT_VERSION}"));
         safetensors::serialize(views, Some(meta))
             .map_err(|e| Error::Other(format!("safetensors: {e}")))
     }
@@ -298,6 +298,42 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     pub done: Vec<f32>,
     pub timestep: Vec<f32>,
+}
+
+/// A minibatch as burn tensors on `dev` (the learner's input).
+pub struct BatchTensors {
+    /// [B, 4, H, W]
+    pub obs: burn::tensor::Tensor<4>,
+    /// [B, 4]
+    pub action: burn::tensor::Tensor<2>,
+    /// [B]
+    pub reward: burn::tensor::Tensor<1>,
+    /// [B, 4, H, W]
+    pub next_obs: burn::tensor::Tensor<4>,
+    /// [B]
+    pub done: burn::tensor::Tensor<1>,
+    /// [B]
+    pub timestep: burn::tensor::Tensor<1>,
+}
+
+impl Batch {
+    /// Upload to the device (asynchronous uploads; no host read).
+    pub fn to_tensors(&self, dev: &burn::tensor::Device) -> BatchTensors {
+        use burn::tensor::{Tensor, TensorData};
+        let b = self.size;
+        let r = self.resolution as usize;
+        let t4 =
+            |v: &Vec<f32>| Tensor::<4>::from_data(TensorData::new(v.clone(), [b, 4, r, r]), dev);
+        let t1 = |v: &Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [b]), dev);
+        BatchTensors {
+            obs: t4(&self.obs),
+            action: Tensor::<2>::from_data(TensorData::new(self.action.clone(), [b, 4]), dev),
+            reward: t1(&self.reward),
+            next_obs: t4(&self.next_obs),
+            done: t1(&self.done),
+            timestep: t1(&self.timestep),
+        }
+    }
 }
 
 /// Memory-mapped reader over all shards of a dataset.

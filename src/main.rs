@@ -2,11 +2,14 @@
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use grasplab::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
+use grasplab::collect::{CollectOpts, CollectSpec, collect, merge, parse_shard};
 use grasplab::config::{FileConfig, ObjectSet, Scene};
+use grasplab::dataset::{DatasetReader, Stats, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
 use grasplab::io::{ensure_dir, obs_grid, write_atomic, write_png};
 use grasplab::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
+use rand::SeedableRng;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -97,6 +100,37 @@ enum Cmd {
         #[arg(long, default_value_t = 10_000)]
         batch: u32,
     },
+    /// Collect an offline dataset of whole trajectories with a behaviour policy.
+    Collect {
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, value_enum, default_value_t = PolicyKind::Random)]
+        policy: PolicyKind,
+        #[arg(long, default_value_t = 20_000)]
+        trajectories: u64,
+        /// Envs simulated at once (does not change the result).
+        #[arg(long, default_value_t = 4096)]
+        envs: u32,
+        /// Trajectories per shard file.
+        #[arg(long, default_value_t = 500)]
+        shard_trajectories: u32,
+        /// Collect only part k of n (0-based), e.g. --shard 3/8; join with `dataset merge`.
+        #[arg(long)]
+        shard: Option<String>,
+        /// Continue an interrupted collection in OUT.
+        #[arg(long)]
+        resume: bool,
+        /// Replace a dataset already in OUT.
+        #[arg(long)]
+        force: bool,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Inspect and combine datasets.
+    Dataset {
+        #[command(subcommand)]
+        what: DatasetCmd,
+    },
     /// The main job on a small default: render, policy success rates, benchmark.
     Quickstart {
         #[arg(long, default_value = "out/quickstart")]
@@ -107,7 +141,36 @@ enum Cmd {
 }
 
 #[derive(Subcommand)]
+enum DatasetCmd {
+    /// Table 1 columns (trajectories, average steps) and more.
+    Stats { dir: PathBuf },
+    /// A PNG grid of frames from several trajectories.
+    Show {
+        dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 6)]
+        trajectories: u32,
+    },
+    /// Join the parts of a `--shard k/n` collection into one dataset.
+    Merge {
+        out: PathBuf,
+        parts: Vec<PathBuf>,
+        #[arg(long)]
+        force: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum BenchCmd {
+    /// Minibatch sampling rate of the dataset reader (and upload to the device).
+    Dataset {
+        dir: PathBuf,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        #[arg(long, default_value_t = 50)]
+        iters: u32,
+    },
     /// Env-steps/s and frames/s of the GPU path and the CPU reference in one run.
     Sim {
         #[command(flatten)]
@@ -374,6 +437,123 @@ fn table_human(v: &serde_json::Value) -> String {
     s
 }
 
+fn do_collect(
+    cfg: &FileConfig,
+    seed: u64,
+    spec_args: (PolicyKind, u64, u32),
+    opts: CollectOpts,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    let (policy, trajectories, shard_trajectories) = spec_args;
+    let spec = CollectSpec {
+        sim: cfg.sim.clone(),
+        policy,
+        policy_cfg: cfg.policy.clone(),
+        trajectories,
+        shard_trajectories,
+        seed,
+    };
+    let t0 = std::time::Instant::now();
+    let m = collect(&spec, &opts, ctx)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
+    Ok(json!({
+        "command": "collect", "out": opts.out, "part": m.part, "shards": m.shards.len(),
+        "trajectories": m.trajectories, "transitions": m.transitions, "seconds": secs,
+        "transitions_per_s": m.transitions as f64 / secs, "bytes": bytes,
+        "bytes_per_transition": bytes as f64 / m.transitions.max(1) as f64,
+        "successes": m.shards.iter().map(|s| s.successes).sum::<u64>(), "device": m.device,
+    }))
+}
+
+fn stats_human(s: &Stats) -> String {
+    format!(
+        "trajectories {}  transitions {}  average trajectory steps {:.2}\nsuccess rate {:.1}% [{:.1}, {:.1}]  reward sum {}\naction mean {:?}\naction std  {:?}\n{} shards, {} bytes, {:.0} bytes/transition",
+        s.trajectories,
+        s.transitions,
+        s.average_trajectory_steps,
+        100.0 * s.success_rate,
+        100.0 * s.success_ci95.0,
+        100.0 * s.success_ci95.1,
+        s.reward_sum,
+        s.action_mean.map(|v| (v * 1000.0).round() / 1000.0),
+        s.action_std.map(|v| (v * 1000.0).round() / 1000.0),
+        s.shards,
+        s.bytes,
+        s.bytes_per_transition
+    )
+}
+
+fn do_show(dir: &Path, out: &Path, trajectories: u32) -> Result<serde_json::Value> {
+    check_range("trajectories", trajectories, 1, 64)?;
+    let r = DatasetReader::open(dir)?;
+    let res = r.resolution as usize;
+    let per = 4 * res * res;
+    let mut cols = 1usize;
+    'count: for s in 0..r.shard_count() {
+        for k in 0..r.manifest.shards[s].trajectories as usize {
+            if k >= trajectories as usize {
+                break 'count;
+            }
+            cols = cols.max((r.trajectory_frames(s, k).len() / per).min(16));
+        }
+    }
+    let mut frames = Vec::new();
+    let mut rows = 0;
+    'outer: for s in 0..r.shard_count() {
+        for k in 0..r.manifest.shards[s].trajectories as usize {
+            if rows == trajectories as usize {
+                break 'outer;
+            }
+            let f = r.trajectory_frames(s, k);
+            let n = (f.len() / per).min(cols);
+            frames.extend_from_slice(&f[..n * per]);
+            frames.resize(frames.len() + (cols - n) * per, 1.0);
+            rows += 1;
+        }
+    }
+    let (w, h, rgb, _) = obs_grid(&frames, rows * cols, res, cols);
+    write_png(out, w, h, 3, &rgb)?;
+    Ok(json!({"command": "dataset show", "out": out, "trajectories": rows}))
+}
+
+fn do_bench_dataset(
+    dir: &Path,
+    batch: usize,
+    iters: u32,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    check_range("iters", iters, 1, 1_000_000)?;
+    check_range("batch", batch as u32, 1, 65_536)?;
+    let r = DatasetReader::open(dir)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let t0 = std::time::Instant::now();
+    for _ in 0..iters {
+        std::hint::black_box(r.sample(batch, &mut rng));
+    }
+    let host = t0.elapsed().as_secs_f64();
+    let dev = match &ctx {
+        Some(c) => c.burn_device()?,
+        None => burn::tensor::Device::flex(),
+    };
+    let warm = r.sample(batch, &mut rng).to_tensors(&dev);
+    let _ = warm.obs.sum().into_scalar::<f32>();
+    let t1 = std::time::Instant::now();
+    let mut acc = 0.0f32;
+    for _ in 0..iters {
+        let t = r.sample(batch, &mut rng).to_tensors(&dev);
+        acc += t.reward.sum().into_scalar::<f32>();
+    }
+    std::hint::black_box(acc);
+    let upload = t1.elapsed().as_secs_f64();
+    Ok(json!({
+        "command": "bench dataset", "transitions": r.len(), "batch": batch, "iters": iters,
+        "host_samples_per_s": (batch as f64 * iters as f64) / host,
+        "device_samples_per_s": (batch as f64 * iters as f64) / upload,
+        "device": ctx.as_ref().map_or("flex (cpu)".to_string(), |c| c.info.name.clone()),
+    }))
+}
+
 fn run(cli: Cli) -> Result<()> {
     let g = &cli.global;
     match cli.cmd {
@@ -440,6 +620,108 @@ fn run(cli: Cli) -> Result<()> {
             emit(g, &v, &table_human(&v));
             Ok(())
         }
+        Cmd::Collect {
+            sim,
+            policy,
+            trajectories,
+            envs,
+            shard_trajectories,
+            shard,
+            resume,
+            force,
+            out,
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let shard = match shard {
+                Some(s) => parse_shard(&s)?,
+                None => (0, 1),
+            };
+            let opts = CollectOpts {
+                out,
+                envs,
+                shard,
+                resume,
+                force,
+                progress: !g.json,
+            };
+            let ctx = context(g)?;
+            let v = do_collect(
+                &cfg,
+                sim.seed,
+                (policy, trajectories, shard_trajectories),
+                opts,
+                ctx,
+            )?;
+            emit(
+                g,
+                &v,
+                &format!(
+                    "collected {} trajectories ({} transitions) in {:.1} s: {:.0} transitions/s, {:.0} bytes/transition -> {}",
+                    v["trajectories"],
+                    v["transitions"],
+                    v["seconds"].as_f64().unwrap_or(0.0),
+                    v["transitions_per_s"].as_f64().unwrap_or(0.0),
+                    v["bytes_per_transition"].as_f64().unwrap_or(0.0),
+                    v["out"].as_str().unwrap_or("")
+                ),
+            );
+            Ok(())
+        }
+        Cmd::Dataset { what } => match what {
+            DatasetCmd::Stats { dir } => {
+                let r = DatasetReader::open(&dir)?;
+                let s = stats(&r);
+                emit(
+                    g,
+                    &serde_json::to_value(&s).expect("json"),
+                    &stats_human(&s),
+                );
+                Ok(())
+            }
+            DatasetCmd::Show {
+                dir,
+                out,
+                trajectories,
+            } => {
+                let v = do_show(&dir, &out, trajectories)?;
+                emit(g, &v, &format!("wrote {}", out.display()));
+                Ok(())
+            }
+            DatasetCmd::Merge { out, parts, force } => {
+                let m = merge(&out, &parts, force)?;
+                let v = json!({"command": "dataset merge", "out": out, "shards": m.shards.len(), "trajectories": m.trajectories, "transitions": m.transitions});
+                emit(
+                    g,
+                    &v,
+                    &format!(
+                        "merged {} shards ({} trajectories) into {}",
+                        m.shards.len(),
+                        m.trajectories,
+                        out.display()
+                    ),
+                );
+                Ok(())
+            }
+        },
+        Cmd::Bench {
+            what: BenchCmd::Dataset { dir, batch, iters },
+        } => {
+            let ctx = context(g)?;
+            let v = do_bench_dataset(&dir, batch, iters, ctx)?;
+            emit(
+                g,
+                &v,
+                &format!(
+                    "{} transitions; batch {}: {:.0} samples/s on the host, {:.0} samples/s including upload to {}",
+                    v["transitions"],
+                    batch,
+                    v["host_samples_per_s"].as_f64().unwrap_or(0.0),
+                    v["device_samples_per_s"].as_f64().unwrap_or(0.0),
+                    v["device"].as_str().unwrap_or("")
+                ),
+            );
+            Ok(())
+        }
         Cmd::Quickstart { out, seed } => {
             let flags = SimFlags {
                 scene: None,
@@ -450,7 +732,7 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = load_config(g, &flags)?;
             let ctx = context(g)?;
             ensure_dir(&out)?;
-            eprintln!("[1/3] rendering 16 envs x 6 expert steps, both scenes");
+            eprintln!("[1/4] rendering 16 envs x 6 expert steps, both scenes");
             let mut renders = Vec::new();
             for scene in [Scene::Single, Scene::Multi] {
                 let mut c = cfg.clone();
@@ -466,10 +748,30 @@ fn run(cli: Cli) -> Result<()> {
                     ctx.clone(),
                 )?);
             }
-            eprintln!("[2/3] behaviour-policy success rates (1000 episodes each)");
+            eprintln!("[2/4] behaviour-policy success rates (1000 episodes each)");
             let table = do_policy_table(&cfg, seed, 1000, 1000, ctx.clone())?;
             eprintln!("{}", table_human(&table));
-            eprintln!("[3/3] simulator benchmark (256 envs x 10 steps)");
+            eprintln!("[3/4] collecting a 300-trajectory random-policy dataset (single object)");
+            let ds = out.join("dataset_single_random");
+            let opts = CollectOpts {
+                out: ds.clone(),
+                envs: 300,
+                shard: (0, 1),
+                resume: false,
+                force: true,
+                progress: !g.json,
+            };
+            let collected = do_collect(
+                &cfg,
+                seed,
+                (PolicyKind::Random, 300, 100),
+                opts,
+                ctx.clone(),
+            )?;
+            let ds_stats = stats(&DatasetReader::open(&ds)?);
+            eprintln!("{}", stats_human(&ds_stats));
+            do_show(&ds, &out.join("dataset_frames.png"), 6)?;
+            eprintln!("[4/4] simulator benchmark (256 envs x 10 steps)");
             let args = SimBenchArgs {
                 envs: 256,
                 steps: 10,
@@ -479,7 +781,7 @@ fn run(cli: Cli) -> Result<()> {
             };
             let b = do_bench_sim(&cfg, seed, args, ctx)?;
             eprintln!("{}", bench_human(&b));
-            let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "bench_sim": b});
+            let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "collect": collected, "dataset_stats": ds_stats, "bench_sim": b});
             save_config(&out, &cfg, &v)?;
             emit(g, &v, &format!("results in {}", out.display()));
             Ok(())

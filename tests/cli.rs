@@ -228,3 +228,102 @@ fn bad_values_give_clear_errors_and_no_output() {
         );
     }
 }
+
+#[test]
+fn collect_stats_show_merge_and_bench_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let dev = if gpu_skipped() { "cpu" } else { "gpu" };
+    let full = dir.path().join("full");
+    let f = full.to_str().unwrap();
+    let common = [
+        "--resolution",
+        "16",
+        "--trajectories",
+        "24",
+        "--shard-trajectories",
+        "8",
+        "--seed",
+        "3",
+    ];
+    let mut args = vec![
+        "collect", "--device", dev, "--policy", "mixed", "--envs", "10", "--out", f, "--json",
+    ];
+    args.extend(common);
+    let v = ok_json(&args);
+    assert_eq!(v["trajectories"], 24);
+    assert_eq!(v["shards"], 3);
+    assert!(v["bytes_per_transition"].as_f64().unwrap() > 16.0 * 16.0 * 5.0);
+    let st = ok_json(&["dataset", "stats", f, "--json"]);
+    assert_eq!(st["trajectories"], 24);
+    assert!(st["average_trajectory_steps"].as_f64().unwrap() >= 1.0);
+    let png = dir.path().join("show.png");
+    ok_json(&[
+        "dataset",
+        "show",
+        f,
+        "--out",
+        png.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(png.exists());
+    // two parts, merged
+    let mut parts = Vec::new();
+    for k in 0..2 {
+        let p = dir.path().join(format!("p{k}"));
+        let shard = format!("{k}/2");
+        let mut a = vec![
+            "collect",
+            "--device",
+            dev,
+            "--policy",
+            "mixed",
+            "--shard",
+            &shard,
+            "--out",
+            p.to_str().unwrap(),
+            "--json",
+        ];
+        a.extend(common);
+        ok_json(&a);
+        parts.push(p);
+    }
+    let merged = dir.path().join("merged");
+    let m = ok_json(&[
+        "dataset",
+        "merge",
+        merged.to_str().unwrap(),
+        parts[0].to_str().unwrap(),
+        parts[1].to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(m["trajectories"], 24);
+    for i in 0..3 {
+        let n = format!("shard-{i:05}.safetensors");
+        assert_eq!(
+            std::fs::read(full.join(&n)).unwrap(),
+            std::fs::read(merged.join(&n)).unwrap(),
+            "{n}"
+        );
+    }
+    let b = ok_json(&[
+        "bench", "dataset", f, "--batch", "8", "--iters", "3", "--device", dev, "--json",
+    ]);
+    assert!(b["host_samples_per_s"].as_f64().unwrap() > 0.0);
+    // bad input: a re-run into the same directory is refused, a bad --shard is named
+    let mut again = vec![
+        "collect", "--device", "cpu", "--policy", "mixed", "--out", f,
+    ];
+    again.extend(common);
+    fails_with(&again, &["--resume"]);
+    let mut bad = vec!["collect", "--device", "cpu", "--shard", "2/2", "--out", f];
+    bad.extend(common);
+    fails_with(&bad, &["shard", "k/n"]);
+    fails_with(
+        &[
+            "dataset",
+            "stats",
+            dir.path().join("none").to_str().unwrap(),
+        ],
+        &["none"],
+    );
+}

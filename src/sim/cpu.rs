@@ -2,7 +2,7 @@
 //! spread over the machine's cores with scoped threads.
 
 use super::model::{policy_action, render_env, reset_env, step_env};
-use super::{EnvState, OBJ_SLOTS, Object, SimParams, SimSetup, StepInfo, Template};
+use super::{EnvState, FLAG_IDLE, OBJ_SLOTS, Object, SimParams, SimSetup, StepInfo, Template};
 
 pub struct CpuSim {
     pub params: SimParams,
@@ -90,6 +90,9 @@ impl CpuSim {
         let objs = &self.objs;
         let no = p.n_objects as usize;
         par_chunks(&mut self.obs, per, self.threads, |i, out| {
+            if states[i].flags & FLAG_IDLE != 0 {
+                return; // unchanged since its terminal frame
+            }
             render_env(
                 &p,
                 &states[i],

@@ -238,6 +238,7 @@ pub fn step_env(
         ..Default::default()
     };
     if st.flags & FLAG_DONE != 0 {
+        st.flags |= FLAG_IDLE;
         return info;
     }
     let mut flags = 0u32;

@@ -12,6 +12,9 @@ pub const FLAG_CLAMPED: u32 = 2;
 pub const FLAG_BLOCKED: u32 = 4;
 /// `flags` bit (state only): the episode has ended and awaits a reset.
 pub const FLAG_DONE: u32 = 8;
+/// `flags` bit (state only): stepped again after its episode ended (no auto-reset); its
+/// observation is already the terminal frame, so rendering skips it.
+pub const FLAG_IDLE: u32 = 16;
 
 pub const KIND_BOX: u32 = 0;
 pub const KIND_CYLINDER: u32 = 1;

@@ -1,0 +1,303 @@
+//! Dataset tests: determinism across --envs, resume, shard k/n + merge, the reader's
+//! (s, a, r, s', done) against the shards, bad input, and the Python snippet.
+
+use grasplab::collect::{CollectOpts, CollectSpec, collect, merge};
+use grasplab::config::{Scene, SimConfig};
+use grasplab::dataset::{DatasetReader, Manifest, stats};
+use grasplab::gpu::GpuContext;
+use grasplab::sim::{PolicyConfig, PolicyKind};
+use rand::SeedableRng;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+fn spec(trajectories: u64, policy: PolicyKind) -> CollectSpec {
+    CollectSpec {
+        sim: SimConfig {
+            scene: Scene::Multi,
+            resolution: 16,
+            ..Default::default()
+        },
+        policy,
+        policy_cfg: PolicyConfig::default(),
+        trajectories,
+        shard_trajectories: 9,
+        seed: 7,
+    }
+}
+
+fn opts(out: &Path, envs: u32) -> CollectOpts {
+    CollectOpts {
+        out: out.to_path_buf(),
+        envs,
+        shard: (0, 1),
+        resume: false,
+        force: false,
+        progress: false,
+    }
+}
+
+fn gpu() -> Option<Arc<GpuContext>> {
+    if std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1") {
+        return None;
+    }
+    Some(Arc::new(
+        GpuContext::new(None).expect("wgpu adapter (set GRASPLAB_SKIP_GPU=1 to skip)"),
+    ))
+}
+
+/// (file name, CRC-32) of every shard, sorted.
+fn shard_bytes(dir: &Path) -> Vec<(String, u32)> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().into_string().unwrap())
+        .filter(|n| n.starts_with("shard-"))
+        .map(|n| {
+            (
+                n.clone(),
+                crc32fast::hash(&std::fs::read(dir.join(&n)).unwrap()),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn same_seed_same_bytes_whatever_envs_on_both_paths() {
+    let d = tempfile::tempdir().unwrap();
+    let s = spec(30, PolicyKind::Mixed);
+    let a = d.path().join("a");
+    let b = d.path().join("b");
+    let m = collect(&s, &opts(&a, 7), None).unwrap();
+    collect(&s, &opts(&b, 13), None).unwrap();
+    assert_eq!(m.trajectories, 30);
+    assert_eq!(m.shards.len(), 4);
+    assert_eq!(shard_bytes(&a), shard_bytes(&b));
+    if let Some(c) = gpu() {
+        let g1 = d.path().join("g1");
+        let g2 = d.path().join("g2");
+        collect(&s, &opts(&g1, 5), Some(c.clone())).unwrap();
+        collect(&s, &opts(&g2, 32), Some(c)).unwrap();
+        assert_eq!(shard_bytes(&g1), shard_bytes(&g2));
+        // the GPU and CPU datasets agree on outcomes (images differ only by float rounding)
+        let ra = DatasetReader::open(&a).unwrap();
+        let rg = DatasetReader::open(&g1).unwrap();
+        let (ta, tg) = (ra.trajectories(), rg.trajectories());
+        let same = ta.iter().zip(&tg).filter(|(x, y)| x == y).count();
+        assert!(same >= 29, "{same} of 30 trajectories agree");
+    }
+}
+
+#[test]
+fn resume_after_interruption_is_byte_identical() {
+    let d = tempfile::tempdir().unwrap();
+    let s = spec(40, PolicyKind::Random);
+    let full = d.path().join("full");
+    collect(&s, &opts(&full, 16), None).unwrap();
+    // simulate an interruption: the last two shards and the manifest never got written
+    let cut = d.path().join("cut");
+    collect(&s, &opts(&cut, 16), None).unwrap();
+    std::fs::remove_file(cut.join("manifest.json")).unwrap();
+    std::fs::remove_file(cut.join("shard-00004.safetensors")).unwrap();
+    std::fs::remove_file(cut.join("shard-00003.safetensors")).unwrap();
+    std::fs::write(cut.join("shard-00003.safetensors.123.tmp"), b"partial").unwrap();
+    // without --resume the directory is refused
+    let e = collect(&s, &opts(&cut, 16), None).unwrap_err().to_string();
+    assert!(e.contains("--resume"), "{e}");
+    let mut o = opts(&cut, 3);
+    o.resume = true;
+    collect(&s, &o, None).unwrap();
+    assert_eq!(shard_bytes(&full), shard_bytes(&cut));
+    assert_eq!(
+        Manifest::load(&full).unwrap().shards,
+        Manifest::load(&cut).unwrap().shards
+    );
+    // a different dataset in the same directory is refused, --force replaces it
+    let other = spec(41, PolicyKind::Random);
+    let e = collect(&other, &opts(&cut, 16), None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("different dataset"), "{e}");
+    let mut f = opts(&cut, 16);
+    f.force = true;
+    assert_eq!(collect(&other, &f, None).unwrap().trajectories, 41);
+}
+
+#[test]
+fn shard_parts_merge_into_the_full_dataset() {
+    let d = tempfile::tempdir().unwrap();
+    let s = spec(50, PolicyKind::Expert);
+    let full = d.path().join("full");
+    collect(&s, &opts(&full, 64), None).unwrap();
+    let mut parts: Vec<PathBuf> = Vec::new();
+    for k in 0..3 {
+        let p = d.path().join(format!("part{k}"));
+        let mut o = opts(&p, 8);
+        o.shard = (k, 3);
+        let m = collect(&s, &o, None).unwrap();
+        assert_eq!(m.part, format!("{k}/3"));
+        parts.push(p);
+    }
+    // an incomplete set of parts is refused
+    let e = merge(&d.path().join("bad"), &parts[..2], false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("missing"), "{e}");
+    let merged = d.path().join("merged");
+    let m = merge(&merged, &parts, false).unwrap();
+    assert_eq!(m.trajectories, 50);
+    assert_eq!(shard_bytes(&full), shard_bytes(&merged));
+    assert_eq!(Manifest::load(&full).unwrap().shards, m.shards);
+    let st = stats(&DatasetReader::open(&merged).unwrap());
+    assert!(st.success_rate > 0.85, "expert success {}", st.success_rate);
+}
+
+#[test]
+fn reader_returns_consistent_transitions() {
+    let d = tempfile::tempdir().unwrap();
+    let s = spec(20, PolicyKind::Random);
+    let dir = d.path().join("r");
+    collect(&s, &opts(&dir, 20), None).unwrap();
+    let r = DatasetReader::open(&dir).unwrap();
+    let n = r.len();
+    let all: Vec<u64> = (0..n).collect();
+    let b = r.gather(&all);
+    let per = 4 * 16 * 16;
+    let st = stats(&r);
+    assert_eq!(st.transitions, n);
+    assert_eq!(
+        st.reward_sum,
+        b.reward.iter().map(|&v| v as f64).sum::<f64>()
+    );
+    assert_eq!(b.done.iter().filter(|&&v| v == 1.0).count(), 20);
+    for i in 0..n as usize - 1 {
+        if b.done[i] == 0.0 {
+            assert_eq!(
+                b.next_obs[i * per..(i + 1) * per],
+                b.obs[(i + 1) * per..(i + 2) * per],
+                "s' of {i}"
+            );
+            assert_eq!(b.timestep[i + 1], b.timestep[i] + 1.0);
+        } else {
+            assert_eq!(b.timestep.get(i + 1).copied().unwrap_or(0.0), 0.0);
+        }
+        assert!(
+            b.action[i * 4..i * 4 + 4]
+                .iter()
+                .all(|a| (-1.0..=1.0).contains(a))
+        );
+        assert!(
+            b.obs[i * per..(i + 1) * per]
+                .iter()
+                .all(|v| (0.0..=1.0).contains(v))
+        );
+    }
+    // rewards only on final steps
+    for i in 0..n as usize {
+        if b.reward[i] != 0.0 {
+            assert_eq!(b.done[i], 1.0);
+        }
+    }
+    // sampling and the upload to burn
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let batch = r.sample(32, &mut rng);
+    let t = batch.to_tensors(&burn::tensor::Device::flex());
+    assert_eq!(t.obs.dims(), [32, 4, 16, 16]);
+    assert_eq!(t.action.dims(), [32, 4]);
+    let host: f32 = batch.reward.iter().sum();
+    assert_eq!(t.reward.sum().into_scalar::<f32>(), host);
+}
+
+#[test]
+fn corrupted_or_missing_data_gives_clear_errors() {
+    let d = tempfile::tempdir().unwrap();
+    let s = spec(20, PolicyKind::Random);
+    let dir = d.path().join("c");
+    collect(&s, &opts(&dir, 20), None).unwrap();
+    // truncated shard
+    let f = dir.join("shard-00001.safetensors");
+    let bytes = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &bytes[..bytes.len() / 2]).unwrap();
+    let e = DatasetReader::open(&dir).err().unwrap().to_string();
+    assert!(
+        e.contains("shard-00001.safetensors") && e.contains("checksum"),
+        "{e}"
+    );
+    // flipped byte, same size
+    let mut b2 = bytes.clone();
+    b2[bytes.len() - 10] ^= 0xff;
+    std::fs::write(&f, &b2).unwrap();
+    let e = DatasetReader::open(&dir).err().unwrap().to_string();
+    assert!(
+        e.contains("shard-00001.safetensors") && e.contains("crc32"),
+        "{e}"
+    );
+    std::fs::write(&f, &bytes).unwrap();
+    DatasetReader::open(&dir).unwrap();
+    // manifest that does not match its shards
+    let mp = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&mp).unwrap();
+    let mut m: serde_json::Value = serde_json::from_str(&text).unwrap();
+    m["transitions"] = serde_json::json!(1);
+    std::fs::write(&mp, m.to_string()).unwrap();
+    let e = DatasetReader::open(&dir).err().unwrap().to_string();
+    assert!(
+        e.contains("manifest.json") && e.contains("transitions"),
+        "{e}"
+    );
+    // missing directory
+    let e = DatasetReader::open(&d.path().join("nope"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("nope"), "{e}");
+    // a non-dataset directory is never written into
+    let junk = d.path().join("junk");
+    std::fs::create_dir(&junk).unwrap();
+    std::fs::write(junk.join("notes.txt"), b"mine").unwrap();
+    let e = collect(&s, &opts(&junk, 4), None).unwrap_err().to_string();
+    assert!(e.contains("not a grasplab dataset"), "{e}");
+    assert_eq!(std::fs::read_dir(&junk).unwrap().count(), 1);
+}
+
+#[test]
+fn python_snippet_in_the_docs_reads_a_shard() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("py");
+    collect(&spec(12, PolicyKind::Random), &opts(&dir, 12), None).unwrap();
+    let doc = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/dataset-format.md"
+    ))
+    .unwrap();
+    let start = doc.find("<!-- python-snippet -->").unwrap();
+    let end = doc.find("<!-- /python-snippet -->").unwrap();
+    let block = &doc[start..end];
+    let code: String = block
+        .lines()
+        .skip_while(|l| !l.starts_with("```python"))
+        .skip(1)
+        .take_while(|l| !l.starts_with("```"))
+        .map(|l| l.to_string() + "\n")
+        .collect();
+    assert!(code.lines().count() <= 5, "the snippet is at most 5 lines");
+    let code = code.replace("DATASET", dir.to_str().unwrap());
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(&code)
+        .output()
+        .expect("python3");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m = Manifest::load(&dir).unwrap();
+    let t = m.shards[0].transitions;
+    assert!(
+        stdout.starts_with(&format!("({t}, 3, 16, 16) uint16 ({t}, 4)")),
+        "{stdout}"
+    );
+}
