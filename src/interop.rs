@@ -8,7 +8,7 @@ use crate::sim::gpu::GpuSim;
 use burn::tensor::{Device, Tensor};
 
 /// The wgpu buffer, byte offset and byte size behind a float tensor on the wgpu device.
-pub fn tensor_buffer(t: &Tensor<4>) -> Result<(wgpu::Buffer, u64, u64)> {
+pub fn tensor_buffer<const D: usize>(t: &Tensor<D>) -> Result<(wgpu::Buffer, u64, u64)> {
     use burn::backend::Cube;
     use burn::cubecl::wgpu::WgpuServer;
     use burn_wgpu::{AutoCompiler, CubeBackend, CubeTensor};
@@ -54,4 +54,23 @@ pub fn obs_tensor(sim: &GpuSim, dev: &Device) -> Result<Tensor<4>> {
     }
     sim.ctx.queue.submit([enc.finish()]);
     Ok(obs)
+}
+
+/// Copy an action tensor [N, 4] (f32, on the simulator's device) into the simulator's
+/// action buffer, on the device.
+pub fn actions_into_sim(sim: &GpuSim, actions: &Tensor<2>, dev: &Device) -> Result<()> {
+    let n = sim.num_envs() as u64;
+    let (buf, off, size) = tensor_buffer(actions)?;
+    if size < n * 16 {
+        return Err(Error::Gpu(format!(
+            "action tensor holds {size} bytes, {} needed",
+            n * 16
+        )));
+    }
+    // the kernels that computed `actions` must be submitted before the copy
+    dev.flush().map_err(|e| Error::Gpu(format!("{e:?}")))?;
+    let mut enc = sim.ctx.device.create_command_encoder(&Default::default());
+    enc.copy_buffer_to_buffer(&buf, off, sim.actions_buffer(), 0, Some(n * 16));
+    sim.ctx.queue.submit([enc.finish()]);
+    Ok(())
 }

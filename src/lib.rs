@@ -17,6 +17,7 @@ pub mod error;
 pub mod gpu;
 pub mod interop;
 pub mod io;
+pub mod learner;
 pub mod rng;
 pub mod sim;
 

@@ -1,13 +1,20 @@
 //! The `grasplab` command line. Library errors map to one message and exit code 2.
 
+use burn::module::Module;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use grasplab::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
 use grasplab::collect::{CollectOpts, CollectSpec, collect, merge, parse_shard};
-use grasplab::config::{FileConfig, ObjectSet, Scene};
+use grasplab::config::{FileConfig, ObjectSet, Scene, SimConfig};
 use grasplab::dataset::{DatasetReader, Stats, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
 use grasplab::io::{ensure_dir, obs_grid, write_atomic, write_png};
+use grasplab::learner::eval::act;
+use grasplab::learner::maximizer::{Maximizer, MaximizerKind};
+use grasplab::learner::qtopt::{QtOpt, TrainFile, soft_update};
+use grasplab::learner::run::{
+    TrainOpts, burn_device, dataset_sim, eval_checkpoint, eval_point, train,
+};
 use grasplab::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use rand::SeedableRng;
 use serde_json::json;
@@ -131,6 +138,56 @@ enum Cmd {
         #[command(subcommand)]
         what: DatasetCmd,
     },
+    /// Train offline QT-Opt (CEM or PSO, optional CQL) on a dataset, evaluating in the simulator.
+    Train {
+        /// Dataset directory (from `collect`).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Run directory (logs, checkpoints, curve, summary).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override train.iterations.
+        #[arg(long)]
+        iterations: Option<u64>,
+        /// Override train.eval_every.
+        #[arg(long)]
+        eval_every: Option<u64>,
+        /// Override train.eval_episodes.
+        #[arg(long)]
+        eval_episodes: Option<u32>,
+        /// Override train.batch_size.
+        #[arg(long)]
+        batch_size: Option<usize>,
+        #[arg(long)]
+        resume: bool,
+        #[arg(long)]
+        force: bool,
+    },
+    /// Evaluate a trained checkpoint in the simulator.
+    Eval {
+        /// A run directory or a checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 1000)]
+        episodes: u32,
+    },
+    /// Grid search of PSO settings on a trained network: mean Q reached on dataset states.
+    PsoGrid {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        dataset: PathBuf,
+        /// States scored per setting.
+        #[arg(long, default_value_t = 256)]
+        states: usize,
+        /// Also evaluate each setting in the simulator with this many episodes (0: off).
+        #[arg(long, default_value_t = 0)]
+        episodes: u32,
+    },
     /// The main job on a small default: render, policy success rates, benchmark.
     Quickstart {
         #[arg(long, default_value = "out/quickstart")]
@@ -163,6 +220,24 @@ enum DatasetCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Per-action latency of CEM and PSO at equal budget, 1 env and amortised over N.
+    Act {
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 256)]
+        envs: u32,
+        #[arg(long, default_value_t = 10)]
+        repeats: u32,
+    },
+    /// SGD steps/s at a batch size and the share of each phase.
+    Train {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        #[arg(long, default_value_t = 10)]
+        steps: u32,
+    },
     /// Minibatch sampling rate of the dataset reader (and upload to the device).
     Dataset {
         dir: PathBuf,
@@ -554,6 +629,238 @@ fn do_bench_dataset(
     }))
 }
 
+fn train_file(g: &Global) -> Result<TrainFile> {
+    match &g.config {
+        Some(p) => TrainFile::load(p),
+        None => Ok(TrainFile::default()),
+    }
+}
+
+/// The simulator settings of a run (from its dataset), with flags on top.
+fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
+    let run_dir = if ckpt.join("run.json").exists() {
+        ckpt.to_path_buf()
+    } else {
+        ckpt.parent()
+            .and_then(|p| p.parent())
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
+    };
+    let rj = run_dir.join("run.json");
+    let mut sim: SimConfig = match std::fs::read_to_string(&rj) {
+        Ok(t) => {
+            let v: serde_json::Value = serde_json::from_str(&t).map_err(|e| Error::Config {
+                path: rj.clone(),
+                message: e.to_string(),
+            })?;
+            serde_json::from_value(v["dataset_spec"]["sim"].clone()).map_err(|e| Error::Config {
+                path: rj.clone(),
+                message: e.to_string(),
+            })?
+        }
+        Err(_) => SimConfig::default(),
+    };
+    if let Some(s) = f.scene {
+        sim.scene = s;
+    }
+    if let Some(o) = f.objects {
+        sim.objects = o;
+    }
+    if let Some(r) = f.resolution {
+        sim.resolution = r;
+    }
+    sim.validate()?;
+    Ok(sim)
+}
+
+fn sync(dev: &burn::tensor::Device) -> Result<()> {
+    dev.sync().map_err(|e| Error::Gpu(format!("{e:?}")))
+}
+
+fn do_bench_act(
+    sim: &SimConfig,
+    envs: u32,
+    repeats: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    use burn::tensor::{Distribution, Tensor};
+    check_range("envs", envs, 1, 65_536)?;
+    check_range("repeats", repeats, 1, 10_000)?;
+    let dev = burn_device(ctx)?;
+    let res = sim.resolution as usize;
+    let file = TrainFile::default();
+    let net = file.qnet.init(res, &dev);
+    let mut rows = Vec::new();
+    for kind in [MaximizerKind::Cem, MaximizerKind::Pso] {
+        let mut maxi = file.maximizer();
+        maxi.kind = kind;
+        let time = |n: usize, reps: u32| -> Result<f64> {
+            let obs = Tensor::<4>::random([n, 4, res, res], Distribution::Default, &dev);
+            let t = Tensor::<1>::zeros([n], &dev);
+            let _ = act(&net, &maxi, 0, obs.clone(), t.clone(), &dev).into_data(); // warm-up (compile, autotune)
+            sync(&dev)?;
+            let t0 = std::time::Instant::now();
+            for r in 0..reps {
+                let _ = act(&net, &maxi, r as u64, obs.clone(), t.clone(), &dev).into_data();
+            }
+            Ok(t0.elapsed().as_secs_f64() / reps as f64)
+        };
+        let one = time(1, repeats)?;
+        let batched = time(envs as usize, repeats.div_ceil(4))?;
+        // the per-env loop: N single-state searches, one host read at the end
+        let obs1 = Tensor::<4>::random([1, 4, res, res], Distribution::Default, &dev);
+        let t1 = Tensor::<1>::zeros([1], &dev);
+        let t0 = std::time::Instant::now();
+        let mut last = None;
+        for i in 0..envs {
+            last = Some(act(&net, &maxi, i as u64, obs1.clone(), t1.clone(), &dev));
+        }
+        let _ = last.map(|a| a.into_data());
+        let looped = t0.elapsed().as_secs_f64();
+        rows.push(json!({
+            "maximizer": kind, "budget": maxi.budget(),
+            "latency_ms_1_env": 1e3 * one,
+            "envs": envs, "batched_ms": 1e3 * batched, "amortised_ms_per_action": 1e3 * batched / envs as f64,
+            "loop_ms": 1e3 * looped, "loop_ms_per_action": 1e3 * looped / envs as f64,
+            "batched_speedup_over_loop": looped / batched,
+        }));
+    }
+    Ok(
+        json!({"command": "bench act", "resolution": res, "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()), "rows": rows}),
+    )
+}
+
+fn do_bench_train(
+    dataset: &Path,
+    batch: usize,
+    steps: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    check_range("steps", steps, 1, 100_000)?;
+    check_range("batch", batch as u32, 1, 65_536)?;
+    let data = DatasetReader::open(dataset)?;
+    let sim = dataset_sim(&data)?;
+    let dev = burn_device(ctx)?;
+    let mut file = TrainFile::default();
+    file.train.batch_size = batch;
+    let mut q = QtOpt::new(file, sim.resolution as usize, sim.t_max, &dev)?;
+    for _ in 0..2 {
+        let b = q.sample(&data);
+        q.step(&b); // warm-up: shader compilation, autotune
+    }
+    sync(&dev)?;
+    let (mut t_sample, mut t_step, mut t_search, mut t_update) = (0.0, 0.0, 0.0, 0.0);
+    for _ in 0..steps {
+        let t0 = std::time::Instant::now();
+        let b = q.sample(&data);
+        sync(&dev)?;
+        t_sample += t0.elapsed().as_secs_f64();
+        // one maximiser search on the target network alone (the step runs two: s' and s)
+        let t1 = std::time::Instant::now();
+        let tn = b
+            .timestep
+            .clone()
+            .add_scalar(1.0)
+            .div_scalar(sim.t_max as f32);
+        let enc = q.target.encode(b.next_obs.clone(), tn);
+        let ids: Vec<u32> = (0..batch as u32).collect();
+        let tgt = &q.target;
+        let _ = q
+            .maxi
+            .search(1, &ids, &dev, |x| tgt.head(enc.clone(), x))
+            .value
+            .into_data();
+        t_search += t1.elapsed().as_secs_f64();
+        let t2 = std::time::Instant::now();
+        let target = q.target.clone();
+        let _t = soft_update(target, &q.online, 0.0);
+        sync(&dev)?;
+        t_update += t2.elapsed().as_secs_f64();
+        let t3 = std::time::Instant::now();
+        q.step(&b);
+        t_step += t3.elapsed().as_secs_f64();
+    }
+    let n = steps as f64;
+    let searches =
+        1.0 + (q.file.train.cql_alpha > 0.0 && q.file.train.cql_candidates > 0) as u32 as f64;
+    let total = t_sample + t_step;
+    let fb = (t_step - searches * t_search - t_update).max(0.0);
+    Ok(json!({
+        "command": "bench train", "batch": batch, "steps": steps, "maximizer": q.file.train.maximizer,
+        "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()),
+        "sgd_steps_per_s": n / total, "ms_per_step": 1e3 * total / n,
+        "share": {"sampling": t_sample / total, "maximiser": searches * t_search / total,
+                   "target_update": t_update / total, "forward_backward_optim": fb / total},
+        "ms": {"sampling": 1e3 * t_sample / n, "one_search": 1e3 * t_search / n, "target_update": 1e3 * t_update / n, "step": 1e3 * t_step / n},
+    }))
+}
+
+fn do_pso_grid(
+    ckpt: &Path,
+    dataset: &Path,
+    states: usize,
+    episodes: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    use rand::SeedableRng;
+    check_range("states", states as u32, 1, 65_536)?;
+    let data = DatasetReader::open(dataset)?;
+    let sim = dataset_sim(&data)?;
+    let dev = burn_device(ctx)?;
+    let dir = if ckpt.join("state.json").exists() {
+        ckpt.to_path_buf()
+    } else {
+        ckpt.join("checkpoints").join("latest")
+    };
+    let mut q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(99);
+    let b = data.sample(states, &mut rng).to_tensors(&dev);
+    let net = q.online.valid();
+    let enc = net.encode(
+        b.obs.clone(),
+        b.timestep.clone().div_scalar(sim.t_max as f32),
+    );
+    let ids: Vec<u32> = (0..states as u32).collect();
+    let base = q.file.pso.clone();
+    let mut rows = Vec::new();
+    for w0 in [0.6f32, 0.9] {
+        for c in [1.0f32, 1.5, 2.0] {
+            for vmax in [0.1f32, 0.25, 0.5] {
+                let mut pso = base.clone();
+                pso.w0 = w0;
+                pso.c1 = c;
+                pso.c2 = c;
+                pso.vmax = vmax;
+                let maxi = Maximizer {
+                    kind: MaximizerKind::Pso,
+                    cem: q.file.cem.clone(),
+                    pso: pso.clone(),
+                };
+                let v: f32 = burn::tensor::activation::sigmoid(
+                    maxi.search(7, &ids, &dev, |x| net.head(enc.clone(), x))
+                        .value,
+                )
+                .mean()
+                .into_scalar();
+                let mut row = json!({"w0": w0, "c1": c, "c2": c, "vmax": vmax, "particles": pso.particles, "iterations": pso.iterations, "mean_q": v});
+                if episodes > 0 {
+                    q.maxi = maxi;
+                    let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx)?;
+                    row["gsr"] = json!(p.gsr);
+                }
+                rows.push(row);
+            }
+        }
+    }
+    rows.sort_by(|a, b| {
+        b["mean_q"]
+            .as_f64()
+            .partial_cmp(&a["mean_q"].as_f64())
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    Ok(json!({"command": "pso-grid", "checkpoint": dir, "states": states, "rows": rows}))
+}
+
 fn run(cli: Cli) -> Result<()> {
     let g = &cli.global;
     match cli.cmd {
@@ -718,6 +1025,154 @@ fn run(cli: Cli) -> Result<()> {
                     v["host_samples_per_s"].as_f64().unwrap_or(0.0),
                     v["device_samples_per_s"].as_f64().unwrap_or(0.0),
                     v["device"].as_str().unwrap_or("")
+                ),
+            );
+            Ok(())
+        }
+        Cmd::Train {
+            dataset,
+            out,
+            seed,
+            iterations,
+            eval_every,
+            eval_episodes,
+            batch_size,
+            resume,
+            force,
+        } => {
+            let mut file = train_file(g)?;
+            if let Some(s) = seed {
+                file.train.seed = s;
+            }
+            if let Some(i) = iterations {
+                file.train.iterations = i;
+            }
+            if let Some(e) = eval_every {
+                file.train.eval_every = e;
+            }
+            if let Some(e) = eval_episodes {
+                file.train.eval_episodes = e;
+            }
+            if let Some(b) = batch_size {
+                file.train.batch_size = b;
+            }
+            file.validate()?;
+            let ctx = context(g)?;
+            let opts = TrainOpts {
+                dataset,
+                out,
+                resume,
+                force,
+                progress: !g.json,
+            };
+            let v = train(file, &opts, ctx)?;
+            emit(
+                g,
+                &v,
+                &format!(
+                    "trained {} iterations ({:.1} ms/iteration on {}); train objects: AUGSRC {:.1}, CV {:.1}, final GSR {}; test objects: AUGSRC {:.1}; results in {}",
+                    v["iterations"],
+                    v["ms_per_iteration"].as_f64().unwrap_or(0.0),
+                    v["device"].as_str().unwrap_or(""),
+                    v["train"]["augsrc"].as_f64().unwrap_or(0.0),
+                    v["train"]["cv"].as_f64().unwrap_or(0.0),
+                    v["train"]["final_gsr"],
+                    v["test"]["augsrc"].as_f64().unwrap_or(0.0),
+                    v["out"].as_str().unwrap_or("")
+                ),
+            );
+            Ok(())
+        }
+        Cmd::Eval {
+            checkpoint,
+            sim,
+            episodes,
+        } => {
+            check_range("episodes", episodes, 1, 1_000_000)?;
+            let sc = run_sim(&checkpoint, &sim)?;
+            let ctx = context(g)?;
+            let p = eval_checkpoint(&checkpoint, &sc, sc.objects, episodes, sim.seed, ctx)?;
+            let v = serde_json::to_value(&p).expect("json");
+            emit(
+                g,
+                &v,
+                &format!(
+                    "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
+                    sc.scene,
+                    p.objects,
+                    100.0 * p.gsr,
+                    100.0 * p.ci95.0,
+                    100.0 * p.ci95.1,
+                    p.episodes,
+                    p.mean_length
+                ),
+            );
+            Ok(())
+        }
+        Cmd::PsoGrid {
+            checkpoint,
+            dataset,
+            states,
+            episodes,
+        } => {
+            let ctx = context(g)?;
+            let v = do_pso_grid(&checkpoint, &dataset, states, episodes, &ctx)?;
+            let mut h = String::from("w0   c1=c2 vmax  mean Q   GSR\n");
+            for r in v["rows"].as_array().into_iter().flatten() {
+                h += &format!(
+                    "{:<4} {:<5} {:<5} {:.4}   {}\n",
+                    r["w0"],
+                    r["c1"],
+                    r["vmax"],
+                    r["mean_q"].as_f64().unwrap_or(0.0),
+                    r.get("gsr").map_or("-".to_string(), |x| x.to_string())
+                );
+            }
+            emit(g, &v, &h);
+            Ok(())
+        }
+        Cmd::Bench {
+            what: BenchCmd::Act { sim, envs, repeats },
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let ctx = context(g)?;
+            let v = do_bench_act(&cfg.sim, envs, repeats, &ctx)?;
+            let mut h = format!("device {}\n", v["device"].as_str().unwrap_or(""));
+            for r in v["rows"].as_array().into_iter().flatten() {
+                h += &format!(
+                    "{:?} (budget {}): {:.2} ms/action for 1 env; {:.3} ms/action amortised over {} envs; per-env loop {:.2} ms/action; batched speed-up {:.1}x\n",
+                    r["maximizer"].as_str().unwrap_or(""),
+                    r["budget"],
+                    r["latency_ms_1_env"].as_f64().unwrap_or(0.0),
+                    r["amortised_ms_per_action"].as_f64().unwrap_or(0.0),
+                    r["envs"],
+                    r["loop_ms_per_action"].as_f64().unwrap_or(0.0),
+                    r["batched_speedup_over_loop"].as_f64().unwrap_or(0.0)
+                );
+            }
+            emit(g, &v, &h);
+            Ok(())
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Train {
+                    dataset,
+                    batch,
+                    steps,
+                },
+        } => {
+            let ctx = context(g)?;
+            let v = do_bench_train(&dataset, batch, steps, &ctx)?;
+            emit(
+                g,
+                &v,
+                &format!(
+                    "{:.2} SGD steps/s ({:.1} ms/step) at batch {} on {}; shares: {}",
+                    v["sgd_steps_per_s"].as_f64().unwrap_or(0.0),
+                    v["ms_per_step"].as_f64().unwrap_or(0.0),
+                    batch,
+                    v["device"].as_str().unwrap_or(""),
+                    v["share"]
                 ),
             );
             Ok(())

@@ -1,0 +1,8 @@
+//! The offline learner: the Q-network, the batched maximisers, QT-Opt with CQL, and
+//! evaluation in the simulator.
+
+pub mod eval;
+pub mod maximizer;
+pub mod qnet;
+pub mod qtopt;
+pub mod run;

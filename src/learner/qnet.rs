@@ -1,0 +1,229 @@
+//! The paper's Q-network (section 5.2, Figure 6), dql_grasping's `cnn_ia_v1` layout:
+//!
+//! image [B, C, H, W] -> 3 x (conv 3x3 stride 2, BatchNorm, act) -> f [B, F, h, w]
+//! t/T_max tiled as one more channel                             -> f [B, F+1, h, w]
+//! action [B, 4] -> Linear -> LayerNorm -> act                  -> z [B, F+1]
+//! f + z broadcast over h x w (the dql_grasping choice), flatten  -> [B, (F+1) h w]
+//! -> 2 x (Linear, LayerNorm, act) -> Linear -> logit; Q = sigmoid(logit).
+//!
+//! Because the action enters by a broadcast add, the first head layer splits exactly:
+//! W flatten(f + tile(z)) = W flatten(f) + W_sum z, with W_sum [F+1, H1] the sum of W's rows
+//! over the spatial positions of each channel. [`QNet::encode`] computes W flatten(f) + b
+//! ONCE per state; [`QNet::head`] costs only the action branch, one [F+1] x [H1] product and
+//! the rest of the head per candidate action. [`QNet::forward_full`] is the plain
+//! (unsplit) form, kept to test the identity.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{
+    BatchNorm, BatchNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d,
+};
+use burn::tensor::activation::{relu, silu};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Which image channels the network sees.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Channels {
+    /// RGB, as the paper.
+    Rgb,
+    /// RGB + depth.
+    Rgbd,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Relu,
+    Silu,
+}
+
+/// Q-network shape (`[qnet]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QNetConfig {
+    /// Image channels: "rgb" (paper) or "rgbd". Default "rgb".
+    pub channels: Channels,
+    /// Output channels of the three conv blocks, each 1..=256. Default [32, 32, 32] (cnn_ia_v1).
+    pub conv_widths: [usize; 3],
+    /// Widths of the two linear blocks of the head, each 1..=4096. Default [64, 64].
+    pub hidden: [usize; 2],
+    /// Activation: "relu" or "silu". Default "relu".
+    pub activation: Activation,
+}
+
+impl Default for QNetConfig {
+    fn default() -> Self {
+        QNetConfig {
+            channels: Channels::Rgb,
+            conv_widths: [32, 32, 32],
+            hidden: [64, 64],
+            activation: Activation::Relu,
+        }
+    }
+}
+
+impl QNetConfig {
+    pub fn validate(&self) -> crate::Result<()> {
+        for (i, &w) in self.conv_widths.iter().enumerate() {
+            if !(1..=256).contains(&w) {
+                return Err(crate::Error::invalid(
+                    &format!("qnet.conv_widths[{i}]"),
+                    w,
+                    "1..=256",
+                ));
+            }
+        }
+        for (i, &w) in self.hidden.iter().enumerate() {
+            if !(1..=4096).contains(&w) {
+                return Err(crate::Error::invalid(
+                    &format!("qnet.hidden[{i}]"),
+                    w,
+                    "1..=4096",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn in_channels(&self) -> usize {
+        match self.channels {
+            Channels::Rgb => 3,
+            Channels::Rgbd => 4,
+        }
+    }
+
+    /// Side of the final feature map for an image side `res` (three stride-2, pad-1 convs).
+    pub fn feature_side(res: usize) -> usize {
+        let mut s = res;
+        for _ in 0..3 {
+            s = (s - 1) / 2 + 1;
+        }
+        s
+    }
+
+    pub fn init(&self, resolution: usize, dev: &Device) -> QNet {
+        let c = self.conv_widths;
+        let conv = |i: usize, o: usize| {
+            Conv2dConfig::new([i, o], [3, 3])
+                .with_stride([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(dev)
+        };
+        let side = Self::feature_side(resolution);
+        let f1 = c[2] + 1;
+        QNet {
+            conv1: conv(self.in_channels(), c[0]),
+            bn1: BatchNormConfig::new(c[0]).init(dev),
+            conv2: conv(c[0], c[1]),
+            bn2: BatchNormConfig::new(c[1]).init(dev),
+            conv3: conv(c[1], c[2]),
+            bn3: BatchNormConfig::new(c[2]).init(dev),
+            act_fc: LinearConfig::new(4, f1).init(dev),
+            act_ln: LayerNormConfig::new(f1).init(dev),
+            fc1: LinearConfig::new(f1 * side * side, self.hidden[0]).init(dev),
+            ln1: LayerNormConfig::new(self.hidden[0]).init(dev),
+            fc2: LinearConfig::new(self.hidden[0], self.hidden[1]).init(dev),
+            ln2: LayerNormConfig::new(self.hidden[1]).init(dev),
+            out: LinearConfig::new(self.hidden[1], 1).init(dev),
+            rgbd: self.channels == Channels::Rgbd,
+            silu: self.activation == Activation::Silu,
+            side,
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct QNet {
+    conv1: Conv2d,
+    bn1: BatchNorm,
+    conv2: Conv2d,
+    bn2: BatchNorm,
+    conv3: Conv2d,
+    bn3: BatchNorm,
+    act_fc: Linear,
+    act_ln: LayerNorm,
+    fc1: Linear,
+    ln1: LayerNorm,
+    fc2: Linear,
+    ln2: LayerNorm,
+    out: Linear,
+    rgbd: bool,
+    silu: bool,
+    side: usize,
+}
+
+impl QNet {
+    fn act<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        if self.silu { silu(x) } else { relu(x) }
+    }
+
+    /// Image features with the timestep channel: [B, F+1, h, w].
+    /// `obs` [B, 4, H, W] (the simulator/dataset layout), `t` [B] = timestep / T_max.
+    pub fn features(&self, obs: Tensor<4>, t: Tensor<1>) -> Tensor<4> {
+        let [b, _, _, _] = obs.dims();
+        let x = if self.rgbd { obs } else { obs.narrow(1, 0, 3) }; // [B, C, H, W]
+        let x = self.act(self.bn1.forward(self.conv1.forward(x)));
+        let x = self.act(self.bn2.forward(self.conv2.forward(x)));
+        let x = self.act(self.bn3.forward(self.conv3.forward(x))); // [B, F, h, w]
+        let s = self.side;
+        let tt = t.reshape([b, 1, 1, 1]).expand([b, 1, s, s]); // [B, 1, h, w]
+        Tensor::cat(vec![x, tt], 1) // [B, F+1, h, w]
+    }
+
+    /// The per-state part of the first head layer: W flatten(f) + b, [B, H1].
+    pub fn encode(&self, obs: Tensor<4>, t: Tensor<1>) -> Tensor<2> {
+        let f = self.features(obs, t);
+        let [b, c, h, w] = f.dims();
+        self.fc1.forward(f.reshape([b, c * h * w]))
+    }
+
+    /// W_sum [F+1, H1]: the first head layer's weights summed over spatial positions.
+    fn w_sum(&self) -> Tensor<2> {
+        let w = self.fc1.weight.val(); // [(F+1) h w, H1]
+        let [_, h1] = w.dims();
+        let hw = self.side * self.side;
+        let c = w.dims()[0] / hw;
+        w.reshape([c, hw, h1]).sum_dim(1).reshape([c, h1])
+    }
+
+    /// Logits for `k` candidate actions per state: `enc` [B, H1], `actions` [B, K, 4] -> [B, K].
+    pub fn head(&self, enc: Tensor<2>, actions: Tensor<3>) -> Tensor<2> {
+        let [b, k, _] = actions.dims();
+        let [_, h1] = enc.dims();
+        let z = self.act(
+            self.act_ln
+                .forward(self.act_fc.forward(actions.reshape([b * k, 4]))),
+        ); // [B*K, F+1]
+        let e = enc
+            .unsqueeze_dim::<3>(1)
+            .expand([b, k, h1])
+            .reshape([b * k, h1]); // [B*K, H1]
+        let x = e + z.matmul(self.w_sum()); // [B*K, H1]
+        let x = self.act(self.ln1.forward(x));
+        let x = self.act(self.ln2.forward(self.fc2.forward(x)));
+        self.out.forward(x).reshape([b, k]) // [B, K]
+    }
+
+    /// Logits of one action per state, [B]: obs [B, 4, H, W], t [B], action [B, 4].
+    pub fn forward(&self, obs: Tensor<4>, t: Tensor<1>, action: Tensor<2>) -> Tensor<1> {
+        let [b, _] = action.dims();
+        let enc = self.encode(obs, t);
+        self.head(enc, action.reshape([b, 1, 4])).reshape([b])
+    }
+
+    /// The unsplit network (broadcast-add, flatten, first layer), for tests. [B].
+    pub fn forward_full(&self, obs: Tensor<4>, t: Tensor<1>, action: Tensor<2>) -> Tensor<1> {
+        let f = self.features(obs, t);
+        let [b, c, h, w] = f.dims();
+        let z = self.act(self.act_ln.forward(self.act_fc.forward(action))); // [B, F+1]
+        let x = f + z.reshape([b, c, 1, 1]).expand([b, c, h, w]);
+        let x = self.act(
+            self.ln1
+                .forward(self.fc1.forward(x.reshape([b, c * h * w]))),
+        );
+        let x = self.act(self.ln2.forward(self.fc2.forward(x)));
+        self.out.forward(x).reshape([b])
+    }
+}

@@ -1,0 +1,581 @@
+//! Offline QT-Opt with CEM or PSO action maximisation and a CQL(H) regulariser
+//! (Zhang et al. 2025, section 5; Kalashnikov et al. 2018; Kumar et al. 2020).
+//! One algorithm, one file: its hyperparameters are the documented [`TrainConfig`] below.
+//!
+//! Per SGD step, for a minibatch (s, a, r, s', done, t) of B transitions:
+//! 1. target: y = r + gamma (1 - done) Q_target(s', a*), a* = argmax_a' Q_target(s', a')
+//!    found by the maximiser on the target network (eval mode; all B x K candidates of an
+//!    iteration scored in one head forward);
+//! 2. Bellman loss on Q = sigmoid(logit): cross-entropy (QT-Opt) or MSE;
+//! 3. CQL(H): alpha * (T logsumexp_j(l(s, a_j) / T) - T log N - l(s, a_data)), over N =
+//!    `cql_uniform` uniform actions plus the `cql_candidates` best candidates of a maximiser
+//!    run at s on the online network (eval mode). It is computed on LOGITS: Q in [0, 1]
+//!    through a sigmoid makes a logsumexp over sampled Q values almost their mean, so the
+//!    penalty would barely push down out-of-distribution actions. Subtracting T log N makes
+//!    the gap read as "soft maximum of sampled minus data logit" (it does not change the
+//!    gradient). alpha = 0 is plain QT-Opt.
+//! 4. Adam step on the online network; Polyak update of the target with tau, BatchNorm
+//!    running statistics included.
+//!
+//! Randomness: minibatch indices and every search's numbers come from counter-based
+//! streams keyed by (seed, iteration), so `--resume` continues exactly.
+
+use super::maximizer::{CemConfig, Maximizer, MaximizerKind, PsoConfig};
+use super::qnet::{QNet, QNetConfig};
+use crate::dataset::{BatchTensors, DatasetReader};
+use crate::error::{Error, Result};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+use burn::tensor::activation::{sigmoid, softplus};
+use burn::tensor::{Device, Tensor, TensorData, Transaction};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Bellman loss on Q in [0, 1].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Loss {
+    /// Cross-entropy on the logit (QT-Opt's log loss).
+    Bce,
+    /// Squared error on Q.
+    Mse,
+}
+
+/// `[train]` table: the training protocol and the algorithm's hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// SGD steps (one per iteration), 1..=10^7. Default 20,000 (paper).
+    pub iterations: u64,
+    /// Minibatch size, 1..=65536. Default 256.
+    pub batch_size: usize,
+    /// Adam learning rate, (0, 1]. Default 3e-4.
+    pub lr: f64,
+    /// Discount, [0, 1). Default 0.9 (QT-Opt, dql_grasping).
+    pub gamma: f32,
+    /// Polyak rate of the target network per step, (0, 1]. Default 0.005.
+    pub tau: f32,
+    /// Gradient norm clip, > 0 (0 disables). Default 10.
+    pub grad_clip: f32,
+    /// "bce" (QT-Opt) or "mse". Default "bce".
+    pub loss: Loss,
+    /// Action maximiser, "cem" or "pso". Default "pso".
+    pub maximizer: MaximizerKind,
+    /// CQL weight alpha, [0, 100]; 0 = plain QT-Opt. Default 1.0.
+    pub cql_alpha: f32,
+    /// Uniform actions in the CQL logsumexp, 0..=1024. Default 10 (CQL).
+    pub cql_uniform: usize,
+    /// Best maximiser candidates at s in the CQL logsumexp, 0..=1024. Default 10.
+    pub cql_candidates: usize,
+    /// CQL temperature T, (0, 100]. Default 1.
+    pub cql_temperature: f32,
+    /// Evaluate every this many iterations (0: never). Default 200 (paper).
+    pub eval_every: u64,
+    /// Episodes per evaluation, 1..=100000. Default 100 (paper).
+    pub eval_episodes: u32,
+    /// Also evaluate on the held-out test objects. Default true.
+    pub eval_test_objects: bool,
+    /// Save a checkpoint every this many iterations (0: only at the end). Default 1000.
+    pub checkpoint_every: u64,
+    /// Root seed. Default 0.
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            iterations: 20_000,
+            batch_size: 256,
+            lr: 3e-4,
+            gamma: 0.9,
+            tau: 0.005,
+            grad_clip: 10.0,
+            loss: Loss::Bce,
+            maximizer: MaximizerKind::Pso,
+            cql_alpha: 1.0,
+            cql_uniform: 10,
+            cql_candidates: 10,
+            cql_temperature: 1.0,
+            eval_every: 200,
+            eval_episodes: 100,
+            eval_test_objects: true,
+            checkpoint_every: 1000,
+            seed: 0,
+        }
+    }
+}
+
+/// A training config file: `[train]`, `[qnet]`, `[cem]`, `[pso]` (the simulator
+/// settings come from the dataset's manifest).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainFile {
+    pub train: TrainConfig,
+    pub qnet: QNetConfig,
+    pub cem: CemConfig,
+    pub pso: PsoConfig,
+}
+
+fn chk(key: &str, ok: bool, v: impl std::fmt::Display, allowed: &str) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::invalid(key, v, allowed))
+    }
+}
+
+impl TrainFile {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let f: TrainFile = toml::from_str(&text).map_err(|e| Error::Config {
+            path: path.to_path_buf(),
+            message: e.message().to_string(),
+        })?;
+        f.validate()?;
+        Ok(f)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let t = &self.train;
+        chk(
+            "train.iterations",
+            (1..=10_000_000).contains(&t.iterations),
+            t.iterations,
+            "1..=10000000",
+        )?;
+        chk(
+            "train.batch_size",
+            (1..=65536).contains(&t.batch_size),
+            t.batch_size,
+            "1..=65536",
+        )?;
+        chk("train.lr", t.lr > 0.0 && t.lr <= 1.0, t.lr, "(0, 1]")?;
+        chk(
+            "train.gamma",
+            (0.0..1.0).contains(&t.gamma),
+            t.gamma,
+            "[0, 1)",
+        )?;
+        chk("train.tau", t.tau > 0.0 && t.tau <= 1.0, t.tau, "(0, 1]")?;
+        chk(
+            "train.grad_clip",
+            t.grad_clip >= 0.0 && t.grad_clip.is_finite(),
+            t.grad_clip,
+            "[0, inf)",
+        )?;
+        chk(
+            "train.cql_alpha",
+            (0.0..=100.0).contains(&t.cql_alpha),
+            t.cql_alpha,
+            "[0, 100]",
+        )?;
+        chk(
+            "train.cql_uniform",
+            t.cql_uniform <= 1024,
+            t.cql_uniform,
+            "0..=1024",
+        )?;
+        chk(
+            "train.cql_candidates",
+            t.cql_candidates <= 1024,
+            t.cql_candidates,
+            "0..=1024",
+        )?;
+        chk(
+            "train.cql_uniform + train.cql_candidates",
+            t.cql_alpha == 0.0 || t.cql_uniform + t.cql_candidates > 0,
+            t.cql_uniform + t.cql_candidates,
+            ">= 1 when cql_alpha > 0",
+        )?;
+        chk(
+            "train.cql_temperature",
+            t.cql_temperature > 0.0 && t.cql_temperature <= 100.0,
+            t.cql_temperature,
+            "(0, 100]",
+        )?;
+        chk(
+            "train.eval_episodes",
+            (1..=100_000).contains(&t.eval_episodes),
+            t.eval_episodes,
+            "1..=100000",
+        )?;
+        self.qnet.validate()?;
+        self.cem.validate()?;
+        self.pso.validate()?;
+        let k = match t.maximizer {
+            MaximizerKind::Cem => self.cem.population,
+            MaximizerKind::Pso => self.pso.particles,
+        };
+        chk(
+            "train.cql_candidates",
+            t.cql_candidates <= k,
+            t.cql_candidates,
+            "at most the maximiser's population/particles",
+        )?;
+        Ok(())
+    }
+
+    pub fn maximizer(&self) -> Maximizer {
+        Maximizer {
+            kind: self.train.maximizer,
+            cem: self.cem.clone(),
+            pso: self.pso.clone(),
+        }
+    }
+}
+
+// ------------------------------------------------------------ soft target update
+
+/// Collects every float tensor of a module (parameters and BatchNorm running stats) in
+/// visit order. Online and target networks have the same structure, so the k-th tensor of
+/// one is the k-th of the other. (Matching by position, not by ParamId: a module loaded
+/// from a checkpoint gets fresh ids for its BatchNorm running statistics.)
+struct Collect(Vec<Tensor<1>>);
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+        let t = p.val();
+        let n = t.shape().num_elements();
+        self.0.push(t.reshape([n]));
+    }
+}
+
+/// target <- (1 - tau) target + tau online, tensor by tensor in visit order.
+struct Polyak {
+    src: std::vec::IntoIter<Tensor<1>>,
+    tau: f32,
+}
+
+impl ModuleMapper for Polyak {
+    fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let s = self
+            .src
+            .next()
+            .expect("online and target have the same structure");
+        let tau = self.tau;
+        p.map(|t| {
+            let d = t.dims();
+            t.mul_scalar(1.0 - tau).add(s.reshape(d).mul_scalar(tau))
+        })
+    }
+}
+
+/// Polyak-average `online` into `target` (same architecture), running statistics included.
+pub fn soft_update(target: QNet, online: &QNet, tau: f32) -> QNet {
+    let mut c = Collect(Vec::new());
+    online.valid().visit(&mut c);
+    target.map(&mut Polyak {
+        src: c.0.into_iter(),
+        tau,
+    })
+}
+
+/// All float tensors of a module, flattened, in visit order (for tests and checks).
+pub fn float_tensors(m: &QNet) -> Vec<Vec<f32>> {
+    let mut c = Collect(Vec::new());
+    m.valid().visit(&mut c);
+    c.0.into_iter()
+        .map(|v| v.into_data().try_into_vec::<f32>().unwrap_or_default())
+        .collect()
+}
+
+// ------------------------------------------------------------ the learner
+
+/// What one SGD step reports (logged per iteration).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct StepStats {
+    pub iteration: u64,
+    pub loss: f32,
+    pub bellman_loss: f32,
+    pub cql_loss: f32,
+    /// Mean |Q(s, a_data) - y|.
+    pub td_error: f32,
+    /// Mean Q(s, a_data).
+    pub q_data: f32,
+    /// Mean Q over the CQL sample actions.
+    pub q_sampled: f32,
+    /// Mean (soft-max sampled logit - data logit), the CQL gap.
+    pub cql_gap: f32,
+    /// Mean Bellman target y.
+    pub target: f32,
+    pub lr: f64,
+    pub step_ms: f64,
+}
+
+pub struct QtOpt {
+    pub file: TrainFile,
+    pub maxi: Maximizer,
+    pub online: QNet,
+    pub target: QNet,
+    pub optim: ModuleOptimizer,
+    /// Plain (no autodiff) device: inputs, target network, searches.
+    pub dev: Device,
+    pub iteration: u64,
+    pub t_max: f32,
+    pub resolution: usize,
+}
+
+/// The CQL(H) gap on logits: mean over the batch of
+/// T logsumexp_j(sampled[b, j] / T) - T ln N - data[b]. `sampled` [B, N], `data` [B] -> [1].
+pub fn cql_gap(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) -> Tensor<1> {
+    let [b, n] = sampled.dims();
+    let ls = sampled.div_scalar(temperature); // [B, N]
+    let m = ls.clone().max_dim(1).detach(); // [B, 1], for a stable logsumexp
+    let lse = (ls - m.clone().expand([b, n])).exp().sum_dim(1).log() + m; // [B, 1]
+    let soft = lse
+        .reshape([b])
+        .mul_scalar(temperature)
+        .sub_scalar(temperature * (n as f32).ln()); // [B]
+    (soft - data).mean()
+}
+
+/// Uniform actions in [-1, 1]^4 from the counter-based stream of (seed, iteration, tag).
+fn uniform_actions(seed: u64, it: u64, tag: u32, b: usize, k: usize, dev: &Device) -> Tensor<3> {
+    let key = crate::rng::stream_key(seed ^ it.rotate_left(17), tag, 0xc91);
+    let v: Vec<f32> = (0..(b * k * 4) as u32)
+        .map(|i| crate::rng::draw_range(key, i, -1.0, 1.0))
+        .collect();
+    Tensor::<3>::from_data(TensorData::new(v, [b, k, 4]), dev)
+}
+
+impl QtOpt {
+    /// A fresh learner on `dev` (plain device; the online net trains on `dev.autodiff()`).
+    pub fn new(file: TrainFile, resolution: usize, t_max: u32, dev: &Device) -> Result<Self> {
+        file.validate()?;
+        dev.seed(file.train.seed);
+        let ad = dev.clone().autodiff();
+        let online = file.qnet.init(resolution, &ad);
+        let target = online.valid(); // same ids, own storage (running stats not shared)
+        let mut adam = AdamConfig::new().with_epsilon(1e-5);
+        if file.train.grad_clip > 0.0 {
+            adam = adam.with_grad_clipping(Some(
+                burn::grad_clipping::GradientClippingConfig::Norm(file.train.grad_clip),
+            ));
+        }
+        Ok(QtOpt {
+            maxi: file.maximizer(),
+            file,
+            online,
+            target,
+            optim: adam.init(),
+            dev: dev.clone(),
+            iteration: 0,
+            t_max: t_max as f32,
+            resolution,
+        })
+    }
+
+    /// One SGD step on a minibatch already on the device.
+    pub fn step(&mut self, b: &BatchTensors) -> StepStats {
+        let t0 = std::time::Instant::now();
+        let cfg = self.file.train.clone();
+        let [bs, _] = b.action.dims();
+        let it = self.iteration;
+        let ids: Vec<u32> = (0..bs as u32).collect();
+        let t_now = b.timestep.clone().div_scalar(self.t_max); // [B]
+        let t_next = b.timestep.clone().add_scalar(1.0).div_scalar(self.t_max); // [B]
+
+        // 1. Bellman target on the target network (eval mode, no autodiff).
+        let enc_next = self.target.encode(b.next_obs.clone(), t_next); // [B, H1]
+        let tgt = &self.target;
+        let best = self
+            .maxi
+            .search(cfg.seed ^ (it << 1), &ids, &self.dev, |x| {
+                tgt.head(enc_next.clone(), x)
+            });
+        let q_next = sigmoid(best.value); // [B]
+        let y = b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * cfg.gamma; // [B]
+
+        // 2./3. Online network: data action, then the CQL sample actions, one encoding.
+        let mut actions = vec![b.action.clone().reshape([bs, 1, 4])]; // [B, 1, 4]
+        if cfg.cql_alpha > 0.0 {
+            if cfg.cql_uniform > 0 {
+                actions.push(uniform_actions(
+                    cfg.seed,
+                    it,
+                    1,
+                    bs,
+                    cfg.cql_uniform,
+                    &self.dev,
+                )); // [B, Nu, 4]
+            }
+            if cfg.cql_candidates > 0 {
+                let eval_net = self.online.valid();
+                let enc_s = eval_net.encode(b.obs.clone(), t_now.clone());
+                let r = self
+                    .maxi
+                    .search(cfg.seed ^ (it << 1) ^ 1, &ids, &self.dev, |x| {
+                        eval_net.head(enc_s.clone(), x)
+                    });
+                let (_, idx) = r.candidate_values.topk_with_indices(cfg.cql_candidates, 1); // [B, Nc]
+                let nc = cfg.cql_candidates;
+                actions.push(
+                    r.candidates
+                        .gather(1, idx.reshape([bs, nc, 1]).expand([bs, nc, 4])),
+                ); // [B, Nc, 4]
+            }
+        }
+        let all = Tensor::cat(actions, 1); // [B, 1 + N, 4]
+        let n_all = all.dims()[1];
+        let enc = self.online.encode(b.obs.clone(), t_now); // [B, H1], BatchNorm in training mode
+        let logits = self.online.head(enc, all); // [B, 1 + N]
+        let l_data = logits.clone().narrow(1, 0, 1).reshape([bs]); // [B]
+        let q_data = sigmoid(l_data.clone());
+        let bellman = match cfg.loss {
+            Loss::Bce => (softplus(l_data.clone(), 1.0) - l_data.clone() * y.clone()).mean(),
+            Loss::Mse => {
+                let d = q_data.clone() - y.clone();
+                (d.clone() * d).mean()
+            }
+        };
+        let (loss, cql, gap, q_sampled) = if n_all > 1 {
+            let sampled = logits.narrow(1, 1, n_all - 1); // [B, N]
+            let gap = cql_gap(sampled.clone(), l_data.clone(), cfg.cql_temperature); // []
+            let q_s = sigmoid(sampled).mean();
+            let cql = gap.clone().mul_scalar(cfg.cql_alpha);
+            (bellman.clone() + cql.clone(), cql, gap, q_s)
+        } else {
+            let z = Tensor::<1>::zeros([1], &self.dev);
+            (bellman.clone(), z.clone(), z.clone(), z)
+        };
+        let td = (q_data.clone() - y.clone()).abs().mean();
+
+        // 4. Adam step, then the soft target update.
+        let grads = GradientsParams::from_grads(loss.backward(), &self.online);
+        let online = self.online.clone();
+        self.online = self.optim.step(cfg.lr, online, grads);
+        let target = self.target.clone();
+        self.target = soft_update(target, &self.online, cfg.tau);
+        self.iteration += 1;
+
+        // one host read for all the logged scalars (plain tensors only in a transaction)
+        let plain = |t: Tensor<1>| t.detach().without_autodiff();
+        let vals: Vec<f32> = Transaction::default()
+            .register(plain(loss))
+            .register(plain(bellman))
+            .register(plain(cql))
+            .register(plain(td))
+            .register(plain(q_data.mean()))
+            .register(plain(q_sampled))
+            .register(plain(gap))
+            .register(plain(y.mean()))
+            .execute()
+            .into_iter()
+            .map(|d| {
+                d.try_into_vec::<f32>()
+                    .ok()
+                    .and_then(|v| v.first().copied())
+                    .unwrap_or(f32::NAN)
+            })
+            .collect();
+        StepStats {
+            iteration: self.iteration,
+            loss: vals[0],
+            bellman_loss: vals[1],
+            cql_loss: vals[2],
+            td_error: vals[3],
+            q_data: vals[4],
+            q_sampled: vals[5],
+            cql_gap: vals[6],
+            target: vals[7],
+            lr: cfg.lr,
+            step_ms: t0.elapsed().as_secs_f64() * 1e3,
+        }
+    }
+
+    /// The minibatch of iteration `it`: uniform transitions from a stream keyed by (seed, it).
+    pub fn sample(&self, data: &DatasetReader) -> BatchTensors {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(
+            self.file.train.seed ^ self.iteration.wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        data.sample(self.file.train.batch_size, &mut rng)
+            .to_tensors(&self.dev)
+    }
+
+    /// Save networks, optimizer state and iteration into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        crate::io::ensure_dir(dir)?;
+        let rec = |e: burn::store::RecordError, what: &str| {
+            Error::Other(format!("saving {what} in {}: {e:?}", dir.display()))
+        };
+        // valid() commits the BatchNorm running statistics of the last training forward
+        self.online
+            .valid()
+            .save_file(dir.join("online"))
+            .map_err(|e| rec(e, "online"))?;
+        self.target
+            .clone()
+            .save_file(dir.join("target"))
+            .map_err(|e| rec(e, "target"))?;
+        self.optim
+            .to_record()
+            .save(dir.join("adam"))
+            .map_err(|e| rec(e, "adam"))?;
+        let state = serde_json::json!({"iteration": self.iteration, "config": self.file});
+        crate::io::write_atomic(
+            &dir.join("state.json"),
+            serde_json::to_string_pretty(&state)
+                .expect("json")
+                .as_bytes(),
+        )
+    }
+
+    /// Restore a learner saved by [`QtOpt::save`].
+    pub fn load(dir: &Path, resolution: usize, t_max: u32, dev: &Device) -> Result<Self> {
+        let sp = dir.join("state.json");
+        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
+            path: sp.clone(),
+            message: e.to_string(),
+        })?;
+        let file: TrainFile =
+            serde_json::from_value(v["config"].clone()).map_err(|e| Error::Config {
+                path: sp.clone(),
+                message: e.to_string(),
+            })?;
+        let mut q = QtOpt::new(file, resolution, t_max, dev)?;
+        let rec = |e: burn::store::RecordError, what: &str| {
+            Error::Other(format!("loading {what} from {}: {e:?}", dir.display()))
+        };
+        let ad = dev.clone().autodiff();
+        q.online = q
+            .file
+            .qnet
+            .init(resolution, &ad)
+            .try_load_file(dir.join("online"))
+            .map_err(|e| rec(e, "online"))?;
+        q.target = q
+            .file
+            .qnet
+            .init(resolution, dev)
+            .try_load_file(dir.join("target"))
+            .map_err(|e| rec(e, "target"))?;
+        let r = OptimizerRecord::load(dir.join("adam")).map_err(|e| rec(e, "adam"))?;
+        q.optim = q.optim.load_record(r);
+        q.iteration = v["iteration"].as_u64().unwrap_or(0);
+        Ok(q)
+    }
+}
+
+/// AUGSRC (paper eq. 17): mean of the success-rate curve x 100.
+pub fn augsrc(curve: &[f64]) -> f64 {
+    if curve.is_empty() {
+        return 0.0;
+    }
+    100.0 * curve.iter().sum::<f64>() / curve.len() as f64
+}
+
+/// CV (paper eq. 18): sample standard deviation / mean x 100.
+pub fn cv(curve: &[f64]) -> f64 {
+    let n = curve.len();
+    if n < 2 {
+        return 0.0;
+    }
+    let m = curve.iter().sum::<f64>() / n as f64;
+    if m == 0.0 {
+        return 0.0;
+    }
+    let var = curve.iter().map(|y| (y - m) * (y - m)).sum::<f64>() / (n as f64 - 1.0);
+    100.0 * var.sqrt() / m
+}

@@ -1,0 +1,427 @@
+//! `grasplab train` and `grasplab eval`: the paper's protocol around [`super::qtopt`]:
+//! periodic evaluation in the simulator scene of the dataset (train and test objects),
+//! per-iteration CSV and per-evaluation JSONL logs, checkpoints with exact `--resume`,
+//! AUGSRC and CV at the end, a success-rate curve PNG, and a JSON summary.
+
+use super::eval::evaluate;
+use super::qtopt::{QtOpt, StepStats, TrainFile, augsrc, cv};
+use crate::config::{ObjectSet, SimConfig};
+use crate::dataset::DatasetReader;
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::io::{ensure_dir, write_atomic};
+use crate::sim::{PolicyKind, SimSetup, wilson95};
+use burn::module::Module;
+use burn::tensor::Device;
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// Global env id of the first evaluation scene: evaluation scenes never coincide with
+/// dataset trajectories (ids 0..trajectories), and every evaluation uses the same scenes.
+pub const EVAL_ENV_BASE: u32 = 0x8000_0000;
+
+#[derive(Clone, Debug)]
+pub struct TrainOpts {
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub force: bool,
+    pub progress: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalPoint {
+    pub iteration: u64,
+    pub objects: ObjectSet,
+    pub episodes: u64,
+    pub successes: u64,
+    pub gsr: f64,
+    pub ci95: (f64, f64),
+    pub mean_length: f64,
+    pub seconds: f64,
+}
+
+/// The burn device for a run: the simulator's own wgpu device, or flex on the CPU.
+pub fn burn_device(ctx: &Option<Arc<GpuContext>>) -> Result<Device> {
+    match ctx {
+        Some(c) => c.burn_device(),
+        None => Ok(Device::flex()),
+    }
+}
+
+/// The simulator settings a dataset was collected with.
+pub fn dataset_sim(data: &DatasetReader) -> Result<SimConfig> {
+    serde_json::from_value(data.manifest.spec["sim"].clone()).map_err(|e| Error::Config {
+        path: data.dir.join(crate::dataset::MANIFEST),
+        message: format!("spec.sim: {e}"),
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn eval_point(
+    q: &QtOpt,
+    sim: &SimConfig,
+    objects: ObjectSet,
+    episodes: u32,
+    seed: u64,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<EvalPoint> {
+    let t0 = std::time::Instant::now();
+    let mut s = sim.clone();
+    s.objects = objects;
+    let mut setup = SimSetup::new(s, PolicyKind::Random, seed);
+    setup.env_base = EVAL_ENV_BASE;
+    let net = q.online.valid();
+    let st = evaluate(
+        &net,
+        &q.maxi,
+        &setup,
+        episodes,
+        seed ^ 0xe7a1,
+        ctx.clone(),
+        &q.dev,
+    )?;
+    Ok(EvalPoint {
+        iteration: q.iteration,
+        objects,
+        episodes: st.episodes,
+        successes: st.successes,
+        gsr: st.success_rate(),
+        ci95: wilson95(st.successes, st.episodes),
+        mean_length: st.mean_length(),
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+const CSV_HEADER: &str =
+    "iteration,loss,bellman_loss,cql_loss,td_error,q_data,q_sampled,cql_gap,target,lr,step_ms";
+
+fn csv_line(s: &StepStats) -> String {
+    format!(
+        "{},{},{},{},{},{},{},{},{},{},{:.3}",
+        s.iteration,
+        s.loss,
+        s.bellman_loss,
+        s.cql_loss,
+        s.td_error,
+        s.q_data,
+        s.q_sampled,
+        s.cql_gap,
+        s.target,
+        s.lr,
+        s.step_ms
+    )
+}
+
+/// Keep the first lines of a log whose first field (iteration) is <= `upto`.
+fn truncate_log(path: &Path, upto: u64, key: impl Fn(&str) -> Option<u64>) -> Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| key(l).is_none_or(|i| i <= upto))
+        .collect();
+    write_atomic(path, (kept.join("\n") + "\n").as_bytes())
+}
+
+fn eval_iter(line: &str) -> Option<u64> {
+    serde_json::from_str::<serde_json::Value>(line).ok()?["iteration"].as_u64()
+}
+
+/// Draw the success-rate curve(s) with their 95% intervals.
+pub fn plot_curve(path: &Path, title: &str, points: &[EvalPoint]) -> Result<()> {
+    use plotters::prelude::*;
+    let err = |e: String| Error::Image {
+        path: path.to_path_buf(),
+        message: e,
+    };
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let xmax = points.iter().map(|p| p.iteration).max().unwrap_or(1).max(1) as f64;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0f64..xmax, 0f64..1f64)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("training iteration")
+            .y_desc("grasp success rate")
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for (set, colour) in [(ObjectSet::Train, BLUE), (ObjectSet::Test, RED)] {
+            let pts: Vec<&EvalPoint> = points.iter().filter(|p| p.objects == set).collect();
+            if pts.is_empty() {
+                continue;
+            }
+            let mut band: Vec<(f64, f64)> =
+                pts.iter().map(|p| (p.iteration as f64, p.ci95.1)).collect();
+            band.extend(pts.iter().rev().map(|p| (p.iteration as f64, p.ci95.0)));
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    band,
+                    colour.mix(0.15).filled(),
+                )))
+                .map_err(|e| err(e.to_string()))?;
+            chart
+                .draw_series(LineSeries::new(
+                    pts.iter().map(|p| (p.iteration as f64, p.gsr)),
+                    colour.stroke_width(2),
+                ))
+                .map_err(|e| err(e.to_string()))?
+                .label(format!("{set:?} objects (95% Wilson band)"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Train with the paper's protocol; returns the JSON summary (also written to RUN/summary.json).
+pub fn train(
+    file: TrainFile,
+    opts: &TrainOpts,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    file.validate()?;
+    let data = DatasetReader::open(&opts.dataset)?;
+    let sim = dataset_sim(&data)?;
+    let dev = burn_device(&ctx)?;
+    let out = &opts.out;
+    let ckpt = out.join("checkpoints").join("latest");
+    let resuming = opts.resume && ckpt.join("state.json").exists();
+    if out.join("config.toml").exists() && !opts.resume && !opts.force {
+        return Err(Error::Other(format!(
+            "{}: already holds a run; use --resume to continue it or --force to start over",
+            out.display()
+        )));
+    }
+    ensure_dir(out)?;
+    let mut q = if resuming {
+        QtOpt::load(&ckpt, sim.resolution as usize, sim.t_max, &dev)?
+    } else {
+        QtOpt::new(file.clone(), sim.resolution as usize, sim.t_max, &dev)?
+    };
+    if resuming && q.file != file {
+        return Err(Error::Other(format!(
+            "{}: the checkpoint was trained with a different config; resume with the same config or use --force",
+            ckpt.display()
+        )));
+    }
+    write_atomic(
+        &out.join("config.toml"),
+        toml::to_string_pretty(&q.file).expect("toml").as_bytes(),
+    )?;
+    write_atomic(
+        &out.join("run.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "dataset": opts.dataset, "dataset_spec": data.manifest.spec, "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()),
+        }))
+        .expect("json")
+        .as_bytes(),
+    )?;
+    let csv_path = out.join("train_log.csv");
+    let eval_path = out.join("eval_log.jsonl");
+    if resuming {
+        truncate_log(&csv_path, q.iteration, |l| {
+            l.split(',').next()?.parse().ok()
+        })?;
+        truncate_log(&eval_path, q.iteration, eval_iter)?;
+    } else {
+        write_atomic(&csv_path, format!("{CSV_HEADER}\n").as_bytes())?;
+        write_atomic(&eval_path, b"")?;
+    }
+    let open = |p: &Path| {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(p)
+            .map_err(|e| Error::io(p, e))
+    };
+    let mut csv = open(&csv_path)?;
+    let mut evl = open(&eval_path)?;
+    let cfg = q.file.train.clone();
+    let total = cfg.iterations;
+    let pb = if opts.progress {
+        let pb = indicatif::ProgressBar::new(total);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} it, {per_sec}, ETA {eta} {msg}",
+            )
+            .expect("template"),
+        );
+        pb.set_position(q.iteration);
+        pb
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let sets: Vec<ObjectSet> = if cfg.eval_test_objects {
+        vec![ObjectSet::Train, ObjectSet::Test]
+    } else {
+        vec![ObjectSet::Train]
+    };
+    let t_start = std::time::Instant::now();
+    let start_it = q.iteration;
+    let mut train_secs = 0.0;
+    let mut eval_secs = 0.0;
+    let do_eval = |q: &QtOpt, evl: &mut std::fs::File| -> Result<Vec<EvalPoint>> {
+        let mut pts = Vec::new();
+        for &set in &sets {
+            let p = eval_point(q, &sim, set, cfg.eval_episodes, cfg.seed, &ctx)?;
+            writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
+                .map_err(|e| Error::io(&eval_path, e))?;
+            pts.push(p);
+        }
+        Ok(pts)
+    };
+    if q.iteration == 0 && cfg.eval_every > 0 {
+        let t = std::time::Instant::now();
+        do_eval(&q, &mut evl)?;
+        eval_secs += t.elapsed().as_secs_f64();
+    }
+    let mut last_gsr = f64::NAN;
+    while q.iteration < total {
+        let t = std::time::Instant::now();
+        let batch = q.sample(&data);
+        let st = q.step(&batch);
+        train_secs += t.elapsed().as_secs_f64();
+        writeln!(csv, "{}", csv_line(&st)).map_err(|e| Error::io(&csv_path, e))?;
+        if !st.loss.is_finite() {
+            return Err(Error::Other(format!(
+                "training diverged at iteration {}: loss {} (see {})",
+                st.iteration,
+                st.loss,
+                csv_path.display()
+            )));
+        }
+        if cfg.eval_every > 0 && (q.iteration % cfg.eval_every == 0 || q.iteration == total) {
+            let t = std::time::Instant::now();
+            let pts = do_eval(&q, &mut evl)?;
+            eval_secs += t.elapsed().as_secs_f64();
+            last_gsr = pts[0].gsr;
+        }
+        if (cfg.checkpoint_every > 0 && q.iteration % cfg.checkpoint_every == 0)
+            || q.iteration == total
+        {
+            csv.flush().map_err(|e| Error::io(&csv_path, e))?;
+            evl.flush().map_err(|e| Error::io(&eval_path, e))?;
+            // write the new checkpoint beside the old one, then swap it in
+            let tmp = out.join("checkpoints").join("latest.tmp");
+            let _ = std::fs::remove_dir_all(&tmp);
+            q.save(&tmp)?;
+            let _ = std::fs::remove_dir_all(&ckpt);
+            std::fs::rename(&tmp, &ckpt).map_err(|e| Error::io(&ckpt, e))?;
+        }
+        pb.set_position(q.iteration);
+        pb.set_message(format!(
+            "loss {:.4} q_data {:.3} gap {:.3} GSR {:.2}",
+            st.loss, st.q_data, st.cql_gap, last_gsr
+        ));
+    }
+    pb.finish_and_clear();
+    drop(csv);
+    drop(evl);
+    // summary over the whole evaluation log (including points before a resume)
+    let text = std::fs::read_to_string(&eval_path).map_err(|e| Error::io(&eval_path, e))?;
+    let points: Vec<EvalPoint> = text
+        .lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+            Some(EvalPoint {
+                iteration: v["iteration"].as_u64()?,
+                objects: serde_json::from_value(v["objects"].clone()).ok()?,
+                episodes: v["episodes"].as_u64()?,
+                successes: v["successes"].as_u64()?,
+                gsr: v["gsr"].as_f64()?,
+                ci95: (v["ci95"][0].as_f64()?, v["ci95"][1].as_f64()?),
+                mean_length: v["mean_length"].as_f64()?,
+                seconds: v["seconds"].as_f64()?,
+            })
+        })
+        .collect();
+    let curve = |set: ObjectSet| {
+        points
+            .iter()
+            .filter(|p| p.objects == set)
+            .map(|p| p.gsr)
+            .collect::<Vec<f64>>()
+    };
+    let summary_of = |set: ObjectSet| {
+        let c = curve(set);
+        let best = points
+            .iter()
+            .filter(|p| p.objects == set)
+            .max_by(|a, b| a.gsr.total_cmp(&b.gsr));
+        serde_json::json!({
+            "points": c.len(), "augsrc": augsrc(&c), "cv": cv(&c),
+            "final_gsr": c.last(), "best_gsr": best.map(|p| p.gsr), "best_iteration": best.map(|p| p.iteration),
+        })
+    };
+    let png = out.join("success_curve.png");
+    let plot_err = plot_curve(
+        &png,
+        &format!(
+            "QT-Opt({:?}) alpha={} on {}",
+            cfg.maximizer,
+            cfg.cql_alpha,
+            opts.dataset.display()
+        ),
+        &points,
+    )
+    .err()
+    .map(|e| e.to_string());
+    if let Some(e) = &plot_err {
+        eprintln!("warning: curve not drawn: {e}");
+    }
+    let wall = t_start.elapsed().as_secs_f64();
+    let iters_done = q.iteration - start_it;
+    let summary = serde_json::json!({
+        "command": "train", "out": out, "dataset": opts.dataset,
+        "maximizer": cfg.maximizer, "cql_alpha": cfg.cql_alpha, "iterations": q.iteration,
+        "train": summary_of(ObjectSet::Train), "test": summary_of(ObjectSet::Test),
+        "wall_seconds": wall, "train_seconds": train_secs, "eval_seconds": eval_secs,
+        "ms_per_iteration": 1e3 * train_secs / iters_done.max(1) as f64,
+        "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()),
+        "curve_png": if plot_err.is_none() { Some(png) } else { None },
+        "checkpoint": ckpt,
+    });
+    write_atomic(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)
+            .expect("json")
+            .as_bytes(),
+    )?;
+    Ok(summary)
+}
+
+/// `grasplab eval`: a checkpoint in the simulator.
+pub fn eval_checkpoint(
+    ckpt: &Path,
+    sim: &SimConfig,
+    objects: ObjectSet,
+    episodes: u32,
+    seed: u64,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<EvalPoint> {
+    let dev = burn_device(&ctx)?;
+    let dir = if ckpt.join("state.json").exists() {
+        ckpt.to_path_buf()
+    } else {
+        ckpt.join("checkpoints").join("latest")
+    };
+    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+    eval_point(&q, sim, objects, episodes, seed, &ctx)
+}

@@ -1,0 +1,296 @@
+//! Learner tests on burn's pure-Rust flex backend (fast, deterministic): Q-net shapes and
+//! gradients, the split-head identity, the CQL term, the soft update (BatchNorm statistics
+//! included), checkpoint round-trip and exact resume, the maximisers on Rastrigin, and a
+//! short training run whose Q-values move the right way.
+
+use burn::module::Module;
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use grasplab::collect::{CollectOpts, CollectSpec, collect};
+use grasplab::config::{Scene, SimConfig};
+use grasplab::dataset::DatasetReader;
+use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
+use grasplab::learner::qnet::QNetConfig;
+use grasplab::learner::qtopt::{QtOpt, TrainFile, cql_gap, float_tensors, soft_update};
+use grasplab::sim::{PolicyConfig, PolicyKind};
+use rand::SeedableRng;
+use std::path::Path;
+
+fn dev() -> Device {
+    Device::flex()
+}
+
+fn vec1(t: Tensor<1>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().unwrap()
+}
+
+#[test]
+fn qnet_shapes_gradients_and_split_identity() {
+    let d = dev();
+    let ad = d.clone().autodiff();
+    let net = QNetConfig::default().init(24, &ad);
+    let obs = Tensor::<4>::random([5, 4, 24, 24], Distribution::Default, &ad);
+    let t = Tensor::<1>::from_data(TensorData::new(vec![0.0, 0.2, 0.4, 0.6, 0.8], [5]), &ad);
+    let a = Tensor::<2>::random([5, 4], Distribution::Uniform(-1.0, 1.0), &ad);
+    let l = net.forward(obs.clone(), t.clone(), a.clone());
+    assert_eq!(l.dims(), [5]);
+    // the split head equals the plain broadcast-add network
+    let full = net.forward_full(obs.clone(), t.clone(), a.clone());
+    let (x, y) = (
+        vec1(l.clone().without_autodiff()),
+        vec1(full.without_autodiff()),
+    );
+    for (p, q) in x.iter().zip(&y) {
+        assert!((p - q).abs() < 1e-4, "split {p} vs full {q}");
+    }
+    // K candidates per state from one encoding
+    let enc = net.encode(obs, t);
+    let cands = Tensor::<3>::random([5, 7, 4], Distribution::Uniform(-1.0, 1.0), &ad);
+    assert_eq!(net.head(enc, cands).dims(), [5, 7]);
+    // gradients reach the conv trunk and the action branch
+    let grads = sigmoid(l).sum().backward();
+    let gp = burn::optim::GradientsParams::from_grads(grads, &net);
+    assert!(gp.len() >= 10, "{} parameter gradients", gp.len());
+    // RGB-D variant and the feature-map side
+    assert_eq!(QNetConfig::feature_side(64), 8);
+    assert_eq!(QNetConfig::feature_side(17), 3);
+    let rgbd = QNetConfig {
+        channels: grasplab::learner::qnet::Channels::Rgbd,
+        ..Default::default()
+    }
+    .init(16, &d);
+    let o = Tensor::<4>::zeros([2, 4, 16, 16], &d);
+    assert_eq!(
+        rgbd.forward(o, Tensor::zeros([2], &d), Tensor::zeros([2, 4], &d))
+            .dims(),
+        [2]
+    );
+}
+
+#[test]
+fn cql_gap_matches_a_hand_computation() {
+    let d = dev();
+    let sampled = Tensor::<2>::from_data(
+        TensorData::new(vec![1.0f32, 2.0, 3.0, 0.0, 0.0, 0.0], [2, 3]),
+        &d,
+    );
+    let data = Tensor::<1>::from_data(TensorData::new(vec![0.0f32, 1.0], [2]), &d);
+    // row 0: ln(e + e^2 + e^3) - ln 3 - 0; row 1: ln 3 - ln 3 - 1 = -1
+    let r = (1f64.exp() + 2f64.exp() + 3f64.exp()).ln() - 3f64.ln();
+    let g: f32 = cql_gap(sampled.clone(), data.clone(), 1.0).into_scalar();
+    assert!((g as f64 - (r - 1.0) / 2.0).abs() < 1e-5, "{g}");
+    // temperature T: T ln(sum exp(x / T)) - T ln N; T = 0.5 row 0 -> 0.5 ln(e^2 + e^4 + e^6) - 0.5 ln 3
+    let g2: f32 = cql_gap(sampled, data, 0.5).into_scalar();
+    let r0 = 0.5 * ((2f64).exp() + (4f64).exp() + (6f64).exp()).ln() - 0.5 * 3f64.ln();
+    assert!((g2 as f64 - (r0 - 1.0) / 2.0).abs() < 1e-5, "{g2}");
+}
+
+fn tiny_dataset(dir: &Path, trajectories: u64) -> DatasetReader {
+    let spec = CollectSpec {
+        sim: SimConfig {
+            scene: Scene::Single,
+            resolution: 16,
+            ..Default::default()
+        },
+        policy: PolicyKind::Mixed,
+        policy_cfg: PolicyConfig::default(),
+        trajectories,
+        shard_trajectories: 100,
+        seed: 1,
+    };
+    let opts = CollectOpts {
+        out: dir.to_path_buf(),
+        envs: 64,
+        shard: (0, 1),
+        resume: false,
+        force: false,
+        progress: false,
+    };
+    collect(&spec, &opts, None).unwrap();
+    DatasetReader::open(dir).unwrap()
+}
+
+fn small_file(kind: MaximizerKind, alpha: f32, batch: usize) -> TrainFile {
+    let mut f = TrainFile::default();
+    f.train.batch_size = batch;
+    f.train.maximizer = kind;
+    f.train.cql_alpha = alpha;
+    f.train.lr = 1e-3;
+    f.qnet.conv_widths = [8, 8, 8];
+    f.qnet.hidden = [32, 32];
+    f
+}
+
+#[test]
+fn soft_update_blends_parameters_and_batchnorm_statistics() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let mut q = QtOpt::new(small_file(MaximizerKind::Cem, 0.0, 16), 16, 15, &d).unwrap();
+    let before_t = float_tensors(&q.target);
+    let b = q.sample(&data);
+    q.step(&b); // moves the online net (weights and BatchNorm running stats), then updates the target
+    let online = float_tensors(&q.online);
+    let after_t = float_tensors(&q.target);
+    let tau = q.file.train.tau;
+    let mut checked = 0;
+    let mut stats_moved = 0;
+    for (id, o) in online.iter().enumerate() {
+        let t0 = &before_t[id];
+        let t1 = &after_t[id];
+        for k in 0..o.len() {
+            let want = (1.0 - tau) * t0[k] + tau * o[k];
+            assert!(
+                (t1[k] - want).abs() < 1e-6,
+                "param {id:?}[{k}]: {} vs {want}",
+                t1[k]
+            );
+        }
+        checked += 1;
+        // running mean starts at 0 and running var at 1: they moved iff they are statistics
+        if t0.iter().all(|&v| v == 0.0) && o.iter().any(|&v| v != 0.0) && t0.len() == 8 {
+            stats_moved += 1;
+        }
+    }
+    assert!(checked >= 20, "{checked} tensors");
+    assert!(
+        stats_moved >= 3,
+        "BatchNorm running means took part in the update: {stats_moved}"
+    );
+    // tau = 1 copies
+    let t = soft_update(q.target.clone(), &q.online, 1.0);
+    let c = float_tensors(&t);
+    assert_eq!(c, online);
+}
+
+#[test]
+fn checkpoint_round_trip_and_exact_resume() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let file = small_file(MaximizerKind::Pso, 1.0, 16);
+    let mut a = QtOpt::new(file.clone(), 16, 15, &d).unwrap();
+    for _ in 0..3 {
+        let b = a.sample(&data);
+        a.step(&b);
+    }
+    let ck = tmp.path().join("ck");
+    a.save(&ck).unwrap();
+    let mut b = QtOpt::load(&ck, 16, 15, &d).unwrap();
+    assert_eq!(b.iteration, 3);
+    assert_eq!(float_tensors(&a.online), float_tensors(&b.online));
+    assert_eq!(float_tensors(&a.target), float_tensors(&b.target));
+    let mut la = Vec::new();
+    let mut lb = Vec::new();
+    for _ in 0..2 {
+        let x = a.sample(&data);
+        la.push(a.step(&x).loss);
+        let y = b.sample(&data);
+        lb.push(b.step(&y).loss);
+    }
+    assert_eq!(la, lb, "resumed losses equal the uninterrupted run's");
+    assert_eq!(float_tensors(&a.online), float_tensors(&b.online));
+}
+
+#[test]
+fn pso_beats_cem_on_rastrigin_at_equal_budget_and_batching_is_exact() {
+    let d = dev();
+    let n = 256usize;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let c: Vec<f32> = (0..n * 4)
+        .map(|_| rand::Rng::random_range(&mut rng, -0.5f32..0.5))
+        .collect();
+    let centre = Tensor::<2>::from_data(TensorData::new(c.clone(), [n, 4]), &d);
+    let ids: Vec<u32> = (0..n as u32).collect();
+    let cc = CemConfig::default(); // 64 x 2 = 128
+    let pc = PsoConfig::default(); // 32 x 4 = 128
+    assert_eq!(cc.budget(), pc.budget());
+    let mut wins = 0;
+    let seeds = 8;
+    for seed in 0..seeds {
+        let rc = cem(&cc, seed, &ids, &d, |x| neg_rastrigin(x, centre.clone()));
+        let rp = pso(&pc, seed, &ids, &d, |x| neg_rastrigin(x, centre.clone()));
+        let vc: f32 = rc.value.mean().into_scalar();
+        let vp: f32 = rp.value.mean().into_scalar();
+        eprintln!("seed {seed}: CEM {vc:.3}  PSO {vp:.3}");
+        wins += (vp > vc) as u32;
+    }
+    assert!(wins >= 7, "PSO better than CEM in {wins} of {seeds} seeds");
+    // one state searched alone gets the same answer as inside the batch
+    for (kind, i) in [(MaximizerKind::Cem, 3usize), (MaximizerKind::Pso, 200)] {
+        let c1 = Tensor::<2>::from_data(TensorData::new(c[i * 4..i * 4 + 4].to_vec(), [1, 4]), &d);
+        let (batch, alone) = match kind {
+            MaximizerKind::Cem => (
+                cem(&cc, 11, &ids, &d, |x| neg_rastrigin(x, centre.clone())),
+                cem(&cc, 11, &[i as u32], &d, |x| neg_rastrigin(x, c1.clone())),
+            ),
+            MaximizerKind::Pso => (
+                pso(&pc, 11, &ids, &d, |x| neg_rastrigin(x, centre.clone())),
+                pso(&pc, 11, &[i as u32], &d, |x| neg_rastrigin(x, c1.clone())),
+            ),
+        };
+        let ba = batch.action.into_data().try_into_vec::<f32>().unwrap();
+        let aa = alone.action.into_data().try_into_vec::<f32>().unwrap();
+        for k in 0..4 {
+            assert!(
+                (ba[i * 4 + k] - aa[k]).abs() < 1e-6,
+                "{kind:?} state {i} dim {k}: {} vs {}",
+                ba[i * 4 + k],
+                aa[k]
+            );
+        }
+        // candidates stay in the box
+        let cands = batch.candidates.into_data().try_into_vec::<f32>().unwrap();
+        assert!(cands.iter().all(|v| (-1.0..=1.0).contains(v)));
+    }
+}
+
+#[test]
+fn short_training_ranks_successful_actions_above_failed_ones() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 120);
+    let mut q = QtOpt::new(small_file(MaximizerKind::Pso, 1.0, 64), 16, 15, &d).unwrap();
+    let mut first = None;
+    let mut last = 0.0;
+    for _ in 0..150 {
+        let b = q.sample(&data);
+        let s = q.step(&b);
+        first.get_or_insert(s.bellman_loss);
+        last = s.bellman_loss;
+    }
+    assert!(
+        last < first.unwrap(),
+        "Bellman loss fell: {} -> {last}",
+        first.unwrap()
+    );
+    // Q of the final actions of successful vs failed trajectories
+    let all: Vec<u64> = (0..data.len()).collect();
+    let b = data.gather(&all);
+    let idx: Vec<(usize, bool)> = (0..b.size)
+        .filter(|&i| b.done[i] == 1.0)
+        .map(|i| (i, b.reward[i] == 1.0))
+        .collect();
+    let pick: Vec<u64> = idx.iter().map(|&(i, _)| i as u64).collect();
+    let fb = data.gather(&pick).to_tensors(&d);
+    let net = q.online.valid();
+    let qv = vec1(sigmoid(net.forward(
+        fb.obs,
+        fb.timestep.div_scalar(15.0),
+        fb.action,
+    )));
+    let mean = |succ: bool| {
+        let v: Vec<f32> = idx
+            .iter()
+            .zip(&qv)
+            .filter(|((_, s), _)| *s == succ)
+            .map(|(_, &v)| v)
+            .collect();
+        v.iter().sum::<f32>() / v.len().max(1) as f32
+    };
+    let (qs, qf) = (mean(true), mean(false));
+    assert!(
+        qs > qf + 0.1,
+        "Q(successful final actions) {qs} vs Q(failed) {qf}"
+    );
+}
