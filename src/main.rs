@@ -188,10 +188,13 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         episodes: u32,
     },
-    /// The main job on a small default: render, policy success rates, benchmark.
+    /// The main job on a small default: render, policy rates, collect, train, evaluate, benchmark.
     Quickstart {
         #[arg(long, default_value = "out/quickstart")]
         out: PathBuf,
+        /// Train on the adapter even when it is a software one.
+        #[arg(long)]
+        learner_gpu: bool,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -1177,7 +1180,11 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Cmd::Quickstart { out, seed } => {
+        Cmd::Quickstart {
+            out,
+            seed,
+            learner_gpu,
+        } => {
             let flags = SimFlags {
                 scene: None,
                 objects: None,
@@ -1187,7 +1194,7 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = load_config(g, &flags)?;
             let ctx = context(g)?;
             ensure_dir(&out)?;
-            eprintln!("[1/4] rendering 16 envs x 6 expert steps, both scenes");
+            eprintln!("[1/5] rendering 16 envs x 6 expert steps, both scenes");
             let mut renders = Vec::new();
             for scene in [Scene::Single, Scene::Multi] {
                 let mut c = cfg.clone();
@@ -1203,10 +1210,10 @@ fn run(cli: Cli) -> Result<()> {
                     ctx.clone(),
                 )?);
             }
-            eprintln!("[2/4] behaviour-policy success rates (1000 episodes each)");
+            eprintln!("[2/5] behaviour-policy success rates (1000 episodes each)");
             let table = do_policy_table(&cfg, seed, 1000, 1000, ctx.clone())?;
             eprintln!("{}", table_human(&table));
-            eprintln!("[3/4] collecting a 300-trajectory random-policy dataset (single object)");
+            eprintln!("[3/5] collecting a 300-trajectory random-policy dataset (single object)");
             let ds = out.join("dataset_single_random");
             let opts = CollectOpts {
                 out: ds.clone(),
@@ -1226,7 +1233,66 @@ fn run(cli: Cli) -> Result<()> {
             let ds_stats = stats(&DatasetReader::open(&ds)?);
             eprintln!("{}", stats_human(&ds_stats));
             do_show(&ds, &out.join("dataset_frames.png"), 6)?;
-            eprintln!("[4/4] simulator benchmark (256 envs x 10 steps)");
+            // The learner: on a software adapter (lavapipe) burn's first step spends minutes
+            // compiling and autotuning kernels, so the quickstart trains on flex (CPU) there.
+            let learner_ctx = match &ctx {
+                Some(c) if c.is_software() && !learner_gpu => {
+                    eprintln!(
+                        "note: software adapter; the quickstart learner runs on burn's CPU backend (flex); --learner-gpu forces the adapter"
+                    );
+                    None
+                }
+                other => other.clone(),
+            };
+            eprintln!(
+                "[4/5] training QT-Opt(PSO)+CQL for 120 iterations (batch 64), evaluating every 40 on 50 episodes"
+            );
+            let mut tf = TrainFile::default();
+            tf.train.iterations = 120;
+            tf.train.batch_size = 64;
+            tf.train.eval_every = 40;
+            tf.train.eval_episodes = 50;
+            tf.train.checkpoint_every = 0;
+            tf.train.seed = seed;
+            let topts = TrainOpts {
+                dataset: ds.clone(),
+                out: out.join("run_pso_cql"),
+                resume: false,
+                force: true,
+                progress: !g.json,
+            };
+            let trained = train(tf, &topts, learner_ctx.clone())?;
+            eprintln!(
+                "train objects: AUGSRC {:.1}, CV {:.1}; curve {}",
+                trained["train"]["augsrc"].as_f64().unwrap_or(0.0),
+                trained["train"]["cv"].as_f64().unwrap_or(0.0),
+                out.join("run_pso_cql").join("success_curve.png").display()
+            );
+            let evals: Vec<serde_json::Value> = [ObjectSet::Train, ObjectSet::Test]
+                .into_iter()
+                .map(|set| {
+                    let mut sc = cfg.sim.clone();
+                    sc.objects = set;
+                    eval_checkpoint(
+                        &out.join("run_pso_cql"),
+                        &sc,
+                        set,
+                        100,
+                        seed,
+                        learner_ctx.clone(),
+                    )
+                    .map(|p| serde_json::to_value(&p).expect("json"))
+                })
+                .collect::<Result<_>>()?;
+            for e in &evals {
+                eprintln!(
+                    "eval {} objects: GSR {:.1}% over {} episodes",
+                    e["objects"].as_str().unwrap_or(""),
+                    100.0 * e["gsr"].as_f64().unwrap_or(0.0),
+                    e["episodes"]
+                );
+            }
+            eprintln!("[5/5] simulator benchmark (256 envs x 10 steps)");
             let args = SimBenchArgs {
                 envs: 256,
                 steps: 10,
@@ -1236,7 +1302,7 @@ fn run(cli: Cli) -> Result<()> {
             };
             let b = do_bench_sim(&cfg, seed, args, ctx)?;
             eprintln!("{}", bench_human(&b));
-            let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "collect": collected, "dataset_stats": ds_stats, "bench_sim": b});
+            let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "collect": collected, "dataset_stats": ds_stats, "train": trained, "eval": evals, "bench_sim": b});
             save_config(&out, &cfg, &v)?;
             emit(g, &v, &format!("results in {}", out.display()));
             Ok(())

@@ -327,3 +327,188 @@ fn collect_stats_show_merge_and_bench_dataset() {
         &["none"],
     );
 }
+
+#[test]
+fn train_eval_bench_and_pso_grid_smoke() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    let d = ds.to_str().unwrap();
+    ok_json(&[
+        "collect",
+        "--device",
+        "cpu",
+        "--policy",
+        "mixed",
+        "--resolution",
+        "16",
+        "--trajectories",
+        "40",
+        "--envs",
+        "40",
+        "--out",
+        d,
+        "--json",
+    ]);
+    let cfg = dir.path().join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        "[train]\nbatch_size = 8\nmaximizer = \"pso\"\ncql_alpha = 1.0\ncql_candidates = 4\n[qnet]\nconv_widths = [4, 4, 4]\nhidden = [8, 8]\n[pso]\nparticles = 8\niterations = 2\n",
+    )
+    .unwrap();
+    let c = cfg.to_str().unwrap();
+    let run = dir.path().join("run");
+    let r = run.to_str().unwrap();
+    let v = ok_json(&[
+        "train",
+        "--device",
+        "cpu",
+        "--config",
+        c,
+        "--dataset",
+        d,
+        "--out",
+        r,
+        "--iterations",
+        "4",
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(v["iterations"], 4);
+    assert_eq!(v["train"]["points"], 3); // iterations 0, 2, 4
+    assert!(v["train"]["augsrc"].as_f64().is_some() && v["train"]["cv"].as_f64().is_some());
+    for f in [
+        "config.toml",
+        "train_log.csv",
+        "eval_log.jsonl",
+        "summary.json",
+        "success_curve.png",
+        "checkpoints/latest/state.json",
+    ] {
+        assert!(run.join(f).exists(), "{f}");
+    }
+    let csv = std::fs::read_to_string(run.join("train_log.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 5, "header + 4 iterations");
+    // resume continues to 6 and the log is continuous
+    let v = ok_json(&[
+        "train",
+        "--device",
+        "cpu",
+        "--config",
+        c,
+        "--dataset",
+        d,
+        "--out",
+        r,
+        "--iterations",
+        "6",
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        "3",
+        "--resume",
+        "--json",
+    ]);
+    assert_eq!(v["iterations"], 6);
+    let csv = std::fs::read_to_string(run.join("train_log.csv")).unwrap();
+    let its: Vec<&str> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert_eq!(its, ["1", "2", "3", "4", "5", "6"]);
+    // a re-run without --resume/--force is refused
+    fails_with(
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--config",
+            c,
+            "--dataset",
+            d,
+            "--out",
+            r,
+        ],
+        &["--resume"],
+    );
+    // bad training values are named
+    std::fs::write(dir.path().join("bad.toml"), "[train]\ngamma = 1.5\n").unwrap();
+    fails_with(
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--config",
+            dir.path().join("bad.toml").to_str().unwrap(),
+            "--dataset",
+            d,
+            "--out",
+            r,
+        ],
+        &["train.gamma", "[0, 1)"],
+    );
+    let e = ok_json(&[
+        "eval",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--episodes",
+        "5",
+        "--objects",
+        "test",
+        "--json",
+    ]);
+    assert_eq!(e["episodes"], 5);
+    assert_eq!(e["objects"], "test");
+    let g = ok_json(&[
+        "pso-grid",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--dataset",
+        d,
+        "--states",
+        "6",
+        "--json",
+    ]);
+    assert_eq!(g["rows"].as_array().unwrap().len(), 18);
+    let a = ok_json(&[
+        "bench",
+        "act",
+        "--device",
+        "cpu",
+        "--resolution",
+        "16",
+        "--envs",
+        "4",
+        "--repeats",
+        "2",
+        "--json",
+    ]);
+    assert_eq!(a["rows"].as_array().unwrap().len(), 2);
+    assert!(a["rows"][1]["batched_speedup_over_loop"].as_f64().unwrap() > 0.0);
+    let t = ok_json(&[
+        "bench",
+        "train",
+        "--device",
+        "cpu",
+        "--dataset",
+        d,
+        "--batch",
+        "8",
+        "--steps",
+        "2",
+        "--json",
+    ]);
+    assert!(t["sgd_steps_per_s"].as_f64().unwrap() > 0.0);
+    // the on-device evaluation loop (sim buffer -> Q-net -> maximiser -> sim actions)
+    if !gpu_skipped() {
+        let e = ok_json(&["eval", "--checkpoint", r, "--episodes", "3", "--json"]);
+        assert_eq!(e["episodes"], 3);
+    }
+}

@@ -216,12 +216,16 @@ pub fn train(
     } else {
         QtOpt::new(file.clone(), sim.resolution as usize, sim.t_max, &dev)?
     };
-    if resuming && q.file != file {
+    // a resumed run may be extended (more iterations); everything else must match
+    let mut same = q.file.clone();
+    same.train.iterations = file.train.iterations;
+    if resuming && same != file {
         return Err(Error::Other(format!(
             "{}: the checkpoint was trained with a different config; resume with the same config or use --force",
             ckpt.display()
         )));
     }
+    q.file.train.iterations = file.train.iterations;
     write_atomic(
         &out.join("config.toml"),
         toml::to_string_pretty(&q.file).expect("toml").as_bytes(),
