@@ -175,6 +175,26 @@ enum Cmd {
         #[arg(long, default_value_t = 1000)]
         episodes: u32,
     },
+    /// Q-value heatmaps over (dx, dy) for steps of a dataset trajectory (paper Figs. 10-11).
+    Heatmap {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Steps of the trajectory (0-based); default the first, third and fifth.
+        #[arg(long, value_delimiter = ',', default_value = "0,2,4")]
+        steps: Vec<usize>,
+        /// Grid points per axis, 3..=201.
+        #[arg(long, default_value_t = 41)]
+        grid: usize,
+        /// The fixed dz and dphi.
+        #[arg(long, default_value_t = -1.0, allow_hyphen_values = true)]
+        dz: f32,
+        #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+        dphi: f32,
+    },
     /// Grid search of PSO settings on a trained network: mean Q reached on dataset states.
     PsoGrid {
         #[arg(long)]
@@ -1110,6 +1130,55 @@ fn run(cli: Cli) -> Result<()> {
                     p.mean_length
                 ),
             );
+            Ok(())
+        }
+        Cmd::Heatmap {
+            checkpoint,
+            dataset,
+            out,
+            steps,
+            grid,
+            dz,
+            dphi,
+        } => {
+            use grasplab::learner::heatmap::{draw, q_grid, trajectory_states};
+            check_range("grid", grid as u32, 3, 201)?;
+            if steps.is_empty() || steps.len() > 8 {
+                return Err(Error::invalid("steps", steps.len(), "1..=8 steps"));
+            }
+            for (k, v) in [("dz", dz), ("dphi", dphi)] {
+                if !(-1.0..=1.0).contains(&v) {
+                    return Err(Error::invalid(k, v, "[-1, 1]"));
+                }
+            }
+            let data = DatasetReader::open(&dataset)?;
+            let sim = dataset_sim(&data)?;
+            let ctx = context(g)?;
+            let dev = burn_device(&ctx)?;
+            let dir = if checkpoint.join("state.json").exists() {
+                checkpoint.clone()
+            } else {
+                checkpoint.join("checkpoints").join("latest")
+            };
+            let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+            let (frames, ts, used) = trajectory_states(&data, &steps, sim.t_max as f32);
+            let res = sim.resolution as usize;
+            let n = used.len();
+            let ft = burn::tensor::Tensor::<4>::from_data(
+                burn::tensor::TensorData::new(frames.clone(), [n, 4, res, res]),
+                &dev,
+            );
+            let tt =
+                burn::tensor::Tensor::<1>::from_data(burn::tensor::TensorData::new(ts, [n]), &dev);
+            let qv = q_grid(&q.online.valid(), ft, tt, grid, dz, dphi, &dev)?;
+            let labels: Vec<String> = used
+                .iter()
+                .map(|s| format!("step {} (dz = {dz}, dphi = {dphi})", s + 1))
+                .collect();
+            draw(&out, &frames, res, &qv, grid, &labels)?;
+            let v = json!({"command": "heatmap", "out": out, "steps": used, "grid": grid,
+                "q_min": qv.iter().cloned().fold(f32::MAX, f32::min), "q_max": qv.iter().cloned().fold(f32::MIN, f32::max)});
+            emit(g, &v, &format!("wrote {}", out.display()));
             Ok(())
         }
         Cmd::PsoGrid {

@@ -2,6 +2,7 @@
 //! evaluation in the simulator.
 
 pub mod eval;
+pub mod heatmap;
 pub mod maximizer;
 pub mod qnet;
 pub mod qtopt;
