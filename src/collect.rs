@@ -187,6 +187,76 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
     )
 }
 
+/// Where the actions come from. A learned policy plugs in here unchanged: it sees the
+/// rendered observations (on the device on the GPU path) and returns [N, 4] actions.
+pub enum ActionSource {
+    /// The simulator's behaviour policy (`CollectSpec::policy`), computed in the kernels.
+    Behaviour,
+    /// A trained Q-network, greedy through its maximiser.
+    Learned(Box<LearnedPolicy>),
+}
+
+pub struct LearnedPolicy {
+    pub net: crate::learner::qnet::QNet,
+    pub maxi: crate::learner::maximizer::Maximizer,
+    pub dev: burn::tensor::Device,
+    /// Where it came from (recorded in the dataset spec).
+    pub checkpoint: PathBuf,
+}
+
+impl LearnedPolicy {
+    /// Load the online network of a `grasplab train` checkpoint (a run or checkpoint dir).
+    pub fn load(ckpt: &Path, sim: &SimConfig, ctx: &Option<Arc<GpuContext>>) -> Result<Self> {
+        use burn::module::Module;
+        let dev = crate::learner::run::burn_device(ctx)?;
+        let dir = if ckpt.join("state.json").exists() {
+            ckpt.to_path_buf()
+        } else {
+            ckpt.join("checkpoints").join("latest")
+        };
+        let q = crate::learner::qtopt::QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+        Ok(LearnedPolicy {
+            net: q.online.valid(),
+            maxi: q.maxi.clone(),
+            dev,
+            checkpoint: dir,
+        })
+    }
+
+    /// Actions for the current observations of `sim` at step `t`.
+    /// Searches are keyed by the global trajectory ids `first..`, so a trajectory does not
+    /// depend on the batch it ran in (up to floating-point differences between batch sizes).
+    pub fn actions(&self, sim: &AnySim, t: u32, seed: u64, first: u64) -> Result<Vec<[f32; 4]>> {
+        use burn::tensor::{Tensor, TensorData};
+        let p = sim.params();
+        let n = p.num_envs as usize;
+        let res = p.resolution as usize;
+        let obs = match sim {
+            AnySim::Gpu(g) => crate::interop::obs_tensor(g, &self.dev)?,
+            AnySim::Cpu(c) => {
+                Tensor::<4>::from_data(TensorData::new(c.obs.clone(), [n, 4, res, res]), &self.dev)
+            }
+        };
+        let tt = Tensor::<1>::full([n], t as f32 / p.t_max as f32, &self.dev);
+        let enc = self.net.encode(obs, tt); // [N, H1], once per state
+        let ids: Vec<u32> = (0..n as u32)
+            .map(|i| (first as u32).wrapping_add(i))
+            .collect();
+        let net = &self.net;
+        let a = self
+            .maxi
+            .search(seed ^ ((t as u64) << 40), &ids, &self.dev, |x| {
+                net.head(enc.clone(), x)
+            })
+            .action;
+        let v: Vec<f32> = a
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Other(format!("{e:?}")))?;
+        Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())
+    }
+}
+
 /// Run one batch of consecutive trajectories `first..first + n` to the end.
 fn run_batch(
     spec: &CollectSpec,
@@ -194,6 +264,7 @@ fn run_batch(
     n: u32,
     ctx: &Option<Arc<GpuContext>>,
     packer: &Option<Packer>,
+    source: &ActionSource,
 ) -> Result<Vec<Traj>> {
     let mut setup = SimSetup::new(spec.sim.clone(), spec.policy, spec.seed);
     setup.policy_cfg = spec.policy_cfg.clone();
@@ -209,18 +280,26 @@ fn run_batch(
             _ => Ok(pack_cpu(&sim.obs()?, n as usize, hw)),
         }
     };
-    for _t in 0..spec.sim.t_max {
+    for t in 0..spec.sim.t_max {
         if !active.iter().any(|&a| a) {
             break;
         }
         let (rgb, depth) = pack(&sim)?;
-        let actions: Vec<[f32; 4]> = match &mut sim {
-            AnySim::Cpu(c) => {
+        let actions: Vec<[f32; 4]> = match (&mut sim, source) {
+            (s, ActionSource::Learned(lp)) => {
+                let a = lp.actions(s, t, spec.seed, first)?;
+                match s {
+                    AnySim::Cpu(c) => c.step(&a),
+                    AnySim::Gpu(g) => g.step(&a),
+                }
+                a
+            }
+            (AnySim::Cpu(c), ActionSource::Behaviour) => {
                 let a = c.policy_actions();
                 c.step(&a);
                 a
             }
-            AnySim::Gpu(g) => {
+            (AnySim::Gpu(g), ActionSource::Behaviour) => {
                 g.step_policy();
                 g.read_actions()?
             }
@@ -283,6 +362,16 @@ pub fn collect(
     opts: &CollectOpts,
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<Manifest> {
+    collect_with(spec, opts, ctx, &ActionSource::Behaviour)
+}
+
+/// [`collect`] with the actions from `source` (a behaviour policy or a learned one).
+pub fn collect_with(
+    spec: &CollectSpec,
+    opts: &CollectOpts,
+    ctx: Option<Arc<GpuContext>>,
+    source: &ActionSource,
+) -> Result<Manifest> {
     spec.validate()?;
     if opts.envs == 0 || opts.envs > 1 << 20 {
         return Err(Error::invalid("envs", opts.envs, "1..=1048576"));
@@ -298,6 +387,11 @@ pub fn collect(
         "trajectories": spec.trajectories, "shard_trajectories": spec.shard_trajectories,
         "seed": spec.seed, "part": part_name(opts.shard),
     });
+    let mut spec_json = spec_json;
+    if let ActionSource::Learned(lp) = source {
+        spec_json["policy"] = "learned".into();
+        spec_json["learned_checkpoint"] = lp.checkpoint.display().to_string().into();
+    }
     prepare_out(&spec_json, opts)?;
     let out = &opts.out;
     // complete shards from an interrupted run
@@ -345,7 +439,7 @@ pub fn collect(
         let mut next_shard = i;
         while next < end {
             let n = (opts.envs as u64).min(end - next) as u32;
-            let trajs = run_batch(spec, next, n, &ctx, &packer)?;
+            let trajs = run_batch(spec, next, n, &ctx, &packer, source)?;
             for (e, tr) in trajs.into_iter().enumerate() {
                 transitions += tr.reward.len() as u64;
                 done_trajs.insert(next + e as u64, tr);

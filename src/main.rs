@@ -3,7 +3,9 @@
 use burn::module::Module;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use grasplab::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
-use grasplab::collect::{CollectOpts, CollectSpec, collect, merge, parse_shard};
+use grasplab::collect::{
+    ActionSource, CollectOpts, CollectSpec, LearnedPolicy, collect_with, merge, parse_shard,
+};
 use grasplab::config::{FileConfig, ObjectSet, Scene, SimConfig};
 use grasplab::dataset::{DatasetReader, Stats, stats};
 use grasplab::error::{Error, Result};
@@ -121,6 +123,9 @@ enum Cmd {
         /// Trajectories per shard file.
         #[arg(long, default_value_t = 500)]
         shard_trajectories: u32,
+        /// Collect with a trained Q-network (a `train` run or checkpoint) instead of --policy.
+        #[arg(long)]
+        policy_checkpoint: Option<PathBuf>,
         /// Collect only part k of n (0-based), e.g. --shard 3/8; join with `dataset merge`.
         #[arg(long)]
         shard: Option<String>,
@@ -542,6 +547,17 @@ fn do_collect(
     opts: CollectOpts,
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<serde_json::Value> {
+    do_collect_with(cfg, seed, spec_args, opts, ctx, None)
+}
+
+fn do_collect_with(
+    cfg: &FileConfig,
+    seed: u64,
+    spec_args: (PolicyKind, u64, u32),
+    opts: CollectOpts,
+    ctx: Option<Arc<GpuContext>>,
+    learned: Option<&Path>,
+) -> Result<serde_json::Value> {
     let (policy, trajectories, shard_trajectories) = spec_args;
     let spec = CollectSpec {
         sim: cfg.sim.clone(),
@@ -551,8 +567,13 @@ fn do_collect(
         shard_trajectories,
         seed,
     };
+    let source = match learned {
+        Some(p) => ActionSource::Learned(Box::new(LearnedPolicy::load(p, &spec.sim, &ctx)?)),
+        None => ActionSource::Behaviour,
+    };
+    let disk = disk_write_rate(&opts.out)?;
     let t0 = std::time::Instant::now();
-    let m = collect(&spec, &opts, ctx)?;
+    let m = collect_with(&spec, &opts, ctx, &source)?;
     let secs = t0.elapsed().as_secs_f64();
     let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
     Ok(json!({
@@ -561,7 +582,32 @@ fn do_collect(
         "transitions_per_s": m.transitions as f64 / secs, "bytes": bytes,
         "bytes_per_transition": bytes as f64 / m.transitions.max(1) as f64,
         "successes": m.shards.iter().map(|s| s.successes).sum::<u64>(), "device": m.device,
+        "disk_write_mb_per_s": disk, "written_mb_per_s": bytes as f64 / 1e6 / secs,
     }))
+}
+
+/// Raw write rate (MB/s) of the output's file system: 64 MB written and fsynced, then removed.
+fn disk_write_rate(out: &Path) -> Result<f64> {
+    use std::io::Write;
+    let dir = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    ensure_dir(dir)?;
+    let p = dir.join(format!(".grasplab-disk-probe.{}.tmp", std::process::id()));
+    let buf = vec![0x5au8; 1 << 20];
+    let t0 = std::time::Instant::now();
+    let res = (|| -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&p)?;
+        for _ in 0..64 {
+            f.write_all(&buf)?;
+        }
+        f.sync_all()
+    })();
+    let secs = t0.elapsed().as_secs_f64();
+    let _ = std::fs::remove_file(&p);
+    res.map_err(|e| Error::io(&p, e))?;
+    Ok(64.0 * 1.048576 / secs)
 }
 
 fn stats_human(s: &Stats) -> String {
@@ -960,6 +1006,7 @@ fn run(cli: Cli) -> Result<()> {
             resume,
             force,
             out,
+            policy_checkpoint,
         } => {
             let cfg = load_config(g, &sim)?;
             let shard = match shard {
@@ -975,12 +1022,13 @@ fn run(cli: Cli) -> Result<()> {
                 progress: !g.json,
             };
             let ctx = context(g)?;
-            let v = do_collect(
+            let v = do_collect_with(
                 &cfg,
                 sim.seed,
                 (policy, trajectories, shard_trajectories),
                 opts,
                 ctx,
+                policy_checkpoint.as_deref(),
             )?;
             emit(
                 g,
