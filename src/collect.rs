@@ -209,11 +209,7 @@ impl LearnedPolicy {
     pub fn load(ckpt: &Path, sim: &SimConfig, ctx: &Option<Arc<GpuContext>>) -> Result<Self> {
         use burn::module::Module;
         let dev = crate::learner::run::burn_device(ctx)?;
-        let dir = if ckpt.join("state.json").exists() {
-            ckpt.to_path_buf()
-        } else {
-            ckpt.join("checkpoints").join("latest")
-        };
+        let dir = crate::learner::run::checkpoint_dir(ckpt);
         let q = crate::learner::qtopt::QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
         Ok(LearnedPolicy {
             net: q.online.valid(),

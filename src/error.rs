@@ -52,6 +52,14 @@ impl Error {
             source,
         }
     }
+    /// `Ok(())` if `ok`, else the error naming `key`, its value and the allowed range.
+    pub fn check(key: &str, ok: bool, value: impl std::fmt::Display, allowed: &str) -> Result<()> {
+        if ok {
+            Ok(())
+        } else {
+            Err(Error::invalid(key, value, allowed))
+        }
+    }
     pub fn invalid(key: &str, value: impl std::fmt::Display, allowed: &str) -> Self {
         Error::InvalidValue {
             key: key.to_string(),

@@ -15,7 +15,7 @@ use grasplab::learner::eval::act;
 use grasplab::learner::maximizer::{Maximizer, MaximizerKind};
 use grasplab::learner::qtopt::{QtOpt, TrainFile, soft_update};
 use grasplab::learner::run::{
-    TrainOpts, burn_device, dataset_sim, eval_checkpoint, eval_point, train,
+    TrainOpts, burn_device, checkpoint_dir, dataset_sim, eval_checkpoint, eval_point, train,
 };
 use grasplab::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use rand::SeedableRng;
@@ -876,11 +876,7 @@ fn do_pso_grid(
     let data = DatasetReader::open(dataset)?;
     let sim = dataset_sim(&data)?;
     let dev = burn_device(ctx)?;
-    let dir = if ckpt.join("state.json").exists() {
-        ckpt.to_path_buf()
-    } else {
-        ckpt.join("checkpoints").join("latest")
-    };
+    let dir = checkpoint_dir(ckpt);
     let mut q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(99);
     let b = data.sample(states, &mut rng).to_tensors(&dev);
@@ -1203,11 +1199,7 @@ fn run(cli: Cli) -> Result<()> {
             let sim = dataset_sim(&data)?;
             let ctx = context(g)?;
             let dev = burn_device(&ctx)?;
-            let dir = if checkpoint.join("state.json").exists() {
-                checkpoint.clone()
-            } else {
-                checkpoint.join("checkpoints").join("latest")
-            };
+            let dir = checkpoint_dir(&checkpoint);
             let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
             let (frames, ts, used) = trajectory_states(&data, &steps, sim.t_max as f32);
             let res = sim.resolution as usize;

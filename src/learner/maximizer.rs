@@ -114,41 +114,33 @@ pub struct SearchResult {
     pub candidate_values: Tensor<2>,
 }
 
-fn check(key: &str, ok: bool, v: impl std::fmt::Display, allowed: &str) -> Result<()> {
-    if ok {
-        Ok(())
-    } else {
-        Err(Error::invalid(key, v, allowed))
-    }
-}
-
 impl CemConfig {
     pub fn validate(&self) -> Result<()> {
-        check(
+        Error::check(
             "cem.population",
             (2..=4096).contains(&self.population),
             self.population,
             "2..=4096",
         )?;
-        check(
+        Error::check(
             "cem.elites",
             self.elites >= 1 && self.elites < self.population,
             self.elites,
             "1..population",
         )?;
-        check(
+        Error::check(
             "cem.iterations",
             (1..=64).contains(&self.iterations),
             self.iterations,
             "1..=64",
         )?;
-        check(
+        Error::check(
             "cem.init_std",
             self.init_std > 0.0 && self.init_std <= 2.0,
             self.init_std,
             "(0, 2]",
         )?;
-        check(
+        Error::check(
             "cem.min_std",
             (0.0..=1.0).contains(&self.min_std),
             self.min_std,
@@ -162,28 +154,28 @@ impl CemConfig {
 
 impl PsoConfig {
     pub fn validate(&self) -> Result<()> {
-        check(
+        Error::check(
             "pso.particles",
             (2..=4096).contains(&self.particles),
             self.particles,
             "2..=4096",
         )?;
-        check(
+        Error::check(
             "pso.iterations",
             (1..=64).contains(&self.iterations),
             self.iterations,
             "1..=64",
         )?;
-        check("pso.w0", (0.0..=2.0).contains(&self.w0), self.w0, "[0, 2]")?;
-        check(
+        Error::check("pso.w0", (0.0..=2.0).contains(&self.w0), self.w0, "[0, 2]")?;
+        Error::check(
             "pso.rho",
             (0.0..=10.0).contains(&self.rho),
             self.rho,
             "[0, 10]",
         )?;
-        check("pso.c1", (0.0..=4.0).contains(&self.c1), self.c1, "[0, 4]")?;
-        check("pso.c2", (0.0..=4.0).contains(&self.c2), self.c2, "[0, 4]")?;
-        check(
+        Error::check("pso.c1", (0.0..=4.0).contains(&self.c1), self.c1, "[0, 4]")?;
+        Error::check("pso.c2", (0.0..=4.0).contains(&self.c2), self.c2, "[0, 4]")?;
+        Error::check(
             "pso.vmax",
             self.vmax > 0.0 && self.vmax <= 1.0,
             self.vmax,

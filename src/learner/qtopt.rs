@@ -116,14 +116,6 @@ pub struct TrainFile {
     pub pso: PsoConfig,
 }
 
-fn chk(key: &str, ok: bool, v: impl std::fmt::Display, allowed: &str) -> Result<()> {
-    if ok {
-        Ok(())
-    } else {
-        Err(Error::invalid(key, v, allowed))
-    }
-}
-
 impl TrainFile {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
@@ -137,63 +129,63 @@ impl TrainFile {
 
     pub fn validate(&self) -> Result<()> {
         let t = &self.train;
-        chk(
+        Error::check(
             "train.iterations",
             (1..=10_000_000).contains(&t.iterations),
             t.iterations,
             "1..=10000000",
         )?;
-        chk(
+        Error::check(
             "train.batch_size",
             (1..=65536).contains(&t.batch_size),
             t.batch_size,
             "1..=65536",
         )?;
-        chk("train.lr", t.lr > 0.0 && t.lr <= 1.0, t.lr, "(0, 1]")?;
-        chk(
+        Error::check("train.lr", t.lr > 0.0 && t.lr <= 1.0, t.lr, "(0, 1]")?;
+        Error::check(
             "train.gamma",
             (0.0..1.0).contains(&t.gamma),
             t.gamma,
             "[0, 1)",
         )?;
-        chk("train.tau", t.tau > 0.0 && t.tau <= 1.0, t.tau, "(0, 1]")?;
-        chk(
+        Error::check("train.tau", t.tau > 0.0 && t.tau <= 1.0, t.tau, "(0, 1]")?;
+        Error::check(
             "train.grad_clip",
             t.grad_clip >= 0.0 && t.grad_clip.is_finite(),
             t.grad_clip,
             "[0, inf)",
         )?;
-        chk(
+        Error::check(
             "train.cql_alpha",
             (0.0..=100.0).contains(&t.cql_alpha),
             t.cql_alpha,
             "[0, 100]",
         )?;
-        chk(
+        Error::check(
             "train.cql_uniform",
             t.cql_uniform <= 1024,
             t.cql_uniform,
             "0..=1024",
         )?;
-        chk(
+        Error::check(
             "train.cql_candidates",
             t.cql_candidates <= 1024,
             t.cql_candidates,
             "0..=1024",
         )?;
-        chk(
+        Error::check(
             "train.cql_uniform + train.cql_candidates",
             t.cql_alpha == 0.0 || t.cql_uniform + t.cql_candidates > 0,
             t.cql_uniform + t.cql_candidates,
             ">= 1 when cql_alpha > 0",
         )?;
-        chk(
+        Error::check(
             "train.cql_temperature",
             t.cql_temperature > 0.0 && t.cql_temperature <= 100.0,
             t.cql_temperature,
             "(0, 100]",
         )?;
-        chk(
+        Error::check(
             "train.eval_episodes",
             (1..=100_000).contains(&t.eval_episodes),
             t.eval_episodes,
@@ -206,7 +198,7 @@ impl TrainFile {
             MaximizerKind::Cem => self.cem.population,
             MaximizerKind::Pso => self.pso.particles,
         };
-        chk(
+        Error::check(
             "train.cql_candidates",
             t.cql_candidates <= k,
             t.cql_candidates,

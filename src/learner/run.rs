@@ -411,6 +411,15 @@ pub fn train(
     Ok(summary)
 }
 
+/// The checkpoint directory of `path`: a checkpoint itself, or a run's `checkpoints/latest`.
+pub fn checkpoint_dir(path: &Path) -> PathBuf {
+    if path.join("state.json").exists() {
+        path.to_path_buf()
+    } else {
+        path.join("checkpoints").join("latest")
+    }
+}
+
 /// `grasplab eval`: a checkpoint in the simulator.
 pub fn eval_checkpoint(
     ckpt: &Path,
@@ -421,11 +430,7 @@ pub fn eval_checkpoint(
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
     let dev = burn_device(&ctx)?;
-    let dir = if ckpt.join("state.json").exists() {
-        ckpt.to_path_buf()
-    } else {
-        ckpt.join("checkpoints").join("latest")
-    };
+    let dir = checkpoint_dir(ckpt);
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
     eval_point(&q, sim, objects, episodes, seed, &ctx)
 }
