@@ -406,18 +406,8 @@ pub fn collect_with(
             b - a
         })
         .sum();
-    let pb = if opts.progress {
-        let pb = indicatif::ProgressBar::new(todo);
-        pb.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} trajectories, {per_sec}, ETA {eta} {msg}",
-            )
-            .expect("template"),
-        );
-        pb
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
+    let pb = crate::io::progress_bar(todo, "trajectories", opts.progress);
+
     let packer = ctx.as_ref().map(|c| Packer::new(&c.device));
     let t0 = std::time::Instant::now();
     let mut transitions = 0u64;

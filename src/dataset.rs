@@ -49,67 +49,26 @@ impl ShardData {
         let r = self.resolution as usize;
         let t = self.transitions();
         let k = self.trajectories();
-        let b = |v: &[u8]| v.to_vec();
-        let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-            ("obs_rgb", Dtype::U8, vec![t, 3, r, r], b(&self.obs_rgb)),
-            (
-                "obs_depth",
-                Dtype::U16,
-                vec![t, r, r],
-                bytemuck::cast_slice(&self.obs_depth).to_vec(),
-            ),
-            (
-                "action",
-                Dtype::F32,
-                vec![t, 4],
-                bytemuck::cast_slice(&self.action).to_vec(),
-            ),
-            (
-                "reward",
-                Dtype::F32,
-                vec![t],
-                bytemuck::cast_slice(&self.reward).to_vec(),
-            ),
-            ("done", Dtype::U8, vec![t], b(&self.done)),
-            (
-                "timestep",
-                Dtype::I32,
-                vec![t],
-                bytemuck::cast_slice(&self.timestep).to_vec(),
-            ),
-            (
-                "episode",
-                Dtype::I64,
-                vec![t],
-                bytemuck::cast_slice(&self.episode).to_vec(),
-            ),
-            ("final_rgb", Dtype::U8, vec![k, 3, r, r], b(&self.final_rgb)),
-            (
-                "final_depth",
-                Dtype::U16,
-                vec![k, r, r],
-                bytemuck::cast_slice(&self.final_depth).to_vec(),
-            ),
-            (
-                "traj_id",
-                Dtype::I64,
-                vec![k],
-                bytemuck::cast_slice(&self.traj_id).to_vec(),
-            ),
-            (
-                "traj_start",
-                Dtype::I64,
-                vec![k],
-                bytemuck::cast_slice(&self.traj_start).to_vec(),
-            ),
-            (
-                "traj_len",
-                Dtype::I32,
-                vec![k],
-                bytemuck::cast_slice(&self.traj_len).to_vec(),
-            ),
-            ("success", Dtype::U8, vec![k], b(&self.success)),
+        let data: [Vec<u8>; 13] = [
+            self.obs_rgb.clone(),
+            bytemuck::cast_slice(&self.obs_depth).to_vec(),
+            bytemuck::cast_slice(&self.action).to_vec(),
+            bytemuck::cast_slice(&self.reward).to_vec(),
+            self.done.clone(),
+            bytemuck::cast_slice(&self.timestep).to_vec(),
+            bytemuck::cast_slice(&self.episode).to_vec(),
+            self.final_rgb.clone(),
+            bytemuck::cast_slice(&self.final_depth).to_vec(),
+            bytemuck::cast_slice(&self.traj_id).to_vec(),
+            bytemuck::cast_slice(&self.traj_start).to_vec(),
+            bytemuck::cast_slice(&self.traj_len).to_vec(),
+            self.success.clone(),
         ];
+        let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = schema(t, k, r)
+            .into_iter()
+            .zip(data)
+            .map(|((n, d, sh), bytes)| (n, d, sh, bytes))
+            .collect();
         let views: Vec<(String, TensorView)> = tensors
             .iter()
             .map(|(n, d, s, bytes)| {
@@ -124,6 +83,26 @@ impl ShardData {
         safetensors::serialize(views, Some(meta))
             .map_err(|e| Error::Other(format!("safetensors: {e}")))
     }
+}
+
+/// The tensors of a shard, in order: (name, dtype, shape) for T transitions, K
+/// trajectories and resolution r. Written by [`ShardData::to_bytes`], checked on read.
+fn schema(t: usize, k: usize, r: usize) -> [(&'static str, Dtype, Vec<usize>); 13] {
+    [
+        ("obs_rgb", Dtype::U8, vec![t, 3, r, r]),
+        ("obs_depth", Dtype::U16, vec![t, r, r]),
+        ("action", Dtype::F32, vec![t, 4]),
+        ("reward", Dtype::F32, vec![t]),
+        ("done", Dtype::U8, vec![t]),
+        ("timestep", Dtype::I32, vec![t]),
+        ("episode", Dtype::I64, vec![t]),
+        ("final_rgb", Dtype::U8, vec![k, 3, r, r]),
+        ("final_depth", Dtype::U16, vec![k, r, r]),
+        ("traj_id", Dtype::I64, vec![k]),
+        ("traj_start", Dtype::I64, vec![k]),
+        ("traj_len", Dtype::I32, vec![k]),
+        ("success", Dtype::U8, vec![k]),
+    ]
 }
 
 /// One shard's entry in the manifest.
@@ -257,22 +236,7 @@ impl ShardView {
         let t = reward.shape()[0];
         let traj = get("traj_id")?;
         let k = traj.shape()[0];
-        let want: [(&str, Dtype, Vec<usize>); 13] = [
-            ("obs_rgb", Dtype::U8, vec![t, 3, r, r]),
-            ("obs_depth", Dtype::U16, vec![t, r, r]),
-            ("action", Dtype::F32, vec![t, 4]),
-            ("reward", Dtype::F32, vec![t]),
-            ("done", Dtype::U8, vec![t]),
-            ("timestep", Dtype::I32, vec![t]),
-            ("episode", Dtype::I64, vec![t]),
-            ("final_rgb", Dtype::U8, vec![k, 3, r, r]),
-            ("final_depth", Dtype::U16, vec![k, r, r]),
-            ("traj_id", Dtype::I64, vec![k]),
-            ("traj_start", Dtype::I64, vec![k]),
-            ("traj_len", Dtype::I32, vec![k]),
-            ("success", Dtype::U8, vec![k]),
-        ];
-        for (n, d, s) in want {
+        for (n, d, s) in schema(t, k, r) {
             let v = get(n)?;
             if v.dtype() != d || v.shape() != s.as_slice() {
                 return Err(bad(format!(

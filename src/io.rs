@@ -77,3 +77,18 @@ pub fn obs_grid(obs: &[f32], n: usize, res: usize, cols: usize) -> (u32, u32, Ve
     }
     (w as u32, h as u32, rgb, depth)
 }
+
+/// A progress bar counting `unit` with rate and ETA, or a hidden one when `show` is false.
+pub fn progress_bar(total: u64, unit: &str, show: bool) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(total);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{bar:30}} {{pos}}/{{len}} {unit}, {{per_sec}}, ETA {{eta}} {{msg}}"
+        ))
+        .expect("template"),
+    );
+    pb
+}

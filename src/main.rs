@@ -15,7 +15,8 @@ use grasplab::learner::eval::act;
 use grasplab::learner::maximizer::{Maximizer, MaximizerKind};
 use grasplab::learner::qtopt::{QtOpt, TrainFile, soft_update};
 use grasplab::learner::run::{
-    TrainOpts, burn_device, checkpoint_dir, dataset_sim, eval_checkpoint, eval_point, train,
+    TrainOpts, burn_device, checkpoint_dir, dataset_sim, device_name, eval_checkpoint, eval_point,
+    train,
 };
 use grasplab::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use rand::SeedableRng;
@@ -495,13 +496,8 @@ fn do_policy_table(
     check_range("episodes", episodes, 1, 10_000_000)?;
     check_range("batch", batch, 1, 1 << 20)?;
     let mut rows = Vec::new();
-    let pb = indicatif::ProgressBar::new(6);
-    pb.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} runs, {per_sec}, ETA {eta} {msg}",
-        )
-        .expect("template"),
-    );
+    let pb = grasplab::io::progress_bar(6, "runs", true);
+
     for scene in [Scene::Single, Scene::Multi] {
         for policy in [PolicyKind::Uniform, PolicyKind::Random, PolicyKind::Expert] {
             let mut sim = cfg.sim.clone();
@@ -794,9 +790,7 @@ fn do_bench_act(
             "batched_speedup_over_loop": looped / batched,
         }));
     }
-    Ok(
-        json!({"command": "bench act", "resolution": res, "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()), "rows": rows}),
-    )
+    Ok(json!({"command": "bench act", "resolution": res, "device": device_name(ctx), "rows": rows}))
 }
 
 fn do_bench_train(
@@ -856,7 +850,7 @@ fn do_bench_train(
     let fb = (t_step - searches * t_search - t_update).max(0.0);
     Ok(json!({
         "command": "bench train", "batch": batch, "steps": steps, "maximizer": q.file.train.maximizer,
-        "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()),
+        "device": device_name(ctx),
         "sgd_steps_per_s": n / total, "ms_per_step": 1e3 * total / n,
         "share": {"sampling": t_sample / total, "maximiser": searches * t_search / total,
                    "target_update": t_update / total, "forward_backward_optim": fb / total},

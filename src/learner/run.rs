@@ -51,6 +51,12 @@ pub fn burn_device(ctx: &Option<Arc<GpuContext>>) -> Result<Device> {
     }
 }
 
+/// Where the learner runs, in words (for logs and summaries).
+pub fn device_name(ctx: &Option<Arc<GpuContext>>) -> String {
+    ctx.as_ref()
+        .map_or("cpu (flex)".to_string(), |c| c.info.name.clone())
+}
+
 /// The simulator settings a dataset was collected with.
 pub fn dataset_sim(data: &DatasetReader) -> Result<SimConfig> {
     serde_json::from_value(data.manifest.spec["sim"].clone()).map_err(|e| Error::Config {
@@ -233,7 +239,7 @@ pub fn train(
     write_atomic(
         &out.join("run.json"),
         serde_json::to_string_pretty(&serde_json::json!({
-            "dataset": opts.dataset, "dataset_spec": data.manifest.spec, "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()),
+            "dataset": opts.dataset, "dataset_spec": data.manifest.spec, "device": device_name(&ctx),
         }))
         .expect("json")
         .as_bytes(),
@@ -259,19 +265,9 @@ pub fn train(
     let mut evl = open(&eval_path)?;
     let cfg = q.file.train.clone();
     let total = cfg.iterations;
-    let pb = if opts.progress {
-        let pb = indicatif::ProgressBar::new(total);
-        pb.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} it, {per_sec}, ETA {eta} {msg}",
-            )
-            .expect("template"),
-        );
-        pb.set_position(q.iteration);
-        pb
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
+    let pb = crate::io::progress_bar(total, "it", opts.progress);
+    pb.set_position(q.iteration);
+
     let sets: Vec<ObjectSet> = if cfg.eval_test_objects {
         vec![ObjectSet::Train, ObjectSet::Test]
     } else {
@@ -398,7 +394,7 @@ pub fn train(
         "train": summary_of(ObjectSet::Train), "test": summary_of(ObjectSet::Test),
         "wall_seconds": wall, "train_seconds": train_secs, "eval_seconds": eval_secs,
         "ms_per_iteration": 1e3 * train_secs / iters_done.max(1) as f64,
-        "device": ctx.as_ref().map_or("cpu (flex)".to_string(), |c| c.info.name.clone()),
+        "device": device_name(&ctx),
         "curve_png": if plot_err.is_none() { Some(png) } else { None },
         "checkpoint": ckpt,
     });
