@@ -37,6 +37,22 @@ pub struct SimBench {
     pub cpu_threads: usize,
 }
 
+/// Minor and major page faults of this process so far, from /proc/self/stat (0 where
+/// unavailable).
+pub fn page_faults() -> (u64, u64) {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // fields after the parenthesised command name: state is field 3, minflt 10, majflt 12
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<u64> = rest
+        .split_whitespace()
+        .map(|x| x.parse().unwrap_or(0))
+        .collect();
+    (
+        f.get(7).copied().unwrap_or(0),
+        f.get(9).copied().unwrap_or(0),
+    )
+}
+
 /// Peak resident set size of this process, from /proc (0 where unavailable).
 pub fn peak_rss_bytes() -> u64 {
     std::fs::read_to_string("/proc/self/status")

@@ -153,6 +153,7 @@ impl GpuContext {
     pub fn burn_device(&self) -> Result<burn::tensor::Device> {
         self.burn
             .get_or_init(|| {
+                configure_cubecl(self.is_software());
                 let setup = burn::tensor::wgpu::WgpuSetup {
                     instance: self.instance.clone(),
                     adapter: self.adapter.clone(),
@@ -204,4 +205,35 @@ impl GpuContext {
         staging.unmap();
         Ok(data)
     }
+}
+
+/// Environment variable naming the folder of cubecl's persistent caches (compiled kernels,
+/// autotune results). Default: `$CARGO_TARGET_DIR/cubecl` when CARGO_TARGET_DIR is set (CI
+/// keeps that folder between runs), else cubecl's own default (`target/environment` of the
+/// outermost Cargo project above the working directory, or the user cache folder).
+pub const KERNEL_CACHE_ENV: &str = "GRASPLAB_KERNEL_CACHE";
+
+/// Where cubecl's persistent caches go (see [`KERNEL_CACHE_ENV`]); `None`: cubecl's default.
+pub fn kernel_cache_dir() -> Option<std::path::PathBuf> {
+    let var = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty());
+    var(KERNEL_CACHE_ENV)
+        .map(std::path::PathBuf::from)
+        .or_else(|| var("CARGO_TARGET_DIR").map(|t| std::path::PathBuf::from(t).join("cubecl")))
+}
+
+/// cubecl's configuration, set once before burn's wgpu runtime starts: the persistent cache
+/// folder, and on a software adapter the `minimal` autotune level (autotune benchmarks every
+/// candidate kernel, which costs minutes on lavapipe and picks nothing that matters there).
+/// `CUBECL_AUTOTUNE_LEVEL` and a `cubecl.toml` still win over these defaults.
+fn configure_cubecl(software: bool) {
+    use burn::cubecl::config::{CubeClRuntimeConfig, RuntimeConfig, cache::CacheConfig};
+    let mut c = CubeClRuntimeConfig::from_current_dir();
+    if let Some(dir) = kernel_cache_dir() {
+        c.environment.path = CacheConfig::Directory(dir);
+    }
+    if software && std::env::var_os("CUBECL_AUTOTUNE_LEVEL").is_none() {
+        c.autotune.level = burn::cubecl::config::autotune::AutotuneLevel::Minimal;
+    }
+    // false when already set or read (a second device in one process): keep that one
+    let _ = CubeClRuntimeConfig::try_set(c.override_from_env());
 }

@@ -22,3 +22,26 @@ pub mod rng;
 pub mod sim;
 
 pub use error::{Error, Result};
+
+/// mimalloc for every binary of the crate (CLI, tests, benches): the learner's large
+/// per-step buffers stay mapped between steps instead of being unmapped and page-faulted
+/// back (docs/performance.md has the before/after). `default-features = false` keeps the
+/// system allocator for an embedding application.
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Keep freed memory mapped (mimalloc's purge delay set to "never"), so that buffers freed
+/// at the end of one SGD step are reused by the next one without page faults. Called by the
+/// learner; a no-op without the `mimalloc` feature. Idempotent.
+pub fn retain_freed_memory() {
+    #[cfg(feature = "mimalloc")]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        // mimalloc.h (v3): `mi_option_purge_delay` is entry 15 of `mi_option_e`;
+        // libmimalloc-sys 0.1.49 does not name it.
+        const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+        // SAFETY: mi_option_set only stores an option value; -1 is documented ("no purging").
+        ONCE.call_once(|| unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) });
+    }
+}

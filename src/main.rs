@@ -13,7 +13,7 @@ use grasplab::gpu::GpuContext;
 use grasplab::io::{ensure_dir, obs_grid, write_atomic, write_png};
 use grasplab::learner::eval::act;
 use grasplab::learner::maximizer::{Maximizer, MaximizerKind};
-use grasplab::learner::qtopt::{QtOpt, TrainFile, soft_update};
+use grasplab::learner::qtopt::{QtOpt, TrainFile};
 use grasplab::learner::run::{
     TrainOpts, burn_device, checkpoint_dir, dataset_sim, device_name, eval_checkpoint, eval_point,
     train,
@@ -266,6 +266,9 @@ enum BenchCmd {
         batch: usize,
         #[arg(long, default_value_t = 10)]
         steps: u32,
+        /// Also measure burn's own conv2d (qnet.conv = "burn") in the same process.
+        #[arg(long)]
+        baseline: bool,
     },
     /// Minibatch sampling rate of the dataset reader (and upload to the device).
     Dataset {
@@ -793,71 +796,6 @@ fn do_bench_act(
     Ok(json!({"command": "bench act", "resolution": res, "device": device_name(ctx), "rows": rows}))
 }
 
-fn do_bench_train(
-    dataset: &Path,
-    batch: usize,
-    steps: u32,
-    ctx: &Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
-    check_range("steps", steps, 1, 100_000)?;
-    check_range("batch", batch as u32, 1, 65_536)?;
-    let data = DatasetReader::open(dataset)?;
-    let sim = dataset_sim(&data)?;
-    let dev = burn_device(ctx)?;
-    let mut file = TrainFile::default();
-    file.train.batch_size = batch;
-    let mut q = QtOpt::new(file, sim.resolution as usize, sim.t_max, &dev)?;
-    for _ in 0..2 {
-        let b = q.sample(&data);
-        q.step(&b); // warm-up: shader compilation, autotune
-    }
-    sync(&dev)?;
-    let (mut t_sample, mut t_step, mut t_search, mut t_update) = (0.0, 0.0, 0.0, 0.0);
-    for _ in 0..steps {
-        let t0 = std::time::Instant::now();
-        let b = q.sample(&data);
-        sync(&dev)?;
-        t_sample += t0.elapsed().as_secs_f64();
-        // one maximiser search on the target network alone (the step runs two: s' and s)
-        let t1 = std::time::Instant::now();
-        let tn = b
-            .timestep
-            .clone()
-            .add_scalar(1.0)
-            .div_scalar(sim.t_max as f32);
-        let enc = q.target.encode(b.next_obs.clone(), tn);
-        let ids: Vec<u32> = (0..batch as u32).collect();
-        let tgt = &q.target;
-        let _ = q
-            .maxi
-            .search(1, &ids, &dev, |x| tgt.head(enc.clone(), x))
-            .value
-            .into_data();
-        t_search += t1.elapsed().as_secs_f64();
-        let t2 = std::time::Instant::now();
-        let target = q.target.clone();
-        let _t = soft_update(target, &q.online, 0.0);
-        sync(&dev)?;
-        t_update += t2.elapsed().as_secs_f64();
-        let t3 = std::time::Instant::now();
-        q.step(&b);
-        t_step += t3.elapsed().as_secs_f64();
-    }
-    let n = steps as f64;
-    let searches =
-        1.0 + (q.file.train.cql_alpha > 0.0 && q.file.train.cql_candidates > 0) as u32 as f64;
-    let total = t_sample + t_step;
-    let fb = (t_step - searches * t_search - t_update).max(0.0);
-    Ok(json!({
-        "command": "bench train", "batch": batch, "steps": steps, "maximizer": q.file.train.maximizer,
-        "device": device_name(ctx),
-        "sgd_steps_per_s": n / total, "ms_per_step": 1e3 * total / n,
-        "share": {"sampling": t_sample / total, "maximiser": searches * t_search / total,
-                   "target_update": t_update / total, "forward_backward_optim": fb / total},
-        "ms": {"sampling": 1e3 * t_sample / n, "one_search": 1e3 * t_search / n, "target_update": 1e3 * t_update / n, "step": 1e3 * t_step / n},
-    }))
-}
-
 fn do_pso_grid(
     ckpt: &Path,
     dataset: &Path,
@@ -1265,21 +1203,29 @@ fn run(cli: Cli) -> Result<()> {
                     dataset,
                     batch,
                     steps,
+                    baseline,
                 },
         } => {
             let ctx = context(g)?;
-            let v = do_bench_train(&dataset, batch, steps, &ctx)?;
+            let mut file = match &g.config {
+                Some(p) => TrainFile::load(p)?,
+                None => TrainFile::default(),
+            };
+            file.train.batch_size = batch;
+            let data = DatasetReader::open(&dataset)?;
+            let dev = burn_device(&ctx)?;
+            let r = grasplab::learner::bench::bench_train(
+                &data,
+                &file,
+                &dev,
+                device_name(&ctx),
+                steps,
+                baseline,
+            )?;
             emit(
                 g,
-                &v,
-                &format!(
-                    "{:.2} SGD steps/s ({:.1} ms/step) at batch {} on {}; shares: {}",
-                    v["sgd_steps_per_s"].as_f64().unwrap_or(0.0),
-                    v["ms_per_step"].as_f64().unwrap_or(0.0),
-                    batch,
-                    v["device"].as_str().unwrap_or(""),
-                    v["share"]
-                ),
+                &serde_json::to_value(&r).expect("report serialises"),
+                &r.to_string(),
             );
             Ok(())
         }

@@ -1,6 +1,8 @@
 //! The offline learner: the Q-network, the batched maximisers, QT-Opt with CQL, and
 //! evaluation in the simulator.
 
+pub mod bench;
+pub mod conv;
 pub mod eval;
 pub mod heatmap;
 pub mod maximizer;

@@ -32,6 +32,19 @@ pub enum Channels {
     Rgbd,
 }
 
+/// Which conv2d the encoder runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvImpl {
+    /// `learner::conv`: im2col + gemm forward and backward on flex (one custom autodiff op),
+    /// eval-mode BatchNorm folded into the conv; burn's conv2d on other backends.
+    #[default]
+    Fast,
+    /// burn's `Conv2d` and `BatchNorm` modules as they are (flex's forward, burn-backend's
+    /// generic backward): the baseline of `bench train --baseline`.
+    Burn,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Activation {
@@ -51,6 +64,8 @@ pub struct QNetConfig {
     pub hidden: [usize; 2],
     /// Activation: "relu" or "silu". Default "relu".
     pub activation: Activation,
+    /// conv2d implementation: "fast" or "burn" (same function; see [`ConvImpl`]). Default "fast".
+    pub conv: ConvImpl,
 }
 
 impl Default for QNetConfig {
@@ -60,6 +75,7 @@ impl Default for QNetConfig {
             conv_widths: [32, 32, 32],
             hidden: [64, 64],
             activation: Activation::Relu,
+            conv: ConvImpl::Fast,
         }
     }
 }
@@ -129,6 +145,7 @@ impl QNetConfig {
             out: LinearConfig::new(self.hidden[1], 1).init(dev),
             rgbd: self.channels == Channels::Rgbd,
             silu: self.activation == Activation::Silu,
+            burn_conv: self.conv == ConvImpl::Burn,
             side,
         }
     }
@@ -151,6 +168,7 @@ pub struct QNet {
     out: Linear,
     rgbd: bool,
     silu: bool,
+    burn_conv: bool,
     side: usize,
 }
 
@@ -159,17 +177,57 @@ impl QNet {
         if self.silu { silu(x) } else { relu(x) }
     }
 
+    /// conv 3x3 stride 2 pad 1, BatchNorm, activation. In training mode (autodiff weights
+    /// and a training BatchNorm) BatchNorm normalises with the batch statistics and updates
+    /// its running ones. In eval mode it is an affine map per channel with the running
+    /// statistics, folded into the conv: w' = w s, b' = (b - mean) s + beta with
+    /// s = gamma / sqrt(var + eps) (the same function, one pass fewer over the activations).
+    fn block(&self, conv: &Conv2d, bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
+        if self.burn_conv {
+            return self.act(bn.forward(conv.forward(x)));
+        }
+        let w = conv.weight.val(); // [O, C, 3, 3]
+        let b = match &conv.bias {
+            Some(b) => b.val(),
+            None => Tensor::zeros([w.dims()[0]], &w.device()),
+        }; // [O]
+        if w.device().is_autodiff() && bn.training.is_enabled() {
+            return self.act(bn.forward(super::conv::conv2d(x, w, b, 2, 1)));
+        }
+        let [o, _, _, _] = w.dims();
+        let dev = w.device();
+        let mean = bn.running_mean.value().to_device(&dev);
+        let var = bn.running_var.value().to_device(&dev);
+        let s = bn.gamma.val() / var.add_scalar(bn.epsilon).sqrt(); // [O]
+        let w2 = w * s.clone().reshape([o, 1, 1, 1]);
+        let b2 = (b - mean) * s + bn.beta.val();
+        self.act(super::conv::conv2d(x, w2, b2, 2, 1))
+    }
+
     /// Image features with the timestep channel: [B, F+1, h, w].
     /// `obs` [B, 4, H, W] (the simulator/dataset layout), `t` [B] = timestep / T_max.
     pub fn features(&self, obs: Tensor<4>, t: Tensor<1>) -> Tensor<4> {
         let [b, _, _, _] = obs.dims();
         let x = if self.rgbd { obs } else { obs.narrow(1, 0, 3) }; // [B, C, H, W]
-        let x = self.act(self.bn1.forward(self.conv1.forward(x)));
-        let x = self.act(self.bn2.forward(self.conv2.forward(x)));
-        let x = self.act(self.bn3.forward(self.conv3.forward(x))); // [B, F, h, w]
+        let x = self.block(&self.conv1, &self.bn1, x); // [B, c0, H/2, W/2]
+        let x = self.block(&self.conv2, &self.bn2, x); // [B, c1, H/4, W/4]
+        let x = self.block(&self.conv3, &self.bn3, x); // [B, F, h, w]
         let s = self.side;
         let tt = t.reshape([b, 1, 1, 1]).expand([b, 1, s, s]); // [B, 1, h, w]
         Tensor::cat(vec![x, tt], 1) // [B, F+1, h, w]
+    }
+
+    /// [`QNet::features`] through burn's own `Conv2d` and `BatchNorm` modules (no folding, no
+    /// custom conv): the reference the tests compare the fast path with.
+    pub fn features_unfolded(&self, obs: Tensor<4>, t: Tensor<1>) -> Tensor<4> {
+        let [b, _, _, _] = obs.dims();
+        let x = if self.rgbd { obs } else { obs.narrow(1, 0, 3) };
+        let x = self.act(self.bn1.forward(self.conv1.forward(x)));
+        let x = self.act(self.bn2.forward(self.conv2.forward(x)));
+        let x = self.act(self.bn3.forward(self.conv3.forward(x)));
+        let s = self.side;
+        let tt = t.reshape([b, 1, 1, 1]).expand([b, 1, s, s]);
+        Tensor::cat(vec![x, tt], 1)
     }
 
     /// The per-state part of the first head layer: W flatten(f) + b, [B, H1].

@@ -294,6 +294,85 @@ pub struct StepStats {
     pub step_ms: f64,
 }
 
+/// Milliseconds per phase of one SGD step ([`QtOpt::step_profiled`]).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct StepPhases {
+    /// Target encoder at s' and the maximiser on the target network.
+    pub target_search_ms: f64,
+    /// Online eval-mode encoder at s and the maximiser for the CQL candidates.
+    pub cql_search_ms: f64,
+    /// Training-mode forward of the online network (data + CQL actions) and the losses.
+    pub forward_ms: f64,
+    /// Backward pass.
+    pub backward_ms: f64,
+    /// Adam step (with gradient clipping).
+    pub optimizer_ms: f64,
+    /// Polyak update of the target network.
+    pub target_update_ms: f64,
+    /// The one host read of the logged scalars.
+    pub read_stats_ms: f64,
+}
+
+impl StepPhases {
+    pub fn total_ms(&self) -> f64 {
+        self.target_search_ms
+            + self.cql_search_ms
+            + self.forward_ms
+            + self.backward_ms
+            + self.optimizer_ms
+            + self.target_update_ms
+            + self.read_stats_ms
+    }
+
+    /// Element-wise sum (for averaging over steps).
+    pub fn add(&mut self, o: &StepPhases) {
+        self.target_search_ms += o.target_search_ms;
+        self.cql_search_ms += o.cql_search_ms;
+        self.forward_ms += o.forward_ms;
+        self.backward_ms += o.backward_ms;
+        self.optimizer_ms += o.optimizer_ms;
+        self.target_update_ms += o.target_update_ms;
+        self.read_stats_ms += o.read_stats_ms;
+    }
+
+    pub fn scaled(&self, k: f64) -> StepPhases {
+        StepPhases {
+            target_search_ms: self.target_search_ms * k,
+            cql_search_ms: self.cql_search_ms * k,
+            forward_ms: self.forward_ms * k,
+            backward_ms: self.backward_ms * k,
+            optimizer_ms: self.optimizer_ms * k,
+            target_update_ms: self.target_update_ms * k,
+            read_stats_ms: self.read_stats_ms * k,
+        }
+    }
+}
+
+/// Syncs the device and charges the time since the last mark to one phase.
+struct PhaseClock {
+    dev: Device,
+    last: std::time::Instant,
+    phases: StepPhases,
+}
+
+impl PhaseClock {
+    fn new(dev: &Device) -> Self {
+        let _ = dev.sync();
+        PhaseClock {
+            dev: dev.clone(),
+            last: std::time::Instant::now(),
+            phases: StepPhases::default(),
+        }
+    }
+
+    fn mark(&mut self, field: fn(&mut StepPhases) -> &mut f64) {
+        let _ = self.dev.sync();
+        let now = std::time::Instant::now();
+        *field(&mut self.phases) += (now - self.last).as_secs_f64() * 1e3;
+        self.last = now;
+    }
+}
+
 pub struct QtOpt {
     pub file: TrainFile,
     pub maxi: Maximizer,
@@ -334,6 +413,7 @@ impl QtOpt {
     /// A fresh learner on `dev` (plain device; the online net trains on `dev.autodiff()`).
     pub fn new(file: TrainFile, resolution: usize, t_max: u32, dev: &Device) -> Result<Self> {
         file.validate()?;
+        crate::retain_freed_memory();
         dev.seed(file.train.seed);
         let ad = dev.clone().autodiff();
         let online = file.qnet.init(resolution, &ad);
@@ -359,6 +439,23 @@ impl QtOpt {
 
     /// One SGD step on a minibatch already on the device.
     pub fn step(&mut self, b: &BatchTensors) -> StepStats {
+        self.step_inner(b, None)
+    }
+
+    /// [`QtOpt::step`] with a device sync and a clock reading after each phase, for
+    /// `bench train`. The same code path: the syncs only wait, they change no result.
+    pub fn step_profiled(&mut self, b: &BatchTensors) -> (StepStats, StepPhases) {
+        let mut p = PhaseClock::new(&self.dev);
+        let s = self.step_inner(b, Some(&mut p));
+        (s, p.phases)
+    }
+
+    fn step_inner(&mut self, b: &BatchTensors, mut prof: Option<&mut PhaseClock>) -> StepStats {
+        let mut mark = |f: fn(&mut StepPhases) -> &mut f64| {
+            if let Some(p) = prof.as_deref_mut() {
+                p.mark(f);
+            }
+        };
         let t0 = std::time::Instant::now();
         let cfg = self.file.train.clone();
         let [bs, _] = b.action.dims();
@@ -377,6 +474,7 @@ impl QtOpt {
             });
         let q_next = sigmoid(best.value); // [B]
         let y = b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * cfg.gamma; // [B]
+        mark(|p| &mut p.target_search_ms);
 
         // 2./3. Online network: data action, then the CQL sample actions, one encoding.
         let mut actions = vec![b.action.clone().reshape([bs, 1, 4])]; // [B, 1, 4]
@@ -407,6 +505,7 @@ impl QtOpt {
                 ); // [B, Nc, 4]
             }
         }
+        mark(|p| &mut p.cql_search_ms);
         let all = Tensor::cat(actions, 1); // [B, 1 + N, 4]
         let n_all = all.dims()[1];
         let enc = self.online.encode(b.obs.clone(), t_now); // [B, H1], BatchNorm in training mode
@@ -431,13 +530,17 @@ impl QtOpt {
             (bellman.clone(), z.clone(), z.clone(), z)
         };
         let td = (q_data.clone() - y.clone()).abs().mean();
+        mark(|p| &mut p.forward_ms);
 
         // 4. Adam step, then the soft target update.
-        let grads = GradientsParams::from_grads(loss.backward(), &self.online);
+        let grads = GradientsParams::from_grads(loss.clone().backward(), &self.online);
+        mark(|p| &mut p.backward_ms);
         let online = self.online.clone();
         self.online = self.optim.step(cfg.lr, online, grads);
+        mark(|p| &mut p.optimizer_ms);
         let target = self.target.clone();
         self.target = soft_update(target, &self.online, cfg.tau);
+        mark(|p| &mut p.target_update_ms);
         self.iteration += 1;
 
         // one host read for all the logged scalars (plain tensors only in a transaction)
@@ -460,6 +563,7 @@ impl QtOpt {
                     .unwrap_or(f32::NAN)
             })
             .collect();
+        mark(|p| &mut p.read_stats_ms);
         StepStats {
             iteration: self.iteration,
             loss: vals[0],

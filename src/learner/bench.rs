@@ -1,0 +1,212 @@
+//! `bench train`: the cost of one QT-Opt SGD step, by phase, measured on
+//! [`QtOpt::step_profiled`] (the training step itself, with a device sync after each phase).
+//! `benches/train.rs` and the CLI both call [`bench_train`].
+
+use super::qnet::ConvImpl;
+use super::qtopt::{QtOpt, StepPhases, TrainFile};
+use crate::bench::{page_faults, peak_rss_bytes};
+use crate::dataset::DatasetReader;
+use crate::error::{Error, Result};
+use burn::tensor::Device;
+use serde::Serialize;
+use std::time::Instant;
+
+/// One configuration's measurement.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainRate {
+    /// "fast" or "burn" ([`ConvImpl`]).
+    pub conv: ConvImpl,
+    /// Wall time of the first step (kernel compilation and autotune on a GPU), ms.
+    pub first_step_ms: f64,
+    /// Mean over the measured steps, sampling included, ms.
+    pub ms_per_step: f64,
+    /// Median over the measured steps, sampling included, ms.
+    pub median_ms_per_step: f64,
+    pub sgd_steps_per_s: f64,
+    /// Minibatch sampling (mmap gather, decode, upload), ms per step.
+    pub sampling_ms: f64,
+    /// The step's phases, ms per step (mean).
+    pub phases: StepPhases,
+    /// Minor page faults per measured step.
+    pub minor_faults_per_step: f64,
+    /// Loss of the last step (the configurations must agree to rounding on the same data).
+    pub last_loss: f32,
+}
+
+/// What `bench train` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainBench {
+    pub command: &'static str,
+    pub device: String,
+    /// rayon threads (the flex backend's and the conv kernels' pool).
+    pub threads: usize,
+    pub batch: usize,
+    pub steps: u32,
+    pub maximizer: String,
+    pub cql_alpha: f32,
+    pub resolution: usize,
+    /// The configuration asked for (the default: the fast conv).
+    pub main: TrainRate,
+    /// burn's own conv2d in the same process, when `--baseline` was given.
+    pub baseline: Option<TrainRate>,
+    /// baseline ms per step / main ms per step.
+    pub speedup_vs_baseline: Option<f64>,
+    /// Peak resident memory of the process (VmHWM), bytes.
+    pub peak_rss_bytes: u64,
+    /// Device memory reserved by burn's allocator at the end (GPU path), bytes.
+    pub device_bytes_reserved: Option<u64>,
+}
+
+impl std::fmt::Display for TrainRate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let p = &self.phases;
+        write!(
+            f,
+            "conv {:?}: {:.1} ms/step (median {:.1}, {:.2} steps/s; first step {:.0} ms)\n  \
+             sampling {:.1} | target search {:.1} | CQL search {:.1} | forward {:.1} | \
+             backward {:.1} | Adam {:.1} | soft update {:.1} | stats {:.1} ms; \
+             {:.0} minor faults/step; last loss {:.5}",
+            self.conv,
+            self.ms_per_step,
+            self.median_ms_per_step,
+            self.sgd_steps_per_s,
+            self.first_step_ms,
+            self.sampling_ms,
+            p.target_search_ms,
+            p.cql_search_ms,
+            p.forward_ms,
+            p.backward_ms,
+            p.optimizer_ms,
+            p.target_update_ms,
+            p.read_stats_ms,
+            self.minor_faults_per_step,
+            self.last_loss
+        )
+    }
+}
+
+impl std::fmt::Display for TrainBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "bench train on {} ({} threads): batch {}, {} steps, {} maximiser, cql_alpha {}, {}x{}",
+            self.device,
+            self.threads,
+            self.batch,
+            self.steps,
+            self.maximizer,
+            self.cql_alpha,
+            self.resolution,
+            self.resolution
+        )?;
+        writeln!(f, "{}", self.main)?;
+        if let Some(b) = &self.baseline {
+            writeln!(f, "{b}")?;
+        }
+        if let Some(s) = self.speedup_vs_baseline {
+            writeln!(f, "speed-up over burn's conv2d: {s:.2}x")?;
+        }
+        write!(
+            f,
+            "peak RSS {:.0} MiB",
+            self.peak_rss_bytes as f64 / 1048576.0
+        )?;
+        if let Some(d) = self.device_bytes_reserved {
+            write!(
+                f,
+                ", device memory reserved {:.0} MiB",
+                d as f64 / 1048576.0
+            )?;
+        }
+        Ok(())
+    }
+}
+
+fn measure(
+    data: &DatasetReader,
+    file: &TrainFile,
+    resolution: usize,
+    t_max: u32,
+    dev: &Device,
+    steps: u32,
+) -> Result<TrainRate> {
+    let sync = |d: &Device| d.sync().map_err(|e| Error::Gpu(format!("{e:?}")));
+    let mut q = QtOpt::new(file.clone(), resolution, t_max, dev)?;
+    let t0 = Instant::now();
+    let b = q.sample(data);
+    q.step(&b);
+    sync(dev)?;
+    let first_step_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let b = q.sample(data);
+    q.step(&b); // second warm-up: allocator pools, remaining autotune keys
+    sync(dev)?;
+    let faults0 = page_faults().0;
+    let mut phases = StepPhases::default();
+    let mut sampling = 0.0;
+    let mut totals = Vec::new();
+    let mut last_loss = f32::NAN;
+    for _ in 0..steps {
+        let t = Instant::now();
+        let b = q.sample(data);
+        sync(dev)?;
+        let ts = t.elapsed().as_secs_f64() * 1e3;
+        let (s, p) = q.step_profiled(&b);
+        sampling += ts;
+        totals.push(t.elapsed().as_secs_f64() * 1e3);
+        phases.add(&p);
+        last_loss = s.loss;
+    }
+    let n = steps as f64;
+    let mean = totals.iter().sum::<f64>() / n;
+    totals.sort_by(f64::total_cmp);
+    Ok(TrainRate {
+        conv: file.qnet.conv,
+        first_step_ms,
+        ms_per_step: mean,
+        median_ms_per_step: totals[totals.len() / 2],
+        sgd_steps_per_s: 1e3 / mean,
+        sampling_ms: sampling / n,
+        phases: phases.scaled(1.0 / n),
+        minor_faults_per_step: (page_faults().0 - faults0) as f64 / n,
+        last_loss,
+    })
+}
+
+/// Measure `steps` SGD steps (after two warm-up steps) of the learner `file` on `dev`;
+/// with `baseline`, also the same learner with burn's own conv2d, in this process.
+pub fn bench_train(
+    data: &DatasetReader,
+    file: &TrainFile,
+    dev: &Device,
+    device_name: String,
+    steps: u32,
+    baseline: bool,
+) -> Result<TrainBench> {
+    Error::check("steps", (1..=100_000).contains(&steps), steps, "1..=100000")?;
+    file.validate()?;
+    let sim = super::run::dataset_sim(data)?;
+    let (res, t_max) = (sim.resolution as usize, sim.t_max);
+    let main = measure(data, file, res, t_max, dev, steps)?;
+    let baseline = if baseline {
+        let mut f = file.clone();
+        f.qnet.conv = ConvImpl::Burn;
+        Some(measure(data, &f, res, t_max, dev, steps)?)
+    } else {
+        None
+    };
+    Ok(TrainBench {
+        command: "bench train",
+        device: device_name,
+        threads: rayon::current_num_threads(),
+        batch: file.train.batch_size,
+        steps,
+        maximizer: format!("{:?}", file.train.maximizer).to_lowercase(),
+        cql_alpha: file.train.cql_alpha,
+        resolution: res,
+        speedup_vs_baseline: baseline.as_ref().map(|b| b.ms_per_step / main.ms_per_step),
+        main,
+        baseline,
+        peak_rss_bytes: peak_rss_bytes(),
+        device_bytes_reserved: dev.memory_pool_usage().map(|u| u.bytes_reserved),
+    })
+}

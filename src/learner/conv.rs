@@ -1,0 +1,635 @@
+//! conv2d for the Q-network's encoder, with a forward and backward of its own on burn's
+//! pure-Rust `flex` backend.
+//!
+//! flex 0.22.1 implements a conv2d forward but no backward: burn-backend's generic one runs,
+//! which computes the weight gradient as a conv over the batch (a [C, B, H, W] input with a
+//! [O, B, Ho, Wo] dilated kernel, one 65,536-long dot product per output pixel at batch 256)
+//! and slices a 4x4 result to 3x3, and the input gradient as a transposed conv. Here all three
+//! (forward, input gradient, weight gradient) are im2col + one gemm per chunk of images:
+//!
+//! forward   Y_chunk [O, n]   = W [O, CKK] @ cols [CKK, n]           (n = images x Ho Wo)
+//! input     dcols   [CKK, n] = W^T [CKK, O] @ dY_chunk [O, n], then col2im (scatter-add)
+//! weight    dW      [O, CKK] = sum over chunks of dY_chunk [O, n] @ cols^T [n, CKK]
+//!
+//! registered as ONE custom autodiff op (burn's `Backward` extension point) on
+//! `Autodiff<Flex>`. Chunks run in parallel on rayon; the weight and bias gradients are sums of
+//! per-chunk partials added in chunk order, and the chunk size depends only on the layer
+//! shape, never on the thread count, so results are bit-identical for any number of threads.
+//!
+//! On any other backend (the wgpu/cubecl path) [`conv2d`] is burn's own `conv2d`.
+//! [`reference`] holds direct-loop versions for the tests.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::{Autodiff, Flex};
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{DType, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// Target number of im2col columns (output pixels) per chunk: chunks of whole images,
+/// `max(1, CHUNK_COLUMNS / (Ho Wo))` images each. Fixed, so that the reduction order of the
+/// weight gradient does not depend on the machine.
+const CHUNK_COLUMNS: usize = 4096;
+
+/// Shape of one conv2d: square kernel, same stride and padding on both axes, no dilation or
+/// groups (what the Q-network uses).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Geom {
+    pub batch: usize,
+    pub cin: usize,
+    pub h: usize,
+    pub w: usize,
+    pub cout: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl Geom {
+    pub fn ho(&self) -> usize {
+        (self.h + 2 * self.pad - self.k) / self.stride + 1
+    }
+    pub fn wo(&self) -> usize {
+        (self.w + 2 * self.pad - self.k) / self.stride + 1
+    }
+    /// Output pixels per image.
+    pub fn hw_out(&self) -> usize {
+        self.ho() * self.wo()
+    }
+    /// Rows of an im2col matrix: C K K.
+    pub fn ckk(&self) -> usize {
+        self.cin * self.k * self.k
+    }
+    fn img_in(&self) -> usize {
+        self.cin * self.h * self.w
+    }
+    fn img_out(&self) -> usize {
+        self.cout * self.hw_out()
+    }
+    /// Images per chunk.
+    fn chunk(&self) -> usize {
+        (CHUNK_COLUMNS / self.hw_out().max(1)).max(1)
+    }
+    fn valid(&self) -> bool {
+        self.k >= 1
+            && self.stride >= 1
+            && self.h + 2 * self.pad >= self.k
+            && self.w + 2 * self.pad >= self.k
+            && self.batch * self.cin * self.cout > 0
+    }
+}
+
+/// dst [m, n] (row stride `dst_rs`) = a [m, k] @ b [k, n], where element (i, j) of a matrix
+/// lies at `i * rs + j * cs`. Single-threaded: the callers parallelise over chunks.
+#[allow(clippy::too_many_arguments)]
+fn sgemm(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_rs: usize,
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    (b_rs, b_cs): (usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs;
+    assert!(last(m, n, dst_rs, 1) < dst.len(), "sgemm: dst too small");
+    if k == 0 {
+        for i in 0..m {
+            dst[i * dst_rs..i * dst_rs + n].fill(0.0);
+        }
+        return;
+    }
+    assert!(last(m, k, a_rs, a_cs) < a.len(), "sgemm: lhs too small");
+    assert!(last(k, n, b_rs, b_cs) < b.len(), "sgemm: rhs too small");
+    // SAFETY: the asserts above keep every element the kernel touches inside the slices;
+    // dst does not alias a or b (a &mut and two & borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            false,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// The output columns `ow` whose input column `ow * stride + kj - pad` lies inside
+/// `0..w`, as a half-open range, and the input column of the first one.
+fn valid_cols(g: &Geom, kj: usize, wo: usize) -> (usize, usize, usize) {
+    // iw >= 0  <=>  ow * stride >= pad - kj
+    let lo = if g.pad > kj {
+        (g.pad - kj).div_ceil(g.stride)
+    } else {
+        0
+    };
+    // iw <= w - 1  <=>  ow * stride <= w - 1 + pad - kj
+    let hi = if g.w + g.pad > kj {
+        ((g.w - 1 + g.pad - kj) / g.stride + 1).min(wo)
+    } else {
+        0
+    };
+    let lo = lo.min(hi);
+    (lo, hi, (lo * g.stride + kj).saturating_sub(g.pad))
+}
+
+/// Writes image `img` [C, H, W] as columns `off .. off + Ho Wo` of `cols` [CKK, stride].
+/// Every element of those columns is written (zeros for the padding).
+fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize) {
+    let (ho, wo, k) = (g.ho(), g.wo(), g.k);
+    for c in 0..g.cin {
+        let plane = &img[c * g.h * g.w..(c + 1) * g.h * g.w];
+        for ki in 0..k {
+            for kj in 0..k {
+                let (lo, hi, iw0) = valid_cols(g, kj, wo);
+                let row = (c * k + ki) * k + kj;
+                let dst = &mut cols[row * stride + off..row * stride + off + ho * wo];
+                for (oh, line) in dst.chunks_exact_mut(wo).enumerate() {
+                    let ih = (oh * g.stride + ki) as isize - g.pad as isize;
+                    if ih < 0 || ih >= g.h as isize || lo == hi {
+                        line.fill(0.0);
+                        continue;
+                    }
+                    let src = &plane[ih as usize * g.w + iw0..(ih as usize + 1) * g.w];
+                    line[..lo].fill(0.0);
+                    line[hi..].fill(0.0);
+                    let mid = &mut line[lo..hi];
+                    if g.stride == 1 {
+                        mid.copy_from_slice(&src[..hi - lo]);
+                    } else {
+                        for (d, v) in mid.iter_mut().zip(src.iter().step_by(g.stride)) {
+                            *d = *v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds columns `off .. off + Ho Wo` of `cols` [CKK, stride] back into image `img` [C, H, W].
+fn col2im_add(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32]) {
+    let (ho, wo, k) = (g.ho(), g.wo(), g.k);
+    for c in 0..g.cin {
+        let plane = &mut img[c * g.h * g.w..(c + 1) * g.h * g.w];
+        for ki in 0..k {
+            for kj in 0..k {
+                let (lo, hi, iw0) = valid_cols(g, kj, wo);
+                if lo == hi {
+                    continue;
+                }
+                let row = (c * k + ki) * k + kj;
+                let src = &cols[row * stride + off..row * stride + off + ho * wo];
+                for (oh, line) in src.chunks_exact(wo).enumerate() {
+                    let ih = (oh * g.stride + ki) as isize - g.pad as isize;
+                    if ih < 0 || ih >= g.h as isize {
+                        continue;
+                    }
+                    let dst = &mut plane[ih as usize * g.w + iw0..(ih as usize + 1) * g.w];
+                    for (d, v) in dst.iter_mut().step_by(g.stride).zip(&line[lo..hi]) {
+                        *d += v;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A per-thread scratch buffer of at least `n` floats, reused across calls (no allocation,
+/// no zeroing: callers write every element they read).
+fn with_scratch<R>(slot: usize, n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    thread_local! {
+        static SCRATCH: [std::cell::RefCell<Vec<f32>>; 3] = Default::default();
+    }
+    SCRATCH.with(|s| {
+        let mut v = s[slot].borrow_mut();
+        if v.len() < n {
+            v.resize(n, 0.0);
+        }
+        f(&mut v[..n])
+    })
+}
+
+/// Forward: x [B, C, H, W], w [O, C, K, K], bias [O] -> y [B, O, Ho, Wo].
+pub fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom) -> Vec<f32> {
+    assert!(g.valid(), "conv: invalid geometry {g:?}");
+    assert_eq!(x.len(), g.batch * g.img_in(), "conv: input size");
+    assert_eq!(w.len(), g.cout * g.ckk(), "conv: weight size");
+    let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
+    let nb = g.chunk();
+    let mut y = vec![0.0f32; g.batch * g.img_out()];
+    y.par_chunks_mut(nb * g.img_out())
+        .zip(x.par_chunks(nb * g.img_in()))
+        .for_each(|(yc, xc)| {
+            let imgs = xc.len() / g.img_in();
+            let n = imgs * hw;
+            with_scratch(0, ckk * n, |cols| {
+                with_scratch(1, o * n, |out| {
+                    forward_chunk(xc, w, bias, g, imgs, cols, out, yc);
+                })
+            });
+        });
+    y
+}
+
+/// One chunk of [`forward`]: `cols` [CKK, n] and `out` [O, n] are scratch.
+#[allow(clippy::too_many_arguments)]
+fn forward_chunk(
+    xc: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Geom,
+    imgs: usize,
+    cols: &mut [f32],
+    out: &mut [f32],
+    yc: &mut [f32],
+) {
+    let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
+    let n = imgs * hw;
+    for j in 0..imgs {
+        im2col(
+            &xc[j * g.img_in()..(j + 1) * g.img_in()],
+            g,
+            cols,
+            n,
+            j * hw,
+        );
+    }
+    sgemm((o, n, ckk), out, n, w, (ckk, 1), cols, (n, 1)); // [O, n]
+    for j in 0..imgs {
+        for oc in 0..o {
+            let b = bias.map_or(0.0, |b| b[oc]);
+            let src = &out[oc * n + j * hw..oc * n + (j + 1) * hw];
+            let dst = &mut yc[j * g.img_out() + oc * hw..j * g.img_out() + (oc + 1) * hw];
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d = s + b;
+            }
+        }
+    }
+}
+
+/// Gradients of one conv2d.
+pub struct Grads {
+    /// dL/dx [B, C, H, W], when asked for.
+    pub x: Option<Vec<f32>>,
+    /// dL/dw [O, C, K, K].
+    pub w: Vec<f32>,
+    /// dL/dbias [O].
+    pub bias: Vec<f32>,
+}
+
+/// Backward: x [B, C, H, W], w [O, C, K, K], dy [B, O, Ho, Wo] -> the three gradients.
+pub fn backward(x: &[f32], w: &[f32], dy: &[f32], g: &Geom, need_x: bool) -> Grads {
+    assert!(g.valid(), "conv: invalid geometry {g:?}");
+    assert_eq!(x.len(), g.batch * g.img_in(), "conv: input size");
+    assert_eq!(w.len(), g.cout * g.ckk(), "conv: weight size");
+    assert_eq!(
+        dy.len(),
+        g.batch * g.img_out(),
+        "conv: output-gradient size"
+    );
+    let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
+    let nb = g.chunk();
+    let mut dx = if need_x {
+        vec![0.0f32; g.batch * g.img_in()]
+    } else {
+        Vec::new()
+    };
+    let chunks = g.batch.div_ceil(nb);
+    // One chunk: its partial dW and dbias, and (optionally) its images' dx.
+    let work = |ci: usize, dxc: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
+        let b0 = ci * nb;
+        let imgs = nb.min(g.batch - b0);
+        let n = imgs * hw;
+        with_scratch(0, ckk * n, |cols| {
+            with_scratch(1, o * n, |dyc| {
+                backward_chunk(x, w, dy, g, b0, imgs, cols, dyc, dxc)
+            })
+        })
+    };
+    let parts: Vec<(Vec<f32>, Vec<f32>)> = if need_x {
+        dx.par_chunks_mut(nb * g.img_in())
+            .enumerate()
+            .map(|(ci, dxc)| work(ci, Some(dxc)))
+            .collect()
+    } else {
+        (0..chunks)
+            .into_par_iter()
+            .map(|ci| work(ci, None))
+            .collect()
+    };
+    // fixed-order reduction over chunks: the same sums for any thread count
+    let mut dw = vec![0.0f32; o * ckk];
+    let mut db = vec![0.0f32; o];
+    for (pw, pb) in &parts {
+        for (a, b) in dw.iter_mut().zip(pw) {
+            *a += b;
+        }
+        for (a, b) in db.iter_mut().zip(pb) {
+            *a += b;
+        }
+    }
+    Grads {
+        x: need_x.then_some(dx),
+        w: dw,
+        bias: db,
+    }
+}
+
+/// One chunk of [`backward`] (images `b0 .. b0 + imgs`): its partial dW and dbias, and its
+/// images' dx when `dxc` is given. `cols` [CKK, n] and `dyc` [O, n] are scratch.
+#[allow(clippy::too_many_arguments)]
+fn backward_chunk(
+    x: &[f32],
+    w: &[f32],
+    dy: &[f32],
+    g: &Geom,
+    b0: usize,
+    imgs: usize,
+    cols: &mut [f32],
+    dyc: &mut [f32],
+    dxc: Option<&mut [f32]>,
+) -> (Vec<f32>, Vec<f32>) {
+    let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
+    let n = imgs * hw;
+    for j in 0..imgs {
+        let img = b0 + j;
+        im2col(
+            &x[img * g.img_in()..(img + 1) * g.img_in()],
+            g,
+            cols,
+            n,
+            j * hw,
+        );
+        for oc in 0..o {
+            let src = &dy[img * g.img_out() + oc * hw..img * g.img_out() + (oc + 1) * hw];
+            dyc[oc * n + j * hw..oc * n + (j + 1) * hw].copy_from_slice(src);
+        }
+    }
+    let mut dw = vec![0.0f32; o * ckk];
+    // dW [O, CKK] = dY [O, n] @ cols^T [n, CKK]
+    sgemm((o, ckk, n), &mut dw, ckk, dyc, (n, 1), cols, (1, n));
+    let db: Vec<f32> = (0..o)
+        .map(|oc| dyc[oc * n..(oc + 1) * n].iter().sum())
+        .collect();
+    if let Some(dxc) = dxc {
+        // dcols [CKK, n] = W^T [CKK, O] @ dY [O, n], into the cols buffer; dxc starts at 0
+        sgemm((ckk, n, o), cols, n, w, (1, ckk), dyc, (n, 1));
+        for j in 0..imgs {
+            col2im_add(
+                cols,
+                n,
+                j * hw,
+                g,
+                &mut dxc[j * g.img_in()..(j + 1) * g.img_in()],
+            );
+        }
+    }
+    (dw, db)
+}
+
+/// Direct-loop conv2d forward and backward: the known answer for the tests.
+pub mod reference {
+    use super::Geom;
+
+    fn at(
+        g: &Geom,
+        b: usize,
+        c: usize,
+        oh: usize,
+        ow: usize,
+        ki: usize,
+        kj: usize,
+    ) -> Option<usize> {
+        let ih = (oh * g.stride + ki) as isize - g.pad as isize;
+        let iw = (ow * g.stride + kj) as isize - g.pad as isize;
+        if ih < 0 || iw < 0 || ih >= g.h as isize || iw >= g.w as isize {
+            return None;
+        }
+        Some(((b * g.cin + c) * g.h + ih as usize) * g.w + iw as usize)
+    }
+
+    pub fn forward(x: &[f32], w: &[f32], bias: &[f32], g: &Geom) -> Vec<f32> {
+        let (ho, wo, k) = (g.ho(), g.wo(), g.k);
+        let mut y = vec![0.0f32; g.batch * g.cout * ho * wo];
+        for b in 0..g.batch {
+            for o in 0..g.cout {
+                for oh in 0..ho {
+                    for ow in 0..wo {
+                        let mut s = bias[o] as f64;
+                        for c in 0..g.cin {
+                            for ki in 0..k {
+                                for kj in 0..k {
+                                    if let Some(i) = at(g, b, c, oh, ow, ki, kj) {
+                                        s += x[i] as f64
+                                            * w[((o * g.cin + c) * k + ki) * k + kj] as f64;
+                                    }
+                                }
+                            }
+                        }
+                        y[((b * g.cout + o) * ho + oh) * wo + ow] = s as f32;
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// (dx, dw, dbias).
+    pub fn backward(x: &[f32], w: &[f32], dy: &[f32], g: &Geom) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (ho, wo, k) = (g.ho(), g.wo(), g.k);
+        let mut dx = vec![0.0f64; x.len()];
+        let mut dw = vec![0.0f64; w.len()];
+        let mut db = vec![0.0f64; g.cout];
+        for b in 0..g.batch {
+            for o in 0..g.cout {
+                for oh in 0..ho {
+                    for ow in 0..wo {
+                        let d = dy[((b * g.cout + o) * ho + oh) * wo + ow] as f64;
+                        db[o] += d;
+                        for c in 0..g.cin {
+                            for ki in 0..k {
+                                for kj in 0..k {
+                                    if let Some(i) = at(g, b, c, oh, ow, ki, kj) {
+                                        let wi = ((o * g.cin + c) * k + ki) * k + kj;
+                                        dx[i] += d * w[wi] as f64;
+                                        dw[wi] += d * x[i] as f64;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect();
+        (f(dx), f(dw), f(db))
+    }
+}
+
+// ------------------------------------------------------------ burn glue
+
+fn flex_f32(t: &FlexTensor) -> Option<FlexTensor> {
+    (t.dtype() == DType::F32).then(|| t.to_contiguous())
+}
+
+fn flex_tensor(v: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(v, shape))
+}
+
+fn flex_tensor1(v: Vec<f32>) -> FlexTensor {
+    let n = v.len();
+    FlexTensor::from_data(TensorData::new(v, [n]))
+}
+
+fn geom(x: &FlexTensor, w: &FlexTensor, stride: usize, pad: usize) -> Option<Geom> {
+    use burn::backend::TensorMetadata;
+    let xs = x.shape();
+    let ws = w.shape();
+    if xs.num_dims() != 4 || ws.num_dims() != 4 || ws[2] != ws[3] || ws[1] != xs[1] {
+        return None;
+    }
+    let g = Geom {
+        batch: xs[0],
+        cin: xs[1],
+        h: xs[2],
+        w: xs[3],
+        cout: ws[0],
+        k: ws[2],
+        stride,
+        pad,
+    };
+    g.valid().then_some(g)
+}
+
+fn run_forward(x: &FlexTensor, w: &FlexTensor, b: &FlexTensor, g: &Geom) -> FlexTensor {
+    let y = forward(
+        x.storage::<f32>(),
+        w.storage::<f32>(),
+        Some(b.storage::<f32>()),
+        g,
+    );
+    flex_tensor(y, [g.batch, g.cout, g.ho(), g.wo()])
+}
+
+#[derive(Debug)]
+struct ConvBackward;
+
+impl Backward<Flex, 3> for ConvBackward {
+    /// The contiguous f32 input and weight, and the shape.
+    type State = (FlexTensor, FlexTensor, Geom);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x, node_w, node_b] = ops.parents;
+        let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (x, w, g) = ops.state;
+        let r = backward(
+            x.storage::<f32>(),
+            w.storage::<f32>(),
+            dy.storage::<f32>(),
+            &g,
+            node_x.is_some(),
+        );
+        if let (Some(node), Some(dx)) = (node_x, r.x) {
+            grads.register::<Flex>(node.id, flex_tensor(dx, [g.batch, g.cin, g.h, g.w]));
+        }
+        if let Some(node) = node_w {
+            grads.register::<Flex>(node.id, flex_tensor(r.w, [g.cout, g.cin, g.k, g.k]));
+        }
+        if let Some(node) = node_b {
+            grads.register::<Flex>(node.id, flex_tensor1(r.bias));
+        }
+    }
+}
+
+type AdTensor = burn::backend::tensor::FloatTensor<Autodiff<Flex>>;
+
+/// The flex paths; `None` where the tensors are not all f32 flex tensors (then burn's conv2d).
+fn flex_conv(
+    x: &Tensor<4>,
+    w: &Tensor<4>,
+    b: &Tensor<1>,
+    stride: usize,
+    pad: usize,
+) -> Option<Tensor<4>> {
+    // untracked flex: eval-mode encoders and the searches
+    if let (Ok(xp), Ok(wp), Ok(bp)) = (
+        x.clone().try_into_primitive::<Flex>(),
+        w.clone().try_into_primitive::<Flex>(),
+        b.clone().try_into_primitive::<Flex>(),
+    ) {
+        let (xp, wp, bp) = (flex_f32(&xp)?, flex_f32(&wp)?, flex_f32(&bp)?);
+        let g = geom(&xp, &wp, stride, pad)?;
+        return Some(Tensor::from_primitive::<Flex>(run_forward(
+            &xp, &wp, &bp, &g,
+        )));
+    }
+    // autodiff flex; a plain input (the observation) enters as an untracked leaf
+    let lift = |t: Tensor<4>| -> Option<AdTensor> {
+        match t.clone().try_into_primitive::<Autodiff<Flex>>() {
+            Ok(a) => Some(a),
+            Err(_) => t.try_into_primitive::<Flex>().ok().map(AdTensor::new),
+        }
+    };
+    let xa = lift(x.clone())?;
+    let wa = w.clone().try_into_primitive::<Autodiff<Flex>>().ok()?;
+    let ba = b.clone().try_into_primitive::<Autodiff<Flex>>().ok()?;
+    let (xp, wp, bp) = (
+        flex_f32(xa.primitive())?,
+        flex_f32(wa.primitive())?,
+        flex_f32(ba.primitive())?,
+    );
+    let g = geom(&xp, &wp, stride, pad)?;
+    let out = match ConvBackward
+        .prepare::<NoCheckpointing>([xa.node(), wa.node(), ba.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => {
+            let y = run_forward(&xp, &wp, &bp, &g);
+            prep.finish((xp, wp, g), y)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(run_forward(&xp, &wp, &bp, &g)),
+    };
+    Some(Tensor::from_primitive::<Autodiff<Flex>>(out))
+}
+
+/// y = conv2d(x, w) + bias with a square kernel, `stride` and `pad` on both axes.
+/// x [B, C, H, W], w [O, C, K, K], bias [O] -> [B, O, Ho, Wo].
+pub fn conv2d(x: Tensor<4>, w: Tensor<4>, bias: Tensor<1>, stride: usize, pad: usize) -> Tensor<4> {
+    if let Some(y) = flex_conv(&x, &w, &bias, stride, pad) {
+        return y;
+    }
+    burn::tensor::module::conv2d(
+        x,
+        w,
+        Some(bias),
+        ConvOptions::new([stride, stride], [pad, pad], [1, 1], 1),
+    )
+}
+
+/// Whether [`conv2d`] takes this crate's path for these tensors (for tests and benchmarks).
+pub fn uses_fast_path(x: &Tensor<4>, w: &Tensor<4>, bias: &Tensor<1>) -> bool {
+    let dims = w.dims();
+    flex_conv(x, w, bias, 1, dims[2] / 2).is_some()
+}
