@@ -200,3 +200,117 @@ fn eval_encoder_with_folded_batchnorm_equals_the_unfolded_one() {
     let b = unfolded.into_data().try_into_vec::<f32>().unwrap();
     assert!(max_abs_diff(&a, &b) < 1e-4, "{}", max_abs_diff(&a, &b));
 }
+
+/// The fused training BatchNorm (+ ReLU) against burn's `batch_norm_train` (+ relu): output,
+/// batch statistics and the three gradients, on odd shapes.
+#[test]
+fn fused_batchnorm_matches_burns_batch_norm_train() {
+    use grasplab::learner::batchnorm::batch_norm_act_train;
+    let ad = Device::flex().autodiff();
+    for (i, shape) in [[3usize, 5, 7, 9], [4, 3, 1, 13], [2, 7, 6, 5]]
+        .into_iter()
+        .enumerate()
+    {
+        for relu in [true, false] {
+            let n: usize = shape.iter().product();
+            let xv = seeded(n, 50 + i as u32)
+                .into_iter()
+                .map(|v| 3.0 * v + 0.5)
+                .collect::<Vec<_>>();
+            let gv = seeded(shape[1], 60 + i as u32);
+            let bv = seeded(shape[1], 70 + i as u32);
+            let wv = seeded(n, 80 + i as u32);
+            let weights = Tensor::<4>::from_data(TensorData::new(wv, shape), &ad);
+            let run = |ours: bool| {
+                let x =
+                    Tensor::<4>::from_data(TensorData::new(xv.clone(), shape), &ad).require_grad();
+                let g = Tensor::<1>::from_data(TensorData::new(gv.clone(), [shape[1]]), &ad)
+                    .require_grad();
+                let b = Tensor::<1>::from_data(TensorData::new(bv.clone(), [shape[1]]), &ad)
+                    .require_grad();
+                let (y, mean, var) = if ours {
+                    let r = batch_norm_act_train(x.clone(), g.clone(), b.clone(), 1e-5, relu);
+                    (r.output, r.mean, r.variance)
+                } else {
+                    let r = burn::tensor::module::batch_norm_train(
+                        x.clone(),
+                        g.clone(),
+                        b.clone(),
+                        1e-5,
+                    );
+                    let y = if relu {
+                        burn::tensor::activation::relu(r.output)
+                    } else {
+                        r.output
+                    };
+                    (y, r.mean.without_autodiff(), r.variance.without_autodiff())
+                };
+                let grads = (y.clone() * weights.clone()).sum().backward();
+                let v4 = |t: Tensor<4>| t.into_data().try_into_vec::<f32>().unwrap();
+                let v1 = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().unwrap();
+                (
+                    v4(y.without_autodiff()),
+                    v1(mean),
+                    v1(var),
+                    v4(x.grad(&grads).unwrap()),
+                    v1(g.grad(&grads).unwrap()),
+                    v1(b.grad(&grads).unwrap()),
+                )
+            };
+            let a = run(true);
+            let b = run(false);
+            let tag = format!("{shape:?} relu {relu}");
+            assert!(max_abs_diff(&a.0, &b.0) < 1e-4, "y {tag}");
+            assert!(max_abs_diff(&a.1, &b.1) < 1e-4, "mean {tag}");
+            assert!(max_abs_diff(&a.2, &b.2) < 1e-3, "var {tag}");
+            assert!(max_abs_diff(&a.3, &b.3) < 1e-4, "dx {tag}");
+            assert!(max_abs_diff(&a.4, &b.4) < 1e-3, "dgamma {tag}");
+            assert!(max_abs_diff(&a.5, &b.5) < 1e-3, "dbeta {tag}");
+        }
+    }
+}
+
+/// The whole encoder, fast path against burn's modules (qnet.conv = "burn"), in training
+/// mode: the same features, the same running statistics afterwards, the same gradients.
+#[test]
+fn training_encoder_matches_burns_modules() {
+    use grasplab::learner::qnet::ConvImpl;
+    use grasplab::learner::qtopt::float_tensors;
+    let d = Device::flex();
+    let ad = d.clone().autodiff();
+    // two nets with the same parameters (a clone would share the running statistics)
+    let fast = QNetConfig::default().init(21, &ad);
+    let slow = QNetConfig::default()
+        .init(21, &ad)
+        .load_record(fast.clone().into_record())
+        .with_conv(ConvImpl::Burn);
+    assert!(float_tensors(&fast) == float_tensors(&slow), "same parameters");
+    let obs = Tensor::<4>::random([7, 4, 21, 21], Distribution::Default, &d);
+    let t = Tensor::<1>::full([7], 0.5, &d);
+    // features, then one plain SGD step (lr 1: the parameters move by minus the gradient)
+    let run = |net: grasplab::learner::qnet::QNet| {
+        let f = net.encode(obs.clone(), t.clone());
+        let grads = (f.clone() * f.clone()).sum().backward();
+        let g = burn::optim::GradientsParams::from_grads(grads, &net);
+        let mut sgd = burn::optim::SgdConfig::new().init();
+        let net = sgd.step(1.0, net, g);
+        (
+            f.without_autodiff()
+                .into_data()
+                .try_into_vec::<f32>()
+                .unwrap(),
+            float_tensors(&net),
+        )
+    };
+    let (fa, sa) = run(fast);
+    let (fb, sb) = run(slow);
+    assert!(max_abs_diff(&fa, &fb) < 1e-4, "{}", max_abs_diff(&fa, &fb));
+    assert_eq!(sa.len(), sb.len());
+    for (x, y) in sa.iter().zip(&sb) {
+        let scale = 1.0 + x.iter().map(|v| v.abs()).fold(0.0, f32::max);
+        assert!(
+            max_abs_diff(x, y) < 1e-4 * scale,
+            "parameters or statistics differ"
+        );
+    }
+}

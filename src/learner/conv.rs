@@ -29,10 +29,10 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
 
-/// Target number of im2col columns (output pixels) per chunk: chunks of whole images,
-/// `max(1, CHUNK_COLUMNS / (Ho Wo))` images each. Fixed, so that the reduction order of the
-/// weight gradient does not depend on the machine.
-const CHUNK_COLUMNS: usize = 4096;
+/// Target size of one chunk's im2col matrix, in floats (1 MiB: it stays in a 2 MiB L2 cache
+/// while the gemm streams it). A chunk is `max(1, CHUNK_FLOATS / (CKK Ho Wo))` whole images.
+/// Fixed, so that the reduction order of the weight gradient does not depend on the machine.
+const CHUNK_FLOATS: usize = 1 << 18;
 
 /// Shape of one conv2d: square kernel, same stride and padding on both axes, no dilation or
 /// groups (what the Q-network uses).
@@ -71,7 +71,7 @@ impl Geom {
     }
     /// Images per chunk.
     fn chunk(&self) -> usize {
-        (CHUNK_COLUMNS / self.hw_out().max(1)).max(1)
+        (CHUNK_FLOATS / (self.ckk() * self.hw_out()).max(1)).max(1)
     }
     fn valid(&self) -> bool {
         self.k >= 1
@@ -153,15 +153,82 @@ fn valid_cols(g: &Geom, kj: usize, wo: usize) -> (usize, usize, usize) {
     (lo, hi, (lo * g.stride + kj).saturating_sub(g.pad))
 }
 
+/// Offset of phase `r` inside a row of `w` elements split into `stride` phases (phase r
+/// holds columns r, r + stride, r + 2 stride, ...).
+fn phase_offset(w: usize, stride: usize, r: usize) -> usize {
+    (0..r).map(|q| (w - q.min(w)).div_ceil(stride)).sum()
+}
+
+/// `dst` [C, H, W]: every row of `img` [C, H, W] with its columns regrouped by phase
+/// (column mod stride), so that a strided read becomes a contiguous one.
+fn split_phases(img: &[f32], g: &Geom, dst: &mut [f32]) {
+    let w = g.w;
+    for (src, out) in img.chunks_exact(w).zip(dst.chunks_exact_mut(w)) {
+        if g.stride == 2 {
+            // even columns, then odd ones (a deinterleave the compiler vectorises)
+            let (ev, od) = out.split_at_mut(w.div_ceil(2));
+            for ((e, o), p) in ev.iter_mut().zip(od.iter_mut()).zip(src.chunks_exact(2)) {
+                *e = p[0];
+                *o = p[1];
+            }
+            if w % 2 == 1 {
+                ev[w / 2] = src[w - 1];
+            }
+            continue;
+        }
+        let mut off = 0;
+        for r in 0..g.stride.min(w) {
+            for (d, v) in out[off..].iter_mut().zip(src[r..].iter().step_by(g.stride)) {
+                *d = *v;
+            }
+            off += (w - r).div_ceil(g.stride);
+        }
+    }
+}
+
+/// The inverse of [`split_phases`].
+fn merge_phases(split: &[f32], g: &Geom, img: &mut [f32]) {
+    let w = g.w;
+    for (src, out) in split.chunks_exact(w).zip(img.chunks_exact_mut(w)) {
+        if g.stride == 2 {
+            let (ev, od) = src.split_at(w.div_ceil(2));
+            for ((e, o), p) in ev.iter().zip(od).zip(out.chunks_exact_mut(2)) {
+                p[0] = *e;
+                p[1] = *o;
+            }
+            if w % 2 == 1 {
+                out[w - 1] = ev[w / 2];
+            }
+            continue;
+        }
+        let mut off = 0;
+        for r in 0..g.stride.min(w) {
+            for (d, v) in out[r..].iter_mut().step_by(g.stride).zip(&src[off..]) {
+                *d = *v;
+            }
+            off += (w - r).div_ceil(g.stride);
+        }
+    }
+}
+
 /// Writes image `img` [C, H, W] as columns `off .. off + Ho Wo` of `cols` [CKK, stride].
-/// Every element of those columns is written (zeros for the padding).
-fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize) {
+/// Every element of those columns is written (zeros for the padding). `split` is scratch
+/// of C H W floats.
+fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize, split: &mut [f32]) {
     let (ho, wo, k) = (g.ho(), g.wo(), g.k);
+    let src_img: &[f32] = if g.stride == 1 {
+        img
+    } else {
+        split_phases(img, g, split);
+        split
+    };
     for c in 0..g.cin {
-        let plane = &img[c * g.h * g.w..(c + 1) * g.h * g.w];
+        let plane = &src_img[c * g.h * g.w..(c + 1) * g.h * g.w];
         for ki in 0..k {
             for kj in 0..k {
                 let (lo, hi, iw0) = valid_cols(g, kj, wo);
+                // the valid columns read one phase of the row, contiguously
+                let start = phase_offset(g.w, g.stride, iw0 % g.stride) + iw0 / g.stride;
                 let row = (c * k + ki) * k + kj;
                 let dst = &mut cols[row * stride + off..row * stride + off + ho * wo];
                 for (oh, line) in dst.chunks_exact_mut(wo).enumerate() {
@@ -170,16 +237,12 @@ fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize) {
                         line.fill(0.0);
                         continue;
                     }
-                    let src = &plane[ih as usize * g.w + iw0..(ih as usize + 1) * g.w];
+                    let base = ih as usize * g.w + start;
                     line[..lo].fill(0.0);
                     line[hi..].fill(0.0);
-                    let mid = &mut line[lo..hi];
-                    if g.stride == 1 {
-                        mid.copy_from_slice(&src[..hi - lo]);
-                    } else {
-                        for (d, v) in mid.iter_mut().zip(src.iter().step_by(g.stride)) {
-                            *d = *v;
-                        }
+                    // an inline loop: these runs are short (Wo), a memcpy call costs more
+                    for (d, v) in line[lo..hi].iter_mut().zip(&plane[base..base + hi - lo]) {
+                        *d = *v;
                     }
                 }
             }
@@ -187,31 +250,41 @@ fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize) {
     }
 }
 
-/// Adds columns `off .. off + Ho Wo` of `cols` [CKK, stride] back into image `img` [C, H, W].
-fn col2im_add(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32]) {
+/// Writes into `img` [C, H, W] (overwritten) the image that columns `off .. off + Ho Wo` of
+/// `cols` [CKK, stride] scatter-add to. `split` is scratch of C H W floats.
+fn col2im(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32], split: &mut [f32]) {
     let (ho, wo, k) = (g.ho(), g.wo(), g.k);
-    for c in 0..g.cin {
-        let plane = &mut img[c * g.h * g.w..(c + 1) * g.h * g.w];
-        for ki in 0..k {
-            for kj in 0..k {
-                let (lo, hi, iw0) = valid_cols(g, kj, wo);
-                if lo == hi {
-                    continue;
-                }
-                let row = (c * k + ki) * k + kj;
-                let src = &cols[row * stride + off..row * stride + off + ho * wo];
-                for (oh, line) in src.chunks_exact(wo).enumerate() {
-                    let ih = (oh * g.stride + ki) as isize - g.pad as isize;
-                    if ih < 0 || ih >= g.h as isize {
+    let unit = g.stride == 1;
+    {
+        let acc: &mut [f32] = if unit { &mut *img } else { &mut *split };
+        acc.fill(0.0);
+        for c in 0..g.cin {
+            let plane = &mut acc[c * g.h * g.w..(c + 1) * g.h * g.w];
+            for ki in 0..k {
+                for kj in 0..k {
+                    let (lo, hi, iw0) = valid_cols(g, kj, wo);
+                    if lo == hi {
                         continue;
                     }
-                    let dst = &mut plane[ih as usize * g.w + iw0..(ih as usize + 1) * g.w];
-                    for (d, v) in dst.iter_mut().step_by(g.stride).zip(&line[lo..hi]) {
-                        *d += v;
+                    let start = phase_offset(g.w, g.stride, iw0 % g.stride) + iw0 / g.stride;
+                    let row = (c * k + ki) * k + kj;
+                    let src = &cols[row * stride + off..row * stride + off + ho * wo];
+                    for (oh, line) in src.chunks_exact(wo).enumerate() {
+                        let ih = (oh * g.stride + ki) as isize - g.pad as isize;
+                        if ih < 0 || ih >= g.h as isize {
+                            continue;
+                        }
+                        let base = ih as usize * g.w + start;
+                        for (d, v) in plane[base..base + hi - lo].iter_mut().zip(&line[lo..hi]) {
+                            *d += v;
+                        }
                     }
                 }
             }
         }
+    }
+    if !unit {
+        merge_phases(split, g, img);
     }
 }
 
@@ -266,15 +339,18 @@ fn forward_chunk(
 ) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
-    for j in 0..imgs {
-        im2col(
-            &xc[j * g.img_in()..(j + 1) * g.img_in()],
-            g,
-            cols,
-            n,
-            j * hw,
-        );
-    }
+    with_scratch(2, g.img_in(), |split| {
+        for j in 0..imgs {
+            im2col(
+                &xc[j * g.img_in()..(j + 1) * g.img_in()],
+                g,
+                cols,
+                n,
+                j * hw,
+                split,
+            );
+        }
+    });
     sgemm((o, n, ckk), out, n, w, (ckk, 1), cols, (n, 1)); // [O, n]
     for j in 0..imgs {
         for oc in 0..o {
@@ -372,15 +448,21 @@ fn backward_chunk(
 ) -> (Vec<f32>, Vec<f32>) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
+    with_scratch(2, g.img_in(), |split| {
+        for j in 0..imgs {
+            let img = b0 + j;
+            im2col(
+                &x[img * g.img_in()..(img + 1) * g.img_in()],
+                g,
+                cols,
+                n,
+                j * hw,
+                split,
+            );
+        }
+    });
     for j in 0..imgs {
         let img = b0 + j;
-        im2col(
-            &x[img * g.img_in()..(img + 1) * g.img_in()],
-            g,
-            cols,
-            n,
-            j * hw,
-        );
         for oc in 0..o {
             let src = &dy[img * g.img_out() + oc * hw..img * g.img_out() + (oc + 1) * hw];
             dyc[oc * n + j * hw..oc * n + (j + 1) * hw].copy_from_slice(src);
@@ -393,17 +475,14 @@ fn backward_chunk(
         .map(|oc| dyc[oc * n..(oc + 1) * n].iter().sum())
         .collect();
     if let Some(dxc) = dxc {
-        // dcols [CKK, n] = W^T [CKK, O] @ dY [O, n], into the cols buffer; dxc starts at 0
+        // dcols [CKK, n] = W^T [CKK, O] @ dY [O, n], into the cols buffer
         sgemm((ckk, n, o), cols, n, w, (1, ckk), dyc, (n, 1));
-        for j in 0..imgs {
-            col2im_add(
-                cols,
-                n,
-                j * hw,
-                g,
-                &mut dxc[j * g.img_in()..(j + 1) * g.img_in()],
-            );
-        }
+        with_scratch(2, g.img_in(), |split| {
+            for j in 0..imgs {
+                let dst = &mut dxc[j * g.img_in()..(j + 1) * g.img_in()];
+                col2im(cols, n, j * hw, g, dst, split);
+            }
+        });
     }
     (dw, db)
 }

@@ -1,6 +1,7 @@
 //! The offline learner: the Q-network, the batched maximisers, QT-Opt with CQL, and
 //! evaluation in the simulator.
 
+pub mod batchnorm;
 pub mod bench;
 pub mod conv;
 pub mod eval;

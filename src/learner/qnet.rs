@@ -173,6 +173,12 @@ pub struct QNet {
 }
 
 impl QNet {
+    /// The same network (parameters shared) with another conv2d implementation.
+    pub fn with_conv(mut self, conv: ConvImpl) -> Self {
+        self.burn_conv = conv == ConvImpl::Burn;
+        self
+    }
+
     fn act<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         if self.silu { silu(x) } else { relu(x) }
     }
@@ -192,7 +198,28 @@ impl QNet {
             None => Tensor::zeros([w.dims()[0]], &w.device()),
         }; // [O]
         if w.device().is_autodiff() && bn.training.is_enabled() {
-            return self.act(bn.forward(super::conv::conv2d(x, w, b, 2, 1)));
+            let z = super::conv::conv2d(x, w, b, 2, 1); // [B, O, h, w]
+            let r = super::batchnorm::batch_norm_act_train(
+                z,
+                bn.gamma.val(),
+                bn.beta.val(),
+                bn.epsilon,
+                !self.silu,
+            );
+            // running statistics exactly as burn's BatchNorm::forward_train updates them
+            let dev = r.output.device();
+            let m = bn.momentum;
+            let rm = bn.running_mean.value_sync().to_device(&dev);
+            let rv = bn.running_var.value_sync().to_device(&dev);
+            let rm = rm
+                .mul_scalar(1.0 - m)
+                .add(r.mean.to_device(&dev).mul_scalar(m));
+            let rv = rv
+                .mul_scalar(1.0 - m)
+                .add(r.variance.to_device(&dev).mul_scalar(m));
+            bn.running_mean.update(rm.detach());
+            bn.running_var.update(rv.detach());
+            return if self.silu { silu(r.output) } else { r.output };
         }
         let [o, _, _, _] = w.dims();
         let dev = w.device();

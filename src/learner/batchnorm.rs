@@ -1,0 +1,328 @@
+//! Training-mode BatchNorm fused with the ReLU that follows it, with a forward and backward
+//! of its own on burn's `flex` backend (one custom autodiff op, like [`super::conv`]).
+//!
+//! burn 0.22.1's generic `batch_norm_train` and its backward reduce over [C, B H W] views made
+//! by `swap_dims` + `reshape`, which flex materialises as full transposed copies, and then runs
+//! about a dozen element-wise passes; at [256, 32, 32, 32] that is 130 ms per forward and
+//! backward on the 2-core CI machine. Here:
+//!
+//! forward   mean_c, var_c over (B, H, W) (biased, as burn), in f64, parallel over channels;
+//!           y = relu((x - mean_c) / sqrt(var_c + eps) gamma_c + beta_c), parallel over images
+//! backward  g = dy * [y > 0]; x^ = (x - mean) / sqrt(var + eps);
+//!           dbeta_c = sum g, dgamma_c = sum g x^,
+//!           dx = gamma_c / sqrt(var_c + eps) (g - dbeta_c / N - x^ dgamma_c / N)
+//!
+//! Every sum runs over one channel in a fixed order, so results do not depend on the thread
+//! count. On other backends [`batch_norm_act_train`] is burn's `batch_norm_train` + relu.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::{Autodiff, Flex, TensorMetadata};
+use burn::tensor::{DType, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// Layout of one BatchNorm input: [batch, channels, spatial] (spatial = H W).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BnShape {
+    pub batch: usize,
+    pub channels: usize,
+    pub spatial: usize,
+}
+
+impl BnShape {
+    fn n(&self) -> usize {
+        self.batch * self.spatial
+    }
+    fn len(&self) -> usize {
+        self.batch * self.channels * self.spatial
+    }
+    /// The run of channel `c` in image `b`.
+    fn run(&self, b: usize, c: usize) -> std::ops::Range<usize> {
+        let s = (b * self.channels + c) * self.spatial;
+        s..s + self.spatial
+    }
+}
+
+/// Per-channel mean and biased variance, accumulated in f64.
+fn stats(x: &[f32], s: &BnShape) -> (Vec<f32>, Vec<f32>) {
+    let n = s.n() as f64;
+    let mv: Vec<(f32, f32)> = (0..s.channels)
+        .into_par_iter()
+        .map(|c| {
+            let mut sum = 0.0f64;
+            for b in 0..s.batch {
+                sum += x[s.run(b, c)].iter().map(|&v| v as f64).sum::<f64>();
+            }
+            let mean = sum / n;
+            let mut sq = 0.0f64;
+            for b in 0..s.batch {
+                sq += x[s.run(b, c)]
+                    .iter()
+                    .map(|&v| {
+                        let d = v as f64 - mean;
+                        d * d
+                    })
+                    .sum::<f64>();
+            }
+            (mean as f32, (sq / n) as f32)
+        })
+        .collect();
+    mv.into_iter().unzip()
+}
+
+/// Forward: x [B, C, S] -> (y, mean [C], var [C]).
+pub fn forward(
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f64,
+    relu: bool,
+    s: &BnShape,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    assert_eq!(x.len(), s.len(), "batchnorm: input size");
+    assert!(
+        gamma.len() == s.channels && beta.len() == s.channels,
+        "batchnorm: parameters"
+    );
+    let (mean, var) = stats(x, s);
+    // y = x a_c + b_c, a_c = gamma / sqrt(var + eps), b_c = beta - mean a_c
+    let a: Vec<f32> = (0..s.channels)
+        .map(|c| (gamma[c] as f64 / (var[c] as f64 + eps).sqrt()) as f32)
+        .collect();
+    let bias: Vec<f32> = (0..s.channels).map(|c| beta[c] - mean[c] * a[c]).collect();
+    let mut y = vec![0.0f32; s.len()];
+    let img = s.channels * s.spatial;
+    y.par_chunks_mut(img)
+        .zip(x.par_chunks(img))
+        .for_each(|(yi, xi)| {
+            for c in 0..s.channels {
+                let r = c * s.spatial..(c + 1) * s.spatial;
+                let (ac, bc) = (a[c], bias[c]);
+                for (d, &v) in yi[r.clone()].iter_mut().zip(&xi[r]) {
+                    let z = v * ac + bc;
+                    *d = if relu { z.max(0.0) } else { z };
+                }
+            }
+        });
+    (y, mean, var)
+}
+
+/// Gradients of one fused BatchNorm (+ ReLU).
+pub struct BnGrads {
+    pub x: Vec<f32>,
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+}
+
+/// Backward. `y` is the forward's output (its sign is the ReLU mask when `relu`).
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    x: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    gamma: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    eps: f64,
+    relu: bool,
+    s: &BnShape,
+) -> BnGrads {
+    assert!(x.len() == s.len() && y.len() == s.len() && dy.len() == s.len());
+    let inv: Vec<f64> = var.iter().map(|&v| 1.0 / (v as f64 + eps).sqrt()).collect();
+    let g = |i: usize| if relu && y[i] <= 0.0 { 0.0 } else { dy[i] };
+    // dbeta_c = sum g, dgamma_c = sum g x^
+    let sums: Vec<(f64, f64)> = (0..s.channels)
+        .into_par_iter()
+        .map(|c| {
+            let (m, iv) = (mean[c] as f64, inv[c]);
+            let (mut sg, mut sgx) = (0.0f64, 0.0f64);
+            for b in 0..s.batch {
+                for i in s.run(b, c) {
+                    let gi = g(i) as f64;
+                    sg += gi;
+                    sgx += gi * (x[i] as f64 - m) * iv;
+                }
+            }
+            (sg, sgx)
+        })
+        .collect();
+    let n = s.n() as f64;
+    let img = s.channels * s.spatial;
+    let mut dx = vec![0.0f32; s.len()];
+    dx.par_chunks_mut(img).enumerate().for_each(|(b, dxi)| {
+        for c in 0..s.channels {
+            let (m, iv) = (mean[c], inv[c] as f32);
+            let k = (gamma[c] as f64 * inv[c]) as f32;
+            let mg = (sums[c].0 / n) as f32;
+            let mgx = (sums[c].1 / n) as f32;
+            let base = (b * s.channels + c) * s.spatial;
+            for (j, d) in dxi[c * s.spatial..(c + 1) * s.spatial]
+                .iter_mut()
+                .enumerate()
+            {
+                let i = base + j;
+                let xh = (x[i] - m) * iv;
+                *d = k * (g(i) - mg - xh * mgx);
+            }
+        }
+    });
+    BnGrads {
+        x: dx,
+        gamma: sums.iter().map(|p| p.1 as f32).collect(),
+        beta: sums.iter().map(|p| p.0 as f32).collect(),
+    }
+}
+
+// ------------------------------------------------------------ burn glue
+
+fn flex_f32(t: &FlexTensor) -> Option<FlexTensor> {
+    (t.dtype() == DType::F32).then(|| t.to_contiguous())
+}
+
+fn dims_of(t: &FlexTensor) -> Vec<usize> {
+    let s = t.shape();
+    (0..s.num_dims()).map(|i| s[i]).collect()
+}
+
+fn flex_vec(v: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(v, shape))
+}
+
+#[derive(Debug)]
+struct BnBackward;
+
+/// x, y, gamma, mean, var (contiguous f32), eps, relu, shape.
+type BnState = (
+    FlexTensor,
+    FlexTensor,
+    FlexTensor,
+    Vec<f32>,
+    Vec<f32>,
+    f64,
+    bool,
+    BnShape,
+);
+
+impl Backward<Flex, 3> for BnBackward {
+    type State = BnState;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x, node_g, node_b] = ops.parents;
+        let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (x, y, gamma, mean, var, eps, relu, s) = ops.state;
+        let dims = dims_of(&x);
+        let r = backward(
+            x.storage::<f32>(),
+            y.storage::<f32>(),
+            dy.storage::<f32>(),
+            gamma.storage::<f32>(),
+            &mean,
+            &var,
+            eps,
+            relu,
+            &s,
+        );
+        if let Some(node) = node_x {
+            grads.register::<Flex>(node.id, flex_vec(r.x, dims));
+        }
+        if let Some(node) = node_g {
+            grads.register::<Flex>(node.id, flex_vec(r.gamma, vec![s.channels]));
+        }
+        if let Some(node) = node_b {
+            grads.register::<Flex>(node.id, flex_vec(r.beta, vec![s.channels]));
+        }
+    }
+}
+
+/// Output of [`batch_norm_act_train`].
+pub struct BnTrain<const D: usize> {
+    /// act(BatchNorm(x)), on x's device.
+    pub output: Tensor<D>,
+    /// Batch mean [C] (detached, plain device).
+    pub mean: Tensor<1>,
+    /// Batch variance [C], biased (detached, plain device).
+    pub variance: Tensor<1>,
+}
+
+fn flex_path<const D: usize>(
+    x: &Tensor<D>,
+    gamma: &Tensor<1>,
+    beta: &Tensor<1>,
+    eps: f64,
+    relu: bool,
+) -> Option<BnTrain<D>> {
+    let xa = x.clone().try_into_primitive::<Autodiff<Flex>>().ok()?;
+    let ga = gamma.clone().try_into_primitive::<Autodiff<Flex>>().ok()?;
+    let ba = beta.clone().try_into_primitive::<Autodiff<Flex>>().ok()?;
+    let (xp, gp, bp) = (
+        flex_f32(xa.primitive())?,
+        flex_f32(ga.primitive())?,
+        flex_f32(ba.primitive())?,
+    );
+    let dims = dims_of(&xp);
+    if dims.len() < 2 || gp.shape().num_elements() != dims[1] {
+        return None;
+    }
+    let s = BnShape {
+        batch: dims[0],
+        channels: dims[1],
+        spatial: dims[2..].iter().product(),
+    };
+    if s.len() == 0 {
+        return None;
+    }
+    let (y, mean, var) = forward(
+        xp.storage::<f32>(),
+        gp.storage::<f32>(),
+        bp.storage::<f32>(),
+        eps,
+        relu,
+        &s,
+    );
+    let yt = flex_vec(y, dims);
+    let stats =
+        |v: &Vec<f32>| Tensor::<1>::from_primitive::<Flex>(flex_vec(v.clone(), vec![s.channels]));
+    let (mean_t, var_t) = (stats(&mean), stats(&var));
+    let out = match BnBackward
+        .prepare::<NoCheckpointing>([xa.node(), ga.node(), ba.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish((xp, yt.clone(), gp, mean, var, eps, relu, s), yt),
+        OpsKind::UnTracked(prep) => prep.finish(yt),
+    };
+    Some(BnTrain {
+        output: Tensor::from_primitive::<Autodiff<Flex>>(out),
+        mean: mean_t,
+        variance: var_t,
+    })
+}
+
+/// Training-mode BatchNorm over dim 1 of `x` [B, C, ...] with the batch statistics, then
+/// ReLU when `relu`. Returns the output and the batch mean and (biased) variance, for the
+/// running statistics.
+pub fn batch_norm_act_train<const D: usize>(
+    x: Tensor<D>,
+    gamma: Tensor<1>,
+    beta: Tensor<1>,
+    eps: f64,
+    relu: bool,
+) -> BnTrain<D> {
+    if let Some(r) = flex_path(&x, &gamma, &beta, eps, relu) {
+        return r;
+    }
+    let r = burn::tensor::module::batch_norm_train(x, gamma, beta, eps);
+    let output = if relu {
+        burn::tensor::activation::relu(r.output)
+    } else {
+        r.output
+    };
+    BnTrain {
+        output,
+        mean: r.mean.detach(),
+        variance: r.variance.detach(),
+    }
+}
