@@ -281,6 +281,23 @@ pub struct BatchTensors {
 }
 
 impl Batch {
+    /// Upload to the device without copying the host vectors first.
+    pub fn into_tensors(self, dev: &burn::tensor::Device) -> BatchTensors {
+        use burn::tensor::{Tensor, TensorData};
+        let b = self.size;
+        let r = self.resolution as usize;
+        let t4 = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [b, 4, r, r]), dev);
+        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), dev);
+        BatchTensors {
+            obs: t4(self.obs),
+            action: Tensor::<2>::from_data(TensorData::new(self.action, [b, 4]), dev),
+            reward: t1(self.reward),
+            next_obs: t4(self.next_obs),
+            done: t1(self.done),
+            timestep: t1(self.timestep),
+        }
+    }
+
     /// Upload to the device (asynchronous uploads; no host read).
     pub fn to_tensors(&self, dev: &burn::tensor::Device) -> BatchTensors {
         use burn::tensor::{Tensor, TensorData};

@@ -503,9 +503,22 @@ fn train_eval_bench_and_pso_grid_smoke() {
         "8",
         "--steps",
         "2",
+        "--baseline",
         "--json",
     ]);
-    assert!(t["sgd_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(t["main"]["sgd_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(t["main"]["phases"]["backward_ms"].as_f64().unwrap() > 0.0);
+    assert_eq!(t["main"]["conv"], "fast");
+    assert_eq!(t["baseline"]["conv"], "burn");
+    assert!(t["speedup_vs_baseline"].as_f64().unwrap() > 0.0);
+    assert!(t["threads"].as_u64().unwrap() >= 1);
+    assert!(t["peak_rss_bytes"].as_u64().unwrap() > 0);
+    // both conv paths compute the same step: equal losses up to rounding
+    let (l1, l0) = (
+        t["main"]["last_loss"].as_f64().unwrap(),
+        t["baseline"]["last_loss"].as_f64().unwrap(),
+    );
+    assert!((l1 - l0).abs() < 1e-3, "fast {l1} vs burn {l0}");
     // the on-device evaluation loop (sim buffer -> Q-net -> maximiser -> sim actions)
     if !gpu_skipped() {
         let e = ok_json(&["eval", "--checkpoint", r, "--episodes", "3", "--json"]);

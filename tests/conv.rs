@@ -284,7 +284,10 @@ fn training_encoder_matches_burns_modules() {
         .init(21, &ad)
         .load_record(fast.clone().into_record())
         .with_conv(ConvImpl::Burn);
-    assert!(float_tensors(&fast) == float_tensors(&slow), "same parameters");
+    assert!(
+        float_tensors(&fast) == float_tensors(&slow),
+        "same parameters"
+    );
     let obs = Tensor::<4>::random([7, 4, 21, 21], Distribution::Default, &d);
     let t = Tensor::<1>::full([7], 0.5, &d);
     // features, then one plain SGD step (lr 1: the parameters move by minus the gradient)

@@ -3,7 +3,7 @@
 //! `benches/train.rs` and the CLI both call [`bench_train`].
 
 use super::qnet::ConvImpl;
-use super::qtopt::{QtOpt, StepPhases, TrainFile};
+use super::qtopt::{QtOpt, StepPhases, TrainFile, with_prefetch};
 use crate::bench::{page_faults, peak_rss_bytes};
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
@@ -23,7 +23,8 @@ pub struct TrainRate {
     /// Median over the measured steps, sampling included, ms.
     pub median_ms_per_step: f64,
     pub sgd_steps_per_s: f64,
-    /// Minibatch sampling (mmap gather, decode, upload), ms per step.
+    /// Waiting for the minibatch (gathered ahead on a second thread) and its upload, ms per
+    /// step.
     pub sampling_ms: f64,
     /// The step's phases, ms per step (mean).
     pub phases: StepPhases,
@@ -145,17 +146,22 @@ fn measure(
     let mut sampling = 0.0;
     let mut totals = Vec::new();
     let mut last_loss = f32::NAN;
-    for _ in 0..steps {
-        let t = Instant::now();
-        let b = q.sample(data);
-        sync(dev)?;
-        let ts = t.elapsed().as_secs_f64() * 1e3;
-        let (s, p) = q.step_profiled(&b);
-        sampling += ts;
-        totals.push(t.elapsed().as_secs_f64() * 1e3);
-        phases.add(&p);
-        last_loss = s.loss;
-    }
+    // as `train` does: the next minibatch is gathered on a second thread during the step
+    let (seed, bs) = (q.file.train.seed, q.file.train.batch_size);
+    with_prefetch(data, seed, bs, q.iteration, |pre| -> Result<()> {
+        for _ in 0..steps {
+            let t = Instant::now();
+            let b = pre.get(q.iteration).into_tensors(dev);
+            sync(dev)?;
+            let ts = t.elapsed().as_secs_f64() * 1e3;
+            let (s, p) = q.step_profiled(&b);
+            sampling += ts;
+            totals.push(t.elapsed().as_secs_f64() * 1e3);
+            phases.add(&p);
+            last_loss = s.loss;
+        }
+        Ok(())
+    })?;
     let n = steps as f64;
     let mean = totals.iter().sum::<f64>() / n;
     totals.sort_by(f64::total_cmp);

@@ -305,6 +305,11 @@ fn with_scratch<R>(slot: usize, n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R 
 
 /// Forward: x [B, C, H, W], w [O, C, K, K], bias [O] -> y [B, O, Ho, Wo].
 pub fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom) -> Vec<f32> {
+    forward_act(x, w, bias, g, false)
+}
+
+/// [`forward`], then max(0, y) when `relu` (applied while the output is written).
+pub fn forward_act(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom, relu: bool) -> Vec<f32> {
     assert!(g.valid(), "conv: invalid geometry {g:?}");
     assert_eq!(x.len(), g.batch * g.img_in(), "conv: input size");
     assert_eq!(w.len(), g.cout * g.ckk(), "conv: weight size");
@@ -318,7 +323,7 @@ pub fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom) -> Vec<f32>
             let n = imgs * hw;
             with_scratch(0, ckk * n, |cols| {
                 with_scratch(1, o * n, |out| {
-                    forward_chunk(xc, w, bias, g, imgs, cols, out, yc);
+                    forward_chunk(xc, w, bias, g, imgs, cols, out, yc, relu);
                 })
             });
         });
@@ -336,6 +341,7 @@ fn forward_chunk(
     cols: &mut [f32],
     out: &mut [f32],
     yc: &mut [f32],
+    relu: bool,
 ) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
@@ -357,8 +363,14 @@ fn forward_chunk(
             let b = bias.map_or(0.0, |b| b[oc]);
             let src = &out[oc * n + j * hw..oc * n + (j + 1) * hw];
             let dst = &mut yc[j * g.img_out() + oc * hw..j * g.img_out() + (oc + 1) * hw];
-            for (d, s) in dst.iter_mut().zip(src) {
-                *d = s + b;
+            if relu {
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d = (s + b).max(0.0);
+                }
+            } else {
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d = s + b;
+                }
             }
         }
     }
@@ -601,12 +613,13 @@ fn geom(x: &FlexTensor, w: &FlexTensor, stride: usize, pad: usize) -> Option<Geo
     g.valid().then_some(g)
 }
 
-fn run_forward(x: &FlexTensor, w: &FlexTensor, b: &FlexTensor, g: &Geom) -> FlexTensor {
-    let y = forward(
+fn run_forward(x: &FlexTensor, w: &FlexTensor, b: &FlexTensor, g: &Geom, relu: bool) -> FlexTensor {
+    let y = forward_act(
         x.storage::<f32>(),
         w.storage::<f32>(),
         Some(b.storage::<f32>()),
         g,
+        relu,
     );
     flex_tensor(y, [g.batch, g.cout, g.ho(), g.wo()])
 }
@@ -650,6 +663,7 @@ fn flex_conv(
     b: &Tensor<1>,
     stride: usize,
     pad: usize,
+    relu: bool,
 ) -> Option<Tensor<4>> {
     // untracked flex: eval-mode encoders and the searches
     if let (Ok(xp), Ok(wp), Ok(bp)) = (
@@ -660,8 +674,11 @@ fn flex_conv(
         let (xp, wp, bp) = (flex_f32(&xp)?, flex_f32(&wp)?, flex_f32(&bp)?);
         let g = geom(&xp, &wp, stride, pad)?;
         return Some(Tensor::from_primitive::<Flex>(run_forward(
-            &xp, &wp, &bp, &g,
+            &xp, &wp, &bp, &g, relu,
         )));
+    }
+    if relu {
+        return None; // the training path fuses its ReLU into BatchNorm instead
     }
     // autodiff flex; a plain input (the observation) enters as an untracked leaf
     let lift = |t: Tensor<4>| -> Option<AdTensor> {
@@ -685,10 +702,10 @@ fn flex_conv(
         .stateful()
     {
         OpsKind::Tracked(prep) => {
-            let y = run_forward(&xp, &wp, &bp, &g);
+            let y = run_forward(&xp, &wp, &bp, &g, false);
             prep.finish((xp, wp, g), y)
         }
-        OpsKind::UnTracked(prep) => prep.finish(run_forward(&xp, &wp, &bp, &g)),
+        OpsKind::UnTracked(prep) => prep.finish(run_forward(&xp, &wp, &bp, &g, false)),
     };
     Some(Tensor::from_primitive::<Autodiff<Flex>>(out))
 }
@@ -696,7 +713,7 @@ fn flex_conv(
 /// y = conv2d(x, w) + bias with a square kernel, `stride` and `pad` on both axes.
 /// x [B, C, H, W], w [O, C, K, K], bias [O] -> [B, O, Ho, Wo].
 pub fn conv2d(x: Tensor<4>, w: Tensor<4>, bias: Tensor<1>, stride: usize, pad: usize) -> Tensor<4> {
-    if let Some(y) = flex_conv(&x, &w, &bias, stride, pad) {
+    if let Some(y) = flex_conv(&x, &w, &bias, stride, pad, false) {
         return y;
     }
     burn::tensor::module::conv2d(
@@ -707,8 +724,23 @@ pub fn conv2d(x: Tensor<4>, w: Tensor<4>, bias: Tensor<1>, stride: usize, pad: u
     )
 }
 
+/// relu(conv2d(x, w) + bias), fused into one pass on untracked flex tensors (the eval-mode
+/// encoders). Shapes as [`conv2d`].
+pub fn conv2d_relu(
+    x: Tensor<4>,
+    w: Tensor<4>,
+    bias: Tensor<1>,
+    stride: usize,
+    pad: usize,
+) -> Tensor<4> {
+    if let Some(y) = flex_conv(&x, &w, &bias, stride, pad, true) {
+        return y;
+    }
+    burn::tensor::activation::relu(conv2d(x, w, bias, stride, pad))
+}
+
 /// Whether [`conv2d`] takes this crate's path for these tensors (for tests and benchmarks).
 pub fn uses_fast_path(x: &Tensor<4>, w: &Tensor<4>, bias: &Tensor<1>) -> bool {
     let dims = w.dims();
-    flex_conv(x, w, bias, 1, dims[2] / 2).is_some()
+    flex_conv(x, w, bias, 1, dims[2] / 2, false).is_some()
 }

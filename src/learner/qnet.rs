@@ -228,7 +228,11 @@ impl QNet {
         let s = bn.gamma.val() / var.add_scalar(bn.epsilon).sqrt(); // [O]
         let w2 = w * s.clone().reshape([o, 1, 1, 1]);
         let b2 = (b - mean) * s + bn.beta.val();
-        self.act(super::conv::conv2d(x, w2, b2, 2, 1))
+        if self.silu {
+            silu(super::conv::conv2d(x, w2, b2, 2, 1))
+        } else {
+            super::conv::conv2d_relu(x, w2, b2, 2, 1)
+        }
     }
 
     /// Image features with the timestep channel: [B, F+1, h, w].

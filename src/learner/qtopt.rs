@@ -22,7 +22,7 @@
 
 use super::maximizer::{CemConfig, Maximizer, MaximizerKind, PsoConfig};
 use super::qnet::{QNet, QNetConfig};
-use crate::dataset::{BatchTensors, DatasetReader};
+use crate::dataset::{Batch, BatchTensors, DatasetReader};
 use crate::error::{Error, Result};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
@@ -39,6 +39,16 @@ pub enum Loss {
     Bce,
     /// Squared error on Q.
     Mse,
+}
+
+/// The encoding the CQL candidate search at s uses (`train.cql_search_features`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SearchFeatures {
+    /// The online network in eval mode (a separate encoder pass).
+    Eval,
+    /// The training forward's encoding, detached.
+    Train,
 }
 
 /// `[train]` table: the training protocol and the algorithm's hyperparameters.
@@ -69,6 +79,11 @@ pub struct TrainConfig {
     pub cql_candidates: usize,
     /// CQL temperature T, (0, 100]. Default 1.
     pub cql_temperature: f32,
+    /// Which encoding of s the CQL candidate search scores: "eval" (the online network in
+    /// eval mode, BatchNorm with running statistics: one more encoder pass per step) or
+    /// "train" (the training forward's own encoding, detached: BatchNorm with the batch's
+    /// statistics; saves that pass). Default "eval".
+    pub cql_search_features: SearchFeatures,
     /// Evaluate every this many iterations (0: never). Default 200 (paper).
     pub eval_every: u64,
     /// Episodes per evaluation, 1..=100000. Default 100 (paper).
@@ -96,6 +111,7 @@ impl Default for TrainConfig {
             cql_uniform: 10,
             cql_candidates: 10,
             cql_temperature: 1.0,
+            cql_search_features: SearchFeatures::Eval,
             eval_every: 200,
             eval_episodes: 100,
             eval_test_objects: true,
@@ -478,6 +494,7 @@ impl QtOpt {
 
         // 2./3. Online network: data action, then the CQL sample actions, one encoding.
         let mut actions = vec![b.action.clone().reshape([bs, 1, 4])]; // [B, 1, 4]
+        let mut enc_train: Option<Tensor<2>> = None;
         if cfg.cql_alpha > 0.0 {
             if cfg.cql_uniform > 0 {
                 actions.push(uniform_actions(
@@ -491,7 +508,16 @@ impl QtOpt {
             }
             if cfg.cql_candidates > 0 {
                 let eval_net = self.online.valid();
-                let enc_s = eval_net.encode(b.obs.clone(), t_now.clone());
+                let enc_s = match cfg.cql_search_features {
+                    SearchFeatures::Eval => eval_net.encode(b.obs.clone(), t_now.clone()),
+                    // the training forward's encoding, without its graph
+                    SearchFeatures::Train => {
+                        let e = self.online.encode(b.obs.clone(), t_now.clone());
+                        let plain = e.clone().detach().without_autodiff();
+                        enc_train = Some(e);
+                        plain
+                    }
+                }; // [B, H1]
                 let r = self
                     .maxi
                     .search(cfg.seed ^ (it << 1) ^ 1, &ids, &self.dev, |x| {
@@ -508,7 +534,11 @@ impl QtOpt {
         mark(|p| &mut p.cql_search_ms);
         let all = Tensor::cat(actions, 1); // [B, 1 + N, 4]
         let n_all = all.dims()[1];
-        let enc = self.online.encode(b.obs.clone(), t_now); // [B, H1], BatchNorm in training mode
+        // [B, H1], BatchNorm in training mode (already computed for a "train" CQL search)
+        let enc = match enc_train {
+            Some(e) => e,
+            None => self.online.encode(b.obs.clone(), t_now),
+        };
         let logits = self.online.head(enc, all); // [B, 1 + N]
         let l_data = logits.clone().narrow(1, 0, 1).reshape([bs]); // [B]
         let q_data = sigmoid(l_data.clone());
@@ -579,14 +609,15 @@ impl QtOpt {
         }
     }
 
-    /// The minibatch of iteration `it`: uniform transitions from a stream keyed by (seed, it).
+    /// The minibatch of the current iteration, on the device ([`minibatch`]).
     pub fn sample(&self, data: &DatasetReader) -> BatchTensors {
-        use rand::SeedableRng;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(
-            self.file.train.seed ^ self.iteration.wrapping_mul(0x9e37_79b9_7f4a_7c15),
-        );
-        data.sample(self.file.train.batch_size, &mut rng)
-            .to_tensors(&self.dev)
+        minibatch(
+            data,
+            self.file.train.seed,
+            self.iteration,
+            self.file.train.batch_size,
+        )
+        .into_tensors(&self.dev)
     }
 
     /// Save networks, optimizer state and iteration into `dir`.
@@ -652,6 +683,68 @@ impl QtOpt {
         q.iteration = v["iteration"].as_u64().unwrap_or(0);
         Ok(q)
     }
+}
+
+/// The host minibatch of iteration `it`: `batch` uniform transitions from a stream keyed by
+/// (seed, it), so any iteration's batch can be drawn ahead of time, on any thread.
+pub fn minibatch(data: &DatasetReader, seed: u64, it: u64, batch: usize) -> Batch {
+    use rand::SeedableRng;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ it.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    data.sample(batch, &mut rng)
+}
+
+/// Minibatches of consecutive iterations, gathered one step ahead on a background thread
+/// while the current step computes (the gather is memory-bound and single-threaded, and the
+/// step leaves part of a core idle). Results are the same as [`minibatch`] in sequence.
+pub struct Prefetcher<'a> {
+    rx: std::sync::mpsc::Receiver<(u64, Batch)>,
+    next: u64,
+    data: &'a DatasetReader,
+    seed: u64,
+    batch: usize,
+}
+
+impl Prefetcher<'_> {
+    /// The host batch of iteration `it` (normally the next one in sequence).
+    pub fn get(&mut self, it: u64) -> Batch {
+        if it == self.next
+            && let Ok((got, b)) = self.rx.recv()
+            && got == it
+        {
+            self.next += 1;
+            return b;
+        }
+        // out of sequence (or the thread stopped): draw it here
+        minibatch(self.data, self.seed, it, self.batch)
+    }
+}
+
+/// Run `f` with a [`Prefetcher`] that starts at iteration `start`.
+pub fn with_prefetch<R>(
+    data: &DatasetReader,
+    seed: u64,
+    batch: usize,
+    start: u64,
+    f: impl FnOnce(&mut Prefetcher) -> R,
+) -> R {
+    std::thread::scope(|s| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<(u64, Batch)>(1);
+        s.spawn(move || {
+            let mut it = start;
+            // stops when the receiver is dropped
+            while tx.send((it, minibatch(data, seed, it, batch))).is_ok() {
+                it += 1;
+            }
+        });
+        let mut p = Prefetcher {
+            rx,
+            next: start,
+            data,
+            seed,
+            batch,
+        };
+        f(&mut p)
+    })
 }
 
 /// AUGSRC (paper eq. 17): mean of the success-rate curve x 100.

@@ -4,7 +4,7 @@
 //! AUGSRC and CV at the end, a success-rate curve PNG, and a JSON summary.
 
 use super::eval::evaluate;
-use super::qtopt::{QtOpt, StepStats, TrainFile, augsrc, cv};
+use super::qtopt::{QtOpt, StepStats, TrainFile, augsrc, cv, with_prefetch};
 use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
@@ -293,44 +293,49 @@ pub fn train(
         eval_secs += t.elapsed().as_secs_f64();
     }
     let mut last_gsr = f64::NAN;
-    while q.iteration < total {
-        let t = std::time::Instant::now();
-        let batch = q.sample(&data);
-        let st = q.step(&batch);
-        train_secs += t.elapsed().as_secs_f64();
-        writeln!(csv, "{}", csv_line(&st)).map_err(|e| Error::io(&csv_path, e))?;
-        if !st.loss.is_finite() {
-            return Err(Error::Other(format!(
-                "training diverged at iteration {}: loss {} (see {})",
-                st.iteration,
-                st.loss,
-                csv_path.display()
-            )));
-        }
-        if cfg.eval_every > 0 && (q.iteration % cfg.eval_every == 0 || q.iteration == total) {
+    let (seed, bs) = (q.file.train.seed, q.file.train.batch_size);
+    // the next minibatch is gathered on a second thread while this one trains
+    with_prefetch(&data, seed, bs, q.iteration, |pre| -> Result<()> {
+        while q.iteration < total {
             let t = std::time::Instant::now();
-            let pts = do_eval(&q, &mut evl)?;
-            eval_secs += t.elapsed().as_secs_f64();
-            last_gsr = pts[0].gsr;
+            let batch = pre.get(q.iteration).into_tensors(&q.dev);
+            let st = q.step(&batch);
+            train_secs += t.elapsed().as_secs_f64();
+            writeln!(csv, "{}", csv_line(&st)).map_err(|e| Error::io(&csv_path, e))?;
+            if !st.loss.is_finite() {
+                return Err(Error::Other(format!(
+                    "training diverged at iteration {}: loss {} (see {})",
+                    st.iteration,
+                    st.loss,
+                    csv_path.display()
+                )));
+            }
+            if cfg.eval_every > 0 && (q.iteration % cfg.eval_every == 0 || q.iteration == total) {
+                let t = std::time::Instant::now();
+                let pts = do_eval(&q, &mut evl)?;
+                eval_secs += t.elapsed().as_secs_f64();
+                last_gsr = pts[0].gsr;
+            }
+            if (cfg.checkpoint_every > 0 && q.iteration % cfg.checkpoint_every == 0)
+                || q.iteration == total
+            {
+                csv.flush().map_err(|e| Error::io(&csv_path, e))?;
+                evl.flush().map_err(|e| Error::io(&eval_path, e))?;
+                // write the new checkpoint beside the old one, then swap it in
+                let tmp = out.join("checkpoints").join("latest.tmp");
+                let _ = std::fs::remove_dir_all(&tmp);
+                q.save(&tmp)?;
+                let _ = std::fs::remove_dir_all(&ckpt);
+                std::fs::rename(&tmp, &ckpt).map_err(|e| Error::io(&ckpt, e))?;
+            }
+            pb.set_position(q.iteration);
+            pb.set_message(format!(
+                "loss {:.4} q_data {:.3} gap {:.3} GSR {:.2}",
+                st.loss, st.q_data, st.cql_gap, last_gsr
+            ));
         }
-        if (cfg.checkpoint_every > 0 && q.iteration % cfg.checkpoint_every == 0)
-            || q.iteration == total
-        {
-            csv.flush().map_err(|e| Error::io(&csv_path, e))?;
-            evl.flush().map_err(|e| Error::io(&eval_path, e))?;
-            // write the new checkpoint beside the old one, then swap it in
-            let tmp = out.join("checkpoints").join("latest.tmp");
-            let _ = std::fs::remove_dir_all(&tmp);
-            q.save(&tmp)?;
-            let _ = std::fs::remove_dir_all(&ckpt);
-            std::fs::rename(&tmp, &ckpt).map_err(|e| Error::io(&ckpt, e))?;
-        }
-        pb.set_position(q.iteration);
-        pb.set_message(format!(
-            "loss {:.4} q_data {:.3} gap {:.3} GSR {:.2}",
-            st.loss, st.q_data, st.cql_gap, last_gsr
-        ));
-    }
+        Ok(())
+    })?;
     pb.finish_and_clear();
     drop(csv);
     drop(evl);

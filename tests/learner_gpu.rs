@@ -1,0 +1,100 @@
+//! The GPU learner (burn's wgpu backend on the simulator's own device): two QT-Opt(PSO)+CQL
+//! steps from the same initial networks and minibatches as on flex, losses compared.
+//! On a machine without any wgpu adapter the test says so and passes, except under CI
+//! (CI=true), where .ci/run installs lavapipe and a missing adapter is a failure.
+//!
+//! Tolerance: flex and cubecl sum in different orders, and PSO's argmax can flip between two
+//! near-equal candidates, so the losses agree to 2e-3 absolute (observed: about 1e-5), not
+//! bit for bit.
+
+use grasplab::collect::{CollectOpts, CollectSpec, collect};
+use grasplab::config::{Scene, SimConfig};
+use grasplab::dataset::DatasetReader;
+use grasplab::gpu::GpuContext;
+use grasplab::learner::maximizer::MaximizerKind;
+use grasplab::learner::qtopt::{QtOpt, TrainFile};
+use grasplab::sim::{PolicyConfig, PolicyKind};
+use std::time::Instant;
+
+#[test]
+fn two_training_steps_on_the_wgpu_device_match_flex() {
+    let ctx = match GpuContext::new(None) {
+        Ok(c) => c,
+        Err(e) => {
+            assert!(
+                std::env::var("CI").map_or(true, |v| v != "true"),
+                "CI must provide a wgpu adapter (lavapipe): {e}"
+            );
+            eprintln!("no wgpu adapter ({e}); GPU learner test not run");
+            return;
+        }
+    };
+    let gpu = ctx.burn_device().expect("burn device on the wgpu adapter");
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = CollectSpec {
+        sim: SimConfig {
+            scene: Scene::Single,
+            resolution: 16,
+            ..Default::default()
+        },
+        policy: PolicyKind::Mixed,
+        policy_cfg: PolicyConfig::default(),
+        trajectories: 40,
+        shard_trajectories: 40,
+        seed: 3,
+    };
+    let opts = CollectOpts {
+        out: tmp.path().join("d"),
+        envs: 40,
+        shard: (0, 1),
+        resume: false,
+        force: false,
+        progress: false,
+    };
+    collect(&spec, &opts, None).unwrap();
+    let data = DatasetReader::open(&tmp.path().join("d")).unwrap();
+
+    let mut f = TrainFile::default();
+    f.train.batch_size = 16;
+    f.train.maximizer = MaximizerKind::Pso;
+    f.train.cql_alpha = 1.0;
+    f.train.cql_uniform = 4;
+    f.train.cql_candidates = 4;
+    f.qnet.conv_widths = [8, 8, 8];
+    f.qnet.hidden = [16, 16];
+    f.pso.particles = 8;
+    f.pso.iterations = 3;
+
+    // the same initial networks on both devices: save from flex, load on the GPU
+    let cpu = burn::tensor::Device::flex();
+    let mut qc = QtOpt::new(f, 16, 15, &cpu).unwrap();
+    qc.save(&tmp.path().join("init")).unwrap();
+    let mut qg = QtOpt::load(&tmp.path().join("init"), 16, 15, &gpu).unwrap();
+
+    for step in 0..2 {
+        let t0 = Instant::now();
+        let bc = qc.sample(&data);
+        let bg = qg.sample(&data); // the same indices: the stream is keyed by (seed, iteration)
+        let sc = qc.step(&bc);
+        let sg = qg.step(&bg);
+        eprintln!(
+            "step {step}: flex loss {:.6}, wgpu loss {:.6} ({} in {:.1} s)",
+            sc.loss,
+            sg.loss,
+            ctx.info.name,
+            t0.elapsed().as_secs_f64()
+        );
+        assert!(sg.loss.is_finite(), "wgpu loss is not finite");
+        for (name, a, b) in [
+            ("loss", sc.loss, sg.loss),
+            ("bellman", sc.bellman_loss, sg.bellman_loss),
+            ("cql_gap", sc.cql_gap, sg.cql_gap),
+            ("q_data", sc.q_data, sg.q_data),
+        ] {
+            assert!(
+                (a - b).abs() < 2e-3,
+                "step {step} {name}: flex {a} vs wgpu {b}"
+            );
+        }
+    }
+}
