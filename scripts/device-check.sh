@@ -6,6 +6,8 @@
 #
 # Writes one JSON file per measurement under $OUT (default out/device-check), plus
 # steps.jsonl (name, exit code, seconds of every step) and the machine's description.
+# The measurements take at most DEADLINE_S (default 450 s) after the build; on a device
+# machine that cannot build quickly, build in a first call (or carry dist/grasplab).
 # Every step has its own time limit, so one slow step cannot eat the whole budget, and a
 # failed step is recorded and the script goes on.
 #
@@ -30,9 +32,18 @@ log_step() { # name rc seconds
   printf '{"step":"%s","rc":%s,"seconds":%s}\n' "$1" "$2" "$3" >>"$OUT/steps.jsonl"
   echo "device-check: $1 rc=$2 ${3}s (total $(( $(date +%s) - t_start ))s)"
 }
+# The measurements (after the build) must fit DEADLINE_S in all: each step's limit is cut
+# to the time left, and steps that no longer fit are recorded as skipped (rc -1).
+DEADLINE_S=${DEADLINE_S:-450}
 step() { # name limit_s args...
   local name=$1 limit=$2
   shift 2
+  local left=$(( DEADLINE_S - ($(date +%s) - t_measure) ))
+  if [ "$left" -lt 15 ]; then
+    log_step "$name" -1 0
+    return
+  fi
+  [ "$limit" -gt "$left" ] && limit=$left
   local t0
   t0=$(date +%s%N)
   timeout "$limit" "$BIN" --json "$@" >"$OUT/$name.json" 2>"$OUT/$name.err"
@@ -61,6 +72,8 @@ if [ -z "$BIN" ]; then
   BIN=$CARGO_TARGET_DIR/release/grasplab
 fi
 
+t_measure=$(date +%s)
+
 # ---------------------------------------------------------------- sizes
 if [ "$SMALL" = 1 ]; then
   ENVS_BIG=256; ENVS_128=64; SIM_STEPS=5; CPU_ENVS=64
@@ -85,6 +98,6 @@ step bench-train-$BATCH 180 bench train --dataset "$DATA" --batch $BATCH --steps
 step bench-train-$BATCH_BIG 180 bench train --dataset "$DATA" --batch $BATCH_BIG --steps $TRAIN_STEPS
 rm -rf "$WORK/run"
 step train-$TRAIN_IT 300 train --dataset "$DATA" --out "$WORK/run" --iterations $TRAIN_IT \
-  --eval-every $EVAL_EVERY --eval-episodes $EVAL_EP --force
+  --batch-size $BATCH --eval-every $EVAL_EVERY --eval-episodes $EVAL_EP --force
 cp "$WORK/run/summary.json" "$OUT/train-summary.json" 2>/dev/null || true
 echo "device-check: done in $(( $(date +%s) - t_start ))s; results in $OUT"
