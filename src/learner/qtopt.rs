@@ -313,9 +313,11 @@ pub struct StepStats {
 /// Milliseconds per phase of one SGD step ([`QtOpt::step_profiled`]).
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct StepPhases {
-    /// Target encoder at s' and the maximiser on the target network.
+    /// Target encoder at s' and the maximiser on the target network; on flex, where the two
+    /// searches run side by side, both searches.
     pub target_search_ms: f64,
-    /// Online eval-mode encoder at s and the maximiser for the CQL candidates.
+    /// Online eval-mode encoder at s and the maximiser for the CQL candidates, when it runs
+    /// after the target search (GPU devices, or `cql_search_features = "train"`).
     pub cql_search_ms: f64,
     /// Training-mode forward of the online network (data + CQL actions) and the losses.
     pub forward_ms: f64,
@@ -481,15 +483,42 @@ impl QtOpt {
         let t_next = b.timestep.clone().add_scalar(1.0).div_scalar(self.t_max); // [B]
 
         // 1. Bellman target on the target network (eval mode, no autodiff).
-        let enc_next = self.target.encode(b.next_obs.clone(), t_next); // [B, H1]
         let tgt = &self.target;
-        let best = self
-            .maxi
-            .search(cfg.seed ^ (it << 1), &ids, &self.dev, |x| {
+        let maxi = &self.maxi;
+        let dev = &self.dev;
+        let target_search = || {
+            let enc_next = tgt.encode(b.next_obs.clone(), t_next.clone()); // [B, H1]
+            let best = maxi.search(cfg.seed ^ (it << 1), &ids, dev, |x| {
                 tgt.head(enc_next.clone(), x)
             });
-        let q_next = sigmoid(best.value); // [B]
-        let y = b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * cfg.gamma; // [B]
+            let q_next = sigmoid(best.value); // [B]
+            b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * cfg.gamma // [B]
+        };
+        // 3. The CQL candidates: the best of a search at s on the online network in eval mode.
+        let eval_net = self.online.valid();
+        let cql_search = |enc_s: Tensor<2>| {
+            let r = maxi.search(cfg.seed ^ (it << 1) ^ 1, &ids, dev, |x| {
+                eval_net.head(enc_s.clone(), x)
+            });
+            let (_, idx) = r.candidate_values.topk_with_indices(cfg.cql_candidates, 1); // [B, Nc]
+            let nc = cfg.cql_candidates;
+            r.candidates
+                .gather(1, idx.reshape([bs, nc, 1]).expand([bs, nc, 4])) // [B, Nc, 4]
+        };
+        let wants_cql_search = cfg.cql_alpha > 0.0 && cfg.cql_candidates > 0;
+        // On flex the two searches are independent host work with serial stretches (burn's
+        // small ops run on one thread): run them side by side. Same results either way.
+        let side_by_side = wants_cql_search
+            && cfg.cql_search_features == SearchFeatures::Eval
+            && matches!(dev.as_dispatch(), burn::backend::DispatchDevice::Flex(_));
+        let (y, mut cql_cands) = if side_by_side {
+            let (y, c) = rayon::join(target_search, || {
+                cql_search(eval_net.encode(b.obs.clone(), t_now.clone()))
+            });
+            (y, Some(c))
+        } else {
+            (target_search(), None)
+        };
         mark(|p| &mut p.target_search_ms);
 
         // 2./3. Online network: data action, then the CQL sample actions, one encoding.
@@ -506,29 +535,24 @@ impl QtOpt {
                     &self.dev,
                 )); // [B, Nu, 4]
             }
-            if cfg.cql_candidates > 0 {
-                let eval_net = self.online.valid();
-                let enc_s = match cfg.cql_search_features {
-                    SearchFeatures::Eval => eval_net.encode(b.obs.clone(), t_now.clone()),
-                    // the training forward's encoding, without its graph
-                    SearchFeatures::Train => {
-                        let e = self.online.encode(b.obs.clone(), t_now.clone());
-                        let plain = e.clone().detach().without_autodiff();
-                        enc_train = Some(e);
-                        plain
+            if wants_cql_search {
+                let cands = match cql_cands.take() {
+                    Some(c) => c,
+                    None => {
+                        let enc_s = match cfg.cql_search_features {
+                            SearchFeatures::Eval => eval_net.encode(b.obs.clone(), t_now.clone()),
+                            // the training forward's encoding, without its graph
+                            SearchFeatures::Train => {
+                                let e = self.online.encode(b.obs.clone(), t_now.clone());
+                                let plain = e.clone().detach().without_autodiff();
+                                enc_train = Some(e);
+                                plain
+                            }
+                        }; // [B, H1]
+                        cql_search(enc_s)
                     }
-                }; // [B, H1]
-                let r = self
-                    .maxi
-                    .search(cfg.seed ^ (it << 1) ^ 1, &ids, &self.dev, |x| {
-                        eval_net.head(enc_s.clone(), x)
-                    });
-                let (_, idx) = r.candidate_values.topk_with_indices(cfg.cql_candidates, 1); // [B, Nc]
-                let nc = cfg.cql_candidates;
-                actions.push(
-                    r.candidates
-                        .gather(1, idx.reshape([bs, nc, 1]).expand([bs, nc, 4])),
-                ); // [B, Nc, 4]
+                };
+                actions.push(cands); // [B, Nc, 4]
             }
         }
         mark(|p| &mut p.cql_search_ms);
