@@ -11,7 +11,9 @@ use grasplab::config::{Scene, SimConfig};
 use grasplab::dataset::DatasetReader;
 use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
 use grasplab::learner::qnet::QNetConfig;
-use grasplab::learner::qtopt::{QtOpt, TrainFile, cql_gap, float_tensors, soft_update};
+use grasplab::learner::qtopt::{
+    CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, float_tensors, soft_update,
+};
 use grasplab::sim::{PolicyConfig, PolicyKind};
 use rand::SeedableRng;
 use std::path::Path;
@@ -83,6 +85,101 @@ fn cql_gap_matches_a_hand_computation() {
     let g2: f32 = cql_gap(sampled, data, 0.5).into_scalar();
     let r0 = 0.5 * ((2f64).exp() + (4f64).exp() + (6f64).exp()).ln() - 0.5 * 3f64.ln();
     assert!((g2 as f64 - (r0 - 1.0) / 2.0).abs() < 1e-5, "{g2}");
+}
+
+#[test]
+fn bounded_cql_forms_have_known_values_and_bounded_data_gradients() {
+    let d = dev();
+    let t2 = |v: Vec<f32>, s: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, s), &d);
+    let t1 = |v: Vec<f32>| {
+        let n = v.len();
+        Tensor::<1>::from_data(TensorData::new(v, [n]), &d)
+    };
+    // with_data: ln(e^3 + e^1 + e^2) - ln 3 - 3 (the data action joins the set)
+    let g: f32 = cql_penalty(
+        CqlForm::WithData,
+        t2(vec![1.0, 2.0], [1, 2]),
+        t1(vec![3.0]),
+        1.0,
+    )
+    .into_scalar();
+    let r = (3f64.exp() + 1f64.exp() + 2f64.exp()).ln() - 3f64.ln() - 3.0;
+    assert!((g as f64 - r).abs() < 1e-5, "{g} vs {r}");
+    // all equal -> 0 for every form
+    for form in [CqlForm::Logits, CqlForm::WithData, CqlForm::Probability] {
+        let g: f32 = cql_penalty(form, t2(vec![0.5; 3], [1, 3]), t1(vec![0.5]), 1.0).into_scalar();
+        assert!(g.abs() < 1e-6, "{form:?}: {g}");
+    }
+    // probability: the same gap on sigmoid values
+    let g: f32 = cql_penalty(
+        CqlForm::Probability,
+        t2(vec![0.0, 0.0], [1, 2]),
+        t1(vec![0.0]),
+        1.0,
+    )
+    .into_scalar();
+    assert!(g.abs() < 1e-6);
+    // d penalty / d data logit at a dominant data logit (8, four sampled logits at 0):
+    // exactly -1 for "logits" (no restoring force), nearly 0 for the bounded forms
+    let ad = d.clone().autodiff();
+    for (form, lo, hi) in [
+        (CqlForm::Logits, -1.0001f32, -0.9999f32),
+        (CqlForm::WithData, -0.01, 0.0),
+        (CqlForm::Probability, -0.01, 0.0),
+    ] {
+        let data = Tensor::<1>::from_data(TensorData::new(vec![8.0f32], [1]), &ad).require_grad();
+        let sampled = Tensor::<2>::zeros([1, 4], &ad);
+        let p = cql_penalty(form, sampled, data.clone(), 1.0);
+        let grads = p.backward();
+        let gd: f32 = data.grad(&grads).unwrap().into_scalar();
+        assert!((lo..=hi).contains(&gd), "{form:?}: d/d l_data = {gd}");
+    }
+}
+
+#[test]
+fn lagrange_cql_moves_alpha_toward_its_target_and_resumes_it() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    // a target far below / above any reachable term: alpha must rise / fall
+    for (target, up) in [(-9.0f32, true), (9.0, false)] {
+        let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+        f.train.cql_target_gap = Some(target);
+        f.train.cql_alpha_lr = 0.1;
+        let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+        let a0 = q.alpha();
+        assert!((a0 - 0.5).abs() < 1e-6);
+        let mut used = Vec::new();
+        for _ in 0..3 {
+            let b = q.sample(&data);
+            used.push(q.step(&b).cql_alpha);
+        }
+        assert_eq!(used[0], a0, "the first step uses the starting alpha");
+        assert!(
+            if up { q.alpha() > a0 } else { q.alpha() < a0 },
+            "target {target}: alpha {a0} -> {}",
+            q.alpha()
+        );
+        let dir = tmp.path().join(format!("ck{up}"));
+        q.save(&dir).unwrap();
+        let q2 = QtOpt::load(&dir, 16, 15, &d).unwrap();
+        assert_eq!(
+            q2.log_alpha, q.log_alpha,
+            "log alpha is part of the checkpoint"
+        );
+    }
+    // bad values name the key and the range
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_target_gap = Some(20.0);
+    let e = f.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("train.cql_target_gap") && e.contains("[-10, 10]"),
+        "{e}"
+    );
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_alpha_lr = 0.0;
+    let e = f.validate().unwrap_err().to_string();
+    assert!(e.contains("train.cql_alpha_lr"), "{e}");
 }
 
 fn tiny_dataset(dir: &Path, trajectories: u64) -> DatasetReader {

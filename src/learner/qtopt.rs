@@ -41,6 +41,15 @@ pub enum Loss {
     Mse,
 }
 
+/// The form of the CQL term (`train.cql_form`); see [`cql_penalty`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CqlForm {
+    Logits,
+    WithData,
+    Probability,
+}
+
 /// The encoding the CQL candidate search at s uses (`train.cql_search_features`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -84,6 +93,17 @@ pub struct TrainConfig {
     /// "train" (the training forward's own encoding, detached: BatchNorm with the batch's
     /// statistics; saves that pass). Default "eval".
     pub cql_search_features: SearchFeatures,
+    /// The CQL term's form: "logits" (the founding sessions' form, unbounded), "with_data"
+    /// (the data action inside the logsumexp) or "probability" (on Q instead of logits);
+    /// see [`cql_penalty`]. Default "logits" until issue 8's runs choose.
+    pub cql_form: CqlForm,
+    /// CQL's Lagrange form: when set, alpha is adapted so that the logged CQL term (before
+    /// alpha) tends to this target, [-10, 10]: log alpha += `cql_alpha_lr` (term - target)
+    /// after each step, alpha kept in [1e-4, 100], starting at `cql_alpha`. Unset (default):
+    /// a fixed alpha.
+    pub cql_target_gap: Option<f32>,
+    /// Step size of that update of log alpha, (0, 1]. Default 0.01.
+    pub cql_alpha_lr: f32,
     /// Evaluate every this many iterations (0: never). Default 200 (paper).
     pub eval_every: u64,
     /// Episodes per evaluation, 1..=100000. Default 100 (paper).
@@ -112,6 +132,9 @@ impl Default for TrainConfig {
             cql_candidates: 10,
             cql_temperature: 1.0,
             cql_search_features: SearchFeatures::Eval,
+            cql_form: CqlForm::Logits,
+            cql_target_gap: None,
+            cql_alpha_lr: 0.01,
             eval_every: 200,
             eval_episodes: 100,
             eval_test_objects: true,
@@ -194,6 +217,26 @@ impl TrainFile {
             t.cql_alpha == 0.0 || t.cql_uniform + t.cql_candidates > 0,
             t.cql_uniform + t.cql_candidates,
             ">= 1 when cql_alpha > 0",
+        )?;
+        if let Some(g) = t.cql_target_gap {
+            Error::check(
+                "train.cql_target_gap",
+                (-10.0..=10.0).contains(&g),
+                g,
+                "[-10, 10]",
+            )?;
+            Error::check(
+                "train.cql_alpha",
+                t.cql_alpha > 0.0,
+                t.cql_alpha,
+                "(0, 100] with cql_target_gap (alpha is adapted from it)",
+            )?;
+        }
+        Error::check(
+            "train.cql_alpha_lr",
+            t.cql_alpha_lr > 0.0 && t.cql_alpha_lr <= 1.0,
+            t.cql_alpha_lr,
+            "(0, 1]",
         )?;
         Error::check(
             "train.cql_temperature",
@@ -302,12 +345,16 @@ pub struct StepStats {
     pub q_data: f32,
     /// Mean Q over the CQL sample actions.
     pub q_sampled: f32,
-    /// Mean (soft-max sampled logit - data logit), the CQL gap.
+    /// The CQL term of `train.cql_form` before alpha, batch mean (for "logits": soft-max
+    /// sampled logit - data logit, the CQL gap).
     pub cql_gap: f32,
     /// Mean Bellman target y.
     pub target: f32,
     pub lr: f64,
     pub step_ms: f64,
+    /// The CQL weight alpha used in this step (fixed, or adapted with `cql_target_gap`).
+    #[serde(default)]
+    pub cql_alpha: f32,
 }
 
 /// Milliseconds per phase of one SGD step ([`QtOpt::step_profiled`]).
@@ -402,6 +449,8 @@ pub struct QtOpt {
     pub iteration: u64,
     pub t_max: f32,
     pub resolution: usize,
+    /// ln alpha of the CQL term: fixed at ln `cql_alpha`, or adapted (`cql_target_gap`).
+    pub log_alpha: f32,
 }
 
 /// The CQL(H) gap on logits: mean over the batch of
@@ -416,6 +465,27 @@ pub fn cql_gap(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) -> Tensor<
         .mul_scalar(temperature)
         .sub_scalar(temperature * (n as f32).ln()); // [B]
     (soft - data).mean()
+}
+
+/// The CQL(H) term of `train.cql_form` (before the factor alpha), mean over the batch.
+/// `sampled` [B, N] and `data` [B] are logits.
+/// - `Logits`: [`cql_gap`] on the logits (unbounded: its gradient on the data logit is the
+///   constant -1/B, so with the BCE loss it has no fixed point for alpha >= 1; issue 8).
+/// - `WithData`: the data action joins the logsumexp set, T lse({l_data} u {l_j} / T) -
+///   T ln(N + 1) - l_data. Its gradient on the data logit, -(1 - softmax weight of the data
+///   action) / B, vanishes once the data logit dominates: bounded.
+/// - `Probability`: [`cql_gap`] on Q = sigmoid(logit) instead of the logits; each term's
+///   gradient carries a factor Q (1 - Q): bounded.
+pub fn cql_penalty(form: CqlForm, sampled: Tensor<2>, data: Tensor<1>, t: f32) -> Tensor<1> {
+    match form {
+        CqlForm::Logits => cql_gap(sampled, data, t),
+        CqlForm::WithData => {
+            let [b, _] = sampled.dims();
+            let all = Tensor::cat(vec![data.clone().reshape([b, 1]), sampled], 1); // [B, N + 1]
+            cql_gap(all, data, t)
+        }
+        CqlForm::Probability => cql_gap(sigmoid(sampled), sigmoid(data), t),
+    }
 }
 
 /// Uniform actions in [-1, 1]^4 from the counter-based stream of (seed, iteration, tag).
@@ -442,6 +512,7 @@ impl QtOpt {
                 burn::grad_clipping::GradientClippingConfig::Norm(file.train.grad_clip),
             ));
         }
+        let log_alpha = file.train.cql_alpha.max(1e-30).ln();
         Ok(QtOpt {
             maxi: file.maximizer(),
             file,
@@ -450,9 +521,18 @@ impl QtOpt {
             optim: adam.init(),
             dev: dev.clone(),
             iteration: 0,
+            log_alpha,
             t_max: t_max as f32,
             resolution,
         })
+    }
+
+    /// The CQL weight of the next step: `cql_alpha`, or exp(log alpha) in the Lagrange form.
+    pub fn alpha(&self) -> f32 {
+        match self.file.train.cql_target_gap {
+            None => self.file.train.cql_alpha,
+            Some(_) => self.log_alpha.exp(),
+        }
     }
 
     /// One SGD step on a minibatch already on the device.
@@ -575,9 +655,14 @@ impl QtOpt {
         };
         let (loss, cql, gap, q_sampled) = if n_all > 1 {
             let sampled = logits.narrow(1, 1, n_all - 1); // [B, N]
-            let gap = cql_gap(sampled.clone(), l_data.clone(), cfg.cql_temperature); // []
+            let gap = cql_penalty(
+                cfg.cql_form,
+                sampled.clone(),
+                l_data.clone(),
+                cfg.cql_temperature,
+            ); // []
             let q_s = sigmoid(sampled).mean();
-            let cql = gap.clone().mul_scalar(cfg.cql_alpha);
+            let cql = gap.clone().mul_scalar(self.alpha());
             (bellman.clone() + cql.clone(), cql, gap, q_s)
         } else {
             let z = Tensor::<1>::zeros([1], &self.dev);
@@ -618,8 +703,17 @@ impl QtOpt {
             })
             .collect();
         mark(|p| &mut p.read_stats_ms);
+        let alpha = self.alpha();
+        if let Some(target) = cfg.cql_target_gap
+            && vals[6].is_finite()
+        {
+            // dual ascent on ln alpha: alpha grows while the term exceeds its target
+            self.log_alpha = (self.log_alpha + cfg.cql_alpha_lr * (vals[6] - target))
+                .clamp(1e-4f32.ln(), 100f32.ln());
+        }
         StepStats {
             iteration: self.iteration,
+            cql_alpha: alpha,
             loss: vals[0],
             bellman_loss: vals[1],
             cql_loss: vals[2],
@@ -663,7 +757,11 @@ impl QtOpt {
             .to_record()
             .save(dir.join("adam"))
             .map_err(|e| rec(e, "adam"))?;
-        let state = serde_json::json!({"iteration": self.iteration, "config": self.file});
+        let state = serde_json::json!({
+            "iteration": self.iteration,
+            "log_alpha": self.log_alpha,
+            "config": self.file,
+        });
         crate::io::write_atomic(
             &dir.join("state.json"),
             serde_json::to_string_pretty(&state)
@@ -705,6 +803,9 @@ impl QtOpt {
         let r = OptimizerRecord::load(dir.join("adam")).map_err(|e| rec(e, "adam"))?;
         q.optim = q.optim.load_record(r);
         q.iteration = v["iteration"].as_u64().unwrap_or(0);
+        if let Some(la) = v["log_alpha"].as_f64() {
+            q.log_alpha = la as f32;
+        }
         Ok(q)
     }
 }

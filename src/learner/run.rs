@@ -101,12 +101,11 @@ pub fn eval_point(
     })
 }
 
-const CSV_HEADER: &str =
-    "iteration,loss,bellman_loss,cql_loss,td_error,q_data,q_sampled,cql_gap,target,lr,step_ms";
+const CSV_HEADER: &str = "iteration,loss,bellman_loss,cql_loss,td_error,q_data,q_sampled,cql_gap,target,lr,step_ms,cql_alpha";
 
 fn csv_line(s: &StepStats) -> String {
     format!(
-        "{},{},{},{},{},{},{},{},{},{},{:.3}",
+        "{},{},{},{},{},{},{},{},{},{},{:.3},{}",
         s.iteration,
         s.loss,
         s.bellman_loss,
@@ -117,7 +116,8 @@ fn csv_line(s: &StepStats) -> String {
         s.cql_gap,
         s.target,
         s.lr,
-        s.step_ms
+        s.step_ms,
+        s.cql_alpha
     )
 }
 
