@@ -15,13 +15,14 @@
 //! Every sum runs over one channel in a fixed order, so results do not depend on the thread
 //! count. On other backends [`batch_norm_act_train`] is burn's `batch_norm_train` + relu.
 
+use super::conv::{flex_f32, flex_vec};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex, TensorMetadata};
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::tensor::Tensor;
 use rayon::prelude::*;
 
 /// Layout of one BatchNorm input: [batch, channels, spatial] (spatial = H W).
@@ -178,17 +179,9 @@ pub fn backward(
 
 // ------------------------------------------------------------ burn glue
 
-fn flex_f32(t: &FlexTensor) -> Option<FlexTensor> {
-    (t.dtype() == DType::F32).then(|| t.to_contiguous())
-}
-
 fn dims_of(t: &FlexTensor) -> Vec<usize> {
     let s = t.shape();
     (0..s.num_dims()).map(|i| s[i]).collect()
-}
-
-fn flex_vec(v: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(v, shape))
 }
 
 #[derive(Debug)]
@@ -226,13 +219,13 @@ impl Backward<Flex, 3> for BnBackward {
             &s,
         );
         if let Some(node) = node_x {
-            grads.register::<Flex>(node.id, flex_vec(r.x, dims));
+            grads.register::<Flex>(node.id, flex_vec(r.x, &dims));
         }
         if let Some(node) = node_g {
-            grads.register::<Flex>(node.id, flex_vec(r.gamma, vec![s.channels]));
+            grads.register::<Flex>(node.id, flex_vec(r.gamma, &[s.channels]));
         }
         if let Some(node) = node_b {
-            grads.register::<Flex>(node.id, flex_vec(r.beta, vec![s.channels]));
+            grads.register::<Flex>(node.id, flex_vec(r.beta, &[s.channels]));
         }
     }
 }
@@ -282,9 +275,9 @@ fn flex_path<const D: usize>(
         relu,
         &s,
     );
-    let yt = flex_vec(y, dims);
+    let yt = flex_vec(y, &dims);
     let stats =
-        |v: &Vec<f32>| Tensor::<1>::from_primitive::<Flex>(flex_vec(v.clone(), vec![s.channels]));
+        |v: &Vec<f32>| Tensor::<1>::from_primitive::<Flex>(flex_vec(v.clone(), &[s.channels]));
     let (mean_t, var_t) = (stats(&mean), stats(&var));
     let out = match BnBackward
         .prepare::<NoCheckpointing>([xa.node(), ga.node(), ba.node()])

@@ -580,17 +580,15 @@ pub mod reference {
 
 // ------------------------------------------------------------ burn glue
 
-fn flex_f32(t: &FlexTensor) -> Option<FlexTensor> {
+/// A contiguous copy (or view) of `t` when it holds f32, else `None` (then burn's op runs).
+/// Shared with [`super::batchnorm`].
+pub(super) fn flex_f32(t: &FlexTensor) -> Option<FlexTensor> {
     (t.dtype() == DType::F32).then(|| t.to_contiguous())
 }
 
-fn flex_tensor(v: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(v, shape))
-}
-
-fn flex_tensor1(v: Vec<f32>) -> FlexTensor {
-    let n = v.len();
-    FlexTensor::from_data(TensorData::new(v, [n]))
+/// A flex tensor of `shape` owning `v`.
+pub(super) fn flex_vec(v: Vec<f32>, shape: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(v, shape.to_vec()))
 }
 
 fn geom(x: &FlexTensor, w: &FlexTensor, stride: usize, pad: usize) -> Option<Geom> {
@@ -621,7 +619,7 @@ fn run_forward(x: &FlexTensor, w: &FlexTensor, b: &FlexTensor, g: &Geom, relu: b
         g,
         relu,
     );
-    flex_tensor(y, [g.batch, g.cout, g.ho(), g.wo()])
+    flex_vec(y, &[g.batch, g.cout, g.ho(), g.wo()])
 }
 
 #[derive(Debug)]
@@ -643,13 +641,13 @@ impl Backward<Flex, 3> for ConvBackward {
             node_x.is_some(),
         );
         if let (Some(node), Some(dx)) = (node_x, r.x) {
-            grads.register::<Flex>(node.id, flex_tensor(dx, [g.batch, g.cin, g.h, g.w]));
+            grads.register::<Flex>(node.id, flex_vec(dx, &[g.batch, g.cin, g.h, g.w]));
         }
         if let Some(node) = node_w {
-            grads.register::<Flex>(node.id, flex_tensor(r.w, [g.cout, g.cin, g.k, g.k]));
+            grads.register::<Flex>(node.id, flex_vec(r.w, &[g.cout, g.cin, g.k, g.k]));
         }
         if let Some(node) = node_b {
-            grads.register::<Flex>(node.id, flex_tensor1(r.bias));
+            grads.register::<Flex>(node.id, flex_vec(r.bias, &[g.cout]));
         }
     }
 }
