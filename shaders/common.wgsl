@@ -49,7 +49,7 @@ struct Template {      // 48 bytes
     _pad0: u32, _pad1: u32,                        // 40..48 padding
 }
 
-struct SimParams {     // 144 bytes
+struct SimParams {     // 160 bytes
     seed_lo: u32, seed_hi: u32, num_envs: u32, n_objects: u32,
     t_max: u32, tmpl_offset: u32, tmpl_count: u32, resolution: u32,
     move_scale: f32, rot_scale: f32, start_z: f32, grasp_z: f32,
@@ -60,6 +60,30 @@ struct SimParams {     // 144 bytes
     policy: u32, p_down: f32, heur_noise: f32, expert_noise: f32,
     expert_frac: f32, auto_reset: u32, chunk_envs: u32,
     env_base: u32,     // 140: global id of env 0 (keys the random streams)
+    action_frame: u32, // 144: 0 world, 1 gripper (frame of dx, dy)
+    _pad0: u32, _pad1: u32, _pad2: u32, // 148..160 padding
+}
+
+// ---------------------------------------------------------------- action frame (src/sim/model.rs)
+
+// An action's (dx, dy) in world axes (model::to_world).
+fn to_world(phi: f32, dx: f32, dy: f32) -> vec2<f32> {
+    if (P.action_frame == 0u) {
+        return vec2<f32>(dx, dy);
+    }
+    let s = sin(phi);
+    let c = cos(phi);
+    return vec2<f32>(c * dx - s * dy, s * dx + c * dy);
+}
+
+// A world displacement as (dx, dy) of the configured frame (model::from_world).
+fn from_world(phi: f32, wx: f32, wy: f32) -> vec2<f32> {
+    if (P.action_frame == 0u) {
+        return vec2<f32>(wx, wy);
+    }
+    let s = sin(phi);
+    let c = cos(phi);
+    return vec2<f32>(c * wx + s * wy, -s * wx + c * wy);
 }
 
 // ---------------------------------------------------------------- rng (src/rng.rs)

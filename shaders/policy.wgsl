@@ -73,8 +73,10 @@ fn policy_action(env: u32, st: EnvState) -> vec4<f32> {
         let o = objs[env * MAX_OBJECTS + j];
         let nx = draw_normal(key, idx) * P.heur_noise;
         let ny = draw_normal(key, idx + 2u) * P.heur_noise;
-        let ax = clamp((o.x + nx - st.x) / P.move_scale, -1.0, 1.0);
-        let ay = clamp((o.y + ny - st.y) / P.move_scale, -1.0, 1.0);
+        let f = from_world(st.phi, (o.x + nx - st.x) / P.move_scale,
+                           (o.y + ny - st.y) / P.move_scale);
+        let ax = clamp(f.x, -1.0, 1.0);
+        let ay = clamp(f.y, -1.0, 1.0);
         var az = -1.0;
         if (draw_unit(key, idx + 4u) >= P.p_down) {
             az = draw_range(key, idx + 5u, -1.0, 1.0);
@@ -83,8 +85,9 @@ fn policy_action(env: u32, st: EnvState) -> vec4<f32> {
         return vec4<f32>(ax, ay, az, ap);
     }
     let plan = expert_plan(env, st);
-    var ax = (plan.x - st.x) / P.move_scale;
-    var ay = (plan.y - st.y) / P.move_scale;
+    let f = from_world(st.phi, (plan.x - st.x) / P.move_scale, (plan.y - st.y) / P.move_scale);
+    var ax = f.x;
+    var ay = f.y;
     var ap = (plan.z - st.phi) / P.rot_scale;
     if (P.expert_noise > 0.0) {
         ax = ax + draw_normal(key, idx) * P.expert_noise;
@@ -94,8 +97,9 @@ fn policy_action(env: u32, st: EnvState) -> vec4<f32> {
     ax = clamp(ax, -1.0, 1.0);
     ay = clamp(ay, -1.0, 1.0);
     ap = clamp(ap, -1.0, 1.0);
-    let nx = st.x + ax * P.move_scale;
-    let ny = st.y + ay * P.move_scale;
+    let w = to_world(st.phi, ax, ay);
+    let nx = st.x + w.x * P.move_scale;
+    let ny = st.y + w.y * P.move_scale;
     let nphi = st.phi + ap * P.rot_scale;
     let aligned = abs(nx - plan.x) < 0.004 && abs(ny - plan.y) < 0.004 && abs(nphi - plan.z) < 0.03;
     var top = 0.0;

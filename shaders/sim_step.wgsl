@@ -152,8 +152,9 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>) {
     let x0 = st.x;
     let y0 = st.y;
     let phi0 = st.phi;
-    let tx = clamp(x0 + a[0] * P.move_scale, -lim, lim);
-    let ty = clamp(y0 + a[1] * P.move_scale, -lim, lim);
+    let w = to_world(phi0, a[0], a[1]);
+    let tx = clamp(x0 + w.x * P.move_scale, -lim, lim);
+    let ty = clamp(y0 + w.y * P.move_scale, -lim, lim);
     let tphi = clamp(phi0 + a[3] * P.rot_scale, -PI, PI);
     for (var k = 1u; k <= MOVE_SUBSTEPS; k = k + 1u) {
         let f = f32(k) / f32(MOVE_SUBSTEPS);

@@ -211,6 +211,7 @@ impl LearnedPolicy {
         let dev = crate::learner::run::burn_device(ctx)?;
         let dir = crate::learner::run::checkpoint_dir(ckpt);
         let q = crate::learner::qtopt::QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+        q.check_frame(sim.action_frame, &dir)?;
         Ok(LearnedPolicy {
             net: q.online.valid(),
             maxi: q.maxi.clone(),

@@ -25,6 +25,27 @@ pub enum ObjectSet {
     Test,
 }
 
+/// The frame in which an action's dx, dy are read.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionFrame {
+    /// dx, dy along the bin's x and y axes (dql_grasping, whose camera does not turn).
+    World,
+    /// dx along the finger axis (the image's columns), dy across it: the wrist camera turns
+    /// with the gripper, so this frame is the one the image shows (egocentric).
+    Gripper,
+}
+
+impl ActionFrame {
+    /// The `SimParams::action_frame` code.
+    pub fn code(self) -> u32 {
+        match self {
+            ActionFrame::World => 0,
+            ActionFrame::Gripper => 1,
+        }
+    }
+}
+
 /// Simulator and camera constants. Units: metres, radians.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -76,6 +97,9 @@ pub struct SimConfig {
     pub resolution: u32,
     /// Depth is stored as z-depth / depth_max clamped to [0, 1], (0, 10]. Default 1.0.
     pub depth_max: f32,
+    /// Frame of an action's dx, dy: "world" or "gripper" (see [`ActionFrame`]). Default
+    /// "world". A dataset's manifest records it; one written before the key existed is "world".
+    pub action_frame: ActionFrame,
 }
 
 impl Default for SimConfig {
@@ -104,7 +128,35 @@ impl Default for SimConfig {
             fov_deg: 70.0,
             resolution: 64,
             depth_max: 1.0,
+            action_frame: ActionFrame::World,
         }
+    }
+}
+
+/// The `[sim]` table recorded in a dataset spec or a run's `run.json`. A spec written before
+/// `action_frame` existed was collected in the world frame, so a missing key reads as
+/// "world" whatever today's default is.
+pub fn sim_from_spec(v: &serde_json::Value) -> std::result::Result<SimConfig, String> {
+    let mut v = v.clone();
+    if let Some(m) = v.as_object_mut() {
+        m.entry("action_frame")
+            .or_insert_with(|| serde_json::Value::from("world"));
+    }
+    serde_json::from_value(v).map_err(|e| e.to_string())
+}
+
+/// A TOML error as one line that shows where: "line 2, `action_frame = "camera"`: unknown
+/// variant ...". The line holds the key, so a bad value is named even where serde's message
+/// names only the value.
+pub fn toml_message(text: &str, e: &toml::de::Error) -> String {
+    match e.span() {
+        Some(sp) => {
+            let start = sp.start.min(text.len());
+            let line_no = text[..start].matches('\n').count() + 1;
+            let line = text.lines().nth(line_no - 1).unwrap_or("").trim();
+            format!("line {line_no}, `{line}`: {}", e.message())
+        }
+        None => e.message().to_string(),
     }
 }
 
@@ -256,10 +308,7 @@ impl FileConfig {
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
         let cfg: FileConfig = toml::from_str(text).map_err(|e| Error::Config {
             path: path.to_path_buf(),
-            message: e.message().to_string()
-                + &e.span()
-                    .map(|s| format!(" (at byte {})", s.start))
-                    .unwrap_or_default(),
+            message: toml_message(text, &e),
         })?;
         cfg.sim.validate()?;
         cfg.policy.validate()?;
@@ -294,6 +343,30 @@ mod tests {
             s.contains("sim.resolution") && s.contains("16..=256"),
             "{s}"
         );
+    }
+
+    #[test]
+    fn action_frame_is_checked_and_old_specs_read_as_world() {
+        let c = FileConfig::parse("[sim]\naction_frame = \"gripper\"\n", Path::new("x")).unwrap();
+        assert_eq!(c.sim.action_frame, ActionFrame::Gripper);
+        let e = FileConfig::parse("[sim]\naction_frame = \"camera\"\n", Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("action_frame") && e.contains("world") && e.contains("gripper"),
+            "{e}"
+        );
+        let mut v = serde_json::to_value(SimConfig {
+            action_frame: ActionFrame::Gripper,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(
+            sim_from_spec(&v).unwrap().action_frame,
+            ActionFrame::Gripper
+        );
+        v.as_object_mut().unwrap().remove("action_frame");
+        assert_eq!(sim_from_spec(&v).unwrap().action_frame, ActionFrame::World);
     }
 
     #[test]

@@ -6,7 +6,7 @@ use grasplab::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
 use grasplab::collect::{
     ActionSource, CollectOpts, CollectSpec, LearnedPolicy, collect_with, merge, parse_shard,
 };
-use grasplab::config::{FileConfig, ObjectSet, Scene, SimConfig};
+use grasplab::config::{ActionFrame, FileConfig, ObjectSet, Scene, SimConfig};
 use grasplab::dataset::{DatasetReader, Stats, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
@@ -73,6 +73,9 @@ struct SimFlags {
     /// Image side in pixels, 16..=256 (overrides sim.resolution).
     #[arg(long)]
     resolution: Option<u32>,
+    /// Frame of an action's dx, dy: world or gripper (overrides sim.action_frame).
+    #[arg(long, value_enum)]
+    action_frame: Option<ActionFrame>,
     /// Root seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -310,6 +313,9 @@ fn load_config(g: &Global, f: &SimFlags) -> Result<FileConfig> {
     }
     if let Some(r) = f.resolution {
         cfg.sim.resolution = r;
+    }
+    if let Some(a) = f.action_frame {
+        cfg.sim.action_frame = a;
     }
     cfg.sim.validate()?;
     Ok(cfg)
@@ -721,9 +727,11 @@ fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
                 path: rj.clone(),
                 message: e.to_string(),
             })?;
-            serde_json::from_value(v["dataset_spec"]["sim"].clone()).map_err(|e| Error::Config {
-                path: rj.clone(),
-                message: e.to_string(),
+            grasplab::config::sim_from_spec(&v["dataset_spec"]["sim"]).map_err(|e| {
+                Error::Config {
+                    path: rj.clone(),
+                    message: e,
+                }
             })?
         }
         Err(_) => SimConfig::default(),
@@ -736,6 +744,9 @@ fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
     }
     if let Some(r) = f.resolution {
         sim.resolution = r;
+    }
+    if let Some(a) = f.action_frame {
+        sim.action_frame = a;
     }
     sim.validate()?;
     Ok(sim)
@@ -810,6 +821,7 @@ fn do_pso_grid(
     let dev = burn_device(ctx)?;
     let dir = checkpoint_dir(ckpt);
     let mut q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+    q.check_frame(sim.action_frame, &dir)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(99);
     let b = data.sample(states, &mut rng).to_tensors(&dev);
     let net = q.online.valid();
@@ -1133,6 +1145,7 @@ fn run(cli: Cli) -> Result<()> {
             let dev = burn_device(&ctx)?;
             let dir = checkpoint_dir(&checkpoint);
             let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+            q.check_frame(sim.action_frame, &dir)?;
             let (frames, ts, used) = trajectory_states(&data, &steps, sim.t_max as f32);
             let res = sim.resolution as usize;
             let n = used.len();
@@ -1238,6 +1251,7 @@ fn run(cli: Cli) -> Result<()> {
                 scene: None,
                 objects: None,
                 resolution: None,
+                action_frame: None,
                 seed,
             };
             let cfg = load_config(g, &flags)?;

@@ -7,7 +7,7 @@ use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use grasplab::collect::{CollectOpts, CollectSpec, collect};
-use grasplab::config::{Scene, SimConfig};
+use grasplab::config::{ActionFrame, Scene, SimConfig};
 use grasplab::dataset::DatasetReader;
 use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
 use grasplab::learner::qnet::QNetConfig;
@@ -180,6 +180,25 @@ fn lagrange_cql_moves_alpha_toward_its_target_and_resumes_it() {
     f.train.cql_alpha_lr = 0.0;
     let e = f.validate().unwrap_err().to_string();
     assert!(e.contains("train.cql_alpha_lr"), "{e}");
+}
+
+#[test]
+fn checkpoint_records_the_action_frame_and_loaders_check_it() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut q = QtOpt::new(small_file(MaximizerKind::Pso, 0.5, 16), 16, 15, &d).unwrap();
+    assert_eq!(q.action_frame, ActionFrame::World);
+    q.action_frame = ActionFrame::Gripper;
+    let dir = tmp.path().join("ck");
+    q.save(&dir).unwrap();
+    let q2 = QtOpt::load(&dir, 16, 15, &d).unwrap();
+    assert_eq!(q2.action_frame, ActionFrame::Gripper);
+    assert!(q2.check_frame(ActionFrame::Gripper, &dir).is_ok());
+    let e = q2
+        .check_frame(ActionFrame::World, &dir)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("Gripper") && e.contains("World"), "{e}");
 }
 
 fn tiny_dataset(dir: &Path, trajectories: u64) -> DatasetReader {

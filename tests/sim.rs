@@ -4,7 +4,7 @@
 //! GPU tests need a wgpu adapter (CI installs Mesa's lavapipe). Without one they fail,
 //! unless GRASPLAB_SKIP_GPU=1 is set, in which case they return early and say so.
 
-use grasplab::config::{Scene, SimConfig};
+use grasplab::config::{ActionFrame, Scene, SimConfig};
 use grasplab::gpu::GpuContext;
 use grasplab::sim::cpu::CpuSim;
 use grasplab::sim::gpu::GpuSim;
@@ -225,6 +225,68 @@ fn clamping_and_nonfinite_actions() {
     assert_eq!(st2.x, 0.0);
 }
 
+fn gripper_setup(scene: Scene, policy: PolicyKind, seed: u64, res: u32) -> SimSetup {
+    let mut s = setup(scene, policy, seed, res);
+    s.sim.action_frame = ActionFrame::Gripper;
+    s
+}
+
+#[test]
+fn gripper_frame_moves_along_the_finger_axis() {
+    let s = gripper_setup(Scene::Single, PolicyKind::Random, 0, 16);
+    let p = s.params(1);
+    assert_eq!(p.action_frame, 1);
+    let objs = [far_object()];
+    // yawed a quarter turn: dx runs along world +y, dy along world -x
+    let mut st = start_state(&p);
+    st.phi = 0.5 * std::f32::consts::PI;
+    model::step_env(&p, 0, &mut st, &objs, [1.0, 0.0, 0.0, 0.0]);
+    assert!(
+        st.x.abs() < 1e-6 && (st.y - p.move_scale).abs() < 1e-6,
+        "{st:?}"
+    );
+    let mut st = start_state(&p);
+    st.phi = 0.5 * std::f32::consts::PI;
+    model::step_env(&p, 0, &mut st, &objs, [0.0, 0.5, 0.0, 0.0]);
+    assert!(
+        (st.x + 0.5 * p.move_scale).abs() < 1e-6 && st.y.abs() < 1e-6,
+        "{st:?}"
+    );
+    // at phi = 0 both frames agree, and the world frame ignores phi
+    let mut st = start_state(&p);
+    model::step_env(&p, 0, &mut st, &objs, [0.3, -0.2, 0.0, 0.0]);
+    assert!((st.x - 0.3 * p.move_scale).abs() < 1e-6 && (st.y + 0.2 * p.move_scale).abs() < 1e-6);
+    let w = setup(Scene::Single, PolicyKind::Random, 0, 16).params(1);
+    let mut st = start_state(&w);
+    st.phi = 0.5 * std::f32::consts::PI;
+    model::step_env(&w, 0, &mut st, &objs, [1.0, 0.0, 0.0, 0.0]);
+    assert!((st.x - w.move_scale).abs() < 1e-6 && st.y.abs() < 1e-6);
+    // from_world inverts to_world
+    for phi in [-2.9f32, -0.7, 0.0, 0.4, 1.9, 3.1] {
+        let (gx, gy) = model::from_world(&p, phi, 0.37, -0.81);
+        let (wx, wy) = model::to_world(&p, phi, gx, gy);
+        assert!((wx - 0.37).abs() < 1e-6 && (wy + 0.81).abs() < 1e-6);
+    }
+}
+
+/// The expert plans in world coordinates and converts its move into the frame; it must grasp
+/// as well in either frame (its moves differ only where a clamp to [-1, 1] cuts them).
+#[test]
+fn expert_grasps_in_both_frames() {
+    let n = 400;
+    let rate = |s: &SimSetup| {
+        let st = run_outcomes_cpu(s, n);
+        st.iter().map(|e| e.succ_count).sum::<u32>() as f64 / n as f64
+    };
+    let w = rate(&setup(Scene::Single, PolicyKind::Expert, 5, 16));
+    let g = rate(&gripper_setup(Scene::Single, PolicyKind::Expert, 5, 16));
+    assert!(w > 0.8 && g > 0.8, "expert success: world {w}, gripper {g}");
+    assert!(
+        (w - g).abs() < 0.08,
+        "expert success: world {w}, gripper {g}"
+    );
+}
+
 #[test]
 fn descent_stops_on_objects_and_floor() {
     let s = setup(Scene::Single, PolicyKind::Random, 0, 16);
@@ -366,6 +428,34 @@ fn cpu_gpu_episode_outcomes_match_on_2000_episodes() {
     assert_eq!(total, 2000);
     assert!(
         same as f64 >= 0.999 * total as f64,
+        "{same} of {total} episodes identical"
+    );
+}
+
+#[test]
+fn cpu_gpu_episode_outcomes_match_in_the_gripper_frame() {
+    let Some(c) = ctx() else { return };
+    let mut same = 0usize;
+    let mut total = 0usize;
+    for (scene, policy, n) in [
+        (Scene::Single, PolicyKind::Random, 333u32),
+        (Scene::Multi, PolicyKind::Random, 197),
+        (Scene::Single, PolicyKind::Expert, 301),
+        (Scene::Multi, PolicyKind::Expert, 169),
+    ] {
+        let s = gripper_setup(scene, policy, 23, 16);
+        let a = run_outcomes_cpu(&s, n);
+        let b = run_outcomes_gpu(&c, &s, n);
+        for (x, y) in a.iter().zip(&b) {
+            total += 1;
+            if x.succ_count == y.succ_count && x.len_sum == y.len_sum && x.ep_count == y.ep_count {
+                same += 1;
+            }
+        }
+    }
+    assert_eq!(total, 1000);
+    assert!(
+        same as f64 >= 0.995 * total as f64,
         "{same} of {total} episodes identical"
     );
 }

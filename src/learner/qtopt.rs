@@ -22,6 +22,7 @@
 
 use super::maximizer::{CemConfig, Maximizer, MaximizerKind, PsoConfig};
 use super::qnet::{QNet, QNetConfig};
+use crate::config::ActionFrame;
 use crate::dataset::{Batch, BatchTensors, DatasetReader};
 use crate::error::{Error, Result};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
@@ -160,7 +161,7 @@ impl TrainFile {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let f: TrainFile = toml::from_str(&text).map_err(|e| Error::Config {
             path: path.to_path_buf(),
-            message: e.message().to_string(),
+            message: crate::config::toml_message(&text, &e),
         })?;
         f.validate()?;
         Ok(f)
@@ -451,6 +452,9 @@ pub struct QtOpt {
     pub resolution: usize,
     /// ln alpha of the CQL term: fixed at ln `cql_alpha`, or adapted (`cql_target_gap`).
     pub log_alpha: f32,
+    /// Frame of the actions the network was trained on (`sim.action_frame` of the data);
+    /// saved in the checkpoint and checked by every loader that acts in a simulator.
+    pub action_frame: ActionFrame,
 }
 
 /// The CQL(H) gap on logits: mean over the batch of
@@ -522,6 +526,7 @@ impl QtOpt {
             dev: dev.clone(),
             iteration: 0,
             log_alpha,
+            action_frame: ActionFrame::World,
             t_max: t_max as f32,
             resolution,
         })
@@ -760,6 +765,7 @@ impl QtOpt {
         let state = serde_json::json!({
             "iteration": self.iteration,
             "log_alpha": self.log_alpha,
+            "action_frame": self.action_frame,
             "config": self.file,
         });
         crate::io::write_atomic(
@@ -806,7 +812,29 @@ impl QtOpt {
         if let Some(la) = v["log_alpha"].as_f64() {
             q.log_alpha = la as f32;
         }
+        // checkpoints written before the key existed were trained on world-frame data
+        if !v["action_frame"].is_null() {
+            q.action_frame =
+                serde_json::from_value(v["action_frame"].clone()).map_err(|e| Error::Config {
+                    path: sp.clone(),
+                    message: format!("action_frame: {e}"),
+                })?;
+        }
         Ok(q)
+    }
+
+    /// Refuse to act in a simulator whose action frame differs from the training data's.
+    pub fn check_frame(&self, frame: ActionFrame, ckpt: &Path) -> Result<()> {
+        if self.action_frame == frame {
+            return Ok(());
+        }
+        Err(Error::Other(format!(
+            "{}: the network was trained on {:?}-frame actions but sim.action_frame is {:?}; \
+             collect and evaluate in the frame of the training data",
+            ckpt.display(),
+            self.action_frame,
+            frame
+        )))
     }
 }
 

@@ -59,7 +59,7 @@ pub fn device_name(ctx: &Option<Arc<GpuContext>>) -> String {
 
 /// The simulator settings a dataset was collected with.
 pub fn dataset_sim(data: &DatasetReader) -> Result<SimConfig> {
-    serde_json::from_value(data.manifest.spec["sim"].clone()).map_err(|e| Error::Config {
+    crate::config::sim_from_spec(&data.manifest.spec["sim"]).map_err(|e| Error::Config {
         path: data.dir.join(crate::dataset::MANIFEST),
         message: format!("spec.sim: {e}"),
     })
@@ -218,9 +218,13 @@ pub fn train(
     }
     ensure_dir(out)?;
     let mut q = if resuming {
-        QtOpt::load(&ckpt, sim.resolution as usize, sim.t_max, &dev)?
+        let q = QtOpt::load(&ckpt, sim.resolution as usize, sim.t_max, &dev)?;
+        q.check_frame(sim.action_frame, &ckpt)?;
+        q
     } else {
-        QtOpt::new(file.clone(), sim.resolution as usize, sim.t_max, &dev)?
+        let mut q = QtOpt::new(file.clone(), sim.resolution as usize, sim.t_max, &dev)?;
+        q.action_frame = sim.action_frame;
+        q
     };
     // a resumed run may be extended (more iterations); everything else must match
     let mut same = q.file.clone();
@@ -433,5 +437,6 @@ pub fn eval_checkpoint(
     let dev = burn_device(&ctx)?;
     let dir = checkpoint_dir(ckpt);
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+    q.check_frame(sim.action_frame, &dir)?;
     eval_point(&q, sim, objects, episodes, seed, &ctx)
 }

@@ -165,6 +165,8 @@ impl SimSetup {
             auto_reset: self.auto_reset as u32,
             chunk_envs: num_envs,
             env_base: self.env_base,
+            action_frame: c.action_frame.code(),
+            ..Default::default()
         }
     }
 

@@ -224,6 +224,27 @@ pub fn grasp_success(p: &SimParams, st: &EnvState, objs: &[Object], slip_u: f32)
     held && slip_u >= p.slip_prob
 }
 
+/// An action's (dx, dy) in world axes: itself in the world frame; in the gripper frame dx
+/// runs along the finger axis (cos phi, sin phi), the image's columns, and dy across it
+/// (-sin phi, cos phi).
+pub fn to_world(p: &SimParams, phi: f32, dx: f32, dy: f32) -> (f32, f32) {
+    if p.action_frame == 0 {
+        return (dx, dy);
+    }
+    let (s, c) = phi.sin_cos();
+    (c * dx - s * dy, s * dx + c * dy)
+}
+
+/// The inverse of [`to_world`]: a world displacement (in action units) as (dx, dy) of the
+/// configured frame.
+pub fn from_world(p: &SimParams, phi: f32, wx: f32, wy: f32) -> (f32, f32) {
+    if p.action_frame == 0 {
+        return (wx, wy);
+    }
+    let (s, c) = phi.sin_cos();
+    (c * wx + s * wy, -s * wx + c * wy)
+}
+
 /// Apply one action to one env. Returns what happened; a finished env is left alone.
 pub fn step_env(
     p: &SimParams,
@@ -258,8 +279,9 @@ pub fn step_env(
     let x0 = st.x;
     let y0 = st.y;
     let phi0 = st.phi;
-    let tx = clampf(x0 + a[0] * p.move_scale, -lim, lim);
-    let ty = clampf(y0 + a[1] * p.move_scale, -lim, lim);
+    let (wx, wy) = to_world(p, phi0, a[0], a[1]);
+    let tx = clampf(x0 + wx * p.move_scale, -lim, lim);
+    let ty = clampf(y0 + wy * p.move_scale, -lim, lim);
     let tphi = clampf(phi0 + a[3] * p.rot_scale, -PI, PI);
     for k in 1..=MOVE_SUBSTEPS {
         let f = k as f32 / MOVE_SUBSTEPS as f32;
@@ -660,8 +682,14 @@ pub fn policy_action(p: &SimParams, env: u32, st: &EnvState, objs: &[Object]) ->
         let o = &objs[j];
         let nx = draw_normal(key, idx) * p.heur_noise;
         let ny = draw_normal(key, idx + 2) * p.heur_noise;
-        let ax = clampf((o.x + nx - st.x) / p.move_scale, -1.0, 1.0);
-        let ay = clampf((o.y + ny - st.y) / p.move_scale, -1.0, 1.0);
+        let (fx, fy) = from_world(
+            p,
+            st.phi,
+            (o.x + nx - st.x) / p.move_scale,
+            (o.y + ny - st.y) / p.move_scale,
+        );
+        let ax = clampf(fx, -1.0, 1.0);
+        let ay = clampf(fy, -1.0, 1.0);
         let az = if draw_unit(key, idx + 4) < p.p_down {
             -1.0
         } else {
@@ -672,8 +700,12 @@ pub fn policy_action(p: &SimParams, env: u32, st: &EnvState, objs: &[Object]) ->
     }
     // expert
     let (tx, ty, tphi) = expert_plan(p, st, objs);
-    let mut ax = (tx - st.x) / p.move_scale;
-    let mut ay = (ty - st.y) / p.move_scale;
+    let (mut ax, mut ay) = from_world(
+        p,
+        st.phi,
+        (tx - st.x) / p.move_scale,
+        (ty - st.y) / p.move_scale,
+    );
     let mut ap = (tphi - st.phi) / p.rot_scale;
     if p.expert_noise > 0.0 {
         ax += draw_normal(key, idx) * p.expert_noise;
@@ -683,8 +715,9 @@ pub fn policy_action(p: &SimParams, env: u32, st: &EnvState, objs: &[Object]) ->
     ax = clampf(ax, -1.0, 1.0);
     ay = clampf(ay, -1.0, 1.0);
     ap = clampf(ap, -1.0, 1.0);
-    let nx = st.x + ax * p.move_scale;
-    let ny = st.y + ay * p.move_scale;
+    let (wx, wy) = to_world(p, st.phi, ax, ay);
+    let nx = st.x + wx * p.move_scale;
+    let ny = st.y + wy * p.move_scale;
     let nphi = st.phi + ap * p.rot_scale;
     let aligned = (nx - tx).abs() < 0.004 && (ny - ty).abs() < 0.004 && (nphi - tphi).abs() < 0.03;
     let mut top = 0.0f32;

@@ -114,7 +114,7 @@ pub struct Template {
     pub _pad1: u32,
 }
 
-/// The uniform block of every simulator kernel. 144 bytes (9 rows of 16).
+/// The uniform block of every simulator kernel. 160 bytes (10 rows of 16).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct SimParams {
@@ -173,10 +173,17 @@ pub struct SimParams {
     pub chunk_envs: u32,
     /// Global id of env 0 of this batch: random streams are keyed by env_base + env. Offset 140.
     pub env_base: u32,
+    // row 9
+    /// Frame of dx, dy: 0 world, 1 gripper (`ActionFrame::code`). Offset 144.
+    pub action_frame: u32,
+    /// Padding to 160 bytes (16-byte multiple). Offsets 148..160.
+    pub _pad0: u32,
+    pub _pad1: u32,
+    pub _pad2: u32,
 }
 
 const _: () = assert!(std::mem::size_of::<EnvState>() == 48);
 const _: () = assert!(std::mem::size_of::<StepInfo>() == 32);
 const _: () = assert!(std::mem::size_of::<Object>() == 48);
 const _: () = assert!(std::mem::size_of::<Template>() == 48);
-const _: () = assert!(std::mem::size_of::<SimParams>() == 144);
+const _: () = assert!(std::mem::size_of::<SimParams>() == 160);
