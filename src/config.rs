@@ -176,7 +176,7 @@ fn check_range_f(key: &str, v: f32, lo: f32, hi: f32, lo_open: bool, hi_open: bo
     }
 }
 
-fn check_range_u(key: &str, v: u32, lo: u32, hi: u32) -> Result<()> {
+pub fn check_range_u(key: &str, v: u32, lo: u32, hi: u32) -> Result<()> {
     if (lo..=hi).contains(&v) {
         Ok(())
     } else {

@@ -11,6 +11,7 @@ use grasplab::dataset::{DatasetReader, Stats, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
 use grasplab::io::{ensure_dir, obs_grid, write_atomic, write_png};
+use grasplab::learner::diagnose::{Actor, DiagnoseOpts, diagnose};
 use grasplab::learner::eval::act;
 use grasplab::learner::maximizer::{Maximizer, MaximizerKind};
 use grasplab::learner::qtopt::{QtOpt, TrainFile};
@@ -183,6 +184,33 @@ enum Cmd {
         sim: SimFlags,
         #[arg(long, default_value_t = 1000)]
         episodes: u32,
+    },
+    /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
+    /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
+    /// greedy behaviour statistics and an episode dump (OUT/episodes.jsonl).
+    Diagnose {
+        /// A run directory or a checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Dataset for the calibration; best one the network did not train on.
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Dataset trajectories for the calibration, 1..=100000.
+        #[arg(long, default_value_t = 500)]
+        trajectories: usize,
+        /// Evaluation episodes (CPU reference simulator), 1..=65536.
+        #[arg(long, default_value_t = 100)]
+        episodes: u32,
+        /// Object set of the evaluation episodes.
+        #[arg(long, value_enum, default_value_t = ObjectSet::Train)]
+        objects: ObjectSet,
+        /// Policy that drives the episodes (all three are scored at every state).
+        #[arg(long, value_enum, default_value_t = Actor::Greedy)]
+        actor: Actor,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
     /// Q-value heatmaps over (dx, dy) for steps of a dataset trajectory (paper Figs. 10-11).
     Heatmap {
@@ -1118,6 +1146,31 @@ fn run(cli: Cli) -> Result<()> {
                     p.mean_length
                 ),
             );
+            Ok(())
+        }
+        Cmd::Diagnose {
+            checkpoint,
+            dataset,
+            out,
+            trajectories,
+            episodes,
+            objects,
+            actor,
+            seed,
+        } => {
+            let ctx = context(g)?;
+            let opts = DiagnoseOpts {
+                checkpoint,
+                dataset,
+                out,
+                trajectories,
+                episodes,
+                objects,
+                actor,
+                seed,
+            };
+            let r = diagnose(&opts, &ctx)?;
+            emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
             Ok(())
         }
         Cmd::Heatmap {

@@ -477,6 +477,63 @@ fn train_eval_bench_and_pso_grid_smoke() {
         "--json",
     ]);
     assert_eq!(g["rows"].as_array().unwrap().len(), 18);
+    // diagnostics: calibration on the training data (flagged), three actions scored per state
+    let out = dir.path().join("diag");
+    let o = out.to_str().unwrap();
+    let x = ok_json(&[
+        "diagnose",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--dataset",
+        d,
+        "--out",
+        o,
+        "--trajectories",
+        "10",
+        "--episodes",
+        "7",
+        "--json",
+    ]);
+    assert_eq!(x["calibration"]["trajectories"], 10);
+    assert_eq!(x["calibration"]["held_out"], false, "the run's own dataset");
+    let rows = x["calibration"]["by_timestep"].as_array().unwrap();
+    assert_eq!(rows[0]["n"], 10, "every trajectory has a step 0");
+    let b = &x["behaviour"];
+    assert_eq!(b["episodes"], 7);
+    let hist: u64 = b["abs_phi_at_close_hist"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(hist, 7, "every episode closes once");
+    let q = x["action_values"]["q_expert"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&q));
+    let dump = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    assert_eq!(dump.lines().count(), 7);
+    let ep: serde_json::Value = serde_json::from_str(dump.lines().next().unwrap()).unwrap();
+    let steps = ep["steps"].as_array().unwrap();
+    assert_eq!(steps.len() as u64, ep["close"]["length"].as_u64().unwrap());
+    assert_eq!(ep["objects"].as_array().unwrap().len(), 1);
+    assert!(out.join("calibration.png").exists());
+    fails_with(
+        &[
+            "diagnose",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--dataset",
+            d,
+            "--out",
+            o,
+            "--episodes",
+            "0",
+        ],
+        &["episodes", "1..=65536"],
+    );
     let a = ok_json(&[
         "bench",
         "act",

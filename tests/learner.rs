@@ -413,3 +413,36 @@ fn short_training_ranks_successful_actions_above_failed_ones() {
         "Q(successful final actions) {qs} vs Q(failed) {qf}"
     );
 }
+
+/// Overfit one batch: 256 fixed transitions, no CQL, gamma = 0, so the target is the reward
+/// itself (y in {0, 1}, entropy 0): the Bellman BCE must fall from about ln 2 to near the
+/// entropy of y. A learner that cannot do this has a bug in its loss, gradients or optimizer.
+#[test]
+fn overfits_one_batch_to_the_entropy_of_its_targets() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 60);
+    let mut f = small_file(MaximizerKind::Pso, 0.0, 256);
+    f.train.gamma = 0.0;
+    let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+    let b = q.sample(&data);
+    let rewards: Vec<f32> = b.reward.clone().into_data().try_into_vec().unwrap();
+    let positives = rewards.iter().filter(|&&r| r > 0.5).count();
+    assert!(
+        positives > 0 && positives < 256,
+        "{positives} rewarded transitions"
+    );
+    let first = q.step(&b).bellman_loss;
+    let mut last = first;
+    for _ in 0..250 {
+        last = q.step(&b).bellman_loss;
+    }
+    assert!(
+        (first - std::f32::consts::LN_2).abs() < 0.15,
+        "initial BCE {first}"
+    );
+    assert!(
+        last < 0.05,
+        "BCE after 251 steps on one batch: {first} -> {last}"
+    );
+}

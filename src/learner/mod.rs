@@ -4,6 +4,7 @@
 pub mod batchnorm;
 pub mod bench;
 pub mod conv;
+pub mod diagnose;
 pub mod eval;
 pub mod heatmap;
 pub mod maximizer;

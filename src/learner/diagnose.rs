@@ -1,0 +1,670 @@
+//! `grasplab diagnose`: why a Q-learner acts as it does, measured on a checkpoint.
+//!
+//! 1. **Q calibration** on whole trajectories of a dataset (pass one the network did not train
+//!    on, e.g. `collect --seed 1`): predicted Q(s_t, a_t) against the Monte-Carlo return
+//!    gamma^(T-1-t) * success, by timestep t, and the terminal-step AUC (success vs failure).
+//! 2. **Action values on evaluation states**: the greedy policy (or another actor) runs in
+//!    the CPU reference simulator on the evaluation scenes; at every state the network scores
+//!    the privileged expert's action, the dataset's behaviour policy's and the maximiser's.
+//!    Q(expert) > Q(greedy) means the search fails; Q(greedy) > Q(expert) while the greedy
+//!    policy fails means Q is wrong.
+//! 3. **Greedy behaviour**: success, mean episode length, timeout rate, mean dz and |dphi|,
+//!    and |phi| at closing (histogram).
+//! 4. **Episode dump** (`episodes.jsonl`): per episode the scene (each object's kind, sizes,
+//!    pose), the gripper pose and the three Q values at each step, the pose at closing and
+//!    the outcome, so that a person or another simulator can replay and check the grasps.
+//!
+//! Outputs in `--out`: `diagnose.json` (the report), `calibration.png`, `episodes.jsonl`.
+
+use super::qnet::QNet;
+use super::qtopt::QtOpt;
+use super::run::{EVAL_ENV_BASE, burn_device, checkpoint_dir, dataset_sim};
+use crate::config::ObjectSet;
+use crate::dataset::DatasetReader;
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::io::{ensure_dir, write_atomic};
+use crate::sim::cpu::CpuSim;
+use crate::sim::model::{self, POLICY_EXPERT};
+use crate::sim::{OBJ_SLOTS, Object, PolicyKind, SimSetup};
+use burn::module::Module;
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::Serialize;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// Which policy drives the diagnostic episodes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Actor {
+    /// The checkpoint's greedy policy (maximiser over Q).
+    Greedy,
+    /// The dataset's behaviour policy.
+    Behaviour,
+    /// The privileged expert planner.
+    Expert,
+}
+
+#[derive(Clone, Debug)]
+pub struct DiagnoseOpts {
+    pub checkpoint: PathBuf,
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    /// Dataset trajectories for the calibration, 1..=100,000.
+    pub trajectories: usize,
+    /// Evaluation episodes, 1..=65,536.
+    pub episodes: u32,
+    pub objects: ObjectSet,
+    pub actor: Actor,
+    pub seed: u64,
+}
+
+/// One timestep row of the calibration table.
+#[derive(Clone, Debug, Serialize)]
+pub struct CalibrationRow {
+    pub t: u32,
+    pub n: u64,
+    /// Mean predicted Q(s_t, a_t).
+    pub mean_q: f64,
+    /// Mean Monte-Carlo return gamma^(T-1-t) * success.
+    pub mean_return: f64,
+    /// Mean squared error of Q against the return.
+    pub mse: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Calibration {
+    pub trajectories: u64,
+    pub transitions: u64,
+    /// True when the dataset is not the one the checkpoint trained on (run.json's).
+    pub held_out: bool,
+    pub gamma: f32,
+    pub by_timestep: Vec<CalibrationRow>,
+    pub mean_q: f64,
+    pub mean_return: f64,
+    pub mse: f64,
+    /// Area under the ROC curve of Q at the final step, successes against failures;
+    /// null when one class is empty.
+    pub terminal_auc: Option<f64>,
+    pub terminal_successes: u64,
+    pub terminal_failures: u64,
+}
+
+/// Mean Q (probability) of three actions on the same evaluation states.
+#[derive(Clone, Debug, Serialize)]
+pub struct ActionValues {
+    pub states: u64,
+    pub q_expert: f64,
+    pub q_behaviour: f64,
+    pub q_greedy: f64,
+    /// Fraction of states where the expert's action scores above the maximiser's pick: the
+    /// search missed a better action that exists.
+    pub expert_above_greedy: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Behaviour {
+    pub actor: Actor,
+    pub episodes: u64,
+    pub successes: u64,
+    pub gsr: f64,
+    pub mean_length: f64,
+    /// Episodes that reached t_max without descending to the closing height.
+    pub timeout_rate: f64,
+    /// Mean dz and |dphi| of the actions taken (in [-1, 1] units).
+    pub mean_dz: f64,
+    pub mean_abs_dphi: f64,
+    pub mean_abs_phi_at_close: f64,
+    /// |phi| at closing in 8 bins of pi/8 over [0, pi].
+    pub abs_phi_at_close_hist: Vec<u64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DiagnoseReport {
+    pub command: &'static str,
+    pub checkpoint: String,
+    pub dataset: String,
+    pub iteration: u64,
+    pub objects: ObjectSet,
+    pub calibration: Calibration,
+    pub action_values: ActionValues,
+    pub behaviour: Behaviour,
+    pub files: Vec<String>,
+}
+
+impl fmt::Display for DiagnoseReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let c = &self.calibration;
+        writeln!(
+            f,
+            "checkpoint {} (iteration {}), dataset {}{}",
+            self.checkpoint,
+            self.iteration,
+            self.dataset,
+            if c.held_out {
+                ""
+            } else {
+                " (the training data: not held out)"
+            }
+        )?;
+        writeln!(
+            f,
+            "Q calibration on {} trajectories ({} transitions): mean Q {:.3} vs MC return {:.3}, MSE {:.4}",
+            c.trajectories, c.transitions, c.mean_q, c.mean_return, c.mse
+        )?;
+        writeln!(f, "   t      n   mean Q   return")?;
+        for r in &c.by_timestep {
+            writeln!(
+                f,
+                "  {:2} {:6}   {:.3}    {:.3}",
+                r.t, r.n, r.mean_q, r.mean_return
+            )?;
+        }
+        match c.terminal_auc {
+            Some(a) => writeln!(
+                f,
+                "terminal AUC {a:.3} ({} successes, {} failures)",
+                c.terminal_successes, c.terminal_failures
+            )?,
+            None => writeln!(f, "terminal AUC: n/a (one class is empty)")?,
+        }
+        let a = &self.action_values;
+        writeln!(
+            f,
+            "on {} evaluation states ({:?} objects): Q(expert) {:.3}, Q(behaviour) {:.3}, Q(greedy) {:.3}; expert above greedy in {:.0}%",
+            a.states,
+            self.objects,
+            a.q_expert,
+            a.q_behaviour,
+            a.q_greedy,
+            100.0 * a.expert_above_greedy
+        )?;
+        let b = &self.behaviour;
+        writeln!(
+            f,
+            "{:?} episodes: GSR {:.3} ({}/{}), mean length {:.2}, timeouts {:.0}%, mean dz {:.3}, mean |dphi| {:.3}, mean |phi| at closing {:.3}",
+            b.actor,
+            b.gsr,
+            b.successes,
+            b.episodes,
+            b.mean_length,
+            100.0 * b.timeout_rate,
+            b.mean_dz,
+            b.mean_abs_dphi,
+            b.mean_abs_phi_at_close
+        )?;
+        write!(f, "files: {}", self.files.join(", "))
+    }
+}
+
+/// Area under the ROC curve (Mann-Whitney U / (n+ n-)), ties counted one half.
+pub fn auc(pos: &[f64], neg: &[f64]) -> Option<f64> {
+    if pos.is_empty() || neg.is_empty() {
+        return None;
+    }
+    let mut all: Vec<(f64, bool)> = pos
+        .iter()
+        .map(|&v| (v, true))
+        .chain(neg.iter().map(|&v| (v, false)))
+        .collect();
+    all.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // average ranks over ties
+    let mut rank_sum_pos = 0.0;
+    let mut i = 0;
+    while i < all.len() {
+        let mut j = i;
+        while j + 1 < all.len() && all[j + 1].0 == all[i].0 {
+            j += 1;
+        }
+        let r = 0.5 * ((i + 1) + (j + 1)) as f64;
+        rank_sum_pos += r * all[i..=j].iter().filter(|x| x.1).count() as f64;
+        i = j + 1;
+    }
+    let (np, nn) = (pos.len() as f64, neg.len() as f64);
+    Some((rank_sum_pos - np * (np + 1.0) / 2.0) / (np * nn))
+}
+
+fn to_vec(t: Tensor<1>) -> Result<Vec<f32>> {
+    t.into_data()
+        .try_into_vec::<f32>()
+        .map_err(|e| Error::Other(format!("{e:?}")))
+}
+
+/// Q calibration on `k` whole trajectories drawn (seeded) from `data`.
+fn calibration(
+    net: &QNet,
+    data: &DatasetReader,
+    k: usize,
+    gamma: f32,
+    t_max: u32,
+    seed: u64,
+    dev: &Device,
+) -> Result<Calibration> {
+    use rand::SeedableRng;
+    use rand::seq::SliceRandom;
+    let trajs = data.trajectories(); // (id, len, success), in transition order
+    let mut starts = Vec::with_capacity(trajs.len());
+    let mut acc = 0u64;
+    for &(_, len, _) in &trajs {
+        starts.push(acc);
+        acc += len as u64;
+    }
+    let mut order: Vec<usize> = (0..trajs.len()).collect();
+    order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed));
+    order.truncate(k.min(trajs.len()));
+    // (global transition index, t, T, success)
+    let mut rows: Vec<(u64, u32, u32, bool)> = Vec::new();
+    for &j in &order {
+        let (_, len, succ) = trajs[j];
+        for t in 0..len as u32 {
+            rows.push((starts[j] + t as u64, t, len as u32, succ != 0));
+        }
+    }
+    let mut q = Vec::with_capacity(rows.len());
+    for chunk in rows.chunks(256) {
+        let idx: Vec<u64> = chunk.iter().map(|r| r.0).collect();
+        let b = data.gather(&idx);
+        // the stored timestep must be the one we derived: trajectories are contiguous
+        for (r, &ts) in chunk.iter().zip(&b.timestep) {
+            if ts as u32 != r.1 {
+                return Err(Error::Other(format!(
+                    "{}: transition {} has timestep {ts}, expected {} (trajectories not contiguous)",
+                    data.dir.display(),
+                    r.0,
+                    r.1
+                )));
+            }
+        }
+        let bt = b.into_tensors(dev);
+        let tt = bt.timestep.clone().div_scalar(t_max as f32);
+        q.extend(to_vec(sigmoid(net.forward(bt.obs, tt, bt.action)))?);
+    }
+    let mut by = vec![(0u64, 0f64, 0f64, 0f64); t_max as usize];
+    let (mut pos, mut neg) = (Vec::new(), Vec::new());
+    let (mut sq, mut sg, mut se) = (0f64, 0f64, 0f64);
+    for (r, &qv) in rows.iter().zip(&q) {
+        let g = if r.3 {
+            (gamma as f64).powi((r.2 - 1 - r.1) as i32)
+        } else {
+            0.0
+        };
+        let qv = qv as f64;
+        let e = &mut by[(r.1 as usize).min(t_max as usize - 1)];
+        e.0 += 1;
+        e.1 += qv;
+        e.2 += g;
+        e.3 += (qv - g) * (qv - g);
+        sq += qv;
+        sg += g;
+        se += (qv - g) * (qv - g);
+        if r.1 + 1 == r.2 {
+            if r.3 { pos.push(qv) } else { neg.push(qv) }
+        }
+    }
+    let n = rows.len().max(1) as f64;
+    Ok(Calibration {
+        trajectories: order.len() as u64,
+        transitions: rows.len() as u64,
+        held_out: true,
+        gamma,
+        by_timestep: by
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e.0 > 0)
+            .map(|(t, e)| CalibrationRow {
+                t: t as u32,
+                n: e.0,
+                mean_q: e.1 / e.0 as f64,
+                mean_return: e.2 / e.0 as f64,
+                mse: e.3 / e.0 as f64,
+            })
+            .collect(),
+        mean_q: sq / n,
+        mean_return: sg / n,
+        mse: se / n,
+        terminal_auc: auc(&pos, &neg),
+        terminal_successes: pos.len() as u64,
+        terminal_failures: neg.len() as u64,
+    })
+}
+
+fn kind_name(k: u32) -> &'static str {
+    match k {
+        crate::sim::KIND_BOX => "box",
+        crate::sim::KIND_CYLINDER => "cylinder",
+        crate::sim::KIND_SPHERE => "sphere",
+        _ => "capsule",
+    }
+}
+
+fn object_json(o: &Object) -> serde_json::Value {
+    serde_json::json!({
+        "kind": kind_name(o.kind), "x": o.x, "y": o.y, "yaw": o.yaw,
+        "size": [o.sa, o.sb, o.sc], "top": o.top,
+    })
+}
+
+/// Episodes in the simulator: action values, behaviour statistics and the episode dump.
+#[allow(clippy::too_many_arguments)]
+fn episodes(
+    q: &QtOpt,
+    net: &QNet,
+    setup: &SimSetup,
+    n: u32,
+    actor: Actor,
+    seed: u64,
+    dump: &Path,
+    dev: &Device,
+) -> Result<(ActionValues, Behaviour)> {
+    let mut s = setup.clone();
+    s.auto_reset = false;
+    s.render = true;
+    s.validate(n)?;
+    let mut sim = CpuSim::new(&s, n);
+    let p = sim.params;
+    let t_max = p.t_max;
+    let res = p.resolution as usize;
+    let nn = n as usize;
+    let no = p.n_objects as usize;
+    let ids: Vec<u32> = (0..n).collect();
+    let mut steps: Vec<Vec<serde_json::Value>> = vec![Vec::new(); nn];
+    let scenes: Vec<Vec<serde_json::Value>> = (0..nn)
+        .map(|i| {
+            sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no]
+                .iter()
+                .map(object_json)
+                .collect()
+        })
+        .collect();
+    let (mut qe, mut qb, mut qg, mut above, mut states) = (0f64, 0f64, 0f64, 0u64, 0u64);
+    let (mut dz, mut dphi, mut acts) = (0f64, 0f64, 0u64);
+    let mut ended: Vec<Option<serde_json::Value>> = vec![None; nn];
+    let (mut succ, mut len_sum, mut timeouts, mut phi_sum) = (0u64, 0u64, 0u64, 0f64);
+    let mut hist = vec![0u64; 8];
+    for t in 0..t_max {
+        let obs = Tensor::<4>::from_data(TensorData::new(sim.obs.clone(), [nn, 4, res, res]), dev);
+        let tt = Tensor::<1>::full([nn], t as f32 / t_max as f32, dev);
+        let enc = net.encode(obs, tt); // [N, H1]
+        let greedy = q
+            .maxi
+            .search(seed ^ ((t as u64) << 40), &ids, dev, |x| {
+                net.head(enc.clone(), x)
+            })
+            .action; // [N, 4]
+        let g: Vec<f32> = greedy
+            .clone()
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Other(format!("{e:?}")))?;
+        let behaviour = sim.policy_actions();
+        let expert: Vec<[f32; 4]> = (0..nn)
+            .map(|i| {
+                let mut st = sim.states[i];
+                st.policy = POLICY_EXPERT;
+                model::policy_action(
+                    &p,
+                    i as u32,
+                    &st,
+                    &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no],
+                )
+            })
+            .collect();
+        let flat = |v: &[[f32; 4]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        let three = Tensor::cat(
+            vec![
+                Tensor::<2>::from_data(TensorData::new(flat(&expert), [nn, 4]), dev)
+                    .reshape([nn, 1, 4]),
+                Tensor::<2>::from_data(TensorData::new(flat(&behaviour), [nn, 4]), dev)
+                    .reshape([nn, 1, 4]),
+                greedy.reshape([nn, 1, 4]),
+            ],
+            1,
+        ); // [N, 3, 4]
+        let qv: Vec<f32> = sigmoid(net.head(enc, three))
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Other(format!("{e:?}")))?; // [N, 3]
+        let taken: Vec<[f32; 4]> = match actor {
+            Actor::Greedy => g.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+            Actor::Behaviour => behaviour.clone(),
+            Actor::Expert => expert.clone(),
+        };
+        let before = sim.states.clone();
+        for i in 0..nn {
+            if ended[i].is_some() {
+                continue;
+            }
+            let st = &before[i];
+            states += 1;
+            qe += qv[3 * i] as f64;
+            qb += qv[3 * i + 1] as f64;
+            qg += qv[3 * i + 2] as f64;
+            above += (qv[3 * i] > qv[3 * i + 2]) as u64;
+            dz += taken[i][2] as f64;
+            dphi += taken[i][3].abs() as f64;
+            acts += 1;
+            steps[i].push(serde_json::json!({
+                "t": t, "pose": [st.x, st.y, st.z, st.phi], "action": taken[i],
+                "q_expert": qv[3 * i], "q_behaviour": qv[3 * i + 1], "q_greedy": qv[3 * i + 2],
+            }));
+        }
+        sim.step(&taken);
+        for (i, end) in ended.iter_mut().enumerate() {
+            if end.is_some() || sim.info[i].done == 0 {
+                continue;
+            }
+            let st = &sim.states[i];
+            let ok = sim.info[i].success != 0;
+            let timeout = st.t >= t_max && st.z > p.grasp_z + 1e-6;
+            succ += ok as u64;
+            len_sum += st.t as u64;
+            timeouts += timeout as u64;
+            let ap = st.phi.abs() as f64;
+            phi_sum += ap;
+            hist[((ap / (std::f64::consts::PI / 8.0)) as usize).min(7)] += 1;
+            *end = Some(serde_json::json!({
+                "pose": [st.x, st.y, st.z, st.phi], "success": ok, "length": st.t,
+                "timeout": timeout,
+            }));
+        }
+    }
+    // the episode dump, one JSON object per line, written whole or not at all
+    let mut text = String::new();
+    for i in 0..nn {
+        let line = serde_json::json!({
+            "env": setup.env_base as u64 + i as u64, "seed": setup.seed,
+            "action_frame": setup.sim.action_frame, "objects": scenes[i], "steps": steps[i],
+            "close": ended[i],
+        });
+        text.push_str(&line.to_string());
+        text.push('\n');
+    }
+    write_atomic(dump, text.as_bytes())?;
+    let sn = states.max(1) as f64;
+    let ne = n as f64;
+    Ok((
+        ActionValues {
+            states,
+            q_expert: qe / sn,
+            q_behaviour: qb / sn,
+            q_greedy: qg / sn,
+            expert_above_greedy: above as f64 / sn,
+        },
+        Behaviour {
+            actor,
+            episodes: n as u64,
+            successes: succ,
+            gsr: succ as f64 / ne,
+            mean_length: len_sum as f64 / ne,
+            timeout_rate: timeouts as f64 / ne,
+            mean_dz: dz / acts.max(1) as f64,
+            mean_abs_dphi: dphi / acts.max(1) as f64,
+            mean_abs_phi_at_close: phi_sum / ne,
+            abs_phi_at_close_hist: hist,
+        },
+    ))
+}
+
+fn plot_calibration(path: &Path, c: &Calibration) -> Result<()> {
+    use plotters::prelude::*;
+    let err = |e: String| Error::Image {
+        path: path.to_path_buf(),
+        message: e,
+    };
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (800, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let tmax = c.by_timestep.iter().map(|r| r.t).max().unwrap_or(0) as f64 + 1.0;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                format!(
+                    "Q calibration ({} trajectories{}), terminal AUC {}",
+                    c.trajectories,
+                    if c.held_out {
+                        ", held out"
+                    } else {
+                        ", training data"
+                    },
+                    c.terminal_auc
+                        .map_or("n/a".to_string(), |a| format!("{a:.3}"))
+                ),
+                ("sans-serif", 20),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-0.5f64..tmax - 0.5, 0f64..1f64)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("timestep t")
+            .y_desc("mean over transitions")
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for (name, colour, get) in [
+            (
+                "predicted Q(s_t, a_t)",
+                BLUE,
+                (|r: &CalibrationRow| r.mean_q) as fn(&CalibrationRow) -> f64,
+            ),
+            (
+                "MC return gamma^(T-1-t) success",
+                RED,
+                |r: &CalibrationRow| r.mean_return,
+            ),
+        ] {
+            chart
+                .draw_series(LineSeries::new(
+                    c.by_timestep.iter().map(|r| (r.t as f64, get(r))),
+                    colour.stroke_width(2),
+                ))
+                .map_err(|e| err(e.to_string()))?
+                .label(name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// `grasplab diagnose`: the report, also written to OUT/diagnose.json.
+pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<DiagnoseReport> {
+    crate::config::check_range_u("trajectories", opts.trajectories as u32, 1, 100_000)?;
+    crate::config::check_range_u("episodes", opts.episodes, 1, 65_536)?;
+    let data = DatasetReader::open(&opts.dataset)?;
+    let mut sim = dataset_sim(&data)?;
+    let dev = burn_device(ctx)?;
+    let dir = checkpoint_dir(&opts.checkpoint);
+    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+    q.check_frame(sim.action_frame, &dir)?;
+    let net = q.online.valid();
+    let mut cal = calibration(
+        &net,
+        &data,
+        opts.trajectories,
+        q.file.train.gamma,
+        sim.t_max,
+        opts.seed,
+        &dev,
+    )?;
+    // held out unless the run's own dataset: run.json sits two levels above a checkpoint
+    let trained_on = dir
+        .ancestors()
+        .map(|a| a.join("run.json"))
+        .find(|p| p.exists())
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["dataset"].as_str().map(PathBuf::from));
+    if let Some(d) = trained_on {
+        let canon = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+        cal.held_out = canon(&d) != canon(&opts.dataset);
+    }
+    sim.objects = opts.objects;
+    let policy: PolicyKind =
+        serde_json::from_value(data.manifest.spec["policy"].clone()).unwrap_or(PolicyKind::Random);
+    let mut setup = SimSetup::new(sim, policy, opts.seed);
+    if let Ok(pc) = serde_json::from_value(data.manifest.spec["policy_cfg"].clone()) {
+        setup.policy_cfg = pc;
+    }
+    setup.env_base = EVAL_ENV_BASE;
+    ensure_dir(&opts.out)?;
+    let dump = opts.out.join("episodes.jsonl");
+    let (av, beh) = episodes(
+        &q,
+        &net,
+        &setup,
+        opts.episodes,
+        opts.actor,
+        opts.seed,
+        &dump,
+        &dev,
+    )?;
+    let png = opts.out.join("calibration.png");
+    plot_calibration(&png, &cal)?;
+    let report = DiagnoseReport {
+        command: "diagnose",
+        checkpoint: dir.display().to_string(),
+        dataset: opts.dataset.display().to_string(),
+        iteration: q.iteration,
+        objects: opts.objects,
+        calibration: cal,
+        action_values: av,
+        behaviour: beh,
+        files: vec![
+            opts.out.join("diagnose.json").display().to_string(),
+            png.display().to_string(),
+            dump.display().to_string(),
+        ],
+    };
+    write_atomic(
+        &opts.out.join("diagnose.json"),
+        serde_json::to_string_pretty(&report)
+            .expect("json")
+            .as_bytes(),
+    )?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::auc;
+
+    #[test]
+    fn auc_known_answers() {
+        assert_eq!(auc(&[0.9, 0.8], &[0.1, 0.2]), Some(1.0));
+        assert_eq!(auc(&[0.1], &[0.9]), Some(0.0));
+        assert_eq!(auc(&[0.5], &[0.5]), Some(0.5));
+        // one of 2 x 2 pairs misordered
+        assert_eq!(auc(&[0.9, 0.3], &[0.1, 0.5]), Some(0.75));
+        assert_eq!(auc(&[], &[0.5]), None);
+    }
+}
