@@ -446,3 +446,95 @@ fn overfits_one_batch_to_the_entropy_of_its_targets() {
         "BCE after 251 steps on one batch: {first} -> {last}"
     );
 }
+
+#[test]
+fn pso_dz_prior_starts_that_fraction_of_particles_at_full_descent() {
+    let d = dev();
+    let ids: Vec<u32> = (0..5).collect();
+    let mut c = PsoConfig {
+        particles: 16,
+        iterations: 1,
+        dz_down_fraction: 0.25,
+        ..Default::default()
+    };
+    // one iteration: the candidates are the initial particles
+    let r = pso(&c, 3, &ids, &d, |x| x.narrow(2, 0, 1).squeeze_dim(2));
+    let cands: Vec<f32> = r.candidates.into_data().try_into_vec().unwrap(); // [5, 16, 4]
+    for s in 0..5 {
+        let down = (0..16)
+            .filter(|&j| cands[(s * 16 + j) * 4 + 2] == -1.0)
+            .count();
+        assert_eq!(down, 4, "state {s}: particles at dz = -1");
+        assert!((0..4).all(|j| cands[(s * 16 + j) * 4 + 2] == -1.0));
+    }
+    // before any move, a score that prefers descent already has dz = -1 with the prior, not
+    // without (later, clamping at the wall reaches it too)
+    let score = |x: Tensor<3>| x.narrow(2, 2, 1).squeeze_dim::<2>(2).neg();
+    let with: Vec<f32> = pso(&c, 3, &ids, &d, score)
+        .value
+        .into_data()
+        .try_into_vec()
+        .unwrap();
+    c.dz_down_fraction = 0.0;
+    let without: Vec<f32> = pso(&c, 3, &ids, &d, score)
+        .value
+        .into_data()
+        .try_into_vec()
+        .unwrap();
+    assert!(with.iter().all(|&v| v == 1.0), "{with:?}");
+    assert!(without.iter().all(|&v| v < 1.0), "{without:?}");
+    c.dz_down_fraction = 1.5;
+    let e = c.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("pso.dz_down_fraction") && e.contains("[0, 1]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn clipped_double_q_takes_the_minimum_and_its_lagged_net_is_copied_and_saved() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.double_q_lag = 3;
+    let mut a = QtOpt::new(f.clone(), 16, 15, &d).unwrap();
+    f.train.double_q_lag = 0;
+    let mut b = QtOpt::new(f, 16, 15, &d).unwrap();
+    assert!(b.target2.is_none());
+    let batch = a.sample(&data);
+    // the lagged net starts as the target: the minimum changes nothing
+    let (sa, sb) = (a.step(&batch), b.step(&batch));
+    assert_eq!(sa.target, sb.target);
+    assert_eq!(sa.loss, sb.loss);
+    // a lagged net that differs can only lower the targets
+    a.target2 = Some(a.file.qnet.init(16, &d));
+    let (sa, sb) = (a.step(&batch), b.step(&batch));
+    assert!(sa.target < sb.target, "{} vs {}", sa.target, sb.target);
+    // after iteration 3 the lagged net is a copy of the target
+    a.step(&batch);
+    assert_eq!(a.iteration, 3);
+    let (t, t2) = (
+        float_tensors(&a.target),
+        float_tensors(a.target2.as_ref().unwrap()),
+    );
+    assert_eq!(t, t2);
+    // and it is part of the checkpoint: a resumed learner steps identically
+    a.step(&batch);
+    let ck = tmp.path().join("ck");
+    a.save(&ck).unwrap();
+    let mut a2 = QtOpt::load(&ck, 16, 15, &d).unwrap();
+    assert_eq!(
+        float_tensors(a.target2.as_ref().unwrap()),
+        float_tensors(a2.target2.as_ref().unwrap())
+    );
+    let b2 = a.sample(&data);
+    assert_eq!(a.step(&b2).loss, a2.step(&b2).loss);
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.double_q_lag = 200_000;
+    let e = f.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("train.double_q_lag") && e.contains("0..=100000"),
+        "{e}"
+    );
+}

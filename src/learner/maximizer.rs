@@ -75,6 +75,10 @@ pub struct PsoConfig {
     pub vmax: f32,
     /// "clamp" or "reflect". Default "clamp".
     pub boundary: Boundary,
+    /// The dz prior (dql_grasping's "mostly down"): this fraction of the particles starts
+    /// with dz = -1 (the first round(fraction x particles)), the rest uniform, [0, 1].
+    /// Default 0 (all uniform).
+    pub dz_down_fraction: f32,
 }
 
 impl Default for PsoConfig {
@@ -90,6 +94,7 @@ impl Default for PsoConfig {
             c2: 1.0,
             vmax: 0.25,
             boundary: Boundary::Clamp,
+            dz_down_fraction: 0.0,
         }
     }
 }
@@ -180,6 +185,12 @@ impl PsoConfig {
             self.vmax > 0.0 && self.vmax <= 1.0,
             self.vmax,
             "(0, 1]",
+        )?;
+        Error::check(
+            "pso.dz_down_fraction",
+            (0.0..=1.0).contains(&self.dz_down_fraction),
+            self.dz_down_fraction,
+            "[0, 1]",
         )
     }
     pub fn budget(&self) -> usize {
@@ -297,6 +308,14 @@ where
     let slot = |j: usize| u.clone().narrow(1, j, 1).reshape([b, p, 4]);
     let vmax = 2.0 * cfg.vmax;
     let mut x = slot(0) * 2.0 - 1.0; // [B, P, 4] uniform in the box
+    let down = (cfg.dz_down_fraction * p as f32).round() as usize;
+    if down > 0 {
+        // the dz prior: the first `down` particles start at dz = -1
+        let m: Vec<bool> = (0..p * 4).map(|j| j / 4 < down && j % 4 == 2).collect();
+        let mask = Tensor::<3, burn::tensor::Bool>::from_data(TensorData::new(m, [1, p, 4]), dev)
+            .expand([b, p, 4]);
+        x = x.mask_fill(mask, -1.0);
+    }
     let mut v = (slot(1) * 2.0 - 1.0) * vmax; // [B, P, 4]
     let mut pbest = x.clone();
     let mut pbest_q = score(x.clone()); // [B, P]

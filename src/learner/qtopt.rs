@@ -105,6 +105,11 @@ pub struct TrainConfig {
     pub cql_target_gap: Option<f32>,
     /// Step size of that update of log alpha, (0, 1]. Default 0.01.
     pub cql_alpha_lr: f32,
+    /// Clipped double Q (QT-Opt): when > 0, a second target network is a copy of the target
+    /// network taken every this many iterations, and the Bellman target uses
+    /// min(Q_target, Q_lagged) at the action the search picked on the target network,
+    /// 0..=100000. 0 (default): one target network.
+    pub double_q_lag: u64,
     /// Evaluate every this many iterations (0: never). Default 200 (paper).
     pub eval_every: u64,
     /// Episodes per evaluation, 1..=100000. Default 100 (paper).
@@ -136,6 +141,7 @@ impl Default for TrainConfig {
             cql_form: CqlForm::Logits,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
+            double_q_lag: 0,
             eval_every: 200,
             eval_episodes: 100,
             eval_test_objects: true,
@@ -233,6 +239,12 @@ impl TrainFile {
                 "(0, 100] with cql_target_gap (alpha is adapted from it)",
             )?;
         }
+        Error::check(
+            "train.double_q_lag",
+            t.double_q_lag <= 100_000,
+            t.double_q_lag,
+            "0..=100000",
+        )?;
         Error::check(
             "train.cql_alpha_lr",
             t.cql_alpha_lr > 0.0 && t.cql_alpha_lr <= 1.0,
@@ -444,6 +456,8 @@ pub struct QtOpt {
     pub maxi: Maximizer,
     pub online: QNet,
     pub target: QNet,
+    /// The lagged second target network of clipped double Q (`train.double_q_lag` > 0).
+    pub target2: Option<QNet>,
     pub optim: ModuleOptimizer,
     /// Plain (no autodiff) device: inputs, target network, searches.
     pub dev: Device,
@@ -517,10 +531,12 @@ impl QtOpt {
             ));
         }
         let log_alpha = file.train.cql_alpha.max(1e-30).ln();
+        let double_q = file.train.double_q_lag > 0;
         Ok(QtOpt {
             maxi: file.maximizer(),
             file,
             online,
+            target2: double_q.then(|| target.clone()),
             target,
             optim: adam.init(),
             dev: dev.clone(),
@@ -569,6 +585,7 @@ impl QtOpt {
 
         // 1. Bellman target on the target network (eval mode, no autodiff).
         let tgt = &self.target;
+        let tgt2 = self.target2.as_ref();
         let maxi = &self.maxi;
         let dev = &self.dev;
         let target_search = || {
@@ -576,7 +593,16 @@ impl QtOpt {
             let best = maxi.search(cfg.seed ^ (it << 1), &ids, dev, |x| {
                 tgt.head(enc_next.clone(), x)
             });
-            let q_next = sigmoid(best.value); // [B]
+            let l_next = match tgt2 {
+                // clipped double Q: the lagged network's logit at the same action
+                Some(t2) => {
+                    let e2 = t2.encode(b.next_obs.clone(), t_next.clone()); // [B, H1]
+                    let l2 = t2.head(e2, best.action.reshape([bs, 1, 4])).reshape([bs]); // [B]
+                    best.value.min_pair(l2)
+                }
+                None => best.value,
+            }; // [B]
+            let q_next = sigmoid(l_next); // [B]
             b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * cfg.gamma // [B]
         };
         // 3. The CQL candidates: the best of a search at s on the online network in eval mode.
@@ -684,6 +710,9 @@ impl QtOpt {
         mark(|p| &mut p.optimizer_ms);
         let target = self.target.clone();
         self.target = soft_update(target, &self.online, cfg.tau);
+        if cfg.double_q_lag > 0 && (self.iteration + 1) % cfg.double_q_lag == 0 {
+            self.target2 = Some(self.target.clone());
+        }
         mark(|p| &mut p.target_update_ms);
         self.iteration += 1;
 
@@ -762,6 +791,11 @@ impl QtOpt {
             .to_record()
             .save(dir.join("adam"))
             .map_err(|e| rec(e, "adam"))?;
+        if let Some(t2) = &self.target2 {
+            t2.clone()
+                .save_file(dir.join("target2"))
+                .map_err(|e| rec(e, "target2"))?;
+        }
         let state = serde_json::json!({
             "iteration": self.iteration,
             "log_alpha": self.log_alpha,
@@ -806,6 +840,15 @@ impl QtOpt {
             .init(resolution, dev)
             .try_load_file(dir.join("target"))
             .map_err(|e| rec(e, "target"))?;
+        if q.target2.is_some() {
+            q.target2 = Some(
+                q.file
+                    .qnet
+                    .init(resolution, dev)
+                    .try_load_file(dir.join("target2"))
+                    .map_err(|e| rec(e, "target2"))?,
+            );
+        }
         let r = OptimizerRecord::load(dir.join("adam")).map_err(|e| rec(e, "adam"))?;
         q.optim = q.optim.load_record(r);
         q.iteration = v["iteration"].as_u64().unwrap_or(0);
