@@ -710,7 +710,7 @@ impl QtOpt {
         mark(|p| &mut p.optimizer_ms);
         let target = self.target.clone();
         self.target = soft_update(target, &self.online, cfg.tau);
-        if cfg.double_q_lag > 0 && (self.iteration + 1) % cfg.double_q_lag == 0 {
+        if cfg.double_q_lag > 0 && (self.iteration + 1).is_multiple_of(cfg.double_q_lag) {
             self.target2 = Some(self.target.clone());
         }
         mark(|p| &mut p.target_update_ms);
