@@ -1428,6 +1428,13 @@ fn run(cli: Cli) -> Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if matches!(cli.global.device, DeviceChoice::Cpu) && std::env::var_os("BURN_DEVICE").is_none() {
+        // burn's ModuleOptimizer::load_record builds the Adam state on `Device::default()`,
+        // which with the wgpu feature is a wgpu device: on the CPU path that would start a
+        // Vulkan instance (lavapipe, or a GPU) just to hold tensors moved to flex at the
+        // next step. Make flex the default. SAFETY: no other thread exists yet.
+        unsafe { std::env::set_var("BURN_DEVICE", "flex") };
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
