@@ -3,25 +3,9 @@
 // Prepended to sim_step.wgsl, render.wgsl and policy.wgsl when their pipelines are built.
 // All fields are 4-byte scalars: WGSL offsets equal the #[repr(C)] Rust offsets.
 
-const PI: f32 = 3.14159265358979;
-const MAX_OBJECTS: u32 = 8u;
-const FLAG_NONFINITE: u32 = 1u;
-const FLAG_CLAMPED: u32 = 2u;
-const FLAG_BLOCKED: u32 = 4u;
-const FLAG_DONE: u32 = 8u;
-const FLAG_IDLE: u32 = 16u;
-const KIND_BOX: u32 = 0u;
-const KIND_CYLINDER: u32 = 1u;
-const KIND_SPHERE: u32 = 2u;
-const KIND_CAPSULE: u32 = 3u;
-const DRAW_GRASP: u32 = 1024u;
-const DRAW_POLICY: u32 = 4096u;
-const POLICY_UNIFORM: u32 = 0u;
-const POLICY_HEURISTIC: u32 = 1u;
-const POLICY_EXPERT: u32 = 2u;
-const POLICY_MIXED: u32 = 3u;
-const MOVE_SUBSTEPS: u32 = 4u;
-const PALM_SAMPLES: i32 = 7;
+// The shared constants (MAX_OBJECTS, FLAG_*, KIND_*, DRAW_*, POLICY_*, MOVE_SUBSTEPS,
+// PLACE_TRIES, PALM_SAMPLES, PI and the render colours) are written from their Rust values
+// by src/sim/gpu.rs shared_constants_wgsl and prepended to this file.
 
 struct EnvState {      // 48 bytes
     x: f32, y: f32, z: f32, phi: f32,              // 0..16

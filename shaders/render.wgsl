@@ -5,13 +5,8 @@
 
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
-const FLOOR_RGB = vec3<f32>(0.55, 0.50, 0.42);
-const TABLE_RGB = vec3<f32>(0.22, 0.24, 0.28);
-const WALL_RGB = vec3<f32>(0.72, 0.70, 0.64);
-const FINGER_RGB = vec3<f32>(0.30, 0.30, 0.34);
-const TIP_RGB = vec3<f32>(0.95, 0.55, 0.10);
-const TIP_BAND: f32 = 0.012;
-const TIP_GLOW: f32 = 0.85;
+// FLOOR_RGB, TABLE_RGB, WALL_RGB, FINGER_RGB, TIP_RGB, TIP_BAND, TIP_GLOW: generated from
+// src/sim/model.rs (see shared_constants_wgsl).
 
 struct Hit {
     t: f32,
@@ -206,7 +201,7 @@ fn render_pixel(env: u32, st: EnvState, col: u32, row: u32) -> vec4<f32> {
             tip = false;
         }
     }
-    let l = vec3<f32>(0.29814240, -0.19876160, 0.93360090);
+    let l = LIGHT_DIR;
     var shade = 0.35 + 0.65 * max(dot3(best.n, l), 0.0);
     if (tip) {
         shade = max(shade, TIP_GLOW);

@@ -53,7 +53,7 @@ fn reset_env(env: u32, episode: u32) {
             o.top = 2.0 * o.sa;
             o.bound = o.sa + o.sb;
         }
-        for (var k = 0u; k < 8u; k = k + 1u) {
+        for (var k = 0u; k < PLACE_TRIES; k = k + 1u) {
             o.x = draw_range(key, base + 8u + 2u * k, -P.spawn_half, P.spawn_half);
             o.y = draw_range(key, base + 9u + 2u * k, -P.spawn_half, P.spawn_half);
             var free = true;

@@ -476,6 +476,8 @@ fn hit_vcylinder(
     }
 }
 
+/// Unit vector towards the light, normalize(0.3, -0.2, 0.94).
+pub const LIGHT_DIR: [f32; 3] = [0.298_142_4, -0.198_761_6, 0.933_600_9];
 pub const FLOOR_RGB: [f32; 3] = [0.55, 0.50, 0.42];
 pub const TABLE_RGB: [f32; 3] = [0.22, 0.24, 0.28];
 pub const WALL_RGB: [f32; 3] = [0.72, 0.70, 0.64];
@@ -568,7 +570,7 @@ pub fn render_pixel(p: &SimParams, st: &EnvState, objs: &[Object], col: u32, row
             tip = false;
         }
     }
-    let l = [0.298_142_4, -0.198_761_6, 0.933_600_9]; // normalize(0.3, -0.2, 0.94)
+    let l = LIGHT_DIR;
     let mut shade = 0.35 + 0.65 * dot3(best.n, l).max(0.0);
     if tip {
         shade = shade.max(TIP_GLOW); // a bright marker, visible from above whatever the light
