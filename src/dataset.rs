@@ -321,6 +321,9 @@ impl Batch {
 pub struct DatasetReader {
     pub dir: PathBuf,
     pub manifest: Manifest,
+    /// The simulator settings of the collection (typed `spec.sim`; an old spec without
+    /// `action_frame` reads as "world").
+    pub sim: crate::config::SimConfig,
     pub resolution: u32,
     maps: Vec<memmap2::Mmap>,
     /// per shard: tensor name -> byte range inside its map (parsed once at open)
@@ -334,7 +337,13 @@ impl DatasetReader {
     pub fn open(dir: &Path) -> Result<Self> {
         let manifest = Manifest::load(dir)?;
         manifest.verify(dir)?;
-        let resolution = manifest.spec["sim"]["resolution"].as_u64().unwrap_or(64) as u32;
+        let sim =
+            crate::config::sim_from_spec(&manifest.spec["sim"]).map_err(|e| Error::Config {
+                path: dir.join(MANIFEST),
+                message: format!("spec.sim: {e}"),
+            })?;
+        sim.validate()?;
+        let resolution = sim.resolution;
         let mut maps = Vec::new();
         let mut ranges = Vec::new();
         let mut starts = vec![0u64];
@@ -374,6 +383,7 @@ impl DatasetReader {
         Ok(DatasetReader {
             dir: dir.to_path_buf(),
             manifest,
+            sim,
             resolution,
             maps,
             ranges,
@@ -556,7 +566,8 @@ pub struct Stats {
     pub bytes_per_transition: f64,
     pub shards: usize,
     pub policy: serde_json::Value,
-    pub scene: serde_json::Value,
+    pub scene: crate::config::Scene,
+    pub action_frame: crate::config::ActionFrame,
     pub length_histogram: BTreeMap<i32, u64>,
 }
 
@@ -596,7 +607,8 @@ pub fn stats(r: &DatasetReader) -> Stats {
         bytes_per_transition: bytes as f64 / t,
         shards: r.shard_count(),
         policy: r.manifest.spec["policy"].clone(),
-        scene: r.manifest.spec["sim"]["scene"].clone(),
+        scene: r.sim.scene,
+        action_frame: r.sim.action_frame,
         length_histogram: hist,
     }
 }

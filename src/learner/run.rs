@@ -59,10 +59,7 @@ pub fn device_name(ctx: &Option<Arc<GpuContext>>) -> String {
 
 /// The simulator settings a dataset was collected with.
 pub fn dataset_sim(data: &DatasetReader) -> Result<SimConfig> {
-    crate::config::sim_from_spec(&data.manifest.spec["sim"]).map_err(|e| Error::Config {
-        path: data.dir.join(crate::dataset::MANIFEST),
-        message: format!("spec.sim: {e}"),
-    })
+    Ok(data.sim.clone())
 }
 
 #[allow(clippy::too_many_arguments)]
