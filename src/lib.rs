@@ -14,6 +14,7 @@ pub mod collect;
 pub mod config;
 pub mod dataset;
 pub mod error;
+pub mod experiment;
 pub mod gpu;
 pub mod interop;
 pub mod io;

@@ -148,6 +148,11 @@ enum Cmd {
         #[command(subcommand)]
         what: DatasetCmd,
     },
+    /// Grids of (variant, dataset, seed) training runs: run (resumable, shardable) and report.
+    Experiment {
+        #[command(subcommand)]
+        what: ExperimentCmd,
+    },
     /// Train offline QT-Opt (CEM or PSO, optional CQL) on a dataset, evaluating in the simulator.
     Train {
         /// Dataset directory (from `collect`).
@@ -276,6 +281,22 @@ enum DatasetCmd {
         #[arg(long)]
         force: bool,
     },
+}
+
+#[derive(Subcommand)]
+enum ExperimentCmd {
+    /// Run every cell of a plan (configs/experiments/*.toml) under OUT/<variant>/<dataset>/seed<k>;
+    /// finished cells are skipped, unfinished ones resume.
+    Run {
+        plan: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Run only cells i with i mod n = k (0-based), e.g. --shard 3/8.
+        #[arg(long)]
+        shard: Option<String>,
+    },
+    /// Tables (report.md/.csv/.json) and per-dataset curves from the cells under DIR.
+    Report { dir: PathBuf },
 }
 
 #[derive(Subcommand)]
@@ -1013,6 +1034,28 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+        Cmd::Experiment { what } => match what {
+            ExperimentCmd::Run { plan, out, shard } => {
+                let shard = match shard {
+                    Some(s) => parse_shard(&s)?,
+                    None => (0, 1),
+                };
+                let p = grasplab::experiment::Plan::load(&plan)?;
+                let ctx = context(g)?;
+                let r = grasplab::experiment::run(&p, &out, shard, ctx, !g.json)?;
+                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                if r.failed.is_empty() {
+                    Ok(())
+                } else {
+                    Err(Error::Other(format!("{} cell(s) failed", r.failed.len())))
+                }
+            }
+            ExperimentCmd::Report { dir } => {
+                let r = grasplab::experiment::report(&dir)?;
+                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                Ok(())
+            }
+        },
         Cmd::Dataset { what } => match what {
             DatasetCmd::Stats { dir } => {
                 let r = DatasetReader::open(&dir)?;

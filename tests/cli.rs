@@ -582,3 +582,156 @@ fn train_eval_bench_and_pso_grid_smoke() {
         assert_eq!(e["episodes"], 3);
     }
 }
+
+#[test]
+fn experiment_runs_shards_resumes_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    let d = ds.to_str().unwrap();
+    ok_json(&[
+        "collect",
+        "--device",
+        "cpu",
+        "--policy",
+        "mixed",
+        "--resolution",
+        "16",
+        "--trajectories",
+        "30",
+        "--envs",
+        "30",
+        "--out",
+        d,
+        "--json",
+    ]);
+    // the shipped smoke plan, pointed at this dataset
+    let text = std::fs::read_to_string("configs/experiments/smoke.toml")
+        .unwrap()
+        .replace("out/smoke-data/single", d);
+    let plan = dir.path().join("plan.toml");
+    std::fs::write(&plan, &text).unwrap();
+    let p = plan.to_str().unwrap();
+    let out = dir.path().join("exp");
+    let o = out.to_str().unwrap();
+    let run = |extra: &[&str]| {
+        let mut a = vec![
+            "experiment",
+            "run",
+            p,
+            "--out",
+            o,
+            "--device",
+            "cpu",
+            "--json",
+        ];
+        a.extend_from_slice(extra);
+        ok_json(&a)
+    };
+    // two workers split the 2 variants x 1 dataset x 2 seeds grid
+    let r1 = run(&["--shard", "1/2"]);
+    assert_eq!(
+        (r1["cells_in_plan"].as_u64(), r1["cells_in_shard"].as_u64()),
+        (Some(4), Some(2))
+    );
+    assert_eq!(r1["completed"], 2);
+    assert!(out.join("cem/single/seed1/summary.json").exists());
+    assert!(out.join("pso_cql/single/seed1/summary.json").exists());
+    assert!(!out.join("cem/single/seed0").exists(), "shard 0's cell");
+    let r0 = run(&["--shard", "0/2"]);
+    assert_eq!(r0["completed"], 2);
+    // everything done: a rerun skips all
+    let r = run(&[]);
+    assert_eq!(
+        (r["skipped"].as_u64(), r["completed"].as_u64()),
+        (Some(4), Some(0))
+    );
+    // a cell stopped before its summary resumes from its checkpoint
+    std::fs::remove_file(out.join("pso_cql/single/seed0/summary.json")).unwrap();
+    let r = run(&[]);
+    assert_eq!(
+        (r["skipped"].as_u64(), r["completed"].as_u64()),
+        (Some(3), Some(1))
+    );
+    let csv = std::fs::read_to_string(out.join("pso_cql/single/seed0/train_log.csv")).unwrap();
+    assert_eq!(
+        csv.lines().count(),
+        5,
+        "header + 4 iterations, none repeated"
+    );
+    // the cem variant's override reached its cells
+    let cfg = std::fs::read_to_string(out.join("cem/single/seed1/config.toml")).unwrap();
+    assert!(
+        cfg.contains("maximizer = \"cem\"") && cfg.contains("seed = 1"),
+        "{cfg}"
+    );
+    let rep = ok_json(&["experiment", "report", o, "--json"]);
+    let rows = rep["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert!(
+        rows.iter()
+            .all(|r| r["seeds_done"] == 2 && r["seeds_failed"] == 0)
+    );
+    let (lo, hi) = (
+        rows[0]["final_gsr_ci95"][0].as_f64().unwrap(),
+        rows[0]["final_gsr_ci95"][1].as_f64().unwrap(),
+    );
+    assert!(lo <= hi);
+    for f in [
+        "report.md",
+        "report.csv",
+        "report.json",
+        "curves_single.png",
+        "plan.json",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    // bad plans are refused before any cell runs, naming the problem
+    let bad = |name: &str, body: &str, needles: &[&str]| {
+        let bp = dir.path().join(name);
+        std::fs::write(&bp, body).unwrap();
+        let bo = dir.path().join(format!("{name}.out"));
+        fails_with(
+            &[
+                "experiment",
+                "run",
+                bp.to_str().unwrap(),
+                "--out",
+                bo.to_str().unwrap(),
+                "--device",
+                "cpu",
+            ],
+            needles,
+        );
+        assert!(!bo.join("plan.json").exists(), "{name}: nothing written");
+    };
+    bad(
+        "unknown.toml",
+        &format!("{text}\nlength = 3\n"),
+        &["length"],
+    );
+    bad(
+        "nodata.toml",
+        &text.replace(d, &format!("{d}-missing")),
+        &["dataset single"],
+    );
+    bad(
+        "badvar.toml",
+        &text.replace("cql_alpha = 0.0", "gamma = 2.0"),
+        &["variant cem", "train.gamma"],
+    );
+    // another plan cannot reuse the directory
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, text.replace("seeds = [0, 1]", "seeds = [0]")).unwrap();
+    fails_with(
+        &[
+            "experiment",
+            "run",
+            other.to_str().unwrap(),
+            "--out",
+            o,
+            "--device",
+            "cpu",
+        ],
+        &["different plan"],
+    );
+}

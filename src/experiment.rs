@@ -1,0 +1,797 @@
+//! `grasplab experiment run | report`: a grid of (variant, dataset, seed) cells, each an
+//! ordinary `train` run under `OUT/<variant>/<dataset>/seed<k>/`.
+//!
+//! - **run** validates the whole plan first (unknown keys, missing datasets, variant configs
+//!   that fail validation), then runs its cells in a fixed order: finished cells are skipped,
+//!   unfinished ones resume from their checkpoint, a cell that fails or diverges is recorded
+//!   (`failed.json`) and the others go on. `--shard k/n` takes cells i with i mod n = k, so n
+//!   independent workers (a job array) cover the grid exactly once with no coordinator.
+//! - **report** reads whatever cells exist and writes `report.md`, `report.csv`,
+//!   `report.json` (per variant x dataset: AUGSRC and CV as mean +- std over seeds, the IQM of
+//!   the final GSR with a 95% percentile bootstrap CI, seeds done and failed; per variant the
+//!   IQM over all datasets with a stratified bootstrap, rliable's method) and one curve PNG per
+//!   dataset (mean GSR over seeds with a +-1 std band).
+//!
+//! A plan (`configs/experiments/*.toml`), every key required unless a default is given:
+//! ```toml
+//! iterations = 20000        # training length of every cell, 1..=10^7
+//! eval_every = 200          # default 200
+//! eval_episodes = 100       # default 100
+//! seeds = [0, 1, 2]
+//! [datasets]                # name = directory (relative paths from the working directory)
+//! single_random = "data/single_random"
+//! [[variants]]
+//! name = "pso_cql"
+//! config = "configs/qtopt_pso_cql.toml"
+//! overrides = { train = { cql_target_gap = 0.0 } }   # optional, merged into the config
+//! ```
+
+use crate::dataset::DatasetReader;
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::io::{ensure_dir, write_atomic};
+use crate::learner::qtopt::TrainFile;
+use crate::learner::run::{TrainOpts, train};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+fn default_eval_every() -> u64 {
+    200
+}
+fn default_eval_episodes() -> u32 {
+    100
+}
+
+/// One variant: a training config plus optional overrides.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VariantSpec {
+    /// Directory name of the variant: letters, digits, '_', '-', '.'.
+    pub name: String,
+    /// A `train --config` file.
+    pub config: PathBuf,
+    /// Tables merged into the config (deep merge, these win).
+    #[serde(default)]
+    pub overrides: toml::Table,
+}
+
+/// An experiment plan (see the module documentation).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    pub iterations: u64,
+    #[serde(default = "default_eval_every")]
+    pub eval_every: u64,
+    #[serde(default = "default_eval_episodes")]
+    pub eval_episodes: u32,
+    pub seeds: Vec<u64>,
+    pub datasets: BTreeMap<String, PathBuf>,
+    pub variants: Vec<VariantSpec>,
+}
+
+/// One (variant, dataset, seed) run of a plan, with its resolved training config.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    pub variant: String,
+    pub dataset: String,
+    pub seed: u64,
+    pub dataset_dir: PathBuf,
+    pub file: TrainFile,
+}
+
+impl Cell {
+    /// `OUT/<variant>/<dataset>/seed<k>`.
+    pub fn dir(&self, out: &Path) -> PathBuf {
+        out.join(&self.variant)
+            .join(&self.dataset)
+            .join(format!("seed{}", self.seed))
+    }
+    pub fn name(&self) -> String {
+        format!("{}/{}/seed{}", self.variant, self.dataset, self.seed)
+    }
+}
+
+fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+fn safe_name(s: &str) -> bool {
+    !s.is_empty()
+        && s != "."
+        && s != ".."
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+}
+
+impl Plan {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let plan: Plan = toml::from_str(&text).map_err(|e| Error::Config {
+            path: path.to_path_buf(),
+            message: crate::config::toml_message(&text, &e),
+        })?;
+        Ok(plan)
+    }
+
+    /// The training config of one variant for one seed, validated.
+    pub fn train_file(&self, v: &VariantSpec, seed: u64) -> Result<TrainFile> {
+        let text = std::fs::read_to_string(&v.config).map_err(|e| Error::io(&v.config, e))?;
+        let bad = |m: String| Error::Config {
+            path: v.config.clone(),
+            message: format!("variant {}: {m}", v.name),
+        };
+        let mut t: toml::Table =
+            toml::from_str(&text).map_err(|e| bad(crate::config::toml_message(&text, &e)))?;
+        merge(&mut t, &v.overrides);
+        let mut f: TrainFile = toml::Value::Table(t)
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        f.train.iterations = self.iterations;
+        f.train.eval_every = self.eval_every;
+        f.train.eval_episodes = self.eval_episodes;
+        f.train.seed = seed;
+        f.validate().map_err(|e| bad(e.to_string()))?;
+        Ok(f)
+    }
+
+    /// Every cell in the plan's order (variants, then datasets by name, then seeds), after
+    /// checking the whole plan: nothing runs if any part is wrong.
+    pub fn cells(&self) -> Result<Vec<Cell>> {
+        crate::config::check_range_u(
+            "iterations",
+            self.iterations.min(u32::MAX as u64) as u32,
+            1,
+            10_000_000,
+        )?;
+        crate::config::check_range_u("eval_episodes", self.eval_episodes, 1, 100_000)?;
+        if self.seeds.is_empty() || self.datasets.is_empty() || self.variants.is_empty() {
+            return Err(Error::Other(
+                "a plan needs at least one seed, one dataset and one variant".into(),
+            ));
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for s in &self.seeds {
+            if !seen.insert(*s) {
+                return Err(Error::Other(format!("seed {s} is listed twice")));
+            }
+        }
+        let mut names = std::collections::BTreeSet::new();
+        for v in &self.variants {
+            if !safe_name(&v.name) || !names.insert(v.name.clone()) {
+                return Err(Error::invalid(
+                    "variants.name",
+                    &v.name,
+                    "unique names of letters, digits, '_', '-', '.'",
+                ));
+            }
+        }
+        for (name, dir) in &self.datasets {
+            if !safe_name(name) {
+                return Err(Error::invalid(
+                    "datasets",
+                    name,
+                    "names of letters, digits, '_', '-', '.'",
+                ));
+            }
+            DatasetReader::open(dir)
+                .map_err(|e| Error::Other(format!("dataset {name} ({}): {e}", dir.display())))?;
+        }
+        let mut cells = Vec::new();
+        for v in &self.variants {
+            for (d, dir) in &self.datasets {
+                for &seed in &self.seeds {
+                    cells.push(Cell {
+                        variant: v.name.clone(),
+                        dataset: d.clone(),
+                        seed,
+                        dataset_dir: dir.clone(),
+                        file: self.train_file(v, seed)?,
+                    });
+                }
+            }
+        }
+        Ok(cells)
+    }
+}
+
+/// The cells of shard k of n: indices i with i mod n = k.
+pub fn shard_cells<T: Clone>(cells: &[T], shard: (u32, u32)) -> Vec<T> {
+    cells
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| (*i as u32) % shard.1 == shard.0)
+        .map(|(_, c)| c.clone())
+        .collect()
+}
+
+/// What a cell's directory says about it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CellState {
+    Done,
+    Failed,
+    Partial,
+    Missing,
+}
+
+fn cell_state(dir: &Path, iterations: u64) -> CellState {
+    let done = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["iterations"].as_u64())
+        .is_some_and(|i| i >= iterations);
+    if done {
+        CellState::Done
+    } else if dir.join("failed.json").exists() {
+        CellState::Failed
+    } else if dir.join("config.toml").exists() {
+        CellState::Partial
+    } else {
+        CellState::Missing
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct FailedCell {
+    pub cell: String,
+    pub error: String,
+}
+
+/// What `experiment run` did.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    pub command: &'static str,
+    pub out: PathBuf,
+    pub shard: String,
+    pub cells_in_plan: usize,
+    pub cells_in_shard: usize,
+    /// Already finished before this run.
+    pub skipped: usize,
+    /// Run (or resumed) to the end by this run.
+    pub completed: usize,
+    pub failed: Vec<FailedCell>,
+    pub wall_seconds: f64,
+}
+
+impl fmt::Display for RunReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "shard {}: {} of {} cells; {} already done, {} completed, {} failed ({:.0} s) -> {}",
+            self.shard,
+            self.cells_in_shard,
+            self.cells_in_plan,
+            self.skipped,
+            self.completed,
+            self.failed.len(),
+            self.wall_seconds,
+            self.out.display()
+        )?;
+        for c in &self.failed {
+            write!(f, "\n  failed {}: {}", c.cell, c.error)?;
+        }
+        Ok(())
+    }
+}
+
+/// `experiment run`: every cell of this shard, in order.
+pub fn run(
+    plan: &Plan,
+    out: &Path,
+    shard: (u32, u32),
+    ctx: Option<Arc<GpuContext>>,
+    progress: bool,
+) -> Result<RunReport> {
+    let t0 = std::time::Instant::now();
+    let cells = plan.cells()?;
+    ensure_dir(out)?;
+    // the resolved plan beside the outputs; a different plan may not reuse the directory
+    let resolved = serde_json::to_string_pretty(plan).expect("json");
+    let pp = out.join("plan.json");
+    match std::fs::read_to_string(&pp) {
+        Ok(old) if old != resolved => {
+            return Err(Error::Other(format!(
+                "{}: holds the cells of a different plan ({}); use another --out",
+                out.display(),
+                pp.display()
+            )));
+        }
+        Ok(_) => {}
+        Err(_) => write_atomic(&pp, resolved.as_bytes())?,
+    }
+    let mine = shard_cells(&cells, shard);
+    let mut rep = RunReport {
+        command: "experiment run",
+        out: out.to_path_buf(),
+        shard: format!("{}/{}", shard.0, shard.1),
+        cells_in_plan: cells.len(),
+        cells_in_shard: mine.len(),
+        skipped: 0,
+        completed: 0,
+        failed: Vec::new(),
+        wall_seconds: 0.0,
+    };
+    // ETA from the step times measured in this process
+    let (mut secs, mut iters) = (0f64, 0u64);
+    for (i, c) in mine.iter().enumerate() {
+        let dir = c.dir(out);
+        if cell_state(&dir, plan.iterations) == CellState::Done {
+            rep.skipped += 1;
+            continue;
+        }
+        let left: u64 = mine[i..]
+            .iter()
+            .filter(|c| cell_state(&c.dir(out), plan.iterations) != CellState::Done)
+            .count() as u64
+            * plan.iterations;
+        let eta = if iters > 0 {
+            format!(", ETA {:.1} h", secs / iters as f64 * left as f64 / 3600.0)
+        } else {
+            String::new()
+        };
+        if progress {
+            eprintln!(
+                "[{}/{}] {} ({} done, {} failed{eta})",
+                i + 1,
+                mine.len(),
+                c.name(),
+                rep.skipped + rep.completed,
+                rep.failed.len()
+            );
+        }
+        let _ = std::fs::remove_file(dir.join("failed.json"));
+        let opts = TrainOpts {
+            dataset: c.dataset_dir.clone(),
+            out: dir.clone(),
+            resume: true,
+            force: false,
+            progress,
+        };
+        let t = std::time::Instant::now();
+        match train(c.file.clone(), &opts, ctx.clone()) {
+            Ok(s) => {
+                rep.completed += 1;
+                let done = s["iterations"].as_u64().unwrap_or(0);
+                secs += t.elapsed().as_secs_f64();
+                iters += done.min(plan.iterations);
+            }
+            Err(e) => {
+                ensure_dir(&dir)?;
+                let msg = e.to_string();
+                write_atomic(
+                    &dir.join("failed.json"),
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({"cell": c.name(), "error": msg}),
+                    )
+                    .expect("json")
+                    .as_bytes(),
+                )?;
+                if progress {
+                    eprintln!("  failed: {msg}");
+                }
+                rep.failed.push(FailedCell {
+                    cell: c.name(),
+                    error: msg,
+                });
+            }
+        }
+    }
+    rep.wall_seconds = t0.elapsed().as_secs_f64();
+    Ok(rep)
+}
+
+// ------------------------------------------------------------------ statistics
+
+/// Interquartile mean: the mean after dropping floor(n/4) values at each end (scipy's
+/// `trim_mean(x, 0.25)`, which rliable uses).
+pub fn iqm(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let k = s.len() / 4;
+    let mid = &s[k..s.len() - k];
+    mid.iter().sum::<f64>() / mid.len() as f64
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    if v.len() < 2 {
+        return (m, 0.0);
+    }
+    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0);
+    (m, var.sqrt())
+}
+
+/// Resamples of the bootstrap CIs.
+pub const BOOTSTRAP_RESAMPLES: usize = 2000;
+
+/// 95% percentile-bootstrap CI of the IQM over all runs of all tasks, resampling runs with
+/// replacement within each task (rliable's stratified bootstrap). `tasks[j]` holds task j's
+/// run scores. Seeded, so reports are reproducible.
+pub fn iqm_ci(tasks: &[Vec<f64>], seed: u64) -> (f64, f64) {
+    use rand::{Rng, SeedableRng};
+    let tasks: Vec<&Vec<f64>> = tasks.iter().filter(|t| !t.is_empty()).collect();
+    if tasks.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut stats = Vec::with_capacity(BOOTSTRAP_RESAMPLES);
+    let mut buf = Vec::new();
+    for _ in 0..BOOTSTRAP_RESAMPLES {
+        buf.clear();
+        for t in &tasks {
+            for _ in 0..t.len() {
+                buf.push(t[rng.random_range(0..t.len())]);
+            }
+        }
+        stats.push(iqm(&buf));
+    }
+    stats.sort_by(f64::total_cmp);
+    let q = |p: f64| stats[((p * (stats.len() - 1) as f64).round() as usize).min(stats.len() - 1)];
+    (q(0.025), q(0.975))
+}
+
+// ------------------------------------------------------------------ report
+
+/// One (variant, dataset) row of the report.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReportRow {
+    pub variant: String,
+    pub dataset: String,
+    pub seeds_done: usize,
+    pub seeds_failed: usize,
+    pub seeds_planned: usize,
+    pub augsrc_mean: f64,
+    pub augsrc_std: f64,
+    pub cv_mean: f64,
+    pub cv_std: f64,
+    pub final_gsr_iqm: f64,
+    pub final_gsr_ci95: (f64, f64),
+    pub test_augsrc_mean: f64,
+    pub test_augsrc_std: f64,
+}
+
+/// One variant over all datasets.
+#[derive(Clone, Debug, Serialize)]
+pub struct VariantRow {
+    pub variant: String,
+    pub runs: usize,
+    pub final_gsr_iqm: f64,
+    pub final_gsr_ci95: (f64, f64),
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ExperimentReport {
+    pub command: &'static str,
+    pub dir: PathBuf,
+    pub iterations: u64,
+    pub rows: Vec<ReportRow>,
+    pub variants: Vec<VariantRow>,
+    /// How the CIs were computed.
+    pub method: String,
+    pub figures: Vec<PathBuf>,
+}
+
+impl fmt::Display for ExperimentReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.markdown())?;
+        write!(f, "figures: {:?}", self.figures)
+    }
+}
+
+impl ExperimentReport {
+    pub fn markdown(&self) -> String {
+        let mut s = format!(
+            "Cells at {} iterations; AUGSRC and CV on train objects, mean +- std over seeds; \
+             final GSR as IQM with {}.\n\n",
+            self.iterations, self.method
+        );
+        s += "| variant | dataset | seeds (done/failed/planned) | AUGSRC | CV | final GSR IQM [95% CI] | test AUGSRC |\n|---|---|---|---|---|---|---|\n";
+        for r in &self.rows {
+            s += &format!(
+                "| {} | {} | {}/{}/{} | {:.1} +- {:.1} | {:.1} +- {:.1} | {:.2} [{:.2}, {:.2}] | {:.1} +- {:.1} |\n",
+                r.variant,
+                r.dataset,
+                r.seeds_done,
+                r.seeds_failed,
+                r.seeds_planned,
+                r.augsrc_mean,
+                r.augsrc_std,
+                r.cv_mean,
+                r.cv_std,
+                r.final_gsr_iqm,
+                r.final_gsr_ci95.0,
+                r.final_gsr_ci95.1,
+                r.test_augsrc_mean,
+                r.test_augsrc_std
+            );
+        }
+        s += "\n| variant | runs | final GSR IQM over datasets [95% stratified bootstrap CI] |\n|---|---|---|\n";
+        for v in &self.variants {
+            s += &format!(
+                "| {} | {} | {:.2} [{:.2}, {:.2}] |\n",
+                v.variant, v.runs, v.final_gsr_iqm, v.final_gsr_ci95.0, v.final_gsr_ci95.1
+            );
+        }
+        s
+    }
+}
+
+/// (iteration, GSR) on one object set from a cell's eval_log.jsonl.
+fn curve(dir: &Path, objects: &str) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(dir.join("eval_log.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["objects"] == objects)
+        .filter_map(|v| Some((v["iteration"].as_u64()?, v["gsr"].as_f64()?)))
+        .collect()
+}
+
+/// Centred moving average over `w` points (shorter at the ends).
+pub fn smooth(v: &[f64], w: usize) -> Vec<f64> {
+    let h = w / 2;
+    (0..v.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(h), (i + h + 1).min(v.len()));
+            v[a..b].iter().sum::<f64>() / (b - a) as f64
+        })
+        .collect()
+}
+
+/// Points of the smoothing window of the report's curves.
+pub const SMOOTH_WINDOW: usize = 3;
+
+fn plot_dataset(
+    path: &Path,
+    dataset: &str,
+    series: &[(String, Vec<(u64, f64, f64)>)],
+) -> Result<()> {
+    use plotters::prelude::*;
+    let err = |e: String| Error::Image {
+        path: path.to_path_buf(),
+        message: e,
+    };
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let xmax = series
+            .iter()
+            .flat_map(|s| s.1.iter().map(|p| p.0))
+            .max()
+            .unwrap_or(1)
+            .max(1) as f64;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                format!("{dataset}: GSR on train objects, mean over seeds +- 1 std (moving average of {SMOOTH_WINDOW})"),
+                ("sans-serif", 18),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0f64..xmax, 0f64..1f64)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("training iteration")
+            .y_desc("grasp success rate")
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for (k, (name, pts)) in series.iter().enumerate() {
+            let colour = Palette99::pick(k).to_rgba();
+            let mut band: Vec<(f64, f64)> = pts
+                .iter()
+                .map(|p| (p.0 as f64, (p.1 + p.2).min(1.0)))
+                .collect();
+            band.extend(pts.iter().rev().map(|p| (p.0 as f64, (p.1 - p.2).max(0.0))));
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    band,
+                    colour.mix(0.15).filled(),
+                )))
+                .map_err(|e| err(e.to_string()))?;
+            chart
+                .draw_series(LineSeries::new(
+                    pts.iter().map(|p| (p.0 as f64, p.1)),
+                    colour.stroke_width(2),
+                ))
+                .map_err(|e| err(e.to_string()))?
+                .label(name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// `experiment report DIR`: reads whatever cells exist under DIR (its `plan.json`).
+pub fn report(dir: &Path) -> Result<ExperimentReport> {
+    let pp = dir.join("plan.json");
+    let text = std::fs::read_to_string(&pp).map_err(|e| Error::io(&pp, e))?;
+    let plan: Plan = serde_json::from_str(&text).map_err(|e| Error::Config {
+        path: pp.clone(),
+        message: e.to_string(),
+    })?;
+    let mut rows = Vec::new();
+    let mut variants = Vec::new();
+    let mut figures = Vec::new();
+    let mut by_dataset: BTreeMap<String, Vec<Series>> = BTreeMap::new();
+    for v in &plan.variants {
+        let mut tasks = Vec::new();
+        for d in plan.datasets.keys() {
+            let (mut aug, mut cvs, mut fin, mut taug) = (vec![], vec![], vec![], vec![]);
+            let (mut failed, mut curves) = (0, Vec::new());
+            for &seed in &plan.seeds {
+                let cd = dir.join(&v.name).join(d).join(format!("seed{seed}"));
+                match cell_state(&cd, plan.iterations) {
+                    CellState::Done => {}
+                    CellState::Failed => {
+                        failed += 1;
+                        continue;
+                    }
+                    _ => continue,
+                }
+                let s: serde_json::Value = std::fs::read_to_string(cd.join("summary.json"))
+                    .ok()
+                    .and_then(|t| serde_json::from_str(&t).ok())
+                    .unwrap_or_default();
+                let get = |set: &str, k: &str| s[set][k].as_f64();
+                if let (Some(a), Some(c), Some(g)) = (
+                    get("train", "augsrc"),
+                    get("train", "cv"),
+                    get("train", "final_gsr"),
+                ) {
+                    aug.push(a);
+                    cvs.push(c);
+                    fin.push(g);
+                }
+                if let Some(a) = get("test", "augsrc") {
+                    taug.push(a);
+                }
+                curves.push(curve(&cd, "train"));
+            }
+            let (am, asd) = mean_std(&aug);
+            let (cm, csd) = mean_std(&cvs);
+            let (tm, tsd) = mean_std(&taug);
+            rows.push(ReportRow {
+                variant: v.name.clone(),
+                dataset: d.clone(),
+                seeds_done: fin.len(),
+                seeds_failed: failed,
+                seeds_planned: plan.seeds.len(),
+                augsrc_mean: am,
+                augsrc_std: asd,
+                cv_mean: cm,
+                cv_std: csd,
+                final_gsr_iqm: iqm(&fin),
+                final_gsr_ci95: iqm_ci(std::slice::from_ref(&fin), 17),
+                test_augsrc_mean: tm,
+                test_augsrc_std: tsd,
+            });
+            // the mean curve over seeds at the iterations every finished seed has
+            if !curves.is_empty() {
+                let n = curves.iter().map(Vec::len).min().unwrap_or(0);
+                let means: Vec<f64> = (0..n)
+                    .map(|i| mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>()).0)
+                    .collect();
+                let stds: Vec<f64> = (0..n)
+                    .map(|i| mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>()).1)
+                    .collect();
+                let (ms, ss) = (smooth(&means, SMOOTH_WINDOW), smooth(&stds, SMOOTH_WINDOW));
+                let pts = (0..n).map(|i| (curves[0][i].0, ms[i], ss[i])).collect();
+                by_dataset
+                    .entry(d.clone())
+                    .or_default()
+                    .push((format!("{} ({} seeds)", v.name, curves.len()), pts));
+            }
+            tasks.push(fin);
+        }
+        variants.push(VariantRow {
+            variant: v.name.clone(),
+            runs: tasks.iter().map(Vec::len).sum(),
+            final_gsr_iqm: iqm(&tasks.concat()),
+            final_gsr_ci95: iqm_ci(&tasks, 17),
+        });
+    }
+    for (d, series) in &by_dataset {
+        let p = dir.join(format!("curves_{d}.png"));
+        plot_dataset(&p, d, series)?;
+        figures.push(p);
+    }
+    let rep = ExperimentReport {
+        command: "experiment report",
+        dir: dir.to_path_buf(),
+        iterations: plan.iterations,
+        rows,
+        variants,
+        method: format!(
+            "a 95% percentile bootstrap CI ({BOOTSTRAP_RESAMPLES} resamples of the seeds, stratified by dataset for the per-variant rows, seed 17)"
+        ),
+        figures,
+    };
+    write_atomic(&dir.join("report.md"), rep.markdown().as_bytes())?;
+    let mut csv = String::from(
+        "variant,dataset,seeds_done,seeds_failed,seeds_planned,augsrc_mean,augsrc_std,cv_mean,cv_std,final_gsr_iqm,ci_lo,ci_hi,test_augsrc_mean,test_augsrc_std\n",
+    );
+    for r in &rep.rows {
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.variant,
+            r.dataset,
+            r.seeds_done,
+            r.seeds_failed,
+            r.seeds_planned,
+            r.augsrc_mean,
+            r.augsrc_std,
+            r.cv_mean,
+            r.cv_std,
+            r.final_gsr_iqm,
+            r.final_gsr_ci95.0,
+            r.final_gsr_ci95.1,
+            r.test_augsrc_mean,
+            r.test_augsrc_std
+        );
+    }
+    write_atomic(&dir.join("report.csv"), csv.as_bytes())?;
+    write_atomic(
+        &dir.join("report.json"),
+        serde_json::to_string_pretty(&rep).expect("json").as_bytes(),
+    )?;
+    Ok(rep)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn iqm_matches_scipy_trim_mean() {
+        // scipy.stats.trim_mean(x, 0.25)
+        assert_eq!(iqm(&[1.0, 2.0, 3.0]), 2.0); // n = 3 trims nothing
+        assert_eq!(iqm(&[4.0, 1.0, 3.0, 2.0]), 2.5); // drops 1 and 4
+        // n = 8 drops two at each end: mean(1, 1, 1, 10)
+        assert_eq!(iqm(&[0.0, 0.0, 1.0, 1.0, 1.0, 10.0, 10.0, 10.0]), 3.25);
+        let (lo, hi) = iqm_ci(&[vec![0.5; 5]], 1);
+        assert_eq!((lo, hi), (0.5, 0.5));
+        let (lo, hi) = iqm_ci(&[vec![0.1, 0.2, 0.3, 0.9]], 1);
+        assert!(lo < 0.3 && hi > 0.3 && lo >= 0.1 && hi <= 0.9, "{lo} {hi}");
+    }
+
+    #[test]
+    fn shards_cover_every_cell_exactly_once() {
+        let cells: Vec<usize> = (0..23).collect();
+        for n in 1..7u32 {
+            let mut all: Vec<usize> = (0..n).flat_map(|k| shard_cells(&cells, (k, n))).collect();
+            all.sort();
+            assert_eq!(all, cells, "n = {n}");
+        }
+    }
+
+    #[test]
+    fn smoothing_is_a_centred_moving_average() {
+        assert_eq!(smooth(&[0.0, 3.0, 6.0, 3.0], 3), vec![1.5, 3.0, 4.0, 4.5]);
+    }
+}
