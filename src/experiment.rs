@@ -558,11 +558,10 @@ pub fn smooth(v: &[f64], w: usize) -> Vec<f64> {
 /// Points of the smoothing window of the report's curves.
 pub const SMOOTH_WINDOW: usize = 3;
 
-fn plot_dataset(
-    path: &Path,
-    dataset: &str,
-    series: &[(String, Vec<(u64, f64, f64)>)],
-) -> Result<()> {
+/// A named curve: (iteration, mean GSR, std) per evaluation.
+type Series = (String, Vec<(u64, f64, f64)>);
+
+fn plot_dataset(path: &Path, dataset: &str, series: &[Series]) -> Result<()> {
     use plotters::prelude::*;
     let err = |e: String| Error::Image {
         path: path.to_path_buf(),
