@@ -98,7 +98,8 @@ pub struct SimConfig {
     /// Depth is stored as z-depth / depth_max clamped to [0, 1], (0, 10]. Default 1.0.
     pub depth_max: f32,
     /// Frame of an action's dx, dy: "world" or "gripper" (see [`ActionFrame`]). Default
-    /// "world". A dataset's manifest records it; one written before the key existed is "world".
+    /// "gripper" (docs/results.md: AUGSRC 39.4 vs 33.1 in world, same data budget and seed).
+    /// A dataset's manifest records it; one written before the key existed is "world".
     pub action_frame: ActionFrame,
 }
 
@@ -128,7 +129,7 @@ impl Default for SimConfig {
             fov_deg: 70.0,
             resolution: 64,
             depth_max: 1.0,
-            action_frame: ActionFrame::World,
+            action_frame: ActionFrame::Gripper,
         }
     }
 }

@@ -28,10 +28,12 @@ fn ctx() -> Option<Arc<GpuContext>> {
     .clone()
 }
 
+/// A world-frame setup (dql_grasping's frame); `gripper_setup` for the default frame.
 fn setup(scene: Scene, policy: PolicyKind, seed: u64, res: u32) -> SimSetup {
     let sim = SimConfig {
         scene,
         resolution: res,
+        action_frame: ActionFrame::World,
         ..Default::default()
     };
     SimSetup::new(sim, policy, seed)
