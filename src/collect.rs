@@ -579,3 +579,88 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     m.save(out)?;
     Ok(m)
 }
+
+/// One dataset of [`make_all`].
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MadeDataset {
+    pub name: String,
+    pub dir: PathBuf,
+    pub trajectories: u64,
+    pub transitions: u64,
+    pub successes: u64,
+    pub seconds: f64,
+}
+
+/// What `dataset make-all` did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MakeAllReport {
+    pub command: &'static str,
+    pub datasets: Vec<MadeDataset>,
+}
+
+impl std::fmt::Display for MakeAllReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for (i, d) in self.datasets.iter().enumerate() {
+            if i > 0 {
+                writeln!(f)?;
+            }
+            write!(
+                f,
+                "{:<14} {:>6} trajectories, {:>7} transitions, success {:.1}%, {:.1} s -> {}",
+                d.name,
+                d.trajectories,
+                d.transitions,
+                100.0 * d.successes as f64 / d.trajectories.max(1) as f64,
+                d.seconds,
+                d.dir.display()
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The paper's six datasets (Table 1): {single, multi} x {random, expert, mixed}, each
+/// `trajectories` long, into `out/<scene>_<policy>`. Finished shards are reused (the
+/// collection resumes), so a rerun after a stop finishes the rest. The paper's "replay"
+/// datasets need the DrQ-v2 baseline; "mixed" (expert or random per episode) stands in.
+pub fn make_all(
+    base: &CollectSpec,
+    out: &Path,
+    envs: u32,
+    ctx: Option<Arc<GpuContext>>,
+    progress: bool,
+) -> Result<MakeAllReport> {
+    use crate::config::Scene;
+    let mut datasets = Vec::new();
+    for scene in [Scene::Single, Scene::Multi] {
+        for policy in [PolicyKind::Random, PolicyKind::Expert, PolicyKind::Mixed] {
+            let mut spec = base.clone();
+            spec.sim.scene = scene;
+            spec.policy = policy;
+            let name = format!("{}_{}", format!("{scene:?}").to_lowercase(), policy.name());
+            let dir = out.join(&name);
+            let opts = CollectOpts {
+                out: dir.clone(),
+                envs,
+                shard: (0, 1),
+                resume: true,
+                force: false,
+                progress,
+            };
+            let t0 = std::time::Instant::now();
+            let m = collect(&spec, &opts, ctx.clone())?;
+            datasets.push(MadeDataset {
+                name,
+                dir,
+                trajectories: m.trajectories,
+                transitions: m.transitions,
+                successes: m.shards.iter().map(|s| s.successes).sum(),
+                seconds: t0.elapsed().as_secs_f64(),
+            });
+        }
+    }
+    Ok(MakeAllReport {
+        command: "dataset make-all",
+        datasets,
+    })
+}

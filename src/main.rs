@@ -274,6 +274,20 @@ enum DatasetCmd {
         #[arg(long, default_value_t = 6)]
         trajectories: u32,
     },
+    /// The paper's six datasets ({single, multi} x {random, expert, mixed}) into
+    /// OUT/<scene>_<policy>, reusing finished ones; "mixed" stands in for "replay".
+    MakeAll {
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 20_000)]
+        trajectories: u64,
+        #[arg(long, default_value_t = 4096)]
+        envs: u32,
+        #[arg(long, default_value_t = 500)]
+        shard_trajectories: u32,
+    },
     /// Join the parts of a `--shard k/n` collection into one dataset.
     Merge {
         out: PathBuf,
@@ -1057,6 +1071,27 @@ fn run(cli: Cli) -> Result<()> {
             }
         },
         Cmd::Dataset { what } => match what {
+            DatasetCmd::MakeAll {
+                out,
+                sim,
+                trajectories,
+                envs,
+                shard_trajectories,
+            } => {
+                let cfg = load_config(g, &sim)?;
+                let base = CollectSpec {
+                    sim: cfg.sim.clone(),
+                    policy: PolicyKind::Random,
+                    policy_cfg: cfg.policy.clone(),
+                    trajectories,
+                    shard_trajectories,
+                    seed: sim.seed,
+                };
+                let ctx = context(g)?;
+                let r = grasplab::collect::make_all(&base, &out, envs, ctx, !g.json)?;
+                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                Ok(())
+            }
             DatasetCmd::Stats { dir } => {
                 let r = DatasetReader::open(&dir)?;
                 let s = stats(&r);

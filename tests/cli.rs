@@ -735,3 +735,59 @@ fn experiment_runs_shards_resumes_and_reports() {
         &["different plan"],
     );
 }
+
+#[test]
+fn dataset_make_all_collects_the_six_datasets_and_reuses_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dir.path().to_str().unwrap();
+    let args = [
+        "dataset",
+        "make-all",
+        "--out",
+        o,
+        "--device",
+        "cpu",
+        "--resolution",
+        "16",
+        "--trajectories",
+        "6",
+        "--envs",
+        "6",
+        "--json",
+    ];
+    let v = ok_json(&args);
+    let names: Vec<&str> = v["datasets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "single_random",
+            "single_expert",
+            "single_mixed",
+            "multi_random",
+            "multi_expert",
+            "multi_mixed"
+        ]
+    );
+    for n in &names {
+        assert!(dir.path().join(n).join("manifest.json").exists(), "{n}");
+    }
+    let stamp = |n: &str| {
+        std::fs::metadata(dir.path().join(n).join("shard-00000.safetensors"))
+            .unwrap()
+            .modified()
+            .unwrap()
+    };
+    let before = stamp("multi_mixed");
+    let again = ok_json(&args);
+    assert_eq!(again["datasets"][5]["trajectories"], 6);
+    assert_eq!(
+        stamp("multi_mixed"),
+        before,
+        "a finished dataset is reused, not rewritten"
+    );
+}
