@@ -11,6 +11,7 @@
 pub mod bench;
 pub mod catalog;
 pub mod collect;
+pub mod commands;
 pub mod config;
 pub mod dataset;
 pub mod error;

@@ -141,16 +141,37 @@ fn policy_table_has_six_rows_with_intervals() {
 
 #[test]
 fn quickstart_runs_end_to_end() {
+    // the command (CPU path) ...
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("qs");
-    let mut args = vec!["quickstart", "--out", out.to_str().unwrap(), "--json"];
-    if gpu_skipped() {
-        args.extend(["--device", "cpu"]);
-    }
+    let args = [
+        "quickstart",
+        "--out",
+        out.to_str().unwrap(),
+        "--device",
+        "cpu",
+        "--json",
+    ];
     let v = ok_json(&args);
     assert!(v["policy_table"]["rows"].as_array().unwrap().len() == 6);
     assert!(out.join("render_multi").join("rgb_step06.png").exists());
     assert!(out.join("run.json").exists());
+    // ... and the library function in process, on the wgpu device where there is one
+    let ctx = if gpu_skipped() {
+        None
+    } else {
+        Some(std::sync::Arc::new(
+            grasplab::gpu::GpuContext::new(None).unwrap(),
+        ))
+    };
+    let out2 = dir.path().join("qs2");
+    let cfg = grasplab::config::FileConfig::default();
+    let v = grasplab::commands::quickstart(&cfg, &out2, 0, false, ctx, false).unwrap();
+    assert_eq!(v["command"], "quickstart");
+    assert_eq!(v["train"]["iterations"], 120);
+    assert_eq!(v["eval"].as_array().unwrap().len(), 2);
+    assert!(out2.join("run_pso_cql").join("success_curve.png").exists());
+    assert!(out2.join("config.toml").exists());
 }
 
 fn assert_absent(p: &Path) {

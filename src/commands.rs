@@ -1,0 +1,608 @@
+//! The work of the simulator, dataset and benchmark commands, as library functions that the
+//! binary (`src/main.rs`) only dispatches to. Each returns the figures it reports as one JSON
+//! object (the `--json` output); `*_human` functions render them for people.
+//! (Issue 9 moves these to typed reports; this is the first step: out of the binary.)
+
+use crate::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
+use crate::collect::{ActionSource, CollectOpts, CollectSpec, LearnedPolicy, collect_with};
+use crate::config::{FileConfig, ObjectSet, Scene, SimConfig};
+use crate::dataset::{DatasetReader, Stats, stats};
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::io::{ensure_dir, obs_grid, write_atomic, write_png};
+use crate::learner::eval::act;
+use crate::learner::maximizer::{Maximizer, MaximizerKind};
+use crate::learner::qtopt::{QtOpt, TrainFile};
+use crate::learner::run::{
+    TrainOpts, burn_device, checkpoint_dir, dataset_sim, device_name, eval_checkpoint, eval_point,
+    train,
+};
+use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
+use burn::module::Module;
+use rand::SeedableRng;
+use serde_json::json;
+use std::path::Path;
+use std::sync::Arc;
+
+pub fn save_config(out: &Path, cfg: &FileConfig, extra: &serde_json::Value) -> Result<()> {
+    write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
+    write_atomic(
+        &out.join("run.json"),
+        serde_json::to_string_pretty(extra)
+            .expect("json")
+            .as_bytes(),
+    )
+}
+
+pub fn do_render(
+    cfg: &FileConfig,
+    seed: u64,
+    envs: u32,
+    steps: u32,
+    policy: PolicyKind,
+    out: &Path,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    crate::config::check_range_u("envs", envs, 1, 1024)?;
+    crate::config::check_range_u("steps", steps, 0, 64)?;
+    let mut setup = SimSetup::new(cfg.sim.clone(), policy, seed);
+    setup.policy_cfg = cfg.policy.clone();
+    let mut sim = AnySim::new(&setup, envs, ctx)?;
+    ensure_dir(out)?;
+    let res = cfg.sim.resolution as usize;
+    let mut files = Vec::new();
+    for k in 0..=steps {
+        if k > 0 {
+            sim.step_policy_n(1);
+        }
+        let obs = sim.obs()?;
+        let (w, h, rgb, depth) = obs_grid(&obs, envs as usize, res, 8);
+        let f_rgb = out.join(format!("rgb_step{k:02}.png"));
+        let f_depth = out.join(format!("depth_step{k:02}.png"));
+        write_png(&f_rgb, w, h, 3, &rgb)?;
+        write_png(&f_depth, w, h, 1, &depth)?;
+        files.push(f_rgb.display().to_string());
+        files.push(f_depth.display().to_string());
+    }
+    let v = json!({
+        "command": "render", "scene": cfg.sim.scene, "envs": envs, "steps": steps,
+        "policy": policy.name(), "seed": seed, "resolution": cfg.sim.resolution,
+        "device": if matches!(sim, AnySim::Gpu(_)) { "gpu" } else { "cpu" },
+        "files": files,
+    });
+    save_config(out, cfg, &v)?;
+    Ok(v)
+}
+
+/// Sizes of one `bench sim` run.
+pub struct SimBenchArgs {
+    pub envs: u32,
+    pub steps: u32,
+    pub cpu_envs: u32,
+    pub cpu_steps: u32,
+    pub policy: PolicyKind,
+}
+
+pub fn do_bench_sim(
+    cfg: &FileConfig,
+    seed: u64,
+    a: SimBenchArgs,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<SimBench> {
+    let SimBenchArgs {
+        envs,
+        steps,
+        cpu_envs,
+        cpu_steps,
+        policy,
+    } = a;
+    crate::config::check_range_u("envs", envs, 1, 1 << 22)?;
+    crate::config::check_range_u("steps", steps, 1, 100_000)?;
+    crate::config::check_range_u("cpu-envs", cpu_envs, 1, 1 << 20)?;
+    crate::config::check_range_u("cpu-steps", cpu_steps, 1, 100_000)?;
+    let mut setup = SimSetup::new(cfg.sim.clone(), policy, seed);
+    setup.policy_cfg = cfg.policy.clone();
+    setup.validate(envs)?;
+    let (gpu, bytes, adapter, software) = match &ctx {
+        Some(c) => {
+            let (r, b) = bench_gpu(c.clone(), &setup, envs, steps)?;
+            (Some(r), Some(b), c.info.name.clone(), c.is_software())
+        }
+        None => (None, None, "none (--device cpu)".to_string(), false),
+    };
+    let cpu = bench_cpu(&setup, cpu_envs, cpu_steps);
+    let speedup = gpu
+        .as_ref()
+        .map(|g| g.env_steps_per_s / cpu.env_steps_per_s);
+    Ok(SimBench {
+        adapter,
+        software_adapter: software,
+        resolution: cfg.sim.resolution,
+        scene: format!("{:?}", cfg.sim.scene).to_lowercase(),
+        policy: policy.name().into(),
+        gpu,
+        cpu,
+        speedup,
+        gpu_buffer_bytes: bytes,
+        peak_rss_bytes: peak_rss_bytes(),
+        cpu_threads: std::thread::available_parallelism()
+            .map(|v| v.get())
+            .unwrap_or(1),
+    })
+}
+
+pub fn bench_human(b: &SimBench) -> String {
+    let mut s = format!(
+        "adapter {} (software: {}), {}x{} RGB-D, scene {}, policy {}\n",
+        b.adapter, b.software_adapter, b.resolution, b.resolution, b.scene, b.policy
+    );
+    if let Some(g) = &b.gpu {
+        s += &format!(
+            "GPU path: {} envs x {} steps in {:.3} s: {:.0} env-steps/s, {:.0} frames/s\n",
+            g.envs, g.steps, g.seconds, g.env_steps_per_s, g.frames_per_s
+        );
+    }
+    s += &format!(
+        "CPU ref : {} envs x {} steps in {:.3} s: {:.0} env-steps/s ({} threads)\n",
+        b.cpu.envs, b.cpu.steps, b.cpu.seconds, b.cpu.env_steps_per_s, b.cpu_threads
+    );
+    if let Some(r) = b.speedup {
+        s += &format!("GPU / CPU: {r:.2}x\n");
+    }
+    s += &format!("peak RSS {:.1} MiB", b.peak_rss_bytes as f64 / 1048576.0);
+    s
+}
+
+pub fn do_policy_table(
+    cfg: &FileConfig,
+    seed: u64,
+    episodes: u32,
+    batch: u32,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    crate::config::check_range_u("episodes", episodes, 1, 10_000_000)?;
+    crate::config::check_range_u("batch", batch, 1, 1 << 20)?;
+    let mut rows = Vec::new();
+    let pb = crate::io::progress_bar(6, "runs", true);
+
+    for scene in [Scene::Single, Scene::Multi] {
+        for policy in [PolicyKind::Uniform, PolicyKind::Random, PolicyKind::Expert] {
+            let mut sim = cfg.sim.clone();
+            sim.scene = scene;
+            pb.set_message(format!("{scene:?}/{}", policy.name()));
+            let mut setup = SimSetup::new(sim, policy, seed);
+            setup.policy_cfg = cfg.policy.clone();
+            let st = run_episodes(&setup, episodes, batch, ctx.clone())?;
+            let (lo, hi) = wilson95(st.successes, st.episodes);
+            rows.push(json!({
+                "scene": scene, "policy": policy.name(), "episodes": st.episodes,
+                "success_rate": st.success_rate(), "ci95": [lo, hi],
+                "mean_length": st.mean_length(),
+            }));
+            pb.inc(1);
+        }
+    }
+    pb.finish_and_clear();
+    Ok(json!({"command": "policy-table", "seed": seed, "objects": cfg.sim.objects, "rows": rows}))
+}
+
+pub fn table_human(v: &serde_json::Value) -> String {
+    let mut s = String::from("scene   policy   episodes  success  95% CI          mean steps\n");
+    for r in v["rows"].as_array().into_iter().flatten() {
+        s += &format!(
+            "{:<7} {:<8} {:>8}  {:>6.1}%  [{:>5.1}, {:>5.1}]%  {:>5.2}\n",
+            r["scene"].as_str().unwrap_or(""),
+            r["policy"].as_str().unwrap_or(""),
+            r["episodes"],
+            100.0 * r["success_rate"].as_f64().unwrap_or(0.0),
+            100.0 * r["ci95"][0].as_f64().unwrap_or(0.0),
+            100.0 * r["ci95"][1].as_f64().unwrap_or(0.0),
+            r["mean_length"].as_f64().unwrap_or(0.0)
+        );
+    }
+    s
+}
+
+pub fn do_collect(
+    cfg: &FileConfig,
+    seed: u64,
+    spec_args: (PolicyKind, u64, u32),
+    opts: CollectOpts,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    do_collect_with(cfg, seed, spec_args, opts, ctx, None)
+}
+
+pub fn do_collect_with(
+    cfg: &FileConfig,
+    seed: u64,
+    spec_args: (PolicyKind, u64, u32),
+    opts: CollectOpts,
+    ctx: Option<Arc<GpuContext>>,
+    learned: Option<&Path>,
+) -> Result<serde_json::Value> {
+    let (policy, trajectories, shard_trajectories) = spec_args;
+    let spec = CollectSpec {
+        sim: cfg.sim.clone(),
+        policy,
+        policy_cfg: cfg.policy.clone(),
+        trajectories,
+        shard_trajectories,
+        seed,
+    };
+    let source = match learned {
+        Some(p) => ActionSource::Learned(Box::new(LearnedPolicy::load(p, &spec.sim, &ctx)?)),
+        None => ActionSource::Behaviour,
+    };
+    let disk = disk_write_rate(&opts.out)?;
+    let t0 = std::time::Instant::now();
+    let m = collect_with(&spec, &opts, ctx, &source)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
+    Ok(json!({
+        "command": "collect", "out": opts.out, "part": m.part, "shards": m.shards.len(),
+        "trajectories": m.trajectories, "transitions": m.transitions, "seconds": secs,
+        "transitions_per_s": m.transitions as f64 / secs, "bytes": bytes,
+        "bytes_per_transition": bytes as f64 / m.transitions.max(1) as f64,
+        "successes": m.shards.iter().map(|s| s.successes).sum::<u64>(), "device": m.device,
+        "disk_write_mb_per_s": disk, "written_mb_per_s": bytes as f64 / 1e6 / secs,
+    }))
+}
+
+/// Raw write rate (MB/s) of the output's file system: 64 MB written and fsynced, then removed.
+pub fn disk_write_rate(out: &Path) -> Result<f64> {
+    use std::io::Write;
+    let dir = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    ensure_dir(dir)?;
+    let p = dir.join(format!(".grasplab-disk-probe.{}.tmp", std::process::id()));
+    let buf = vec![0x5au8; 1 << 20];
+    let t0 = std::time::Instant::now();
+    let res = (|| -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&p)?;
+        for _ in 0..64 {
+            f.write_all(&buf)?;
+        }
+        f.sync_all()
+    })();
+    let secs = t0.elapsed().as_secs_f64();
+    let _ = std::fs::remove_file(&p);
+    res.map_err(|e| Error::io(&p, e))?;
+    Ok(64.0 * 1.048576 / secs)
+}
+
+pub fn stats_human(s: &Stats) -> String {
+    format!(
+        "trajectories {}  transitions {}  average trajectory steps {:.2}\nsuccess rate {:.1}% [{:.1}, {:.1}]  reward sum {}\naction mean {:?}\naction std  {:?}\n{} shards, {} bytes, {:.0} bytes/transition",
+        s.trajectories,
+        s.transitions,
+        s.average_trajectory_steps,
+        100.0 * s.success_rate,
+        100.0 * s.success_ci95.0,
+        100.0 * s.success_ci95.1,
+        s.reward_sum,
+        s.action_mean.map(|v| (v * 1000.0).round() / 1000.0),
+        s.action_std.map(|v| (v * 1000.0).round() / 1000.0),
+        s.shards,
+        s.bytes,
+        s.bytes_per_transition
+    )
+}
+
+pub fn do_show(dir: &Path, out: &Path, trajectories: u32) -> Result<serde_json::Value> {
+    crate::config::check_range_u("trajectories", trajectories, 1, 64)?;
+    let r = DatasetReader::open(dir)?;
+    let res = r.resolution as usize;
+    let per = 4 * res * res;
+    let mut cols = 1usize;
+    'count: for s in 0..r.shard_count() {
+        for k in 0..r.manifest.shards[s].trajectories as usize {
+            if k >= trajectories as usize {
+                break 'count;
+            }
+            cols = cols.max((r.trajectory_frames(s, k).len() / per).min(16));
+        }
+    }
+    let mut frames = Vec::new();
+    let mut rows = 0;
+    'outer: for s in 0..r.shard_count() {
+        for k in 0..r.manifest.shards[s].trajectories as usize {
+            if rows == trajectories as usize {
+                break 'outer;
+            }
+            let f = r.trajectory_frames(s, k);
+            let n = (f.len() / per).min(cols);
+            frames.extend_from_slice(&f[..n * per]);
+            frames.resize(frames.len() + (cols - n) * per, 1.0);
+            rows += 1;
+        }
+    }
+    let (w, h, rgb, _) = obs_grid(&frames, rows * cols, res, cols);
+    write_png(out, w, h, 3, &rgb)?;
+    Ok(json!({"command": "dataset show", "out": out, "trajectories": rows}))
+}
+
+pub fn do_bench_dataset(
+    dir: &Path,
+    batch: usize,
+    iters: u32,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    crate::config::check_range_u("iters", iters, 1, 1_000_000)?;
+    crate::config::check_range_u("batch", batch as u32, 1, 65_536)?;
+    let r = DatasetReader::open(dir)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let t0 = std::time::Instant::now();
+    for _ in 0..iters {
+        std::hint::black_box(r.sample(batch, &mut rng));
+    }
+    let host = t0.elapsed().as_secs_f64();
+    let dev = match &ctx {
+        Some(c) => c.burn_device()?,
+        None => burn::tensor::Device::flex(),
+    };
+    let warm = r.sample(batch, &mut rng).to_tensors(&dev);
+    let _ = warm.obs.sum().into_scalar::<f32>();
+    let t1 = std::time::Instant::now();
+    let mut acc = 0.0f32;
+    for _ in 0..iters {
+        let t = r.sample(batch, &mut rng).to_tensors(&dev);
+        acc += t.reward.sum().into_scalar::<f32>();
+    }
+    std::hint::black_box(acc);
+    let upload = t1.elapsed().as_secs_f64();
+    Ok(json!({
+        "command": "bench dataset", "transitions": r.len(), "batch": batch, "iters": iters,
+        "host_samples_per_s": (batch as f64 * iters as f64) / host,
+        "device_samples_per_s": (batch as f64 * iters as f64) / upload,
+        "device": ctx.as_ref().map_or("flex (cpu)".to_string(), |c| c.info.name.clone()),
+    }))
+}
+
+pub fn sync(dev: &burn::tensor::Device) -> Result<()> {
+    dev.sync().map_err(|e| Error::Gpu(format!("{e:?}")))
+}
+
+pub fn do_bench_act(
+    sim: &SimConfig,
+    envs: u32,
+    repeats: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    use burn::tensor::{Distribution, Tensor};
+    crate::config::check_range_u("envs", envs, 1, 65_536)?;
+    crate::config::check_range_u("repeats", repeats, 1, 10_000)?;
+    let dev = burn_device(ctx)?;
+    let res = sim.resolution as usize;
+    let file = TrainFile::default();
+    let net = file.qnet.init(res, &dev);
+    let mut rows = Vec::new();
+    for kind in [MaximizerKind::Cem, MaximizerKind::Pso] {
+        let mut maxi = file.maximizer();
+        maxi.kind = kind;
+        let time = |n: usize, reps: u32| -> Result<f64> {
+            let obs = Tensor::<4>::random([n, 4, res, res], Distribution::Default, &dev);
+            let t = Tensor::<1>::zeros([n], &dev);
+            let _ = act(&net, &maxi, 0, obs.clone(), t.clone(), &dev).into_data(); // warm-up (compile, autotune)
+            sync(&dev)?;
+            let t0 = std::time::Instant::now();
+            for r in 0..reps {
+                let _ = act(&net, &maxi, r as u64, obs.clone(), t.clone(), &dev).into_data();
+            }
+            Ok(t0.elapsed().as_secs_f64() / reps as f64)
+        };
+        let one = time(1, repeats)?;
+        let batched = time(envs as usize, repeats.div_ceil(4))?;
+        // the per-env loop: N single-state searches, one host read at the end
+        let obs1 = Tensor::<4>::random([1, 4, res, res], Distribution::Default, &dev);
+        let t1 = Tensor::<1>::zeros([1], &dev);
+        let t0 = std::time::Instant::now();
+        let mut last = None;
+        for i in 0..envs {
+            last = Some(act(&net, &maxi, i as u64, obs1.clone(), t1.clone(), &dev));
+        }
+        let _ = last.map(|a| a.into_data());
+        let looped = t0.elapsed().as_secs_f64();
+        rows.push(json!({
+            "maximizer": kind, "budget": maxi.budget(),
+            "latency_ms_1_env": 1e3 * one,
+            "envs": envs, "batched_ms": 1e3 * batched, "amortised_ms_per_action": 1e3 * batched / envs as f64,
+            "loop_ms": 1e3 * looped, "loop_ms_per_action": 1e3 * looped / envs as f64,
+            "batched_speedup_over_loop": looped / batched,
+        }));
+    }
+    Ok(json!({"command": "bench act", "resolution": res, "device": device_name(ctx), "rows": rows}))
+}
+
+pub fn do_pso_grid(
+    ckpt: &Path,
+    dataset: &Path,
+    states: usize,
+    episodes: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<serde_json::Value> {
+    use rand::SeedableRng;
+    crate::config::check_range_u("states", states as u32, 1, 65_536)?;
+    let data = DatasetReader::open(dataset)?;
+    let sim = dataset_sim(&data)?;
+    let dev = burn_device(ctx)?;
+    let dir = checkpoint_dir(ckpt);
+    let mut q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+    q.check_frame(sim.action_frame, &dir)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(99);
+    let b = data.sample(states, &mut rng).to_tensors(&dev);
+    let net = q.online.valid();
+    let enc = net.encode(
+        b.obs.clone(),
+        b.timestep.clone().div_scalar(sim.t_max as f32),
+    );
+    let ids: Vec<u32> = (0..states as u32).collect();
+    let base = q.file.pso.clone();
+    let mut rows = Vec::new();
+    for w0 in [0.6f32, 0.9] {
+        for c in [1.0f32, 1.5, 2.0] {
+            for vmax in [0.1f32, 0.25, 0.5] {
+                let mut pso = base.clone();
+                pso.w0 = w0;
+                pso.c1 = c;
+                pso.c2 = c;
+                pso.vmax = vmax;
+                let maxi = Maximizer {
+                    kind: MaximizerKind::Pso,
+                    cem: q.file.cem.clone(),
+                    pso: pso.clone(),
+                };
+                let v: f32 = burn::tensor::activation::sigmoid(
+                    maxi.search(7, &ids, &dev, |x| net.head(enc.clone(), x))
+                        .value,
+                )
+                .mean()
+                .into_scalar();
+                let mut row = json!({"w0": w0, "c1": c, "c2": c, "vmax": vmax, "particles": pso.particles, "iterations": pso.iterations, "mean_q": v});
+                if episodes > 0 {
+                    q.maxi = maxi;
+                    let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx)?;
+                    row["gsr"] = json!(p.gsr);
+                }
+                rows.push(row);
+            }
+        }
+    }
+    rows.sort_by(|a, b| {
+        b["mean_q"]
+            .as_f64()
+            .partial_cmp(&a["mean_q"].as_f64())
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    Ok(json!({"command": "pso-grid", "checkpoint": dir, "states": states, "rows": rows}))
+}
+
+/// The main job end to end on a small default (README's first command): renders of both
+/// scenes, the behaviour-policy table, a 300-trajectory dataset, 120 iterations of
+/// QT-Opt(PSO)+CQL evaluated on train and test objects, and the simulator benchmark, all
+/// under `out`. On a software adapter the learner runs on flex unless `learner_gpu`.
+pub fn quickstart(
+    cfg: &FileConfig,
+    out: &Path,
+    seed: u64,
+    learner_gpu: bool,
+    ctx: Option<Arc<GpuContext>>,
+    progress: bool,
+) -> Result<serde_json::Value> {
+    let cfg = cfg.clone();
+    let out = out.to_path_buf();
+    ensure_dir(&out)?;
+    eprintln!("[1/5] rendering 16 envs x 6 expert steps, both scenes");
+    let mut renders = Vec::new();
+    for scene in [Scene::Single, Scene::Multi] {
+        let mut c = cfg.clone();
+        c.sim.scene = scene;
+        let dir = out.join(format!("render_{}", format!("{scene:?}").to_lowercase()));
+        renders.push(do_render(
+            &c,
+            seed,
+            16,
+            6,
+            PolicyKind::Expert,
+            &dir,
+            ctx.clone(),
+        )?);
+    }
+    eprintln!("[2/5] behaviour-policy success rates (1000 episodes each)");
+    let table = do_policy_table(&cfg, seed, 1000, 1000, ctx.clone())?;
+    eprintln!("{}", table_human(&table));
+    eprintln!("[3/5] collecting a 300-trajectory random-policy dataset (single object)");
+    let ds = out.join("dataset_single_random");
+    let opts = CollectOpts {
+        out: ds.clone(),
+        envs: 300,
+        shard: (0, 1),
+        resume: false,
+        force: true,
+        progress,
+    };
+    let collected = do_collect(
+        &cfg,
+        seed,
+        (PolicyKind::Random, 300, 100),
+        opts,
+        ctx.clone(),
+    )?;
+    let ds_stats = stats(&DatasetReader::open(&ds)?);
+    eprintln!("{}", stats_human(&ds_stats));
+    do_show(&ds, &out.join("dataset_frames.png"), 6)?;
+    // The learner: on a software adapter (lavapipe) burn's first step spends minutes
+    // compiling and autotuning kernels, so the quickstart trains on flex (CPU) there.
+    let learner_ctx = match &ctx {
+        Some(c) if c.is_software() && !learner_gpu => {
+            eprintln!(
+                "note: software adapter; the quickstart learner runs on burn's CPU backend (flex); --learner-gpu forces the adapter"
+            );
+            None
+        }
+        other => other.clone(),
+    };
+    eprintln!(
+        "[4/5] training QT-Opt(PSO)+CQL for 120 iterations (batch 64), evaluating every 40 on 50 episodes"
+    );
+    let mut tf = TrainFile::default();
+    tf.train.iterations = 120;
+    tf.train.batch_size = 64;
+    tf.train.eval_every = 40;
+    tf.train.eval_episodes = 50;
+    tf.train.checkpoint_every = 0;
+    tf.train.seed = seed;
+    let topts = TrainOpts {
+        dataset: ds.clone(),
+        out: out.join("run_pso_cql"),
+        resume: false,
+        force: true,
+        progress,
+    };
+    let trained = train(tf, &topts, learner_ctx.clone())?;
+    eprintln!(
+        "train objects: AUGSRC {:.1}, CV {:.1}; curve {}",
+        trained["train"]["augsrc"].as_f64().unwrap_or(0.0),
+        trained["train"]["cv"].as_f64().unwrap_or(0.0),
+        out.join("run_pso_cql").join("success_curve.png").display()
+    );
+    let evals: Vec<serde_json::Value> = [ObjectSet::Train, ObjectSet::Test]
+        .into_iter()
+        .map(|set| {
+            let mut sc = cfg.sim.clone();
+            sc.objects = set;
+            eval_checkpoint(
+                &out.join("run_pso_cql"),
+                &sc,
+                set,
+                100,
+                seed,
+                learner_ctx.clone(),
+            )
+            .map(|p| serde_json::to_value(&p).expect("json"))
+        })
+        .collect::<Result<_>>()?;
+    for e in &evals {
+        eprintln!(
+            "eval {} objects: GSR {:.1}% over {} episodes",
+            e["objects"].as_str().unwrap_or(""),
+            100.0 * e["gsr"].as_f64().unwrap_or(0.0),
+            e["episodes"]
+        );
+    }
+    eprintln!("[5/5] simulator benchmark (256 envs x 10 steps)");
+    let args = SimBenchArgs {
+        envs: 256,
+        steps: 10,
+        cpu_envs: 64,
+        cpu_steps: 3,
+        policy: PolicyKind::Random,
+    };
+    let b = do_bench_sim(&cfg, seed, args, ctx)?;
+    eprintln!("{}", bench_human(&b));
+    let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "collect": collected, "dataset_stats": ds_stats, "train": trained, "eval": evals, "bench_sim": b});
+    save_config(&out, &cfg, &v)?;
+    Ok(v)
+}
