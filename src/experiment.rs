@@ -447,6 +447,61 @@ pub fn iqm_ci(tasks: &[Vec<f64>], seed: u64) -> (f64, f64) {
     (q(0.025), q(0.975))
 }
 
+/// P(X > Y) (rliable's probability of improvement): the mean over tasks of the probability
+/// that a run of X beats a run of Y on that task (ties count one half). `x[m]`, `y[m]`: the
+/// run scores of task m; tasks where either is empty are left out.
+pub fn prob_improvement(x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
+    let per: Vec<f64> = x
+        .iter()
+        .zip(y)
+        .filter(|(a, b)| !a.is_empty() && !b.is_empty())
+        .map(|(a, b)| {
+            let mut s = 0.0;
+            for &u in a {
+                for &v in b {
+                    s += if u > v {
+                        1.0
+                    } else if u == v {
+                        0.5
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            s / (a.len() * b.len()) as f64
+        })
+        .collect();
+    if per.is_empty() {
+        return f64::NAN;
+    }
+    per.iter().sum::<f64>() / per.len() as f64
+}
+
+/// 95% percentile-bootstrap CI of [`prob_improvement`], resampling each task's runs of X and
+/// of Y with replacement (stratified by task).
+pub fn prob_improvement_ci(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> (f64, f64) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let draw = |t: &Vec<f64>, rng: &mut rand::rngs::StdRng| -> Vec<f64> {
+        (0..t.len())
+            .map(|_| t[rng.random_range(0..t.len())])
+            .collect()
+    };
+    let mut stats = Vec::with_capacity(BOOTSTRAP_RESAMPLES);
+    for _ in 0..BOOTSTRAP_RESAMPLES {
+        let xs: Vec<Vec<f64>> = x.iter().map(|t| draw(t, &mut rng)).collect();
+        let ys: Vec<Vec<f64>> = y.iter().map(|t| draw(t, &mut rng)).collect();
+        stats.push(prob_improvement(&xs, &ys));
+    }
+    stats.retain(|v| v.is_finite());
+    if stats.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    stats.sort_by(f64::total_cmp);
+    let q = |p: f64| stats[((p * (stats.len() - 1) as f64).round() as usize).min(stats.len() - 1)];
+    (q(0.025), q(0.975))
+}
+
 // ------------------------------------------------------------------ report
 
 /// One (variant, dataset) row of the report.
@@ -476,6 +531,15 @@ pub struct VariantRow {
     pub final_gsr_ci95: (f64, f64),
 }
 
+/// P(variant a's final GSR > variant b's) over the datasets, with its CI.
+#[derive(Clone, Debug, Serialize)]
+pub struct Improvement {
+    pub a: String,
+    pub b: String,
+    pub probability: f64,
+    pub ci95: (f64, f64),
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct ExperimentReport {
     pub command: &'static str,
@@ -483,6 +547,11 @@ pub struct ExperimentReport {
     pub iterations: u64,
     pub rows: Vec<ReportRow>,
     pub variants: Vec<VariantRow>,
+    /// Every pair of variants, the plan's later variant first (the paper's ordering puts its
+    /// method last: P(PSO+Regular > the others)).
+    pub improvement: Vec<Improvement>,
+    /// `bench act` on this machine (`report --latency`): per-action latency of CEM and PSO.
+    pub latency: Option<serde_json::Value>,
     /// How the CIs were computed.
     pub method: String,
     pub figures: Vec<PathBuf>,
@@ -528,6 +597,31 @@ impl ExperimentReport {
                 "| {} | {} | {:.2} [{:.2}, {:.2}] |\n",
                 v.variant, v.runs, v.final_gsr_iqm, v.final_gsr_ci95.0, v.final_gsr_ci95.1
             );
+        }
+        if !self.improvement.is_empty() {
+            s += "\n| X | Y | P(X > Y), final GSR [95% CI] |\n|---|---|---|\n";
+            for i in &self.improvement {
+                s += &format!(
+                    "| {} | {} | {:.2} [{:.2}, {:.2}] |\n",
+                    i.a, i.b, i.probability, i.ci95.0, i.ci95.1
+                );
+            }
+        }
+        if let Some(l) = &self.latency {
+            s += &format!(
+                "\nPer-action latency (`bench act`, {}):\n\n| maximizer | budget | 1 env (ms) | amortised over {} envs (ms) |\n|---|---|---|---|\n",
+                l["device"].as_str().unwrap_or("?"),
+                l["rows"][0]["envs"]
+            );
+            for r in l["rows"].as_array().into_iter().flatten() {
+                s += &format!(
+                    "| {} | {} | {:.2} | {:.3} |\n",
+                    r["maximizer"].as_str().unwrap_or("?"),
+                    r["budget"],
+                    r["latency_ms_1_env"].as_f64().unwrap_or(f64::NAN),
+                    r["amortised_ms_per_action"].as_f64().unwrap_or(f64::NAN)
+                );
+            }
         }
         s
     }
@@ -627,7 +721,8 @@ fn plot_dataset(path: &Path, dataset: &str, series: &[Series]) -> Result<()> {
 }
 
 /// `experiment report DIR`: reads whatever cells exist under DIR (its `plan.json`).
-pub fn report(dir: &Path) -> Result<ExperimentReport> {
+/// `latency`: a `bench act` report to include (the caller runs it on its device).
+pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<ExperimentReport> {
     let pp = dir.join("plan.json");
     let text = std::fs::read_to_string(&pp).map_err(|e| Error::io(&pp, e))?;
     let plan: Plan = serde_json::from_str(&text).map_err(|e| Error::Config {
@@ -638,6 +733,7 @@ pub fn report(dir: &Path) -> Result<ExperimentReport> {
     let mut variants = Vec::new();
     let mut figures = Vec::new();
     let mut by_dataset: BTreeMap<String, Vec<Series>> = BTreeMap::new();
+    let mut per_variant: Vec<Vec<Vec<f64>>> = Vec::new(); // [variant][dataset][seed]
     for v in &plan.variants {
         let mut tasks = Vec::new();
         for d in plan.datasets.keys() {
@@ -714,6 +810,18 @@ pub fn report(dir: &Path) -> Result<ExperimentReport> {
             final_gsr_iqm: iqm(&tasks.concat()),
             final_gsr_ci95: iqm_ci(&tasks, 17),
         });
+        per_variant.push(tasks);
+    }
+    let mut improvement = Vec::new();
+    for j in (0..plan.variants.len()).rev() {
+        for i in (0..j).rev() {
+            improvement.push(Improvement {
+                a: plan.variants[j].name.clone(),
+                b: plan.variants[i].name.clone(),
+                probability: prob_improvement(&per_variant[j], &per_variant[i]),
+                ci95: prob_improvement_ci(&per_variant[j], &per_variant[i], 17),
+            });
+        }
     }
     for (d, series) in &by_dataset {
         let p = dir.join(format!("curves_{d}.png"));
@@ -726,6 +834,8 @@ pub fn report(dir: &Path) -> Result<ExperimentReport> {
         iterations: plan.iterations,
         rows,
         variants,
+        improvement,
+        latency,
         method: format!(
             "a 95% percentile bootstrap CI ({BOOTSTRAP_RESAMPLES} resamples of the seeds, stratified by dataset for the per-variant rows, seed 17)"
         ),
@@ -777,6 +887,18 @@ mod tests {
         assert_eq!((lo, hi), (0.5, 0.5));
         let (lo, hi) = iqm_ci(&[vec![0.1, 0.2, 0.3, 0.9]], 1);
         assert!(lo < 0.3 && hi > 0.3 && lo >= 0.1 && hi <= 0.9, "{lo} {hi}");
+    }
+
+    #[test]
+    fn probability_of_improvement_known_answers() {
+        let x = vec![vec![0.9, 0.8], vec![0.5]];
+        let y = vec![vec![0.1, 0.2], vec![0.5]];
+        // task 0: X always better (1); task 1: a tie (0.5)
+        assert_eq!(prob_improvement(&x, &y), 0.75);
+        assert_eq!(prob_improvement(&y, &x), 0.25);
+        let (lo, hi) = prob_improvement_ci(&x, &y, 3);
+        assert!(lo <= 0.75 && 0.75 <= hi && hi <= 1.0, "{lo} {hi}");
+        assert!(prob_improvement(&[vec![]], &[vec![1.0]]).is_nan());
     }
 
     #[test]

@@ -303,7 +303,15 @@ enum ExperimentCmd {
         shard: Option<String>,
     },
     /// Tables (report.md/.csv/.json) and per-dataset curves from the cells under DIR.
-    Report { dir: PathBuf },
+    Report {
+        dir: PathBuf,
+        /// Also measure CEM's and PSO's per-action latency here (`bench act`: 1 env and
+        /// batched over --latency-envs).
+        #[arg(long)]
+        latency: bool,
+        #[arg(long, default_value_t = 256)]
+        latency_envs: u32,
+    },
 }
 
 #[derive(Subcommand)]
@@ -602,8 +610,18 @@ fn run(cli: Cli) -> Result<()> {
                     Err(Error::Other(format!("{} cell(s) failed", r.failed.len())))
                 }
             }
-            ExperimentCmd::Report { dir } => {
-                let r = grasplab::experiment::report(&dir)?;
+            ExperimentCmd::Report {
+                dir,
+                latency,
+                latency_envs,
+            } => {
+                let lat = if latency {
+                    let ctx = context(g)?;
+                    Some(do_bench_act(&SimConfig::default(), latency_envs, 10, &ctx)?)
+                } else {
+                    None
+                };
+                let r = grasplab::experiment::report(&dir, lat)?;
                 emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
                 Ok(())
             }

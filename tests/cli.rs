@@ -685,7 +685,18 @@ fn experiment_runs_shards_resumes_and_reports() {
         cfg.contains("maximizer = \"cem\"") && cfg.contains("seed = 1"),
         "{cfg}"
     );
-    let rep = ok_json(&["experiment", "report", o, "--json"]);
+    let rep = ok_json(&[
+        "experiment",
+        "report",
+        o,
+        "--device",
+        "cpu",
+        "--latency",
+        "--json",
+    ]);
+    assert_eq!(rep["improvement"].as_array().unwrap().len(), 1);
+    assert_eq!(rep["improvement"][0]["a"], "pso_cql");
+    assert_eq!(rep["latency"]["rows"].as_array().unwrap().len(), 2);
     let rows = rep["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 2);
     assert!(
