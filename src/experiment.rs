@@ -897,7 +897,7 @@ mod tests {
         assert_eq!(prob_improvement(&x, &y), 0.75);
         assert_eq!(prob_improvement(&y, &x), 0.25);
         let (lo, hi) = prob_improvement_ci(&x, &y, 3);
-        assert!(lo <= 0.75 && 0.75 <= hi && hi <= 1.0, "{lo} {hi}");
+        assert!(lo <= 0.75 && (0.75..=1.0).contains(&hi), "{lo} {hi}");
         assert!(prob_improvement(&[vec![]], &[vec![1.0]]).is_nan());
     }
 
