@@ -564,8 +564,8 @@ pub fn quickstart(
     let trained = train(tf, &topts, learner_ctx.clone())?;
     eprintln!(
         "train objects: AUGSRC {:.1}, CV {:.1}; curve {}",
-        trained["train"]["augsrc"].as_f64().unwrap_or(0.0),
-        trained["train"]["cv"].as_f64().unwrap_or(0.0),
+        trained.train.augsrc,
+        trained.train.cv,
         out.join("run_pso_cql").join("success_curve.png").display()
     );
     let evals: Vec<serde_json::Value> = [ObjectSet::Train, ObjectSet::Test]

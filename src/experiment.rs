@@ -31,7 +31,7 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::learner::qtopt::TrainFile;
-use crate::learner::run::{TrainOpts, train};
+use crate::learner::run::{TrainOpts, TrainSummary, train};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -225,11 +225,7 @@ pub enum CellState {
 }
 
 fn cell_state(dir: &Path, iterations: u64) -> CellState {
-    let done = std::fs::read_to_string(dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["iterations"].as_u64())
-        .is_some_and(|i| i >= iterations);
+    let done = TrainSummary::load(dir).is_ok_and(|s| s.iterations >= iterations);
     if done {
         CellState::Done
     } else if dir.join("failed.json").exists() {
@@ -361,7 +357,7 @@ pub fn run(
         match train(c.file.clone(), &opts, ctx.clone()) {
             Ok(s) => {
                 rep.completed += 1;
-                let done = s["iterations"].as_u64().unwrap_or(0);
+                let done = s.iterations;
                 secs += t.elapsed().as_secs_f64();
                 iters += done.min(plan.iterations);
             }
@@ -749,22 +745,14 @@ pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<Experime
                     }
                     _ => continue,
                 }
-                let s: serde_json::Value = std::fs::read_to_string(cd.join("summary.json"))
-                    .ok()
-                    .and_then(|t| serde_json::from_str(&t).ok())
-                    .unwrap_or_default();
-                let get = |set: &str, k: &str| s[set][k].as_f64();
-                if let (Some(a), Some(c), Some(g)) = (
-                    get("train", "augsrc"),
-                    get("train", "cv"),
-                    get("train", "final_gsr"),
-                ) {
-                    aug.push(a);
-                    cvs.push(c);
+                let s = TrainSummary::load(&cd)?; // Done: it parsed
+                if let Some(g) = s.train.final_gsr {
+                    aug.push(s.train.augsrc);
+                    cvs.push(s.train.cv);
                     fin.push(g);
                 }
-                if let Some(a) = get("test", "augsrc") {
-                    taug.push(a);
+                if s.test.points > 0 {
+                    taug.push(s.test.augsrc);
                 }
                 curves.push(curve(&cd, "train"));
             }

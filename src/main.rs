@@ -739,21 +739,7 @@ fn run(cli: Cli) -> Result<()> {
                 progress: !g.json,
             };
             let v = train(file, &opts, ctx)?;
-            emit(
-                g,
-                &v,
-                &format!(
-                    "trained {} iterations ({:.1} ms/iteration on {}); train objects: AUGSRC {:.1}, CV {:.1}, final GSR {}; test objects: AUGSRC {:.1}; results in {}",
-                    v["iterations"],
-                    v["ms_per_iteration"].as_f64().unwrap_or(0.0),
-                    v["device"].as_str().unwrap_or(""),
-                    v["train"]["augsrc"].as_f64().unwrap_or(0.0),
-                    v["train"]["cv"].as_f64().unwrap_or(0.0),
-                    v["train"]["final_gsr"],
-                    v["test"]["augsrc"].as_f64().unwrap_or(0.0),
-                    v["out"].as_str().unwrap_or("")
-                ),
-            );
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
             Ok(())
         }
         Cmd::Eval {

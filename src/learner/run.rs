@@ -194,12 +194,74 @@ pub fn plot_curve(path: &Path, title: &str, points: &[EvalPoint]) -> Result<()> 
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
-/// Train with the paper's protocol; returns the JSON summary (also written to RUN/summary.json).
+/// AUGSRC, CV and the final and best GSR of one object set's evaluation curve.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct CurveSummary {
+    pub points: usize,
+    pub augsrc: f64,
+    pub cv: f64,
+    pub final_gsr: Option<f64>,
+    pub best_gsr: Option<f64>,
+    pub best_iteration: Option<u64>,
+}
+
+/// What `train` reports, and writes to RUN/summary.json.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct TrainSummary {
+    pub command: String,
+    pub out: PathBuf,
+    pub dataset: PathBuf,
+    pub maximizer: super::maximizer::MaximizerKind,
+    pub cql_alpha: f32,
+    /// Iterations trained so far (the checkpoint's).
+    pub iterations: u64,
+    pub train: CurveSummary,
+    pub test: CurveSummary,
+    pub wall_seconds: f64,
+    pub train_seconds: f64,
+    pub eval_seconds: f64,
+    pub ms_per_iteration: f64,
+    pub device: String,
+    pub curve_png: Option<PathBuf>,
+    pub checkpoint: PathBuf,
+}
+
+impl TrainSummary {
+    /// Read RUN/summary.json.
+    pub fn load(run: &Path) -> Result<Self> {
+        let p = run.join("summary.json");
+        let t = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
+        serde_json::from_str(&t).map_err(|e| Error::Config {
+            path: p,
+            message: e.to_string(),
+        })
+    }
+}
+
+impl std::fmt::Display for TrainSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let gsr = |g: Option<f64>| g.map_or("-".to_string(), |v| format!("{v:.2}"));
+        write!(
+            f,
+            "trained {} iterations ({:.1} ms/iteration on {}); train objects: AUGSRC {:.1}, CV {:.1}, final GSR {}; test objects: AUGSRC {:.1}; results in {}",
+            self.iterations,
+            self.ms_per_iteration,
+            self.device,
+            self.train.augsrc,
+            self.train.cv,
+            gsr(self.train.final_gsr),
+            self.test.augsrc,
+            self.out.display()
+        )
+    }
+}
+
+/// Train with the paper's protocol; returns the summary (also written to RUN/summary.json).
 pub fn train(
     file: TrainFile,
     opts: &TrainOpts,
     ctx: Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
+) -> Result<TrainSummary> {
     file.validate()?;
     let data = DatasetReader::open(&opts.dataset)?;
     let sim = dataset_sim(&data)?;
@@ -371,10 +433,14 @@ pub fn train(
             .iter()
             .filter(|p| p.objects == set)
             .max_by(|a, b| a.gsr.total_cmp(&b.gsr));
-        serde_json::json!({
-            "points": c.len(), "augsrc": augsrc(&c), "cv": cv(&c),
-            "final_gsr": c.last(), "best_gsr": best.map(|p| p.gsr), "best_iteration": best.map(|p| p.iteration),
-        })
+        CurveSummary {
+            points: c.len(),
+            augsrc: augsrc(&c),
+            cv: cv(&c),
+            final_gsr: c.last().copied(),
+            best_gsr: best.map(|p| p.gsr),
+            best_iteration: best.map(|p| p.iteration),
+        }
     };
     let png = out.join("success_curve.png");
     let plot_err = plot_curve(
@@ -394,16 +460,23 @@ pub fn train(
     }
     let wall = t_start.elapsed().as_secs_f64();
     let iters_done = q.iteration - start_it;
-    let summary = serde_json::json!({
-        "command": "train", "out": out, "dataset": opts.dataset,
-        "maximizer": cfg.maximizer, "cql_alpha": cfg.cql_alpha, "iterations": q.iteration,
-        "train": summary_of(ObjectSet::Train), "test": summary_of(ObjectSet::Test),
-        "wall_seconds": wall, "train_seconds": train_secs, "eval_seconds": eval_secs,
-        "ms_per_iteration": 1e3 * train_secs / iters_done.max(1) as f64,
-        "device": device_name(&ctx),
-        "curve_png": if plot_err.is_none() { Some(png) } else { None },
-        "checkpoint": ckpt,
-    });
+    let summary = TrainSummary {
+        command: "train".into(),
+        out: out.clone(),
+        dataset: opts.dataset.clone(),
+        maximizer: cfg.maximizer,
+        cql_alpha: cfg.cql_alpha,
+        iterations: q.iteration,
+        train: summary_of(ObjectSet::Train),
+        test: summary_of(ObjectSet::Test),
+        wall_seconds: wall,
+        train_seconds: train_secs,
+        eval_seconds: eval_secs,
+        ms_per_iteration: 1e3 * train_secs / iters_done.max(1) as f64,
+        device: device_name(&ctx),
+        curve_png: plot_err.is_none().then_some(png),
+        checkpoint: ckpt,
+    };
     write_atomic(
         &out.join("summary.json"),
         serde_json::to_string_pretty(&summary)
