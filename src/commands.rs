@@ -20,6 +20,7 @@ use crate::learner::run::{
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use burn::module::Module;
 use rand::SeedableRng;
+use serde::Serialize;
 use serde_json::json;
 use std::path::Path;
 use std::sync::Arc;
@@ -153,13 +154,56 @@ pub fn bench_human(b: &SimBench) -> String {
     s
 }
 
+/// One row of the policy table.
+#[derive(Clone, Debug, Serialize)]
+pub struct PolicyRow {
+    pub scene: Scene,
+    pub policy: &'static str,
+    pub episodes: u64,
+    pub success_rate: f64,
+    pub ci95: (f64, f64),
+    pub mean_length: f64,
+}
+
+/// `policy-table`: success of the behaviour policies in both scenes.
+#[derive(Clone, Debug, Serialize)]
+pub struct PolicyTable {
+    pub command: &'static str,
+    pub seed: u64,
+    pub objects: ObjectSet,
+    pub rows: Vec<PolicyRow>,
+}
+
+impl std::fmt::Display for PolicyTable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "scene   policy   episodes  success  95% CI          mean steps"
+        )?;
+        for r in &self.rows {
+            writeln!(
+                f,
+                "{:<7} {:<8} {:>8}  {:>6.1}%  [{:>5.1}, {:>5.1}]%  {:>5.2}",
+                format!("{:?}", r.scene).to_lowercase(),
+                r.policy,
+                r.episodes,
+                100.0 * r.success_rate,
+                100.0 * r.ci95.0,
+                100.0 * r.ci95.1,
+                r.mean_length
+            )?;
+        }
+        Ok(())
+    }
+}
+
 pub fn do_policy_table(
     cfg: &FileConfig,
     seed: u64,
     episodes: u32,
     batch: u32,
     ctx: Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
+) -> Result<PolicyTable> {
     crate::config::check_range_u("episodes", episodes, 1, 10_000_000)?;
     crate::config::check_range_u("batch", batch, 1, 1 << 20)?;
     let mut rows = Vec::new();
@@ -174,33 +218,58 @@ pub fn do_policy_table(
             setup.policy_cfg = cfg.policy.clone();
             let st = run_episodes(&setup, episodes, batch, ctx.clone())?;
             let (lo, hi) = wilson95(st.successes, st.episodes);
-            rows.push(json!({
-                "scene": scene, "policy": policy.name(), "episodes": st.episodes,
-                "success_rate": st.success_rate(), "ci95": [lo, hi],
-                "mean_length": st.mean_length(),
-            }));
+            rows.push(PolicyRow {
+                scene,
+                policy: policy.name(),
+                episodes: st.episodes,
+                success_rate: st.success_rate(),
+                ci95: (lo, hi),
+                mean_length: st.mean_length(),
+            });
             pb.inc(1);
         }
     }
     pb.finish_and_clear();
-    Ok(json!({"command": "policy-table", "seed": seed, "objects": cfg.sim.objects, "rows": rows}))
+    Ok(PolicyTable {
+        command: "policy-table",
+        seed,
+        objects: cfg.sim.objects,
+        rows,
+    })
 }
 
-pub fn table_human(v: &serde_json::Value) -> String {
-    let mut s = String::from("scene   policy   episodes  success  95% CI          mean steps\n");
-    for r in v["rows"].as_array().into_iter().flatten() {
-        s += &format!(
-            "{:<7} {:<8} {:>8}  {:>6.1}%  [{:>5.1}, {:>5.1}]%  {:>5.2}\n",
-            r["scene"].as_str().unwrap_or(""),
-            r["policy"].as_str().unwrap_or(""),
-            r["episodes"],
-            100.0 * r["success_rate"].as_f64().unwrap_or(0.0),
-            100.0 * r["ci95"][0].as_f64().unwrap_or(0.0),
-            100.0 * r["ci95"][1].as_f64().unwrap_or(0.0),
-            r["mean_length"].as_f64().unwrap_or(0.0)
-        );
+/// What `collect` did.
+#[derive(Clone, Debug, Serialize)]
+pub struct CollectReport {
+    pub command: &'static str,
+    pub out: std::path::PathBuf,
+    pub part: String,
+    pub shards: usize,
+    pub trajectories: u64,
+    pub transitions: u64,
+    pub seconds: f64,
+    pub transitions_per_s: f64,
+    pub bytes: u64,
+    pub bytes_per_transition: f64,
+    pub successes: u64,
+    pub device: String,
+    pub disk_write_mb_per_s: f64,
+    pub written_mb_per_s: f64,
+}
+
+impl std::fmt::Display for CollectReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "collected {} trajectories ({} transitions) in {:.1} s: {:.0} transitions/s, {:.0} bytes/transition -> {}",
+            self.trajectories,
+            self.transitions,
+            self.seconds,
+            self.transitions_per_s,
+            self.bytes_per_transition,
+            self.out.display()
+        )
     }
-    s
 }
 
 pub fn do_collect(
@@ -209,7 +278,7 @@ pub fn do_collect(
     spec_args: (PolicyKind, u64, u32),
     opts: CollectOpts,
     ctx: Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
+) -> Result<CollectReport> {
     do_collect_with(cfg, seed, spec_args, opts, ctx, None)
 }
 
@@ -220,7 +289,7 @@ pub fn do_collect_with(
     opts: CollectOpts,
     ctx: Option<Arc<GpuContext>>,
     learned: Option<&Path>,
-) -> Result<serde_json::Value> {
+) -> Result<CollectReport> {
     let (policy, trajectories, shard_trajectories) = spec_args;
     let spec = CollectSpec {
         sim: cfg.sim.clone(),
@@ -239,14 +308,22 @@ pub fn do_collect_with(
     let m = collect_with(&spec, &opts, ctx, &source)?;
     let secs = t0.elapsed().as_secs_f64();
     let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
-    Ok(json!({
-        "command": "collect", "out": opts.out, "part": m.part, "shards": m.shards.len(),
-        "trajectories": m.trajectories, "transitions": m.transitions, "seconds": secs,
-        "transitions_per_s": m.transitions as f64 / secs, "bytes": bytes,
-        "bytes_per_transition": bytes as f64 / m.transitions.max(1) as f64,
-        "successes": m.shards.iter().map(|s| s.successes).sum::<u64>(), "device": m.device,
-        "disk_write_mb_per_s": disk, "written_mb_per_s": bytes as f64 / 1e6 / secs,
-    }))
+    Ok(CollectReport {
+        command: "collect",
+        out: opts.out,
+        part: m.part,
+        shards: m.shards.len(),
+        trajectories: m.trajectories,
+        transitions: m.transitions,
+        seconds: secs,
+        transitions_per_s: m.transitions as f64 / secs,
+        bytes,
+        bytes_per_transition: bytes as f64 / m.transitions.max(1) as f64,
+        successes: m.shards.iter().map(|s| s.successes).sum(),
+        device: m.device,
+        disk_write_mb_per_s: disk,
+        written_mb_per_s: bytes as f64 / 1e6 / secs,
+    })
 }
 
 /// Raw write rate (MB/s) of the output's file system: 64 MB written and fsynced, then removed.
@@ -324,12 +401,38 @@ pub fn do_show(dir: &Path, out: &Path, trajectories: u32) -> Result<serde_json::
     Ok(json!({"command": "dataset show", "out": out, "trajectories": rows}))
 }
 
+/// `bench dataset`: minibatch sampling rate, on the host and with the upload to the device.
+#[derive(Clone, Debug, Serialize)]
+pub struct DatasetBench {
+    pub command: &'static str,
+    pub transitions: u64,
+    pub batch: usize,
+    pub iters: u32,
+    pub host_samples_per_s: f64,
+    pub device_samples_per_s: f64,
+    pub device: String,
+}
+
+impl std::fmt::Display for DatasetBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} transitions; batch {}: {:.0} samples/s on the host, {:.0} samples/s including upload to {}",
+            self.transitions,
+            self.batch,
+            self.host_samples_per_s,
+            self.device_samples_per_s,
+            self.device
+        )
+    }
+}
+
 pub fn do_bench_dataset(
     dir: &Path,
     batch: usize,
     iters: u32,
     ctx: Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
+) -> Result<DatasetBench> {
     crate::config::check_range_u("iters", iters, 1, 1_000_000)?;
     crate::config::check_range_u("batch", batch as u32, 1, 65_536)?;
     let r = DatasetReader::open(dir)?;
@@ -353,16 +456,64 @@ pub fn do_bench_dataset(
     }
     std::hint::black_box(acc);
     let upload = t1.elapsed().as_secs_f64();
-    Ok(json!({
-        "command": "bench dataset", "transitions": r.len(), "batch": batch, "iters": iters,
-        "host_samples_per_s": (batch as f64 * iters as f64) / host,
-        "device_samples_per_s": (batch as f64 * iters as f64) / upload,
-        "device": ctx.as_ref().map_or("flex (cpu)".to_string(), |c| c.info.name.clone()),
-    }))
+    Ok(DatasetBench {
+        command: "bench dataset",
+        transitions: r.len(),
+        batch,
+        iters,
+        host_samples_per_s: (batch as f64 * iters as f64) / host,
+        device_samples_per_s: (batch as f64 * iters as f64) / upload,
+        device: ctx
+            .as_ref()
+            .map_or("flex (cpu)".to_string(), |c| c.info.name.clone()),
+    })
 }
 
 pub fn sync(dev: &burn::tensor::Device) -> Result<()> {
     dev.sync().map_err(|e| Error::Gpu(format!("{e:?}")))
+}
+
+/// One maximiser's row of `bench act`.
+#[derive(Clone, Debug, Serialize)]
+pub struct ActRow {
+    pub maximizer: MaximizerKind,
+    pub budget: usize,
+    pub latency_ms_1_env: f64,
+    pub envs: u32,
+    pub batched_ms: f64,
+    pub amortised_ms_per_action: f64,
+    pub loop_ms: f64,
+    pub loop_ms_per_action: f64,
+    pub batched_speedup_over_loop: f64,
+}
+
+/// `bench act`: per-action latency of CEM and PSO at equal budget.
+#[derive(Clone, Debug, Serialize)]
+pub struct ActBench {
+    pub command: &'static str,
+    pub resolution: usize,
+    pub device: String,
+    pub rows: Vec<ActRow>,
+}
+
+impl std::fmt::Display for ActBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "device {}", self.device)?;
+        for r in &self.rows {
+            write!(
+                f,
+                "\n{:?} (budget {}): {:.2} ms/action for 1 env; {:.3} ms/action amortised over {} envs; per-env loop {:.2} ms/action; batched speed-up {:.1}x",
+                r.maximizer,
+                r.budget,
+                r.latency_ms_1_env,
+                r.amortised_ms_per_action,
+                r.envs,
+                r.loop_ms_per_action,
+                r.batched_speedup_over_loop
+            )?;
+        }
+        Ok(())
+    }
 }
 
 pub fn do_bench_act(
@@ -370,7 +521,7 @@ pub fn do_bench_act(
     envs: u32,
     repeats: u32,
     ctx: &Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
+) -> Result<ActBench> {
     use burn::tensor::{Distribution, Tensor};
     crate::config::check_range_u("envs", envs, 1, 65_536)?;
     crate::config::check_range_u("repeats", repeats, 1, 10_000)?;
@@ -405,15 +556,67 @@ pub fn do_bench_act(
         }
         let _ = last.map(|a| a.into_data());
         let looped = t0.elapsed().as_secs_f64();
-        rows.push(json!({
-            "maximizer": kind, "budget": maxi.budget(),
-            "latency_ms_1_env": 1e3 * one,
-            "envs": envs, "batched_ms": 1e3 * batched, "amortised_ms_per_action": 1e3 * batched / envs as f64,
-            "loop_ms": 1e3 * looped, "loop_ms_per_action": 1e3 * looped / envs as f64,
-            "batched_speedup_over_loop": looped / batched,
-        }));
+        rows.push(ActRow {
+            maximizer: kind,
+            budget: maxi.budget(),
+            latency_ms_1_env: 1e3 * one,
+            envs,
+            batched_ms: 1e3 * batched,
+            amortised_ms_per_action: 1e3 * batched / envs as f64,
+            loop_ms: 1e3 * looped,
+            loop_ms_per_action: 1e3 * looped / envs as f64,
+            batched_speedup_over_loop: looped / batched,
+        });
     }
-    Ok(json!({"command": "bench act", "resolution": res, "device": device_name(ctx), "rows": rows}))
+    Ok(ActBench {
+        command: "bench act",
+        resolution: res,
+        device: device_name(ctx),
+        rows,
+    })
+}
+
+/// One PSO setting of `pso-grid`.
+#[derive(Clone, Debug, Serialize)]
+pub struct PsoGridRow {
+    pub w0: f32,
+    pub c1: f32,
+    pub c2: f32,
+    pub vmax: f32,
+    pub particles: usize,
+    pub iterations: usize,
+    /// Mean Q of the search's pick over the dataset states.
+    pub mean_q: f32,
+    /// Greedy success in the simulator (with `--episodes`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gsr: Option<f64>,
+}
+
+/// `pso-grid`: PSO settings ranked by the mean Q they reach.
+#[derive(Clone, Debug, Serialize)]
+pub struct PsoGrid {
+    pub command: &'static str,
+    pub checkpoint: std::path::PathBuf,
+    pub states: usize,
+    pub rows: Vec<PsoGridRow>,
+}
+
+impl std::fmt::Display for PsoGrid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "w0   c1=c2 vmax  mean Q   GSR")?;
+        for r in &self.rows {
+            write!(
+                f,
+                "\n{:<4} {:<5} {:<5} {:.4}   {}",
+                r.w0,
+                r.c1,
+                r.vmax,
+                r.mean_q,
+                r.gsr.map_or("-".to_string(), |g| format!("{g:.2}"))
+            )?;
+        }
+        Ok(())
+    }
 }
 
 pub fn do_pso_grid(
@@ -422,7 +625,7 @@ pub fn do_pso_grid(
     states: usize,
     episodes: u32,
     ctx: &Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
+) -> Result<PsoGrid> {
     use rand::SeedableRng;
     crate::config::check_range_u("states", states as u32, 1, 65_536)?;
     let data = DatasetReader::open(dataset)?;
@@ -460,23 +663,32 @@ pub fn do_pso_grid(
                 )
                 .mean()
                 .into_scalar();
-                let mut row = json!({"w0": w0, "c1": c, "c2": c, "vmax": vmax, "particles": pso.particles, "iterations": pso.iterations, "mean_q": v});
+                let mut row = PsoGridRow {
+                    w0,
+                    c1: c,
+                    c2: c,
+                    vmax,
+                    particles: pso.particles,
+                    iterations: pso.iterations,
+                    mean_q: v,
+                    gsr: None,
+                };
                 if episodes > 0 {
                     q.maxi = maxi;
                     let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx)?;
-                    row["gsr"] = json!(p.gsr);
+                    row.gsr = Some(p.gsr);
                 }
                 rows.push(row);
             }
         }
     }
-    rows.sort_by(|a, b| {
-        b["mean_q"]
-            .as_f64()
-            .partial_cmp(&a["mean_q"].as_f64())
-            .unwrap_or(std::cmp::Ordering::Equal)
-    });
-    Ok(json!({"command": "pso-grid", "checkpoint": dir, "states": states, "rows": rows}))
+    rows.sort_by(|a, b| b.mean_q.total_cmp(&a.mean_q));
+    Ok(PsoGrid {
+        command: "pso-grid",
+        checkpoint: dir,
+        states,
+        rows,
+    })
 }
 
 /// The main job end to end on a small default (README's first command): renders of both
@@ -512,7 +724,7 @@ pub fn quickstart(
     }
     eprintln!("[2/5] behaviour-policy success rates (1000 episodes each)");
     let table = do_policy_table(&cfg, seed, 1000, 1000, ctx.clone())?;
-    eprintln!("{}", table_human(&table));
+    eprintln!("{table}");
     eprintln!("[3/5] collecting a 300-trajectory random-policy dataset (single object)");
     let ds = out.join("dataset_single_random");
     let opts = CollectOpts {
@@ -568,7 +780,7 @@ pub fn quickstart(
         trained.train.cv,
         out.join("run_pso_cql").join("success_curve.png").display()
     );
-    let evals: Vec<serde_json::Value> = [ObjectSet::Train, ObjectSet::Test]
+    let evals: Vec<crate::learner::run::EvalPoint> = [ObjectSet::Train, ObjectSet::Test]
         .into_iter()
         .map(|set| {
             let mut sc = cfg.sim.clone();
@@ -581,15 +793,14 @@ pub fn quickstart(
                 seed,
                 learner_ctx.clone(),
             )
-            .map(|p| serde_json::to_value(&p).expect("json"))
         })
         .collect::<Result<_>>()?;
     for e in &evals {
         eprintln!(
             "eval {} objects: GSR {:.1}% over {} episodes",
-            e["objects"].as_str().unwrap_or(""),
-            100.0 * e["gsr"].as_f64().unwrap_or(0.0),
-            e["episodes"]
+            format!("{:?}", e.objects).to_lowercase(),
+            100.0 * e.gsr,
+            e.episodes
         );
     }
     eprintln!("[5/5] simulator benchmark (256 envs x 10 steps)");

@@ -542,7 +542,7 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = load_config(g, &sim)?;
             let ctx = context(g)?;
             let v = do_policy_table(&cfg, sim.seed, episodes, batch, ctx)?;
-            emit(g, &v, &table_human(&v));
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
             Ok(())
         }
         Cmd::Collect {
@@ -579,19 +579,7 @@ fn run(cli: Cli) -> Result<()> {
                 ctx,
                 policy_checkpoint.as_deref(),
             )?;
-            emit(
-                g,
-                &v,
-                &format!(
-                    "collected {} trajectories ({} transitions) in {:.1} s: {:.0} transitions/s, {:.0} bytes/transition -> {}",
-                    v["trajectories"],
-                    v["transitions"],
-                    v["seconds"].as_f64().unwrap_or(0.0),
-                    v["transitions_per_s"].as_f64().unwrap_or(0.0),
-                    v["bytes_per_transition"].as_f64().unwrap_or(0.0),
-                    v["out"].as_str().unwrap_or("")
-                ),
-            );
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
             Ok(())
         }
         Cmd::Experiment { what } => match what {
@@ -617,7 +605,8 @@ fn run(cli: Cli) -> Result<()> {
             } => {
                 let lat = if latency {
                     let ctx = context(g)?;
-                    Some(do_bench_act(&SimConfig::default(), latency_envs, 10, &ctx)?)
+                    let b = do_bench_act(&SimConfig::default(), latency_envs, 10, &ctx)?;
+                    Some(serde_json::to_value(&b).expect("json"))
                 } else {
                     None
                 };
@@ -688,18 +677,7 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let ctx = context(g)?;
             let v = do_bench_dataset(&dir, batch, iters, ctx)?;
-            emit(
-                g,
-                &v,
-                &format!(
-                    "{} transitions; batch {}: {:.0} samples/s on the host, {:.0} samples/s including upload to {}",
-                    v["transitions"],
-                    batch,
-                    v["host_samples_per_s"].as_f64().unwrap_or(0.0),
-                    v["device_samples_per_s"].as_f64().unwrap_or(0.0),
-                    v["device"].as_str().unwrap_or("")
-                ),
-            );
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
             Ok(())
         }
         Cmd::Train {
@@ -847,18 +825,7 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let ctx = context(g)?;
             let v = do_pso_grid(&checkpoint, &dataset, states, episodes, &ctx)?;
-            let mut h = String::from("w0   c1=c2 vmax  mean Q   GSR\n");
-            for r in v["rows"].as_array().into_iter().flatten() {
-                h += &format!(
-                    "{:<4} {:<5} {:<5} {:.4}   {}\n",
-                    r["w0"],
-                    r["c1"],
-                    r["vmax"],
-                    r["mean_q"].as_f64().unwrap_or(0.0),
-                    r.get("gsr").map_or("-".to_string(), |x| x.to_string())
-                );
-            }
-            emit(g, &v, &h);
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
             Ok(())
         }
         Cmd::Bench {
@@ -867,20 +834,7 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = load_config(g, &sim)?;
             let ctx = context(g)?;
             let v = do_bench_act(&cfg.sim, envs, repeats, &ctx)?;
-            let mut h = format!("device {}\n", v["device"].as_str().unwrap_or(""));
-            for r in v["rows"].as_array().into_iter().flatten() {
-                h += &format!(
-                    "{:?} (budget {}): {:.2} ms/action for 1 env; {:.3} ms/action amortised over {} envs; per-env loop {:.2} ms/action; batched speed-up {:.1}x\n",
-                    r["maximizer"].as_str().unwrap_or(""),
-                    r["budget"],
-                    r["latency_ms_1_env"].as_f64().unwrap_or(0.0),
-                    r["amortised_ms_per_action"].as_f64().unwrap_or(0.0),
-                    r["envs"],
-                    r["loop_ms_per_action"].as_f64().unwrap_or(0.0),
-                    r["batched_speedup_over_loop"].as_f64().unwrap_or(0.0)
-                );
-            }
-            emit(g, &v, &h);
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
             Ok(())
         }
         Cmd::Bench {
