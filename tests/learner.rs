@@ -168,6 +168,28 @@ fn lagrange_cql_moves_alpha_toward_its_target_and_resumes_it() {
             "log alpha is part of the checkpoint"
         );
     }
+    // a floor holds alpha up while the term sits below its target
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_target_gap = Some(9.0);
+    f.train.cql_alpha_lr = 1.0;
+    f.train.cql_alpha_min = 0.3;
+    let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+    for _ in 0..3 {
+        let b = q.sample(&data);
+        q.step(&b);
+    }
+    assert!(
+        (q.alpha() - 0.3).abs() < 1e-5,
+        "alpha {} held at the floor",
+        q.alpha()
+    );
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_alpha_min = 0.0;
+    let e = f.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("train.cql_alpha_min") && e.contains("[1e-4, 100]"),
+        "{e}"
+    );
     // bad values name the key and the range
     let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
     f.train.cql_target_gap = Some(20.0);

@@ -105,6 +105,9 @@ pub struct TrainConfig {
     pub cql_target_gap: Option<f32>,
     /// Step size of that update of log alpha, (0, 1]. Default 0.01.
     pub cql_alpha_lr: f32,
+    /// Floor of the adapted alpha, [1e-4, 100]. Default 1e-4. With a floor the Lagrange form
+    /// cannot switch CQL off once its term is below target (the collapse in docs/results.md).
+    pub cql_alpha_min: f32,
     /// Clipped double Q (QT-Opt): when > 0, a second target network is a copy of the target
     /// network taken every this many iterations, and the Bellman target uses
     /// min(Q_target, Q_lagged) at the action the search picked on the target network,
@@ -141,6 +144,7 @@ impl Default for TrainConfig {
             cql_form: CqlForm::Logits,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
+            cql_alpha_min: 1e-4,
             double_q_lag: 0,
             eval_every: 200,
             eval_episodes: 100,
@@ -244,6 +248,12 @@ impl TrainFile {
             t.double_q_lag <= 100_000,
             t.double_q_lag,
             "0..=100000",
+        )?;
+        Error::check(
+            "train.cql_alpha_min",
+            (1e-4..=100.0).contains(&t.cql_alpha_min),
+            t.cql_alpha_min,
+            "[1e-4, 100]",
         )?;
         Error::check(
             "train.cql_alpha_lr",
@@ -742,8 +752,10 @@ impl QtOpt {
             && vals[6].is_finite()
         {
             // dual ascent on ln alpha: alpha grows while the term exceeds its target
-            self.log_alpha = (self.log_alpha + cfg.cql_alpha_lr * (vals[6] - target))
-                .clamp(1e-4f32.ln(), 100f32.ln());
+            self.log_alpha = (self.log_alpha + cfg.cql_alpha_lr * (vals[6] - target)).clamp(
+                cfg.cql_alpha_min.ln(),
+                100f32.ln().max(cfg.cql_alpha_min.ln()),
+            );
         }
         StepStats {
             iteration: self.iteration,
