@@ -778,7 +778,9 @@ pub fn quickstart(
         "train objects: AUGSRC {:.1}, CV {:.1}; curve {}",
         trained.train.augsrc,
         trained.train.cv,
-        out.join("run_pso_cql").join("success_curve.png").display()
+        crate::learner::run::RunDir::new(out.join("run_pso_cql"))
+            .curve_png()
+            .display()
     );
     let evals: Vec<crate::learner::run::EvalPoint> = [ObjectSet::Train, ObjectSet::Test]
         .into_iter()

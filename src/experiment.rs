@@ -31,7 +31,7 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::learner::qtopt::TrainFile;
-use crate::learner::run::{TrainOpts, TrainSummary, train};
+use crate::learner::run::{RunDir, TrainOpts, TrainSummary, train};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -228,9 +228,9 @@ fn cell_state(dir: &Path, iterations: u64) -> CellState {
     let done = TrainSummary::load(dir).is_ok_and(|s| s.iterations >= iterations);
     if done {
         CellState::Done
-    } else if dir.join("failed.json").exists() {
+    } else if RunDir::new(dir).failed().exists() {
         CellState::Failed
-    } else if dir.join("config.toml").exists() {
+    } else if RunDir::new(dir).config().exists() {
         CellState::Partial
     } else {
         CellState::Missing
@@ -345,7 +345,7 @@ pub fn run(
                 rep.failed.len()
             );
         }
-        let _ = std::fs::remove_file(dir.join("failed.json"));
+        let _ = std::fs::remove_file(RunDir::new(&dir).failed());
         let opts = TrainOpts {
             dataset: c.dataset_dir.clone(),
             out: dir.clone(),
@@ -365,7 +365,7 @@ pub fn run(
                 ensure_dir(&dir)?;
                 let msg = e.to_string();
                 write_atomic(
-                    &dir.join("failed.json"),
+                    &RunDir::new(&dir).failed(),
                     serde_json::to_string_pretty(
                         &serde_json::json!({"cell": c.name(), "error": msg}),
                     )
@@ -625,7 +625,7 @@ impl ExperimentReport {
 
 /// (iteration, GSR) on one object set from a cell's eval_log.jsonl.
 fn curve(dir: &Path, objects: &str) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(dir.join("eval_log.jsonl"))
+    std::fs::read_to_string(RunDir::new(dir).eval_log())
         .unwrap_or_default()
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())

@@ -11,7 +11,8 @@ use grasplab::gpu::GpuContext;
 use grasplab::learner::diagnose::{Actor, DiagnoseOpts, diagnose};
 use grasplab::learner::qtopt::{QtOpt, TrainFile};
 use grasplab::learner::run::{
-    TrainOpts, burn_device, checkpoint_dir, dataset_sim, device_name, eval_checkpoint, train,
+    RunDir, TrainOpts, burn_device, checkpoint_dir, dataset_sim, device_name, eval_checkpoint,
+    train,
 };
 use grasplab::sim::PolicyKind;
 use serde_json::json;
@@ -439,7 +440,7 @@ fn train_file(g: &Global) -> Result<TrainFile> {
 
 /// The simulator settings of a run (from its dataset), with flags on top.
 fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
-    let run_dir = if ckpt.join("run.json").exists() {
+    let run_dir = if RunDir::new(ckpt).run_json().exists() {
         ckpt.to_path_buf()
     } else {
         ckpt.parent()
@@ -447,7 +448,7 @@ fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
             .map(Path::to_path_buf)
             .unwrap_or_default()
     };
-    let rj = run_dir.join("run.json");
+    let rj = RunDir::new(&run_dir).run_json();
     let mut sim: SimConfig = match std::fs::read_to_string(&rj) {
         Ok(t) => {
             let v: serde_json::Value = serde_json::from_str(&t).map_err(|e| Error::Config {

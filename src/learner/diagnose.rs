@@ -599,7 +599,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     // held out unless the run's own dataset: run.json sits two levels above a checkpoint
     let trained_on = dir
         .ancestors()
-        .map(|a| a.join("run.json"))
+        .map(|a| super::run::RunDir::new(a).run_json())
         .find(|p| p.exists())
         .and_then(|p| std::fs::read_to_string(p).ok())
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())

@@ -22,6 +22,54 @@ use std::sync::Arc;
 /// dataset trajectories (ids 0..trajectories), and every evaluation uses the same scenes.
 pub const EVAL_ENV_BASE: u32 = 0x8000_0000;
 
+/// The layout of a training run's directory, in one place.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunDir(pub PathBuf);
+
+impl RunDir {
+    pub fn new(p: impl Into<PathBuf>) -> Self {
+        RunDir(p.into())
+    }
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+    /// The resolved training config.
+    pub fn config(&self) -> PathBuf {
+        self.0.join("config.toml")
+    }
+    /// The dataset and its spec, and the device.
+    pub fn run_json(&self) -> PathBuf {
+        self.0.join("run.json")
+    }
+    /// One CSV line per iteration.
+    pub fn train_log(&self) -> PathBuf {
+        self.0.join("train_log.csv")
+    }
+    /// One JSON line per evaluation.
+    pub fn eval_log(&self) -> PathBuf {
+        self.0.join("eval_log.jsonl")
+    }
+    /// [`TrainSummary`], written at the end.
+    pub fn summary(&self) -> PathBuf {
+        self.0.join("summary.json")
+    }
+    pub fn curve_png(&self) -> PathBuf {
+        self.0.join("success_curve.png")
+    }
+    /// The latest checkpoint (online, target, Adam state, state.json).
+    pub fn checkpoint(&self) -> PathBuf {
+        self.0.join("checkpoints").join("latest")
+    }
+    /// Where the next checkpoint is written before it is swapped in.
+    pub fn checkpoint_tmp(&self) -> PathBuf {
+        self.0.join("checkpoints").join("latest.tmp")
+    }
+    /// An experiment cell's failure record.
+    pub fn failed(&self) -> PathBuf {
+        self.0.join("failed.json")
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct TrainOpts {
     pub dataset: PathBuf,
@@ -229,7 +277,7 @@ pub struct TrainSummary {
 impl TrainSummary {
     /// Read RUN/summary.json.
     pub fn load(run: &Path) -> Result<Self> {
-        let p = run.join("summary.json");
+        let p = RunDir::new(run).summary();
         let t = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
         serde_json::from_str(&t).map_err(|e| Error::Config {
             path: p,
@@ -267,9 +315,10 @@ pub fn train(
     let sim = dataset_sim(&data)?;
     let dev = burn_device(&ctx)?;
     let out = &opts.out;
-    let ckpt = out.join("checkpoints").join("latest");
+    let rd = RunDir::new(out);
+    let ckpt = rd.checkpoint();
     let resuming = opts.resume && ckpt.join("state.json").exists();
-    if out.join("config.toml").exists() && !opts.resume && !opts.force {
+    if rd.config().exists() && !opts.resume && !opts.force {
         return Err(Error::Other(format!(
             "{}: already holds a run; use --resume to continue it or --force to start over",
             out.display()
@@ -296,19 +345,19 @@ pub fn train(
     }
     q.file.train.iterations = file.train.iterations;
     write_atomic(
-        &out.join("config.toml"),
+        &rd.config(),
         toml::to_string_pretty(&q.file).expect("toml").as_bytes(),
     )?;
     write_atomic(
-        &out.join("run.json"),
+        &rd.run_json(),
         serde_json::to_string_pretty(&serde_json::json!({
             "dataset": opts.dataset, "dataset_spec": data.manifest.spec, "device": device_name(&ctx),
         }))
         .expect("json")
         .as_bytes(),
     )?;
-    let csv_path = out.join("train_log.csv");
-    let eval_path = out.join("eval_log.jsonl");
+    let csv_path = rd.train_log();
+    let eval_path = rd.eval_log();
     if resuming {
         truncate_log(&csv_path, q.iteration, |l| {
             l.split(',').next()?.parse().ok()
@@ -385,7 +434,7 @@ pub fn train(
                 csv.flush().map_err(|e| Error::io(&csv_path, e))?;
                 evl.flush().map_err(|e| Error::io(&eval_path, e))?;
                 // write the new checkpoint beside the old one, then swap it in
-                let tmp = out.join("checkpoints").join("latest.tmp");
+                let tmp = rd.checkpoint_tmp();
                 let _ = std::fs::remove_dir_all(&tmp);
                 q.save(&tmp)?;
                 let _ = std::fs::remove_dir_all(&ckpt);
@@ -442,7 +491,7 @@ pub fn train(
             best_iteration: best.map(|p| p.iteration),
         }
     };
-    let png = out.join("success_curve.png");
+    let png = rd.curve_png();
     let plot_err = plot_curve(
         &png,
         &format!(
@@ -478,7 +527,7 @@ pub fn train(
         checkpoint: ckpt,
     };
     write_atomic(
-        &out.join("summary.json"),
+        &rd.summary(),
         serde_json::to_string_pretty(&summary)
             .expect("json")
             .as_bytes(),
@@ -491,7 +540,7 @@ pub fn checkpoint_dir(path: &Path) -> PathBuf {
     if path.join("state.json").exists() {
         path.to_path_buf()
     } else {
-        path.join("checkpoints").join("latest")
+        RunDir::new(path).checkpoint()
     }
 }
 
