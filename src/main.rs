@@ -4,7 +4,7 @@ use burn::module::Module;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use grasplab::collect::{CollectOpts, CollectSpec, merge, parse_shard};
 use grasplab::commands::*;
-use grasplab::config::{ActionFrame, FileConfig, ObjectSet, Scene, SimConfig};
+use grasplab::config::{ActionFrame, FileConfig, ObjectSet, Scene, SimConfig, check_range_u};
 use grasplab::dataset::{DatasetReader, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
@@ -393,14 +393,6 @@ fn context(g: &Global) -> Result<Option<Arc<GpuContext>>> {
     }
 }
 
-fn check_range(key: &str, v: u32, lo: u32, hi: u32) -> Result<()> {
-    if (lo..=hi).contains(&v) {
-        Ok(())
-    } else {
-        Err(Error::invalid(key, v, &format!("{lo}..={hi}")))
-    }
-}
-
 fn emit(g: &Global, value: &serde_json::Value, human: &str) {
     if g.json {
         println!("{value}");
@@ -492,8 +484,8 @@ fn run(cli: Cli) -> Result<()> {
             out,
         } => {
             let cfg = load_config(g, &sim)?;
-            check_range("envs", envs, 1, 1024)?;
-            check_range("steps", steps, 0, 64)?;
+            check_range_u("envs", envs, 1, 1024)?;
+            check_range_u("steps", steps, 0, 64)?;
             let ctx = context(g)?;
             let v = do_render(&cfg, sim.seed, envs, steps, policy, &out, ctx)?;
             emit(
@@ -726,7 +718,7 @@ fn run(cli: Cli) -> Result<()> {
             sim,
             episodes,
         } => {
-            check_range("episodes", episodes, 1, 1_000_000)?;
+            check_range_u("episodes", episodes, 1, 1_000_000)?;
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
             let p = eval_checkpoint(&checkpoint, &sc, sc.objects, episodes, sim.seed, ctx)?;
@@ -782,7 +774,7 @@ fn run(cli: Cli) -> Result<()> {
             dphi,
         } => {
             use grasplab::learner::heatmap::{draw, q_grid, trajectory_states};
-            check_range("grid", grid as u32, 3, 201)?;
+            check_range_u("grid", grid as u32, 3, 201)?;
             if steps.is_empty() || steps.len() > 8 {
                 return Err(Error::invalid("steps", steps.len(), "1..=8 steps"));
             }
