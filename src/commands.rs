@@ -14,8 +14,7 @@ use crate::learner::eval::act;
 use crate::learner::maximizer::{Maximizer, MaximizerKind};
 use crate::learner::qtopt::{QtOpt, TrainFile};
 use crate::learner::run::{
-    TrainOpts, burn_device, checkpoint_dir, dataset_sim, device_name, eval_checkpoint, eval_point,
-    train,
+    TrainOpts, burn_device, checkpoint_dir, device_name, eval_checkpoint, eval_point, train,
 };
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use burn::module::Module;
@@ -629,7 +628,7 @@ pub fn do_pso_grid(
     use rand::SeedableRng;
     crate::config::check_range_u("states", states as u32, 1, 65_536)?;
     let data = DatasetReader::open(dataset)?;
-    let sim = dataset_sim(&data)?;
+    let sim = data.sim.clone();
     let dev = burn_device(ctx)?;
     let dir = checkpoint_dir(ckpt);
     let mut q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;

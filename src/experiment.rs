@@ -319,17 +319,18 @@ pub fn run(
     };
     // ETA from the step times measured in this process
     let (mut secs, mut iters) = (0f64, 0u64);
+    // which cells were finished before this run (read once)
+    let done: Vec<bool> = mine
+        .iter()
+        .map(|c| cell_state(&c.dir(out), plan.iterations) == CellState::Done)
+        .collect();
     for (i, c) in mine.iter().enumerate() {
         let dir = c.dir(out);
-        if cell_state(&dir, plan.iterations) == CellState::Done {
+        if done[i] {
             rep.skipped += 1;
             continue;
         }
-        let left: u64 = mine[i..]
-            .iter()
-            .filter(|c| cell_state(&c.dir(out), plan.iterations) != CellState::Done)
-            .count() as u64
-            * plan.iterations;
+        let left = done[i..].iter().filter(|d| !**d).count() as u64 * plan.iterations;
         let eta = if iters > 0 {
             format!(", ETA {:.1} h", secs / iters as f64 * left as f64 / 3600.0)
         } else {
@@ -421,7 +422,7 @@ pub const BOOTSTRAP_RESAMPLES: usize = 2000;
 /// replacement within each task (rliable's stratified bootstrap). `tasks[j]` holds task j's
 /// run scores. Seeded, so reports are reproducible.
 pub fn iqm_ci(tasks: &[Vec<f64>], seed: u64) -> (f64, f64) {
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let tasks: Vec<&Vec<f64>> = tasks.iter().filter(|t| !t.is_empty()).collect();
     if tasks.is_empty() {
         return (f64::NAN, f64::NAN);
@@ -432,11 +433,26 @@ pub fn iqm_ci(tasks: &[Vec<f64>], seed: u64) -> (f64, f64) {
     for _ in 0..BOOTSTRAP_RESAMPLES {
         buf.clear();
         for t in &tasks {
-            for _ in 0..t.len() {
-                buf.push(t[rng.random_range(0..t.len())]);
-            }
+            buf.extend(resample(t, &mut rng));
         }
         stats.push(iqm(&buf));
+    }
+    percentile_ci95(stats)
+}
+
+/// `t.len()` draws from `t` with replacement.
+fn resample(t: &[f64], rng: &mut rand::rngs::StdRng) -> Vec<f64> {
+    use rand::Rng;
+    (0..t.len())
+        .map(|_| t[rng.random_range(0..t.len())])
+        .collect()
+}
+
+/// The 2.5% and 97.5% percentiles of the finite bootstrap statistics (NaN if none).
+fn percentile_ci95(mut stats: Vec<f64>) -> (f64, f64) {
+    stats.retain(|v| v.is_finite());
+    if stats.is_empty() {
+        return (f64::NAN, f64::NAN);
     }
     stats.sort_by(f64::total_cmp);
     let q = |p: f64| stats[((p * (stats.len() - 1) as f64).round() as usize).min(stats.len() - 1)];
@@ -476,26 +492,15 @@ pub fn prob_improvement(x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
 /// 95% percentile-bootstrap CI of [`prob_improvement`], resampling each task's runs of X and
 /// of Y with replacement (stratified by task).
 pub fn prob_improvement_ci(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> (f64, f64) {
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let draw = |t: &Vec<f64>, rng: &mut rand::rngs::StdRng| -> Vec<f64> {
-        (0..t.len())
-            .map(|_| t[rng.random_range(0..t.len())])
-            .collect()
-    };
     let mut stats = Vec::with_capacity(BOOTSTRAP_RESAMPLES);
     for _ in 0..BOOTSTRAP_RESAMPLES {
-        let xs: Vec<Vec<f64>> = x.iter().map(|t| draw(t, &mut rng)).collect();
-        let ys: Vec<Vec<f64>> = y.iter().map(|t| draw(t, &mut rng)).collect();
+        let xs: Vec<Vec<f64>> = x.iter().map(|t| resample(t, &mut rng)).collect();
+        let ys: Vec<Vec<f64>> = y.iter().map(|t| resample(t, &mut rng)).collect();
         stats.push(prob_improvement(&xs, &ys));
     }
-    stats.retain(|v| v.is_finite());
-    if stats.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    stats.sort_by(f64::total_cmp);
-    let q = |p: f64| stats[((p * (stats.len() - 1) as f64).round() as usize).min(stats.len() - 1)];
-    (q(0.025), q(0.975))
+    percentile_ci95(stats)
 }
 
 // ------------------------------------------------------------------ report

@@ -8,11 +8,10 @@ use grasplab::config::{ActionFrame, FileConfig, ObjectSet, Scene, SimConfig, che
 use grasplab::dataset::{DatasetReader, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
-use grasplab::learner::diagnose::{Actor, DiagnoseOpts, diagnose};
+use grasplab::learner::diagnose::{DiagnoseOpts, diagnose};
 use grasplab::learner::qtopt::{QtOpt, TrainFile};
 use grasplab::learner::run::{
-    RunDir, TrainOpts, burn_device, checkpoint_dir, dataset_sim, device_name, eval_checkpoint,
-    train,
+    RunDir, TrainOpts, burn_device, checkpoint_dir, device_name, eval_checkpoint, train,
 };
 use grasplab::sim::PolicyKind;
 use serde_json::json;
@@ -187,30 +186,7 @@ enum Cmd {
     /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
     /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
     /// greedy behaviour statistics and an episode dump (OUT/episodes.jsonl).
-    Diagnose {
-        /// A run directory or a checkpoint directory.
-        #[arg(long)]
-        checkpoint: PathBuf,
-        /// Dataset for the calibration; best one the network did not train on.
-        #[arg(long)]
-        dataset: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-        /// Dataset trajectories for the calibration, 1..=100000.
-        #[arg(long, default_value_t = 500)]
-        trajectories: usize,
-        /// Evaluation episodes (CPU reference simulator), 1..=65536.
-        #[arg(long, default_value_t = 100)]
-        episodes: u32,
-        /// Object set of the evaluation episodes.
-        #[arg(long, value_enum, default_value_t = ObjectSet::Train)]
-        objects: ObjectSet,
-        /// Policy that drives the episodes (all three are scored at every state).
-        #[arg(long, value_enum, default_value_t = Actor::Greedy)]
-        actor: Actor,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    Diagnose(DiagnoseOpts),
     /// Q-value heatmaps over (dx, dy) for steps of a dataset trajectory (paper Figs. 10-11).
     Heatmap {
         #[arg(long)]
@@ -739,27 +715,8 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Cmd::Diagnose {
-            checkpoint,
-            dataset,
-            out,
-            trajectories,
-            episodes,
-            objects,
-            actor,
-            seed,
-        } => {
+        Cmd::Diagnose(opts) => {
             let ctx = context(g)?;
-            let opts = DiagnoseOpts {
-                checkpoint,
-                dataset,
-                out,
-                trajectories,
-                episodes,
-                objects,
-                actor,
-                seed,
-            };
             let r = diagnose(&opts, &ctx)?;
             emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
             Ok(())
@@ -784,7 +741,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
             let data = DatasetReader::open(&dataset)?;
-            let sim = dataset_sim(&data)?;
+            let sim = data.sim.clone();
             let ctx = context(g)?;
             let dev = burn_device(&ctx)?;
             let dir = checkpoint_dir(&checkpoint);

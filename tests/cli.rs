@@ -32,6 +32,27 @@ fn fails_with(args: &[&str], needles: &[&str]) {
     }
 }
 
+/// A tiny mixed-policy dataset at 16x16 (CPU path), `trajectories` long, into `out`.
+fn collect_tiny(out: &str, trajectories: u32) {
+    let t = trajectories.to_string();
+    ok_json(&[
+        "collect",
+        "--device",
+        "cpu",
+        "--policy",
+        "mixed",
+        "--resolution",
+        "16",
+        "--trajectories",
+        &t,
+        "--envs",
+        &t,
+        "--out",
+        out,
+        "--json",
+    ]);
+}
+
 fn gpu_skipped() -> bool {
     std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1")
 }
@@ -354,22 +375,7 @@ fn train_eval_bench_and_pso_grid_smoke() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("ds");
     let d = ds.to_str().unwrap();
-    ok_json(&[
-        "collect",
-        "--device",
-        "cpu",
-        "--policy",
-        "mixed",
-        "--resolution",
-        "16",
-        "--trajectories",
-        "40",
-        "--envs",
-        "40",
-        "--out",
-        d,
-        "--json",
-    ]);
+    collect_tiny(d, 40);
     let cfg = dir.path().join("tiny.toml");
     std::fs::write(
         &cfg,
@@ -609,22 +615,7 @@ fn experiment_runs_shards_resumes_and_reports() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("ds");
     let d = ds.to_str().unwrap();
-    ok_json(&[
-        "collect",
-        "--device",
-        "cpu",
-        "--policy",
-        "mixed",
-        "--resolution",
-        "16",
-        "--trajectories",
-        "30",
-        "--envs",
-        "30",
-        "--out",
-        d,
-        "--json",
-    ]);
+    collect_tiny(d, 30);
     // the shipped smoke plan, pointed at this dataset
     let text = std::fs::read_to_string("configs/experiments/smoke.toml")
         .unwrap()

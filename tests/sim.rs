@@ -406,20 +406,20 @@ fn run_outcomes_gpu(c: &Arc<GpuContext>, s: &SimSetup, n: u32) -> Vec<EnvState> 
     sim.read_states().unwrap()
 }
 
-#[test]
-fn cpu_gpu_episode_outcomes_match_on_2000_episodes() {
-    let Some(c) = ctx() else { return };
+/// (identical episodes, total) of CPU and GPU runs of the same setups: an episode is
+/// identical when its success, length and episode counters agree.
+fn identical_episodes(
+    c: &Arc<GpuContext>,
+    cases: [(Scene, PolicyKind, u32); 4],
+    mk: fn(Scene, PolicyKind, u64, u32) -> SimSetup,
+    seed: u64,
+) -> (usize, usize) {
     let mut same = 0usize;
     let mut total = 0usize;
-    for (scene, policy, n) in [
-        (Scene::Single, PolicyKind::Random, 700u32),
-        (Scene::Multi, PolicyKind::Random, 700),
-        (Scene::Single, PolicyKind::Expert, 301),
-        (Scene::Multi, PolicyKind::Expert, 299),
-    ] {
-        let s = setup(scene, policy, 11, 16);
+    for (scene, policy, n) in cases {
+        let s = mk(scene, policy, seed, 16);
         let a = run_outcomes_cpu(&s, n);
-        let b = run_outcomes_gpu(&c, &s, n);
+        let b = run_outcomes_gpu(c, &s, n);
         for (x, y) in a.iter().zip(&b) {
             total += 1;
             if x.succ_count == y.succ_count && x.len_sum == y.len_sum && x.ep_count == y.ep_count {
@@ -427,6 +427,19 @@ fn cpu_gpu_episode_outcomes_match_on_2000_episodes() {
             }
         }
     }
+    (same, total)
+}
+
+#[test]
+fn cpu_gpu_episode_outcomes_match_on_2000_episodes() {
+    let Some(c) = ctx() else { return };
+    let cases = [
+        (Scene::Single, PolicyKind::Random, 700u32),
+        (Scene::Multi, PolicyKind::Random, 700),
+        (Scene::Single, PolicyKind::Expert, 301),
+        (Scene::Multi, PolicyKind::Expert, 299),
+    ];
+    let (same, total) = identical_episodes(&c, cases, setup, 11);
     assert_eq!(total, 2000);
     assert!(
         same as f64 >= 0.999 * total as f64,
@@ -437,24 +450,13 @@ fn cpu_gpu_episode_outcomes_match_on_2000_episodes() {
 #[test]
 fn cpu_gpu_episode_outcomes_match_in_the_gripper_frame() {
     let Some(c) = ctx() else { return };
-    let mut same = 0usize;
-    let mut total = 0usize;
-    for (scene, policy, n) in [
+    let cases = [
         (Scene::Single, PolicyKind::Random, 333u32),
         (Scene::Multi, PolicyKind::Random, 197),
         (Scene::Single, PolicyKind::Expert, 301),
         (Scene::Multi, PolicyKind::Expert, 169),
-    ] {
-        let s = gripper_setup(scene, policy, 23, 16);
-        let a = run_outcomes_cpu(&s, n);
-        let b = run_outcomes_gpu(&c, &s, n);
-        for (x, y) in a.iter().zip(&b) {
-            total += 1;
-            if x.succ_count == y.succ_count && x.len_sum == y.len_sum && x.ep_count == y.ep_count {
-                same += 1;
-            }
-        }
-    }
+    ];
+    let (same, total) = identical_episodes(&c, cases, gripper_setup, 23);
     assert_eq!(total, 1000);
     assert!(
         same as f64 >= 0.995 * total as f64,

@@ -190,7 +190,7 @@ pub fn bench_train(
 ) -> Result<TrainBench> {
     Error::check("steps", (1..=100_000).contains(&steps), steps, "1..=100000")?;
     file.validate()?;
-    let sim = super::run::dataset_sim(data)?;
+    let sim = data.sim.clone();
     let (res, t_max) = (sim.resolution as usize, sim.t_max);
     let main = measure(data, file, res, t_max, dev, steps)?;
     let baseline = if baseline {

@@ -18,7 +18,7 @@
 
 use super::qnet::QNet;
 use super::qtopt::QtOpt;
-use super::run::{EVAL_ENV_BASE, burn_device, checkpoint_dir, dataset_sim};
+use super::run::{EVAL_ENV_BASE, burn_device, checkpoint_dir};
 use crate::config::ObjectSet;
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
@@ -47,17 +47,30 @@ pub enum Actor {
     Expert,
 }
 
-#[derive(Clone, Debug)]
+/// `grasplab diagnose`'s options (also its command-line flags).
+#[derive(Clone, Debug, clap::Args)]
 pub struct DiagnoseOpts {
+    /// A run directory or a checkpoint directory.
+    #[arg(long)]
     pub checkpoint: PathBuf,
+    /// Dataset for the calibration; best one the network did not train on.
+    #[arg(long)]
     pub dataset: PathBuf,
+    #[arg(long)]
     pub out: PathBuf,
-    /// Dataset trajectories for the calibration, 1..=100,000.
+    /// Dataset trajectories for the calibration, 1..=100000.
+    #[arg(long, default_value_t = 500)]
     pub trajectories: usize,
-    /// Evaluation episodes, 1..=65,536.
+    /// Evaluation episodes (CPU reference simulator), 1..=65536.
+    #[arg(long, default_value_t = 100)]
     pub episodes: u32,
+    /// Object set of the evaluation episodes.
+    #[arg(long, value_enum, default_value_t = ObjectSet::Train)]
     pub objects: ObjectSet,
+    /// Policy that drives the episodes (all three are scored at every state).
+    #[arg(long, value_enum, default_value_t = Actor::Greedy)]
     pub actor: Actor,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
 
@@ -581,7 +594,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     crate::config::check_range_u("trajectories", opts.trajectories as u32, 1, 100_000)?;
     crate::config::check_range_u("episodes", opts.episodes, 1, 65_536)?;
     let data = DatasetReader::open(&opts.dataset)?;
-    let mut sim = dataset_sim(&data)?;
+    let mut sim = data.sim.clone();
     let dev = burn_device(ctx)?;
     let dir = checkpoint_dir(&opts.checkpoint);
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;

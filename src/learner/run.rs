@@ -105,11 +105,6 @@ pub fn device_name(ctx: &Option<Arc<GpuContext>>) -> String {
         .map_or("cpu (flex)".to_string(), |c| c.info.name.clone())
 }
 
-/// The simulator settings a dataset was collected with.
-pub fn dataset_sim(data: &DatasetReader) -> Result<SimConfig> {
-    Ok(data.sim.clone())
-}
-
 #[allow(clippy::too_many_arguments)]
 pub fn eval_point(
     q: &QtOpt,
@@ -312,7 +307,7 @@ pub fn train(
 ) -> Result<TrainSummary> {
     file.validate()?;
     let data = DatasetReader::open(&opts.dataset)?;
-    let sim = dataset_sim(&data)?;
+    let sim = data.sim.clone();
     let dev = burn_device(&ctx)?;
     let out = &opts.out;
     let rd = RunDir::new(out);
