@@ -657,68 +657,35 @@ pub const SMOOTH_WINDOW: usize = 3;
 type Series = (String, Vec<(u64, f64, f64)>);
 
 fn plot_dataset(path: &Path, dataset: &str, series: &[Series]) -> Result<()> {
-    use plotters::prelude::*;
-    let err = |e: String| Error::Image {
-        path: path.to_path_buf(),
-        message: e,
+    use crate::plot::{Frame, band_line, unit_chart};
+    use plotters::style::{Color, Palette, Palette99};
+    let xmax = series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| p.0))
+        .max()
+        .unwrap_or(1)
+        .max(1) as f64;
+    let caption = format!(
+        "{dataset}: GSR on train objects, mean over seeds +- 1 std (moving average of {SMOOTH_WINDOW})"
+    );
+    let frame = Frame {
+        size: (900, 540),
+        caption: &caption,
+        caption_font: 18,
+        x: 0.0..xmax,
+        x_desc: "training iteration",
+        y_desc: "grasp success rate",
     };
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-        let xmax = series
-            .iter()
-            .flat_map(|s| s.1.iter().map(|p| p.0))
-            .max()
-            .unwrap_or(1)
-            .max(1) as f64;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(
-                format!("{dataset}: GSR on train objects, mean over seeds +- 1 std (moving average of {SMOOTH_WINDOW})"),
-                ("sans-serif", 18),
-            )
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(0f64..xmax, 0f64..1f64)
-            .map_err(|e| err(e.to_string()))?;
-        chart
-            .configure_mesh()
-            .x_desc("training iteration")
-            .y_desc("grasp success rate")
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
+    unit_chart(path, &frame, |chart| {
         for (k, (name, pts)) in series.iter().enumerate() {
-            let colour = Palette99::pick(k).to_rgba();
-            let mut band: Vec<(f64, f64)> = pts
+            let p4: Vec<(f64, f64, f64, f64)> = pts
                 .iter()
-                .map(|p| (p.0 as f64, (p.1 + p.2).min(1.0)))
+                .map(|p| (p.0 as f64, p.1, (p.1 - p.2).max(0.0), (p.1 + p.2).min(1.0)))
                 .collect();
-            band.extend(pts.iter().rev().map(|p| (p.0 as f64, (p.1 - p.2).max(0.0))));
-            chart
-                .draw_series(std::iter::once(Polygon::new(
-                    band,
-                    colour.mix(0.15).filled(),
-                )))
-                .map_err(|e| err(e.to_string()))?;
-            chart
-                .draw_series(LineSeries::new(
-                    pts.iter().map(|p| (p.0 as f64, p.1)),
-                    colour.stroke_width(2),
-                ))
-                .map_err(|e| err(e.to_string()))?
-                .label(name.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+            band_line(chart, &p4, Palette99::pick(k).to_rgba(), name.clone())?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        Ok(())
+    })
 }
 
 /// `experiment report DIR`: reads whatever cells exist under DIR (its `plan.json`).

@@ -20,6 +20,7 @@ pub mod gpu;
 pub mod interop;
 pub mod io;
 pub mod learner;
+pub mod plot;
 pub mod rng;
 pub mod sim;
 

@@ -521,72 +521,43 @@ fn episodes(
 }
 
 fn plot_calibration(path: &Path, c: &Calibration) -> Result<()> {
-    use plotters::prelude::*;
-    let err = |e: String| Error::Image {
-        path: path.to_path_buf(),
-        message: e,
+    use crate::plot::{Frame, line, unit_chart};
+    use plotters::style::{BLUE, Color, RED};
+    let tmax = c.by_timestep.iter().map(|r| r.t).max().unwrap_or(0) as f64 + 1.0;
+    let caption = format!(
+        "Q calibration ({} trajectories{}), terminal AUC {}",
+        c.trajectories,
+        if c.held_out {
+            ", held out"
+        } else {
+            ", training data"
+        },
+        c.terminal_auc
+            .map_or("n/a".to_string(), |a| format!("{a:.3}"))
+    );
+    let frame = Frame {
+        size: (800, 500),
+        caption: &caption,
+        caption_font: 20,
+        x: -0.5..tmax - 0.5,
+        x_desc: "timestep t",
+        y_desc: "mean over transitions",
     };
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (800, 500)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-        let tmax = c.by_timestep.iter().map(|r| r.t).max().unwrap_or(0) as f64 + 1.0;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(
-                format!(
-                    "Q calibration ({} trajectories{}), terminal AUC {}",
-                    c.trajectories,
-                    if c.held_out {
-                        ", held out"
-                    } else {
-                        ", training data"
-                    },
-                    c.terminal_auc
-                        .map_or("n/a".to_string(), |a| format!("{a:.3}"))
-                ),
-                ("sans-serif", 20),
-            )
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(-0.5f64..tmax - 0.5, 0f64..1f64)
-            .map_err(|e| err(e.to_string()))?;
-        chart
-            .configure_mesh()
-            .x_desc("timestep t")
-            .y_desc("mean over transitions")
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
-        for (name, colour, get) in [
-            (
-                "predicted Q(s_t, a_t)",
-                BLUE,
-                (|r: &CalibrationRow| r.mean_q) as fn(&CalibrationRow) -> f64,
-            ),
-            (
-                "MC return gamma^(T-1-t) success",
-                RED,
-                |r: &CalibrationRow| r.mean_return,
-            ),
-        ] {
-            chart
-                .draw_series(LineSeries::new(
-                    c.by_timestep.iter().map(|r| (r.t as f64, get(r))),
-                    colour.stroke_width(2),
-                ))
-                .map_err(|e| err(e.to_string()))?
-                .label(name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    unit_chart(path, &frame, |chart| {
+        let rows = &c.by_timestep;
+        line(
+            chart,
+            rows.iter().map(|r| (r.t as f64, r.mean_q)),
+            BLUE.to_rgba(),
+            "predicted Q(s_t, a_t)".into(),
+        )?;
+        line(
+            chart,
+            rows.iter().map(|r| (r.t as f64, r.mean_return)),
+            RED.to_rgba(),
+            "MC return gamma^(T-1-t) success".into(),
+        )
+    })
 }
 
 /// `grasplab diagnose`: the report, also written to OUT/diagnose.json.

@@ -180,61 +180,36 @@ fn eval_iter(line: &str) -> Option<u64> {
 
 /// Draw the success-rate curve(s) with their 95% intervals.
 pub fn plot_curve(path: &Path, title: &str, points: &[EvalPoint]) -> Result<()> {
-    use plotters::prelude::*;
-    let err = |e: String| Error::Image {
-        path: path.to_path_buf(),
-        message: e,
+    use crate::plot::{Frame, band_line, unit_chart};
+    use plotters::style::{BLUE, Color, RED};
+    let xmax = points.iter().map(|p| p.iteration).max().unwrap_or(1).max(1) as f64;
+    let frame = Frame {
+        size: (900, 540),
+        caption: title,
+        caption_font: 22,
+        x: 0.0..xmax,
+        x_desc: "training iteration",
+        y_desc: "grasp success rate",
     };
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-        let xmax = points.iter().map(|p| p.iteration).max().unwrap_or(1).max(1) as f64;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(0f64..xmax, 0f64..1f64)
-            .map_err(|e| err(e.to_string()))?;
-        chart
-            .configure_mesh()
-            .x_desc("training iteration")
-            .y_desc("grasp success rate")
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
+    unit_chart(path, &frame, |chart| {
         for (set, colour) in [(ObjectSet::Train, BLUE), (ObjectSet::Test, RED)] {
-            let pts: Vec<&EvalPoint> = points.iter().filter(|p| p.objects == set).collect();
+            let pts: Vec<(f64, f64, f64, f64)> = points
+                .iter()
+                .filter(|p| p.objects == set)
+                .map(|p| (p.iteration as f64, p.gsr, p.ci95.0, p.ci95.1))
+                .collect();
             if pts.is_empty() {
                 continue;
             }
-            let mut band: Vec<(f64, f64)> =
-                pts.iter().map(|p| (p.iteration as f64, p.ci95.1)).collect();
-            band.extend(pts.iter().rev().map(|p| (p.iteration as f64, p.ci95.0)));
-            chart
-                .draw_series(std::iter::once(Polygon::new(
-                    band,
-                    colour.mix(0.15).filled(),
-                )))
-                .map_err(|e| err(e.to_string()))?;
-            chart
-                .draw_series(LineSeries::new(
-                    pts.iter().map(|p| (p.iteration as f64, p.gsr)),
-                    colour.stroke_width(2),
-                ))
-                .map_err(|e| err(e.to_string()))?
-                .label(format!("{set:?} objects (95% Wilson band)"))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+            band_line(
+                chart,
+                &pts,
+                colour.to_rgba(),
+                format!("{set:?} objects (95% Wilson band)"),
+            )?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        Ok(())
+    })
 }
 
 /// AUGSRC, CV and the final and best GSR of one object set's evaluation curve.
