@@ -15,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::sim::pack::{Packer, pack_cpu};
+use crate::sim::rollout::{ActionSource, Behaviour, Recorder, rollout};
 use crate::sim::{AnySim, PolicyConfig, PolicyKind, SimSetup};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -187,70 +188,55 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
     )
 }
 
-/// Where the actions come from. A learned policy plugs in here unchanged: it sees the
-/// rendered observations (on the device on the GPU path) and returns [N, 4] actions.
-pub enum ActionSource {
-    /// The simulator's behaviour policy (`CollectSpec::policy`), computed in the kernels.
-    Behaviour,
-    /// A trained Q-network, greedy through its maximiser.
-    Learned(Box<LearnedPolicy>),
+/// Records every active env's observation, action, reward and end into its trajectory.
+struct TrajRecorder<'a> {
+    packer: &'a Option<Packer>,
+    hw: usize,
+    trajs: Vec<Traj>,
+    active: Vec<bool>,
+    /// The packed observation of the step being recorded.
+    obs: (Vec<u8>, Vec<u16>),
 }
 
-pub struct LearnedPolicy {
-    pub net: crate::learner::qnet::QNet,
-    pub maxi: crate::learner::maximizer::Maximizer,
-    pub dev: burn::tensor::Device,
-    /// Where it came from (recorded in the dataset spec).
-    pub checkpoint: PathBuf,
+impl TrajRecorder<'_> {
+    fn pack(&self, sim: &AnySim) -> Result<(Vec<u8>, Vec<u16>)> {
+        let n = self.trajs.len();
+        match (sim, self.packer) {
+            (AnySim::Gpu(g), Some(p)) => p.pack(g, false),
+            _ => Ok(pack_cpu(&sim.obs()?, n, self.hw)),
+        }
+    }
 }
 
-impl LearnedPolicy {
-    /// Load the online network of a `grasplab train` checkpoint (a run or checkpoint dir).
-    pub fn load(ckpt: &Path, sim: &SimConfig, ctx: &Option<Arc<GpuContext>>) -> Result<Self> {
-        use burn::module::Module;
-        let dev = crate::learner::run::burn_device(ctx)?;
-        let dir = crate::learner::run::checkpoint_dir(ckpt);
-        let q = crate::learner::qtopt::QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
-        q.check_frame(sim.action_frame, &dir)?;
-        Ok(LearnedPolicy {
-            net: q.online.valid(),
-            maxi: q.maxi.clone(),
-            dev,
-            checkpoint: dir,
-        })
+impl Recorder for TrajRecorder<'_> {
+    fn before(&mut self, sim: &AnySim, _t: u32) -> Result<()> {
+        self.obs = self.pack(sim)?;
+        Ok(())
     }
 
-    /// Actions for the current observations of `sim` at step `t`.
-    /// Searches are keyed by the global trajectory ids `first..`, so a trajectory does not
-    /// depend on the batch it ran in (up to floating-point differences between batch sizes).
-    pub fn actions(&self, sim: &AnySim, t: u32, seed: u64, first: u64) -> Result<Vec<[f32; 4]>> {
-        use burn::tensor::{Tensor, TensorData};
-        let p = sim.params();
-        let n = p.num_envs as usize;
-        let res = p.resolution as usize;
-        let obs = match sim {
-            AnySim::Gpu(g) => crate::interop::obs_tensor(g, &self.dev)?,
-            AnySim::Cpu(c) => {
-                Tensor::<4>::from_data(TensorData::new(c.obs.clone(), [n, 4, res, res]), &self.dev)
+    fn after(&mut self, sim: &AnySim, _t: u32, actions: &[[f32; 4]]) -> Result<()> {
+        let info = sim.info()?;
+        let hw = self.hw;
+        let (rgb, depth) = &self.obs;
+        for (e, tr) in self.trajs.iter_mut().enumerate() {
+            if !self.active[e] {
+                continue;
             }
-        };
-        let tt = Tensor::<1>::full([n], t as f32 / p.t_max as f32, &self.dev);
-        let enc = self.net.encode(obs, tt); // [N, H1], once per state
-        let ids: Vec<u32> = (0..n as u32)
-            .map(|i| (first as u32).wrapping_add(i))
-            .collect();
-        let net = &self.net;
-        let a = self
-            .maxi
-            .search(seed ^ ((t as u64) << 40), &ids, &self.dev, |x| {
-                net.head(enc.clone(), x)
-            })
-            .action;
-        let v: Vec<f32> = a
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| Error::Other(format!("{e:?}")))?;
-        Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())
+            tr.rgb.extend_from_slice(&rgb[e * 3 * hw..(e + 1) * 3 * hw]);
+            tr.depth.extend_from_slice(&depth[e * hw..(e + 1) * hw]);
+            tr.action.extend_from_slice(&actions[e]);
+            tr.reward.push(info[e].reward);
+            tr.done.push(info[e].done as u8);
+            if info[e].done != 0 {
+                self.active[e] = false;
+                tr.success = info[e].success as u8;
+            }
+        }
+        Ok(())
+    }
+
+    fn all_done(&self) -> bool {
+        !self.active.iter().any(|&a| a)
     }
 }
 
@@ -261,70 +247,29 @@ fn run_batch(
     n: u32,
     ctx: &Option<Arc<GpuContext>>,
     packer: &Option<Packer>,
-    source: &ActionSource,
+    source: &dyn ActionSource,
 ) -> Result<Vec<Traj>> {
     let mut setup = SimSetup::new(spec.sim.clone(), spec.policy, spec.seed);
     setup.policy_cfg = spec.policy_cfg.clone();
     setup.auto_reset = false;
     setup.env_base = first as u32;
     let mut sim = AnySim::new(&setup, n, ctx.clone())?;
-    let hw = (spec.sim.resolution * spec.sim.resolution) as usize;
-    let mut trajs: Vec<Traj> = (0..n).map(|_| Traj::default()).collect();
-    let mut active = vec![true; n as usize];
-    let pack = |sim: &AnySim| -> Result<(Vec<u8>, Vec<u16>)> {
-        match (sim, packer) {
-            (AnySim::Gpu(g), Some(p)) => p.pack(g, false),
-            _ => Ok(pack_cpu(&sim.obs()?, n as usize, hw)),
-        }
+    let mut rec = TrajRecorder {
+        packer,
+        hw: (spec.sim.resolution * spec.sim.resolution) as usize,
+        trajs: (0..n).map(|_| Traj::default()).collect(),
+        active: vec![true; n as usize],
+        obs: Default::default(),
     };
-    for t in 0..spec.sim.t_max {
-        if !active.iter().any(|&a| a) {
-            break;
-        }
-        let (rgb, depth) = pack(&sim)?;
-        let actions: Vec<[f32; 4]> = match (&mut sim, source) {
-            (s, ActionSource::Learned(lp)) => {
-                let a = lp.actions(s, t, spec.seed, first)?;
-                match s {
-                    AnySim::Cpu(c) => c.step(&a),
-                    AnySim::Gpu(g) => g.step(&a),
-                }
-                a
-            }
-            (AnySim::Cpu(c), ActionSource::Behaviour) => {
-                let a = c.policy_actions();
-                c.step(&a);
-                a
-            }
-            (AnySim::Gpu(g), ActionSource::Behaviour) => {
-                g.step_policy();
-                g.read_actions()?
-            }
-        };
-        let info = sim.info()?;
-        for e in 0..n as usize {
-            if !active[e] {
-                continue;
-            }
-            let tr = &mut trajs[e];
-            tr.rgb.extend_from_slice(&rgb[e * 3 * hw..(e + 1) * 3 * hw]);
-            tr.depth.extend_from_slice(&depth[e * hw..(e + 1) * hw]);
-            tr.action.extend_from_slice(&actions[e]);
-            tr.reward.push(info[e].reward);
-            tr.done.push(info[e].done as u8);
-            if info[e].done != 0 {
-                active[e] = false;
-                tr.success = info[e].success as u8;
-            }
-        }
-    }
+    rollout(&mut sim, source, Some(&mut rec))?;
     // Without auto-reset the observation now shows each env's terminal state.
-    let (rgb, depth) = pack(&sim)?;
-    for (e, tr) in trajs.iter_mut().enumerate() {
+    let (rgb, depth) = rec.pack(&sim)?;
+    let hw = rec.hw;
+    for (e, tr) in rec.trajs.iter_mut().enumerate() {
         tr.final_rgb = rgb[e * 3 * hw..(e + 1) * 3 * hw].to_vec();
         tr.final_depth = depth[e * hw..(e + 1) * hw].to_vec();
     }
-    Ok(trajs)
+    Ok(rec.trajs)
 }
 
 fn build_shard(spec: &CollectSpec, first: u64, trajs: Vec<Traj>) -> ShardData {
@@ -359,15 +304,19 @@ pub fn collect(
     opts: &CollectOpts,
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<Manifest> {
-    collect_with(spec, opts, ctx, &ActionSource::Behaviour)
+    let source = Behaviour {
+        policy: spec.policy,
+    };
+    collect_with(spec, opts, ctx, &source)
 }
 
-/// [`collect`] with the actions from `source` (a behaviour policy or a learned one).
+/// [`collect`] with the actions from `source`: the behaviour policy `spec.policy`, or any
+/// other [`ActionSource`] (a learned policy), whose name and origin the spec records.
 pub fn collect_with(
     spec: &CollectSpec,
     opts: &CollectOpts,
     ctx: Option<Arc<GpuContext>>,
-    source: &ActionSource,
+    source: &dyn ActionSource,
 ) -> Result<Manifest> {
     spec.validate()?;
     if opts.envs == 0 || opts.envs > 1 << 20 {
@@ -385,9 +334,11 @@ pub fn collect_with(
         "seed": spec.seed, "part": part_name(opts.shard),
     });
     let mut spec_json = spec_json;
-    if let ActionSource::Learned(lp) = source {
-        spec_json["policy"] = "learned".into();
-        spec_json["learned_checkpoint"] = lp.checkpoint.display().to_string().into();
+    if source.policy_name() != spec.policy.name() {
+        spec_json["policy"] = source.policy_name().into();
+        if let Some(origin) = source.origin() {
+            spec_json["learned_checkpoint"] = origin.into();
+        }
     }
     prepare_out(&spec_json, opts)?;
     let out = &opts.out;

@@ -4,18 +4,19 @@
 //! (Issue 9 moves these to typed reports; this is the first step: out of the binary.)
 
 use crate::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
-use crate::collect::{ActionSource, CollectOpts, CollectSpec, LearnedPolicy, collect_with};
+use crate::collect::{CollectOpts, CollectSpec, collect_with};
 use crate::config::{FileConfig, ObjectSet, Scene, SimConfig};
 use crate::dataset::{DatasetReader, Stats, stats};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, obs_grid, write_atomic, write_png};
-use crate::learner::eval::act;
+use crate::learner::eval::{Greedy, act};
 use crate::learner::maximizer::{Maximizer, MaximizerKind};
 use crate::learner::qtopt::{QtOpt, TrainFile};
 use crate::learner::run::{
     TrainOpts, burn_device, checkpoint_dir, device_name, eval_checkpoint, eval_point, train,
 };
+use crate::sim::rollout::{ActionSource, Behaviour};
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use burn::module::Module;
 use rand::SeedableRng;
@@ -298,13 +299,32 @@ pub fn do_collect_with(
         shard_trajectories,
         seed,
     };
-    let source = match learned {
-        Some(p) => ActionSource::Learned(Box::new(LearnedPolicy::load(p, &spec.sim, &ctx)?)),
-        None => ActionSource::Behaviour,
+    // A learned policy: the online network of a `train` checkpoint, greedy through its
+    // maximiser, on the simulator's own device.
+    let dev = burn_device(&ctx)?;
+    let loaded = match learned {
+        Some(p) => {
+            let dir = checkpoint_dir(p);
+            let q = QtOpt::load(&dir, spec.sim.resolution as usize, spec.sim.t_max, &dev)?;
+            q.check_frame(spec.sim.action_frame, &dir)?;
+            Some((q.online.valid(), q.maxi.clone(), dir))
+        }
+        None => None,
+    };
+    let behaviour = Behaviour { policy };
+    let source: &dyn ActionSource = match &loaded {
+        Some((net, maxi, dir)) => &Greedy {
+            net,
+            maxi,
+            dev: &dev,
+            seed: spec.seed,
+            checkpoint: Some(dir),
+        },
+        None => &behaviour,
     };
     let disk = disk_write_rate(&opts.out)?;
     let t0 = std::time::Instant::now();
-    let m = collect_with(&spec, &opts, ctx, &source)?;
+    let m = collect_with(&spec, &opts, ctx, source)?;
     let secs = t0.elapsed().as_secs_f64();
     let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
     Ok(CollectReport {
@@ -535,11 +555,12 @@ pub fn do_bench_act(
         let time = |n: usize, reps: u32| -> Result<f64> {
             let obs = Tensor::<4>::random([n, 4, res, res], Distribution::Default, &dev);
             let t = Tensor::<1>::zeros([n], &dev);
-            let _ = act(&net, &maxi, 0, obs.clone(), t.clone(), &dev).into_data(); // warm-up (compile, autotune)
+            let ids: Vec<u32> = (0..n as u32).collect();
+            let _ = act(&net, &maxi, 0, &ids, obs.clone(), t.clone(), &dev).into_data(); // warm-up (compile, autotune)
             sync(&dev)?;
             let t0 = std::time::Instant::now();
             for r in 0..reps {
-                let _ = act(&net, &maxi, r as u64, obs.clone(), t.clone(), &dev).into_data();
+                let _ = act(&net, &maxi, r as u64, &ids, obs.clone(), t.clone(), &dev).into_data();
             }
             Ok(t0.elapsed().as_secs_f64() / reps as f64)
         };
@@ -551,7 +572,15 @@ pub fn do_bench_act(
         let t0 = std::time::Instant::now();
         let mut last = None;
         for i in 0..envs {
-            last = Some(act(&net, &maxi, i as u64, obs1.clone(), t1.clone(), &dev));
+            last = Some(act(
+                &net,
+                &maxi,
+                i as u64,
+                &[0],
+                obs1.clone(),
+                t1.clone(),
+                &dev,
+            ));
         }
         let _ = last.map(|a| a.into_data());
         let looped = t0.elapsed().as_secs_f64();
@@ -817,4 +846,78 @@ pub fn quickstart(
     let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "collect": collected, "dataset_stats": ds_stats, "train": trained, "eval": evals, "bench_sim": b});
     save_config(&out, &cfg, &v)?;
     Ok(v)
+}
+
+/// What `heatmap` wrote.
+#[derive(Debug, Serialize)]
+pub struct HeatmapReport {
+    pub command: &'static str,
+    pub out: std::path::PathBuf,
+    /// The trajectory steps drawn (0-based), those of `steps` the trajectory has.
+    pub steps: Vec<usize>,
+    pub grid: usize,
+    pub q_min: f32,
+    pub q_max: f32,
+}
+
+impl std::fmt::Display for HeatmapReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "wrote {} (steps {:?}, Q in [{:.3}, {:.3}])",
+            self.out.display(),
+            self.steps,
+            self.q_min,
+            self.q_max
+        )
+    }
+}
+
+/// Q-value heatmaps over (dx, dy) at fixed (dz, dphi) for `steps` of the first dataset
+/// trajectory (paper Figs. 10-11), drawn into the PNG `out`.
+pub fn do_heatmap(
+    checkpoint: &Path,
+    dataset: &Path,
+    out: &Path,
+    steps: &[usize],
+    grid: usize,
+    (dz, dphi): (f32, f32),
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<HeatmapReport> {
+    use crate::learner::heatmap::{draw, q_grid, trajectory_states};
+    use burn::tensor::{Tensor, TensorData};
+    crate::config::check_range_u("grid", grid as u32, 3, 201)?;
+    if steps.is_empty() || steps.len() > 8 {
+        return Err(Error::invalid("steps", steps.len(), "1..=8 steps"));
+    }
+    for (k, v) in [("dz", dz), ("dphi", dphi)] {
+        if !(-1.0..=1.0).contains(&v) {
+            return Err(Error::invalid(k, v, "[-1, 1]"));
+        }
+    }
+    let data = DatasetReader::open(dataset)?;
+    let sim = data.sim.clone();
+    let dev = burn_device(ctx)?;
+    let dir = checkpoint_dir(checkpoint);
+    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
+    q.check_frame(sim.action_frame, &dir)?;
+    let (frames, ts, used) = trajectory_states(&data, steps, sim.t_max as f32);
+    let res = sim.resolution as usize;
+    let n = used.len();
+    let ft = Tensor::<4>::from_data(TensorData::new(frames.clone(), [n, 4, res, res]), &dev);
+    let tt = Tensor::<1>::from_data(TensorData::new(ts, [n]), &dev);
+    let qv = q_grid(&q.online.valid(), ft, tt, grid, dz, dphi, &dev)?; // [n, grid, grid]
+    let labels: Vec<String> = used
+        .iter()
+        .map(|s| format!("step {} (dz = {dz}, dphi = {dphi})", s + 1))
+        .collect();
+    draw(out, &frames, res, &qv, grid, &labels)?;
+    Ok(HeatmapReport {
+        command: "heatmap",
+        out: out.to_path_buf(),
+        steps: used,
+        grid,
+        q_min: qv.iter().cloned().fold(f32::MAX, f32::min),
+        q_max: qv.iter().cloned().fold(f32::MIN, f32::max),
+    })
 }

@@ -1,6 +1,5 @@
 //! The `grasplab` command line. Library errors map to one message and exit code 2.
 
-use burn::module::Module;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use grasplab::collect::{CollectOpts, CollectSpec, merge, parse_shard};
 use grasplab::commands::*;
@@ -9,10 +8,8 @@ use grasplab::dataset::{DatasetReader, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
 use grasplab::learner::diagnose::{DiagnoseOpts, diagnose};
-use grasplab::learner::qtopt::{QtOpt, TrainFile};
-use grasplab::learner::run::{
-    RunDir, TrainOpts, burn_device, checkpoint_dir, device_name, eval_checkpoint, train,
-};
+use grasplab::learner::qtopt::TrainFile;
+use grasplab::learner::run::{RunDir, TrainOpts, burn_device, device_name, eval_checkpoint, train};
 use grasplab::sim::PolicyKind;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -730,41 +727,9 @@ fn run(cli: Cli) -> Result<()> {
             dz,
             dphi,
         } => {
-            use grasplab::learner::heatmap::{draw, q_grid, trajectory_states};
-            check_range_u("grid", grid as u32, 3, 201)?;
-            if steps.is_empty() || steps.len() > 8 {
-                return Err(Error::invalid("steps", steps.len(), "1..=8 steps"));
-            }
-            for (k, v) in [("dz", dz), ("dphi", dphi)] {
-                if !(-1.0..=1.0).contains(&v) {
-                    return Err(Error::invalid(k, v, "[-1, 1]"));
-                }
-            }
-            let data = DatasetReader::open(&dataset)?;
-            let sim = data.sim.clone();
             let ctx = context(g)?;
-            let dev = burn_device(&ctx)?;
-            let dir = checkpoint_dir(&checkpoint);
-            let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
-            q.check_frame(sim.action_frame, &dir)?;
-            let (frames, ts, used) = trajectory_states(&data, &steps, sim.t_max as f32);
-            let res = sim.resolution as usize;
-            let n = used.len();
-            let ft = burn::tensor::Tensor::<4>::from_data(
-                burn::tensor::TensorData::new(frames.clone(), [n, 4, res, res]),
-                &dev,
-            );
-            let tt =
-                burn::tensor::Tensor::<1>::from_data(burn::tensor::TensorData::new(ts, [n]), &dev);
-            let qv = q_grid(&q.online.valid(), ft, tt, grid, dz, dphi, &dev)?;
-            let labels: Vec<String> = used
-                .iter()
-                .map(|s| format!("step {} (dz = {dz}, dphi = {dphi})", s + 1))
-                .collect();
-            draw(&out, &frames, res, &qv, grid, &labels)?;
-            let v = json!({"command": "heatmap", "out": out, "steps": used, "grid": grid,
-                "q_min": qv.iter().cloned().fold(f32::MAX, f32::min), "q_max": qv.iter().cloned().fold(f32::MIN, f32::max)});
-            emit(g, &v, &format!("wrote {}", out.display()));
+            let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
+            emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
             Ok(())
         }
         Cmd::PsoGrid {

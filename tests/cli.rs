@@ -603,6 +603,72 @@ fn train_eval_bench_and_pso_grid_smoke() {
         t["baseline"]["last_loss"].as_f64().unwrap(),
     );
     assert!((l1 - l0).abs() < 1e-3, "fast {l1} vs burn {l0}");
+    // collection with the learned policy through the same rollout driver: the spec names it
+    let lds = dir.path().join("learned");
+    let l = ok_json(&[
+        "collect",
+        "--device",
+        "cpu",
+        "--policy-checkpoint",
+        r,
+        "--resolution",
+        "16",
+        "--trajectories",
+        "5",
+        "--envs",
+        "3",
+        "--out",
+        lds.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(l["trajectories"], 5);
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(lds.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(spec["spec"]["policy"], "learned");
+    assert!(
+        spec["spec"]["learned_checkpoint"]
+            .as_str()
+            .unwrap()
+            .contains("checkpoints")
+    );
+    // Q-value heatmaps over (dx, dy) for two steps of a trajectory
+    let hm = dir.path().join("hm.png");
+    let h = ok_json(&[
+        "heatmap",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--dataset",
+        d,
+        "--out",
+        hm.to_str().unwrap(),
+        "--steps",
+        "0,1",
+        "--grid",
+        "5",
+        "--json",
+    ]);
+    assert_eq!(h["steps"], serde_json::json!([0, 1]));
+    let (lo, hi) = (h["q_min"].as_f64().unwrap(), h["q_max"].as_f64().unwrap());
+    assert!(0.0 <= lo && lo <= hi && hi <= 1.0, "Q range [{lo}, {hi}]");
+    assert!(std::fs::metadata(&hm).unwrap().len() > 1000, "a PNG");
+    fails_with(
+        &[
+            "heatmap",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--dataset",
+            d,
+            "--out",
+            hm.to_str().unwrap(),
+            "--grid",
+            "2",
+        ],
+        &["grid", "3..=201"],
+    );
     // the on-device evaluation loop (sim buffer -> Q-net -> maximiser -> sim actions)
     if !gpu_skipped() {
         let e = ok_json(&["eval", "--checkpoint", r, "--episodes", "3", "--json"]);

@@ -98,3 +98,97 @@ fn two_training_steps_on_the_wgpu_device_match_flex() {
         }
     }
 }
+
+/// The greedy policy of one checkpoint, evaluated through the rollout driver on the device
+/// (GpuSim + wgpu: rendered pages copied into burn's tensor, actions copied back, nothing
+/// on the host) and on the CPU (CpuSim + flex), episode by episode.
+///
+/// Tolerance: the renderers agree to the parity suite's tolerance, not bit for bit, and a
+/// search can pick a different one of two near-equal candidates, after which that env's
+/// trajectory diverges. So most envs (at least 85%) must end with the same outcome, length
+/// and pose (1e-3), and the success counts must agree within 2 of 37.
+#[test]
+fn device_resident_evaluation_matches_cpu_evaluation() {
+    use burn::module::Module;
+    use grasplab::learner::eval::Greedy;
+    use grasplab::sim::rollout::rollout;
+    use grasplab::sim::{AnySim, SimSetup};
+    let ctx = match GpuContext::new(None) {
+        Ok(c) => std::sync::Arc::new(c),
+        Err(e) => {
+            assert!(
+                std::env::var("CI").map_or(true, |v| v != "true"),
+                "CI must provide a wgpu adapter (lavapipe): {e}"
+            );
+            eprintln!("no wgpu adapter ({e}); GPU evaluation test not run");
+            return;
+        }
+    };
+    let gpu = ctx.burn_device().expect("burn device on the wgpu adapter");
+    let cpu = burn::tensor::Device::flex();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut f = TrainFile::default();
+    f.qnet.conv_widths = [8, 8, 8];
+    f.qnet.hidden = [16, 16];
+    f.pso.particles = 8;
+    f.pso.iterations = 3;
+    f.train.cql_candidates = 4;
+    let qc = QtOpt::new(f, 16, 15, &cpu).unwrap();
+    qc.save(&tmp.path().join("ckpt")).unwrap();
+    let qg = QtOpt::load(&tmp.path().join("ckpt"), 16, 15, &gpu).unwrap();
+
+    let mut setup = SimSetup::new(
+        SimConfig {
+            scene: Scene::Single,
+            resolution: 16,
+            // just above the closing height, so that the untrained net's episodes end at
+            // different steps (any dz below -0.5 closes) instead of all timing out
+            start_height: 0.1,
+            grasp_height: 0.07,
+            ..Default::default()
+        },
+        PolicyKind::Random,
+        5,
+    );
+    setup.auto_reset = false;
+    setup.env_base = 1000;
+    let n = 37;
+    let run = |q: &QtOpt, dev: &burn::tensor::Device, gpu_sim: bool| {
+        let mut sim = AnySim::new(&setup, n, gpu_sim.then(|| std::sync::Arc::clone(&ctx))).unwrap();
+        let net = q.online.valid();
+        let policy = Greedy {
+            net: &net,
+            maxi: &q.maxi,
+            dev,
+            seed: 9,
+            checkpoint: None,
+        };
+        let stats = rollout(&mut sim, &policy, None).unwrap();
+        (stats, sim.states().unwrap())
+    };
+    let (sc, stc) = run(&qc, &cpu, false);
+    let (sg, stg) = run(&qg, &gpu, true);
+    assert_eq!(sc.episodes, n as u64);
+    assert_eq!(sg.episodes, n as u64);
+    let same = stc
+        .iter()
+        .zip(&stg)
+        .filter(|(a, b)| {
+            a.succ_count == b.succ_count
+                && a.len_sum == b.len_sum
+                && (a.x - b.x).abs() < 1e-3
+                && (a.y - b.y).abs() < 1e-3
+                && (a.z - b.z).abs() < 1e-3
+                && (a.phi - b.phi).abs() < 1e-3
+        })
+        .count();
+    eprintln!(
+        "CPU: {} successes, {} steps; device: {} successes, {} steps; {same}/{n} envs identical",
+        sc.successes, sc.steps, sg.successes, sg.steps
+    );
+    assert!(same * 100 >= 85 * n as usize, "{same}/{n} envs agree");
+    // the episodes really differ from one another (not all timed out in the same pose)
+    let lengths: std::collections::BTreeSet<u32> = stc.iter().map(|s| s.len_sum).collect();
+    assert!(lengths.len() >= 3, "episode lengths {lengths:?}");
+    assert!(sc.successes.abs_diff(sg.successes) <= 2);
+}

@@ -1,35 +1,103 @@
-//! Evaluating a Q-network policy in the simulator. On the GPU path the loop stays on the
-//! device: the simulator renders into its buffer, the buffer is copied into the Q-net's
-//! input tensor, the maximiser picks the actions of all envs at once, and the action
-//! tensor is copied into the simulator's action buffer; the host reads only the
-//! per-episode outcomes at the end.
+//! The greedy Q-network policy as an [`ActionSource`], and evaluation through the one
+//! rollout driver. On the GPU path the loop stays on the device: the simulator renders
+//! into its buffer, the buffer is copied into the Q-net's input tensor, the maximiser picks
+//! the actions of all envs at once, and the action tensor is copied into the simulator's
+//! action buffer; the host reads only the per-episode outcomes at the end.
 
 use super::maximizer::Maximizer;
 use super::qnet::QNet;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::interop::{actions_into_sim, obs_tensor};
-use crate::sim::cpu::CpuSim;
-use crate::sim::gpu::GpuSim;
-use crate::sim::{EpisodeStats, SimSetup};
+use crate::sim::rollout::{ActionSource, rollout};
+use crate::sim::{AnySim, EpisodeStats, SimSetup};
 use burn::tensor::{Device, Tensor, TensorData};
 use std::sync::Arc;
 
 /// The greedy action of `net` (maximiser over its Q) for a batch: obs [N, 4, H, W],
-/// t [N] (normalised timestep) -> [N, 4].
+/// t [N] (normalised timestep) -> [N, 4]. `ids` [N] key each search's random stream.
 pub fn act(
     net: &QNet,
     maxi: &Maximizer,
     seed: u64,
+    ids: &[u32],
     obs: Tensor<4>,
     t: Tensor<1>,
     dev: &Device,
 ) -> Tensor<2> {
-    let [n, _, _, _] = obs.dims();
     let enc = net.encode(obs, t); // [N, H1], once per state
-    let ids: Vec<u32> = (0..n as u32).collect();
-    maxi.search(seed, &ids, dev, |x| net.head(enc.clone(), x))
+    maxi.search(seed, ids, dev, |x| net.head(enc.clone(), x))
         .action
+}
+
+/// A Q-network's greedy policy (`net` in eval mode, on `dev`, which on the GPU path must
+/// be the burn device of the simulator's own context).
+///
+/// The search at timestep t of global env e is keyed by (seed ^ t << 40, e), so an env's
+/// trajectory does not depend on the batch it runs in (up to floating-point differences
+/// between batch sizes).
+pub struct Greedy<'a> {
+    pub net: &'a QNet,
+    pub maxi: &'a Maximizer,
+    pub dev: &'a Device,
+    pub seed: u64,
+    /// The checkpoint it was loaded from, if any (recorded by collection).
+    pub checkpoint: Option<&'a std::path::Path>,
+}
+
+impl ActionSource for Greedy<'_> {
+    fn policy_name(&self) -> String {
+        "learned".into()
+    }
+
+    fn origin(&self) -> Option<String> {
+        self.checkpoint.map(|p| p.display().to_string())
+    }
+
+    fn step(&self, sim: &mut AnySim, t: u32, keep: bool) -> Result<Option<Vec<[f32; 4]>>> {
+        let p = sim.params();
+        let (n, res, t_max) = (p.num_envs as usize, p.resolution as usize, p.t_max);
+        let ids: Vec<u32> = (0..n as u32).map(|i| p.env_base.wrapping_add(i)).collect();
+        let obs = match &*sim {
+            AnySim::Gpu(g) => obs_tensor(g, self.dev)?,
+            AnySim::Cpu(c) => {
+                Tensor::<4>::from_data(TensorData::new(c.obs.clone(), [n, 4, res, res]), self.dev)
+            }
+        };
+        let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, self.dev);
+        let a = act(
+            self.net,
+            self.maxi,
+            self.seed ^ ((t as u64) << 40),
+            &ids,
+            obs,
+            tt,
+            self.dev,
+        ); // [N, 4]
+        let host = |a: Tensor<2>| -> Result<Vec<[f32; 4]>> {
+            let v: Vec<f32> = a
+                .into_data()
+                .try_into_vec::<f32>()
+                .map_err(|e| Error::Other(format!("{e:?}")))?;
+            Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())
+        };
+        match sim {
+            AnySim::Gpu(g) => {
+                actions_into_sim(g, &a, self.dev)?;
+                g.step_device();
+                if keep {
+                    g.read_actions().map(Some)
+                } else {
+                    Ok(None)
+                }
+            }
+            AnySim::Cpu(c) => {
+                let v = host(a)?;
+                c.step(&v);
+                Ok(keep.then_some(v))
+            }
+        }
+    }
 }
 
 /// Run episode 0 of `episodes` envs (global ids from `setup.env_base`) with the greedy
@@ -46,39 +114,13 @@ pub fn evaluate(
     let mut s = setup.clone();
     s.auto_reset = false;
     s.render = true;
-    s.validate(episodes)?;
-    let t_max = s.sim.t_max;
-    let n = episodes as usize;
-    match ctx {
-        Some(ctx) => {
-            let sim = GpuSim::new(ctx, &s, episodes)?;
-            for t in 0..t_max {
-                let obs = obs_tensor(&sim, dev)?;
-                let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, dev);
-                let a = act(net, maxi, seed ^ ((t as u64) << 40), obs, tt, dev);
-                actions_into_sim(&sim, &a, dev)?;
-                let mut enc = sim.ctx.device.create_command_encoder(&Default::default());
-                sim.encode_step(&mut enc, false);
-                sim.ctx.queue.submit([enc.finish()]);
-            }
-            Ok(EpisodeStats::from_states(&sim.read_states()?))
-        }
-        None => {
-            let mut sim = CpuSim::new(&s, episodes);
-            let res = s.sim.resolution as usize;
-            for t in 0..t_max {
-                let obs =
-                    Tensor::<4>::from_data(TensorData::new(sim.obs.clone(), [n, 4, res, res]), dev);
-                let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, dev);
-                let a = act(net, maxi, seed ^ ((t as u64) << 40), obs, tt, dev);
-                let v: Vec<f32> = a
-                    .into_data()
-                    .try_into_vec::<f32>()
-                    .map_err(|e| Error::Other(format!("{e:?}")))?;
-                let acts: Vec<[f32; 4]> = v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
-                sim.step(&acts);
-            }
-            Ok(EpisodeStats::from_states(&sim.states))
-        }
-    }
+    let mut sim = AnySim::new(&s, episodes, ctx)?;
+    let policy = Greedy {
+        net,
+        maxi,
+        dev,
+        seed,
+        checkpoint: None,
+    };
+    rollout(&mut sim, &policy, None)
 }

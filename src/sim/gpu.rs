@@ -474,6 +474,12 @@ impl GpuSim {
         self.ctx
             .queue
             .write_buffer(&self.actions, 0, bytemuck::cast_slice(actions));
+        self.step_device();
+    }
+
+    /// One step with the actions already in the action buffer (written there on the
+    /// device, e.g. by `interop::actions_into_sim`).
+    pub fn step_device(&self) {
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         self.encode_step(&mut enc, false);
         self.ctx.queue.submit([enc.finish()]);

@@ -12,6 +12,7 @@ pub mod cpu;
 pub mod gpu;
 pub mod model;
 pub mod pack;
+pub mod rollout;
 pub mod types;
 
 use crate::catalog::Catalog;
@@ -320,14 +321,16 @@ pub fn run_episodes(
     setup.sim.resolution = 16;
     let mut total = EpisodeStats::default();
     let mut done = 0u32;
+    let source = rollout::Behaviour {
+        policy: setup.policy,
+    };
     while done < episodes {
         let n = batch.min(episodes - done);
         // Episode 0 of global envs done..done + n: the result does not depend on `batch`.
         let mut s = setup.clone();
         s.env_base = setup.env_base + done;
         let mut sim = AnySim::new(&s, n, ctx.clone())?;
-        sim.step_policy_n(s.sim.t_max);
-        let st = EpisodeStats::from_states(&sim.states()?);
+        let st = rollout::rollout(&mut sim, &source, None)?;
         total.episodes += st.episodes;
         total.successes += st.successes;
         total.steps += st.steps;
