@@ -5,7 +5,7 @@
 
 use crate::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
 use crate::collect::{CollectOpts, CollectSpec, collect_with};
-use crate::config::{FileConfig, ObjectSet, Scene, SimConfig};
+use crate::config::{ObjectSet, Scene, SimConfig};
 use crate::dataset::{DatasetReader, Stats, stats};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -16,6 +16,7 @@ use crate::learner::qtopt::{QtOpt, TrainFile};
 use crate::learner::run::{
     TrainOpts, burn_device, checkpoint_dir, device_name, eval_checkpoint, eval_point, train,
 };
+use crate::settings::Config;
 use crate::sim::rollout::{ActionSource, Behaviour};
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use burn::module::Module;
@@ -25,7 +26,7 @@ use serde_json::json;
 use std::path::Path;
 use std::sync::Arc;
 
-pub fn save_config(out: &Path, cfg: &FileConfig, extra: &serde_json::Value) -> Result<()> {
+pub fn save_config(out: &Path, cfg: &Config, extra: &serde_json::Value) -> Result<()> {
     write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
     write_atomic(
         &out.join("run.json"),
@@ -36,7 +37,7 @@ pub fn save_config(out: &Path, cfg: &FileConfig, extra: &serde_json::Value) -> R
 }
 
 pub fn do_render(
-    cfg: &FileConfig,
+    cfg: &Config,
     seed: u64,
     envs: u32,
     steps: u32,
@@ -85,7 +86,7 @@ pub struct SimBenchArgs {
 }
 
 pub fn do_bench_sim(
-    cfg: &FileConfig,
+    cfg: &Config,
     seed: u64,
     a: SimBenchArgs,
     ctx: Option<Arc<GpuContext>>,
@@ -198,7 +199,7 @@ impl std::fmt::Display for PolicyTable {
 }
 
 pub fn do_policy_table(
-    cfg: &FileConfig,
+    cfg: &Config,
     seed: u64,
     episodes: u32,
     batch: u32,
@@ -273,7 +274,7 @@ impl std::fmt::Display for CollectReport {
 }
 
 pub fn do_collect(
-    cfg: &FileConfig,
+    cfg: &Config,
     seed: u64,
     spec_args: (PolicyKind, u64, u32),
     opts: CollectOpts,
@@ -283,7 +284,7 @@ pub fn do_collect(
 }
 
 pub fn do_collect_with(
-    cfg: &FileConfig,
+    cfg: &Config,
     seed: u64,
     spec_args: (PolicyKind, u64, u32),
     opts: CollectOpts,
@@ -537,6 +538,7 @@ impl std::fmt::Display for ActBench {
 
 pub fn do_bench_act(
     sim: &SimConfig,
+    file: &TrainFile,
     envs: u32,
     repeats: u32,
     ctx: &Option<Arc<GpuContext>>,
@@ -546,7 +548,6 @@ pub fn do_bench_act(
     crate::config::check_range_u("repeats", repeats, 1, 10_000)?;
     let dev = burn_device(ctx)?;
     let res = sim.resolution as usize;
-    let file = TrainFile::default();
     let net = file.qnet.init(res, &dev);
     let mut rows = Vec::new();
     for kind in [MaximizerKind::Cem, MaximizerKind::Pso] {
@@ -724,7 +725,7 @@ pub fn do_pso_grid(
 /// QT-Opt(PSO)+CQL evaluated on train and test objects, and the simulator benchmark, all
 /// under `out`. On a software adapter the learner runs on flex unless `learner_gpu`.
 pub fn quickstart(
-    cfg: &FileConfig,
+    cfg: &Config,
     out: &Path,
     seed: u64,
     learner_gpu: bool,
@@ -787,7 +788,8 @@ pub fn quickstart(
     eprintln!(
         "[4/5] training QT-Opt(PSO)+CQL for 120 iterations (batch 64), evaluating every 40 on 50 episodes"
     );
-    let mut tf = TrainFile::default();
+    // the config's learner tables, with the quickstart's small budget on top
+    let mut tf = cfg.learner();
     tf.train.iterations = 120;
     tf.train.batch_size = 64;
     tf.train.eval_every = 40;

@@ -5,7 +5,6 @@
 
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
 
 /// Which scene to simulate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -288,92 +287,5 @@ impl SimConfig {
         check_range_u("sim.resolution", self.resolution, 16, 256)?;
         check_range_f("sim.depth_max", self.depth_max, 0.0, 10.0, true, false)?;
         Ok(())
-    }
-}
-
-/// A whole config file: `[sim]` and `[policy]` tables.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct FileConfig {
-    pub sim: SimConfig,
-    pub policy: crate::sim::PolicyConfig,
-}
-
-impl FileConfig {
-    /// Read and validate a TOML config file.
-    pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        Self::parse(&text, path)
-    }
-
-    pub fn parse(text: &str, path: &Path) -> Result<Self> {
-        let cfg: FileConfig = toml::from_str(text).map_err(|e| Error::Config {
-            path: path.to_path_buf(),
-            message: toml_message(text, &e),
-        })?;
-        cfg.sim.validate()?;
-        cfg.policy.validate()?;
-        Ok(cfg)
-    }
-
-    pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).expect("config serialises")
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn defaults_validate() {
-        SimConfig::default().validate().unwrap();
-    }
-
-    #[test]
-    fn unknown_key_is_named() {
-        let e = FileConfig::parse("[sim]\nresolutoin = 64\n", Path::new("x.toml")).unwrap_err();
-        assert!(e.to_string().contains("resolutoin"), "{e}");
-    }
-
-    #[test]
-    fn bad_value_names_key_and_range() {
-        let e = FileConfig::parse("[sim]\nresolution = 8\n", Path::new("x.toml")).unwrap_err();
-        let s = e.to_string();
-        assert!(
-            s.contains("sim.resolution") && s.contains("16..=256"),
-            "{s}"
-        );
-    }
-
-    #[test]
-    fn action_frame_is_checked_and_old_specs_read_as_world() {
-        let c = FileConfig::parse("[sim]\naction_frame = \"gripper\"\n", Path::new("x")).unwrap();
-        assert_eq!(c.sim.action_frame, ActionFrame::Gripper);
-        let e = FileConfig::parse("[sim]\naction_frame = \"camera\"\n", Path::new("x.toml"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("action_frame") && e.contains("world") && e.contains("gripper"),
-            "{e}"
-        );
-        let mut v = serde_json::to_value(SimConfig {
-            action_frame: ActionFrame::Gripper,
-            ..Default::default()
-        })
-        .unwrap();
-        assert_eq!(
-            sim_from_spec(&v).unwrap().action_frame,
-            ActionFrame::Gripper
-        );
-        v.as_object_mut().unwrap().remove("action_frame");
-        assert_eq!(sim_from_spec(&v).unwrap().action_frame, ActionFrame::World);
-    }
-
-    #[test]
-    fn round_trip() {
-        let c = FileConfig::default();
-        let back = FileConfig::parse(&c.to_toml(), Path::new("x")).unwrap();
-        assert_eq!(c, back);
     }
 }

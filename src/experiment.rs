@@ -133,9 +133,11 @@ impl Plan {
         let mut t: toml::Table =
             toml::from_str(&text).map_err(|e| bad(crate::config::toml_message(&text, &e)))?;
         merge(&mut t, &v.overrides);
-        let mut f: TrainFile = toml::Value::Table(t)
+        // any config file: its learner tables are the variant
+        let c: crate::settings::Config = toml::Value::Table(t)
             .try_into()
             .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        let mut f = c.learner();
         f.train.iterations = self.iterations;
         f.train.eval_every = self.eval_every;
         f.train.eval_episodes = self.eval_episodes;

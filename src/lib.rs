@@ -5,7 +5,8 @@
 //! - [`gpu`]: the one wgpu device, shared with burn;
 //! - [`sim`]: the simulator (model, CPU reference, WGSL path);
 //! - [`rng`]: counter-based random streams keyed by (seed, env, episode, draw);
-//! - [`config`], [`catalog`]: typed configs and the object catalogue;
+//! - [`config`], [`catalog`]: the simulator's typed config and the object catalogue;
+//! - [`settings`]: the one config file every command reads;
 //! - [`bench`]: throughput measurements; [`io`]: atomic output files.
 
 pub mod bench;
@@ -22,6 +23,7 @@ pub mod io;
 pub mod learner;
 pub mod plot;
 pub mod rng;
+pub mod settings;
 pub mod sim;
 
 pub use error::{Error, Result};

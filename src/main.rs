@@ -3,13 +3,14 @@
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use grasplab::collect::{CollectOpts, CollectSpec, merge, parse_shard};
 use grasplab::commands::*;
-use grasplab::config::{ActionFrame, FileConfig, ObjectSet, Scene, SimConfig, check_range_u};
+use grasplab::config::{ActionFrame, ObjectSet, Scene, SimConfig, check_range_u};
 use grasplab::dataset::{DatasetReader, stats};
 use grasplab::error::{Error, Result};
 use grasplab::gpu::GpuContext;
 use grasplab::learner::diagnose::{DiagnoseOpts, diagnose};
 use grasplab::learner::qtopt::TrainFile;
 use grasplab::learner::run::{RunDir, TrainOpts, burn_device, device_name, eval_checkpoint, train};
+use grasplab::settings::Config;
 use grasplab::sim::PolicyKind;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -338,11 +339,17 @@ enum BenchCmd {
     },
 }
 
-fn load_config(g: &Global, f: &SimFlags) -> Result<FileConfig> {
-    let mut cfg = match &g.config {
-        Some(p) => FileConfig::load(p)?,
-        None => FileConfig::default(),
-    };
+/// The one config: `--config`, else the defaults.
+fn base_config(g: &Global) -> Result<Config> {
+    match &g.config {
+        Some(p) => Config::load(p),
+        None => Ok(Config::default()),
+    }
+}
+
+/// The one config with the simulator flags on top.
+fn load_config(g: &Global, f: &SimFlags) -> Result<Config> {
+    let mut cfg = base_config(g)?;
     if let Some(s) = f.scene {
         cfg.sim.scene = s;
     }
@@ -396,11 +403,9 @@ fn cmd_info(g: &Global) -> Result<()> {
     Ok(())
 }
 
+/// The learner tables of the one config.
 fn train_file(g: &Global) -> Result<TrainFile> {
-    match &g.config {
-        Some(p) => TrainFile::load(p),
-        None => Ok(TrainFile::default()),
-    }
+    Ok(base_config(g)?.learner())
 }
 
 /// The simulator settings of a run (from its dataset), with flags on top.
@@ -571,7 +576,8 @@ fn run(cli: Cli) -> Result<()> {
             } => {
                 let lat = if latency {
                     let ctx = context(g)?;
-                    let b = do_bench_act(&SimConfig::default(), latency_envs, 10, &ctx)?;
+                    let c = base_config(g)?;
+                    let b = do_bench_act(&c.sim, &c.learner(), latency_envs, 10, &ctx)?;
                     Some(serde_json::to_value(&b).expect("json"))
                 } else {
                     None
@@ -748,7 +754,7 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let cfg = load_config(g, &sim)?;
             let ctx = context(g)?;
-            let v = do_bench_act(&cfg.sim, envs, repeats, &ctx)?;
+            let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx)?;
             emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
             Ok(())
         }
@@ -762,10 +768,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
         } => {
             let ctx = context(g)?;
-            let mut file = match &g.config {
-                Some(p) => TrainFile::load(p)?,
-                None => TrainFile::default(),
-            };
+            let mut file = train_file(g)?;
             file.train.batch_size = batch;
             let data = DatasetReader::open(&dataset)?;
             let dev = burn_device(&ctx)?;

@@ -186,7 +186,7 @@ fn quickstart_runs_end_to_end() {
         ))
     };
     let out2 = dir.path().join("qs2");
-    let cfg = grasplab::config::FileConfig::default();
+    let cfg = grasplab::settings::Config::default();
     let v = grasplab::commands::quickstart(&cfg, &out2, 0, false, ctx, false).unwrap();
     assert_eq!(v["command"], "quickstart");
     assert_eq!(v["train"]["iterations"], 120);
@@ -576,6 +576,38 @@ fn train_eval_bench_and_pso_grid_smoke() {
     ]);
     assert_eq!(a["rows"].as_array().unwrap().len(), 2);
     assert!(a["rows"][1]["batched_speedup_over_loop"].as_f64().unwrap() > 0.0);
+    // one config for every command: the learner file's [pso] sets bench act's budget
+    // (8 particles x 2 iterations), and a simulator command accepts the same file
+    let a = ok_json(&[
+        "bench",
+        "act",
+        "--device",
+        "cpu",
+        "--config",
+        c,
+        "--resolution",
+        "16",
+        "--envs",
+        "2",
+        "--repeats",
+        "1",
+        "--json",
+    ]);
+    assert_eq!(a["rows"][1]["maximizer"], "pso");
+    assert_eq!(a["rows"][1]["budget"], 16);
+    let p = ok_json(&[
+        "policy-table",
+        "--device",
+        "cpu",
+        "--config",
+        c,
+        "--episodes",
+        "4",
+        "--batch",
+        "4",
+        "--json",
+    ]);
+    assert_eq!(p["rows"].as_array().unwrap().len(), 6);
     let t = ok_json(&[
         "bench",
         "train",

@@ -167,16 +167,6 @@ pub struct TrainFile {
 }
 
 impl TrainFile {
-    pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let f: TrainFile = toml::from_str(&text).map_err(|e| Error::Config {
-            path: path.to_path_buf(),
-            message: crate::config::toml_message(&text, &e),
-        })?;
-        f.validate()?;
-        Ok(f)
-    }
-
     pub fn validate(&self) -> Result<()> {
         let t = &self.train;
         Error::check(
