@@ -1,0 +1,849 @@
+//! The `grasplab` command line: the clap structs and the dispatch of every subcommand to
+//! its library function (`commands`, `collect`, `learner`, `experiment`), which returns the
+//! figures it reports. A library module so that the whole CLI can be driven in process
+//! ([`run`] on [`Cli::try_parse_from`]); the binary (`src/main.rs`) only parses, runs and
+//! maps an error to one message and exit code 2.
+
+use crate::collect::{CollectOpts, CollectSpec, merge, parse_shard};
+use crate::commands::*;
+use crate::config::{ActionFrame, ObjectSet, Scene, SimConfig, check_range_u};
+use crate::dataset::{DatasetReader, stats};
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::learner::diagnose::{DiagnoseOpts, diagnose};
+use crate::learner::qtopt::TrainFile;
+use crate::learner::run::{RunDir, TrainOpts, burn_device, device_name, eval_checkpoint, train};
+use crate::settings::Config;
+use crate::sim::PolicyKind;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DeviceChoice {
+    /// The wgpu device (hardware preferred, software adapter as fallback).
+    Gpu,
+    /// The CPU reference simulator (and burn's flex backend for learning).
+    Cpu,
+}
+
+#[derive(Parser)]
+#[command(
+    name = "grasplab",
+    version,
+    about = "GPU-batched grasping simulator, datasets and offline QT-Opt"
+)]
+pub struct Cli {
+    #[command(flatten)]
+    pub global: Global,
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+#[derive(Args, Clone)]
+pub struct Global {
+    /// Where to run: gpu (wgpu) or cpu (reference simulator).
+    #[arg(long, global = true, value_enum, default_value_t = DeviceChoice::Gpu)]
+    pub device: DeviceChoice,
+    /// Force an adapter by name substring (also GRASPLAB_ADAPTER).
+    #[arg(long, global = true)]
+    adapter: Option<String>,
+    /// TOML config file (see configs/default.toml); flags override it.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// Print the figures as one JSON object on stdout.
+    #[arg(long, global = true)]
+    json: bool,
+}
+
+#[derive(Args, Clone)]
+pub struct SimFlags {
+    /// Scene: single or multi (overrides sim.scene).
+    #[arg(long, value_enum)]
+    scene: Option<Scene>,
+    /// Object set (overrides sim.objects).
+    #[arg(long, value_enum)]
+    objects: Option<ObjectSet>,
+    /// Image side in pixels, 16..=256 (overrides sim.resolution).
+    #[arg(long)]
+    resolution: Option<u32>,
+    /// Frame of an action's dx, dy: world or gripper (overrides sim.action_frame).
+    #[arg(long, value_enum)]
+    action_frame: Option<ActionFrame>,
+    /// Root seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Subcommand)]
+pub enum Cmd {
+    /// Adapter, backend, driver and the limits that matter.
+    Info,
+    /// PNG grids of what the wrist cameras see over a few steps of a policy.
+    Render {
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 16)]
+        envs: u32,
+        #[arg(long, default_value_t = 4)]
+        steps: u32,
+        #[arg(long, value_enum, default_value_t = PolicyKind::Expert)]
+        policy: PolicyKind,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Throughput benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
+    },
+    /// Success rates of the behaviour policies on both scenes (exact episode counts).
+    PolicyTable {
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 10_000)]
+        episodes: u32,
+        /// Envs simulated at once.
+        #[arg(long, default_value_t = 10_000)]
+        batch: u32,
+    },
+    /// Collect an offline dataset of whole trajectories with a behaviour policy.
+    Collect {
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, value_enum, default_value_t = PolicyKind::Random)]
+        policy: PolicyKind,
+        #[arg(long, default_value_t = 20_000)]
+        trajectories: u64,
+        /// Envs simulated at once (does not change the result).
+        #[arg(long, default_value_t = 4096)]
+        envs: u32,
+        /// Trajectories per shard file.
+        #[arg(long, default_value_t = 500)]
+        shard_trajectories: u32,
+        /// Collect with a trained Q-network (a `train` run or checkpoint) instead of --policy.
+        #[arg(long)]
+        policy_checkpoint: Option<PathBuf>,
+        /// Collect only part k of n (0-based), e.g. --shard 3/8; join with `dataset merge`.
+        #[arg(long)]
+        shard: Option<String>,
+        /// Continue an interrupted collection in OUT.
+        #[arg(long)]
+        resume: bool,
+        /// Replace a dataset already in OUT.
+        #[arg(long)]
+        force: bool,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Inspect and combine datasets.
+    Dataset {
+        #[command(subcommand)]
+        what: DatasetCmd,
+    },
+    /// Grids of (variant, dataset, seed) training runs: run (resumable, shardable) and report.
+    Experiment {
+        #[command(subcommand)]
+        what: ExperimentCmd,
+    },
+    /// Train offline QT-Opt (CEM or PSO, optional CQL) on a dataset, evaluating in the simulator.
+    Train {
+        /// Dataset directory (from `collect`).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Run directory (logs, checkpoints, curve, summary).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override train.iterations.
+        #[arg(long)]
+        iterations: Option<u64>,
+        /// Override train.eval_every.
+        #[arg(long)]
+        eval_every: Option<u64>,
+        /// Override train.eval_episodes.
+        #[arg(long)]
+        eval_episodes: Option<u32>,
+        /// Override train.batch_size.
+        #[arg(long)]
+        batch_size: Option<usize>,
+        #[arg(long)]
+        resume: bool,
+        #[arg(long)]
+        force: bool,
+    },
+    /// Evaluate a trained checkpoint in the simulator.
+    Eval {
+        /// A run directory or a checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 1000)]
+        episodes: u32,
+    },
+    /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
+    /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
+    /// greedy behaviour statistics and an episode dump (OUT/episodes.jsonl).
+    Diagnose(DiagnoseOpts),
+    /// Q-value heatmaps over (dx, dy) for steps of a dataset trajectory (paper Figs. 10-11).
+    Heatmap {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Steps of the trajectory (0-based); default the first, third and fifth.
+        #[arg(long, value_delimiter = ',', default_value = "0,2,4")]
+        steps: Vec<usize>,
+        /// Grid points per axis, 3..=201.
+        #[arg(long, default_value_t = 41)]
+        grid: usize,
+        /// The fixed dz and dphi.
+        #[arg(long, default_value_t = -1.0, allow_hyphen_values = true)]
+        dz: f32,
+        #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+        dphi: f32,
+    },
+    /// Grid search of PSO settings on a trained network: mean Q reached on dataset states.
+    PsoGrid {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        dataset: PathBuf,
+        /// States scored per setting.
+        #[arg(long, default_value_t = 256)]
+        states: usize,
+        /// Also evaluate each setting in the simulator with this many episodes (0: off).
+        #[arg(long, default_value_t = 0)]
+        episodes: u32,
+    },
+    /// The main job on a small default: render, policy rates, collect, train, evaluate, benchmark.
+    Quickstart {
+        #[arg(long, default_value = "out/quickstart")]
+        out: PathBuf,
+        /// Train on the adapter even when it is a software one.
+        #[arg(long)]
+        learner_gpu: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Subcommand)]
+pub enum DatasetCmd {
+    /// Table 1 columns (trajectories, average steps) and more.
+    Stats { dir: PathBuf },
+    /// A PNG grid of frames from several trajectories.
+    Show {
+        dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 6)]
+        trajectories: u32,
+    },
+    /// The paper's six datasets ({single, multi} x {random, expert, mixed}) into
+    /// OUT/<scene>_<policy>, reusing finished ones; "mixed" stands in for "replay".
+    MakeAll {
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 20_000)]
+        trajectories: u64,
+        #[arg(long, default_value_t = 4096)]
+        envs: u32,
+        #[arg(long, default_value_t = 500)]
+        shard_trajectories: u32,
+    },
+    /// Join the parts of a `--shard k/n` collection into one dataset.
+    Merge {
+        out: PathBuf,
+        parts: Vec<PathBuf>,
+        #[arg(long)]
+        force: bool,
+    },
+}
+
+#[derive(Subcommand)]
+pub enum ExperimentCmd {
+    /// Run every cell of a plan (configs/experiments/*.toml) under OUT/<variant>/<dataset>/seed<k>;
+    /// finished cells are skipped, unfinished ones resume.
+    Run {
+        plan: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Run only cells i with i mod n = k (0-based), e.g. --shard 3/8.
+        #[arg(long)]
+        shard: Option<String>,
+    },
+    /// Tables (report.md/.csv/.json) and per-dataset curves from the cells under DIR.
+    Report {
+        dir: PathBuf,
+        /// Also measure CEM's and PSO's per-action latency here (`bench act`: 1 env and
+        /// batched over --latency-envs).
+        #[arg(long)]
+        latency: bool,
+        #[arg(long, default_value_t = 256)]
+        latency_envs: u32,
+    },
+}
+
+#[derive(Subcommand)]
+pub enum BenchCmd {
+    /// Per-action latency of CEM and PSO at equal budget, 1 env and amortised over N.
+    Act {
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 256)]
+        envs: u32,
+        #[arg(long, default_value_t = 10)]
+        repeats: u32,
+    },
+    /// SGD steps/s at a batch size and the share of each phase.
+    Train {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        #[arg(long, default_value_t = 10)]
+        steps: u32,
+        /// Also measure burn's own conv2d (qnet.conv = "burn") in the same process.
+        #[arg(long)]
+        baseline: bool,
+    },
+    /// Minibatch sampling rate of the dataset reader (and upload to the device).
+    Dataset {
+        dir: PathBuf,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        #[arg(long, default_value_t = 50)]
+        iters: u32,
+    },
+    /// Env-steps/s and frames/s of the GPU path and the CPU reference in one run.
+    Sim {
+        #[command(flatten)]
+        sim: SimFlags,
+        #[arg(long, default_value_t = 4096)]
+        envs: u32,
+        #[arg(long, default_value_t = 50)]
+        steps: u32,
+        /// Envs for the CPU reference (default: min(envs, 256)).
+        #[arg(long)]
+        cpu_envs: Option<u32>,
+        /// Steps for the CPU reference (default: min(steps, 10)).
+        #[arg(long)]
+        cpu_steps: Option<u32>,
+        #[arg(long, value_enum, default_value_t = PolicyKind::Random)]
+        policy: PolicyKind,
+    },
+}
+
+/// The one config: `--config`, else the defaults.
+fn base_config(g: &Global) -> Result<Config> {
+    match &g.config {
+        Some(p) => Config::load(p),
+        None => Ok(Config::default()),
+    }
+}
+
+/// The one config with the simulator flags on top.
+fn load_config(g: &Global, f: &SimFlags) -> Result<Config> {
+    let mut cfg = base_config(g)?;
+    if let Some(s) = f.scene {
+        cfg.sim.scene = s;
+    }
+    if let Some(o) = f.objects {
+        cfg.sim.objects = o;
+    }
+    if let Some(r) = f.resolution {
+        cfg.sim.resolution = r;
+    }
+    if let Some(a) = f.action_frame {
+        cfg.sim.action_frame = a;
+    }
+    cfg.sim.validate()?;
+    Ok(cfg)
+}
+
+fn context(g: &Global) -> Result<Option<Arc<GpuContext>>> {
+    match g.device {
+        DeviceChoice::Cpu => Ok(None),
+        DeviceChoice::Gpu => Ok(Some(Arc::new(GpuContext::new(g.adapter.as_deref())?))),
+    }
+}
+
+fn emit(g: &Global, value: &serde_json::Value, human: &str) {
+    if g.json {
+        println!("{value}");
+    } else {
+        println!("{human}");
+    }
+}
+
+fn cmd_info(g: &Global) -> Result<()> {
+    let ctx = GpuContext::new(g.adapter.as_deref())?;
+    let r = ctx.report();
+    let v = serde_json::to_value(&r).expect("report serialises");
+    let human = format!(
+        "adapter  {}\nbackend  {}\ntype     {} (software: {})\ndriver   {} {}\nmax_buffer_size                  {}\nmax_storage_buffer_binding_size  {}\nmax_storage_buffers_per_stage    {}\nmax_workgroups_per_dimension     {}\nmax_invocations_per_workgroup    {}",
+        r.name,
+        r.backend,
+        r.device_type,
+        r.software,
+        r.driver,
+        r.driver_info,
+        r.max_buffer_size,
+        r.max_storage_buffer_binding_size,
+        r.max_storage_buffers_per_shader_stage,
+        r.max_compute_workgroups_per_dimension,
+        r.max_compute_invocations_per_workgroup
+    );
+    emit(g, &v, &human);
+    Ok(())
+}
+
+/// The learner tables of the one config.
+fn train_file(g: &Global) -> Result<TrainFile> {
+    Ok(base_config(g)?.learner())
+}
+
+/// The simulator settings of a run (from its dataset), with flags on top.
+fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
+    let run_dir = if RunDir::new(ckpt).run_json().exists() {
+        ckpt.to_path_buf()
+    } else {
+        ckpt.parent()
+            .and_then(|p| p.parent())
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
+    };
+    let rj = RunDir::new(&run_dir).run_json();
+    let mut sim: SimConfig = match std::fs::read_to_string(&rj) {
+        Ok(t) => {
+            let v: serde_json::Value = serde_json::from_str(&t).map_err(|e| Error::Config {
+                path: rj.clone(),
+                message: e.to_string(),
+            })?;
+            crate::config::sim_from_spec(&v["dataset_spec"]["sim"]).map_err(|e| Error::Config {
+                path: rj.clone(),
+                message: e,
+            })?
+        }
+        Err(_) => SimConfig::default(),
+    };
+    if let Some(s) = f.scene {
+        sim.scene = s;
+    }
+    if let Some(o) = f.objects {
+        sim.objects = o;
+    }
+    if let Some(r) = f.resolution {
+        sim.resolution = r;
+    }
+    if let Some(a) = f.action_frame {
+        sim.action_frame = a;
+    }
+    sim.validate()?;
+    Ok(sim)
+}
+
+/// Run one parsed command line.
+pub fn run(cli: Cli) -> Result<()> {
+    let g = &cli.global;
+    match cli.cmd {
+        Cmd::Info => cmd_info(g),
+        Cmd::Render {
+            sim,
+            envs,
+            steps,
+            policy,
+            out,
+        } => {
+            let cfg = load_config(g, &sim)?;
+            check_range_u("envs", envs, 1, 1024)?;
+            check_range_u("steps", steps, 0, 64)?;
+            let ctx = context(g)?;
+            let v = do_render(&cfg, sim.seed, envs, steps, policy, &out, ctx)?;
+            emit(
+                g,
+                &v,
+                &format!(
+                    "wrote {} PNGs to {}",
+                    v["files"].as_array().map_or(0, |f| f.len()),
+                    out.display()
+                ),
+            );
+            Ok(())
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Sim {
+                    sim,
+                    envs,
+                    steps,
+                    cpu_envs,
+                    cpu_steps,
+                    policy,
+                },
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let ctx = context(g)?;
+            let args = SimBenchArgs {
+                envs,
+                steps,
+                cpu_envs: cpu_envs.unwrap_or(envs.min(256)),
+                cpu_steps: cpu_steps.unwrap_or(steps.min(10)),
+                policy,
+            };
+            let b = do_bench_sim(&cfg, sim.seed, args, ctx)?;
+            emit(
+                g,
+                &serde_json::to_value(&b).expect("json"),
+                &bench_human(&b),
+            );
+            Ok(())
+        }
+        Cmd::PolicyTable {
+            sim,
+            episodes,
+            batch,
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let ctx = context(g)?;
+            let v = do_policy_table(&cfg, sim.seed, episodes, batch, ctx)?;
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            Ok(())
+        }
+        Cmd::Collect {
+            sim,
+            policy,
+            trajectories,
+            envs,
+            shard_trajectories,
+            shard,
+            resume,
+            force,
+            out,
+            policy_checkpoint,
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let shard = match shard {
+                Some(s) => parse_shard(&s)?,
+                None => (0, 1),
+            };
+            let opts = CollectOpts {
+                out,
+                envs,
+                shard,
+                resume,
+                force,
+                progress: !g.json,
+            };
+            let ctx = context(g)?;
+            let v = do_collect_with(
+                &cfg,
+                sim.seed,
+                (policy, trajectories, shard_trajectories),
+                opts,
+                ctx,
+                policy_checkpoint.as_deref(),
+            )?;
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            Ok(())
+        }
+        Cmd::Experiment { what } => match what {
+            ExperimentCmd::Run { plan, out, shard } => {
+                let shard = match shard {
+                    Some(s) => parse_shard(&s)?,
+                    None => (0, 1),
+                };
+                let p = crate::experiment::Plan::load(&plan)?;
+                let ctx = context(g)?;
+                let r = crate::experiment::run(&p, &out, shard, ctx, !g.json)?;
+                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                if r.failed.is_empty() {
+                    Ok(())
+                } else {
+                    Err(Error::Other(format!("{} cell(s) failed", r.failed.len())))
+                }
+            }
+            ExperimentCmd::Report {
+                dir,
+                latency,
+                latency_envs,
+            } => {
+                let lat = if latency {
+                    let ctx = context(g)?;
+                    let c = base_config(g)?;
+                    let b = do_bench_act(&c.sim, &c.learner(), latency_envs, 10, &ctx)?;
+                    Some(serde_json::to_value(&b).expect("json"))
+                } else {
+                    None
+                };
+                let r = crate::experiment::report(&dir, lat)?;
+                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                Ok(())
+            }
+        },
+        Cmd::Dataset { what } => match what {
+            DatasetCmd::MakeAll {
+                out,
+                sim,
+                trajectories,
+                envs,
+                shard_trajectories,
+            } => {
+                let cfg = load_config(g, &sim)?;
+                let base = CollectSpec {
+                    sim: cfg.sim.clone(),
+                    policy: PolicyKind::Random,
+                    policy_cfg: cfg.policy.clone(),
+                    trajectories,
+                    shard_trajectories,
+                    seed: sim.seed,
+                };
+                let ctx = context(g)?;
+                let r = crate::collect::make_all(&base, &out, envs, ctx, !g.json)?;
+                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                Ok(())
+            }
+            DatasetCmd::Stats { dir } => {
+                let r = DatasetReader::open(&dir)?;
+                let s = stats(&r);
+                emit(
+                    g,
+                    &serde_json::to_value(&s).expect("json"),
+                    &stats_human(&s),
+                );
+                Ok(())
+            }
+            DatasetCmd::Show {
+                dir,
+                out,
+                trajectories,
+            } => {
+                let v = do_show(&dir, &out, trajectories)?;
+                emit(g, &v, &format!("wrote {}", out.display()));
+                Ok(())
+            }
+            DatasetCmd::Merge { out, parts, force } => {
+                let m = merge(&out, &parts, force)?;
+                let v = json!({"command": "dataset merge", "out": out, "shards": m.shards.len(), "trajectories": m.trajectories, "transitions": m.transitions});
+                emit(
+                    g,
+                    &v,
+                    &format!(
+                        "merged {} shards ({} trajectories) into {}",
+                        m.shards.len(),
+                        m.trajectories,
+                        out.display()
+                    ),
+                );
+                Ok(())
+            }
+        },
+        Cmd::Bench {
+            what: BenchCmd::Dataset { dir, batch, iters },
+        } => {
+            let ctx = context(g)?;
+            let v = do_bench_dataset(&dir, batch, iters, ctx)?;
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            Ok(())
+        }
+        Cmd::Train {
+            dataset,
+            out,
+            seed,
+            iterations,
+            eval_every,
+            eval_episodes,
+            batch_size,
+            resume,
+            force,
+        } => {
+            let mut file = train_file(g)?;
+            if let Some(s) = seed {
+                file.train.seed = s;
+            }
+            if let Some(i) = iterations {
+                file.train.iterations = i;
+            }
+            if let Some(e) = eval_every {
+                file.train.eval_every = e;
+            }
+            if let Some(e) = eval_episodes {
+                file.train.eval_episodes = e;
+            }
+            if let Some(b) = batch_size {
+                file.train.batch_size = b;
+            }
+            file.validate()?;
+            let ctx = context(g)?;
+            let opts = TrainOpts {
+                dataset,
+                out,
+                resume,
+                force,
+                progress: !g.json,
+            };
+            let v = train(file, &opts, ctx)?;
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            Ok(())
+        }
+        Cmd::Eval {
+            checkpoint,
+            sim,
+            episodes,
+        } => {
+            check_range_u("episodes", episodes, 1, 1_000_000)?;
+            let sc = run_sim(&checkpoint, &sim)?;
+            let ctx = context(g)?;
+            let p = eval_checkpoint(&checkpoint, &sc, sc.objects, episodes, sim.seed, ctx)?;
+            let v = serde_json::to_value(&p).expect("json");
+            emit(
+                g,
+                &v,
+                &format!(
+                    "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
+                    sc.scene,
+                    p.objects,
+                    100.0 * p.gsr,
+                    100.0 * p.ci95.0,
+                    100.0 * p.ci95.1,
+                    p.episodes,
+                    p.mean_length
+                ),
+            );
+            Ok(())
+        }
+        Cmd::Diagnose(opts) => {
+            let ctx = context(g)?;
+            let r = diagnose(&opts, &ctx)?;
+            emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+            Ok(())
+        }
+        Cmd::Heatmap {
+            checkpoint,
+            dataset,
+            out,
+            steps,
+            grid,
+            dz,
+            dphi,
+        } => {
+            let ctx = context(g)?;
+            let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
+            emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+            Ok(())
+        }
+        Cmd::PsoGrid {
+            checkpoint,
+            dataset,
+            states,
+            episodes,
+        } => {
+            let ctx = context(g)?;
+            let v = do_pso_grid(&checkpoint, &dataset, states, episodes, &ctx)?;
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            Ok(())
+        }
+        Cmd::Bench {
+            what: BenchCmd::Act { sim, envs, repeats },
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let ctx = context(g)?;
+            let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx)?;
+            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            Ok(())
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Train {
+                    dataset,
+                    batch,
+                    steps,
+                    baseline,
+                },
+        } => {
+            let ctx = context(g)?;
+            let mut file = train_file(g)?;
+            file.train.batch_size = batch;
+            let data = DatasetReader::open(&dataset)?;
+            let dev = burn_device(&ctx)?;
+            let r = crate::learner::bench::bench_train(
+                &data,
+                &file,
+                &dev,
+                device_name(&ctx),
+                steps,
+                baseline,
+            )?;
+            emit(
+                g,
+                &serde_json::to_value(&r).expect("report serialises"),
+                &r.to_string(),
+            );
+            Ok(())
+        }
+        Cmd::Quickstart {
+            out,
+            seed,
+            learner_gpu,
+        } => {
+            let flags = SimFlags {
+                scene: None,
+                objects: None,
+                resolution: None,
+                action_frame: None,
+                seed,
+            };
+            let cfg = load_config(g, &flags)?;
+            let ctx = context(g)?;
+            let v = quickstart(&cfg, &out, seed, learner_gpu, ctx, !g.json)?;
+            emit(g, &v, &format!("results in {}", out.display()));
+            Ok(())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn the_command_line_definition_is_consistent() {
+        // clap's own checks: no duplicate flags, valid defaults, well-formed value enums
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn flags_parse_into_the_dispatched_command() {
+        let c = Cli::try_parse_from([
+            "grasplab",
+            "--device",
+            "cpu",
+            "--json",
+            "eval",
+            "--checkpoint",
+            "r",
+            "--episodes",
+            "7",
+        ])
+        .unwrap();
+        assert_eq!(c.global.device, DeviceChoice::Cpu);
+        assert!(matches!(c.cmd, Cmd::Eval { episodes: 7, .. }));
+        let e = Cli::try_parse_from(["grasplab", "--device", "tpu", "info"])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("tpu") && e.contains("gpu") && e.contains("cpu"),
+            "{e}"
+        );
+    }
+}
