@@ -19,7 +19,6 @@ use crate::learner::run::{
 use crate::settings::Config;
 use crate::sim::rollout::{ActionSource, Behaviour};
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
-use burn::module::Module;
 use rand::SeedableRng;
 use serde::Serialize;
 use serde_json::json;
@@ -308,7 +307,7 @@ pub fn do_collect_with(
             let dir = checkpoint_dir(p);
             let q = QtOpt::load(&dir, spec.sim.resolution as usize, spec.sim.t_max, &dev)?;
             q.check_frame(spec.sim.action_frame, &dir)?;
-            Some((q.online.valid(), q.maxi.clone(), dir))
+            Some((q.policy_net(), q.maxi.clone(), dir))
         }
         None => None,
     };
@@ -665,7 +664,7 @@ pub fn do_pso_grid(
     q.check_frame(sim.action_frame, &dir)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(99);
     let b = data.sample(states, &mut rng).to_tensors(&dev);
-    let net = q.online.valid();
+    let net = q.policy_net();
     let enc = net.encode(
         b.obs.clone(),
         b.timestep.clone().div_scalar(sim.t_max as f32),
@@ -908,7 +907,7 @@ pub fn do_heatmap(
     let n = used.len();
     let ft = Tensor::<4>::from_data(TensorData::new(frames.clone(), [n, 4, res, res]), &dev);
     let tt = Tensor::<1>::from_data(TensorData::new(ts, [n]), &dev);
-    let qv = q_grid(&q.online.valid(), ft, tt, grid, dz, dphi, &dev)?; // [n, grid, grid]
+    let qv = q_grid(&q.policy_net(), ft, tt, grid, dz, dphi, &dev)?; // [n, grid, grid]
     let labels: Vec<String> = used
         .iter()
         .map(|s| format!("step {} (dz = {dz}, dphi = {dphi})", s + 1))

@@ -12,7 +12,7 @@ use grasplab::dataset::DatasetReader;
 use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
 use grasplab::learner::qnet::QNetConfig;
 use grasplab::learner::qtopt::{
-    CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, float_tensors, soft_update,
+    ActWith, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, float_tensors, soft_update,
 };
 use grasplab::sim::{PolicyConfig, PolicyKind};
 use rand::SeedableRng;
@@ -299,6 +299,31 @@ fn soft_update_blends_parameters_and_batchnorm_statistics() {
     let t = soft_update(q.target.clone(), &q.online, 1.0);
     let c = float_tensors(&t);
     assert_eq!(c, online);
+}
+
+#[test]
+fn act_with_picks_the_network_the_policy_uses_and_is_saved() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let mut f = small_file(MaximizerKind::Cem, 0.0, 16);
+    f.train.tau = 0.1;
+    let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+    for _ in 0..3 {
+        let b = q.sample(&data);
+        q.step(&b);
+    }
+    let (online, target) = (float_tensors(&q.online), float_tensors(&q.target));
+    assert_ne!(online, target, "3 steps at tau 0.1 separate the two networks");
+    assert_eq!(q.file.train.act_with, ActWith::Online, "the default");
+    assert_eq!(float_tensors(&q.policy_net()), online);
+    q.file.train.act_with = ActWith::Target;
+    assert_eq!(float_tensors(&q.policy_net()), target);
+    // the choice travels with the checkpoint
+    q.save(&tmp.path().join("c")).unwrap();
+    let back = QtOpt::load(&tmp.path().join("c"), 16, 15, &d).unwrap();
+    assert_eq!(back.file.train.act_with, ActWith::Target);
+    assert_eq!(float_tensors(&back.policy_net()), target);
 }
 
 #[test]

@@ -27,7 +27,6 @@ use crate::io::{ensure_dir, write_atomic};
 use crate::sim::cpu::CpuSim;
 use crate::sim::model::{self, POLICY_EXPERT};
 use crate::sim::{OBJ_SLOTS, Object, PolicyKind, SimSetup};
-use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::Serialize;
@@ -570,7 +569,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     let dir = checkpoint_dir(&opts.checkpoint);
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
     q.check_frame(sim.action_frame, &dir)?;
-    let net = q.online.valid();
+    let net = q.policy_net();
     let mut cal = calibration(
         &net,
         &data,

@@ -61,6 +61,19 @@ pub enum SearchFeatures {
     Train,
 }
 
+/// Which network a checkpoint acts with (`train.act_with`): in evaluation, collection,
+/// diagnostics and heatmaps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActWith {
+    /// The online network, the one SGD updates (the founding sessions' choice).
+    #[default]
+    Online,
+    /// The target network: the Polyak average of the online network over about 1 / tau
+    /// steps, which smooths the step-to-step swings of the greedy policy.
+    Target,
+}
+
 /// `[train]` table: the training protocol and the algorithm's hyperparameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -113,6 +126,9 @@ pub struct TrainConfig {
     /// min(Q_target, Q_lagged) at the action the search picked on the target network,
     /// 0..=100000. 0 (default): one target network.
     pub double_q_lag: u64,
+    /// The network the greedy policy uses: "online" or "target" (see [`ActWith`]).
+    /// Default "online".
+    pub act_with: ActWith,
     /// Evaluate every this many iterations (0: never). Default 200 (paper).
     pub eval_every: u64,
     /// Episodes per evaluation, 1..=100000. Default 100 (paper).
@@ -146,6 +162,7 @@ impl Default for TrainConfig {
             cql_alpha_lr: 0.01,
             cql_alpha_min: 1e-4,
             double_q_lag: 0,
+            act_with: ActWith::Online,
             eval_every: 200,
             eval_episodes: 100,
             eval_test_objects: true,
@@ -866,6 +883,14 @@ impl QtOpt {
                 })?;
         }
         Ok(q)
+    }
+
+    /// The network the greedy policy acts with (`train.act_with`), in eval mode.
+    pub fn policy_net(&self) -> QNet {
+        match self.file.train.act_with {
+            ActWith::Online => self.online.valid(),
+            ActWith::Target => self.target.clone(),
+        }
     }
 
     /// Refuse to act in a simulator whose action frame differs from the training data's.

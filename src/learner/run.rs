@@ -11,7 +11,6 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::sim::{PolicyKind, SimSetup, wilson95};
-use burn::module::Module;
 use burn::tensor::Device;
 use serde::Serialize;
 use std::io::Write;
@@ -119,7 +118,7 @@ pub fn eval_point(
     s.objects = objects;
     let mut setup = SimSetup::new(s, PolicyKind::Random, seed);
     setup.env_base = EVAL_ENV_BASE;
-    let net = q.online.valid();
+    let net = q.policy_net();
     let st = evaluate(
         &net,
         &q.maxi,
