@@ -885,7 +885,7 @@ pub fn do_heatmap(
     (dz, dphi): (f32, f32),
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<HeatmapReport> {
-    use crate::learner::heatmap::{draw, q_grid, trajectory_states};
+    use crate::learner::heatmap::{draw, output_png, q_grid, trajectory_states};
     use burn::tensor::{Tensor, TensorData};
     crate::config::check_range_u("grid", grid as u32, 3, 201)?;
     if steps.is_empty() || steps.len() > 8 {
@@ -902,7 +902,7 @@ pub fn do_heatmap(
     let dir = checkpoint_dir(checkpoint);
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
     q.check_frame(sim.action_frame, &dir)?;
-    let (frames, ts, used) = trajectory_states(&data, steps, sim.t_max as f32);
+    let (frames, ts, used) = trajectory_states(&data, steps, sim.t_max as f32)?;
     let res = sim.resolution as usize;
     let n = used.len();
     let ft = Tensor::<4>::from_data(TensorData::new(frames.clone(), [n, 4, res, res]), &dev);
@@ -912,10 +912,11 @@ pub fn do_heatmap(
         .iter()
         .map(|s| format!("step {} (dz = {dz}, dphi = {dphi})", s + 1))
         .collect();
-    draw(out, &frames, res, &qv, grid, &labels)?;
+    let png = output_png(out)?;
+    draw(&png, &frames, res, &qv, grid, &labels, sim.action_frame)?;
     Ok(HeatmapReport {
         command: "heatmap",
-        out: out.to_path_buf(),
+        out: png,
         steps: used,
         grid,
         q_min: qv.iter().cloned().fold(f32::MAX, f32::min),

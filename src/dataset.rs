@@ -194,10 +194,10 @@ impl Manifest {
             let p = dir.join(&s.file);
             let (crc, bytes) = crc32_file(&p)?;
             if bytes != s.bytes || crc != s.crc32 {
-                return Err(Error::Config {
+                return Err(Error::Checksum {
                     path: p,
                     message: format!(
-                        "checksum mismatch: file has {bytes} bytes crc32 {crc}, manifest says {} bytes crc32 {} (truncated or corrupted shard)",
+                        "file has {bytes} bytes crc32 {crc}, manifest says {} bytes crc32 {} (truncated or corrupted shard)",
                         s.bytes, s.crc32
                     ),
                 });

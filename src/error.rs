@@ -39,6 +39,26 @@ pub enum Error {
     OutputExists { path: PathBuf },
     #[error("image encoding failed for {path}: {message}")]
     Image { path: PathBuf, message: String },
+    /// A shard whose bytes do not match its manifest entry.
+    #[error("{path}: checksum mismatch: {message}")]
+    Checksum { path: PathBuf, message: String },
+    /// A checkpoint, dataset or config that does not fit what it is used with.
+    #[error("{path}: {what} is {found} there but {expected} here; {hint}")]
+    Mismatch {
+        path: PathBuf,
+        what: &'static str,
+        found: String,
+        expected: String,
+        hint: &'static str,
+    },
+    /// Saving or loading a checkpoint's networks or optimizer state failed.
+    #[error("{path}: could not {action} the {what}: {message}")]
+    Checkpoint {
+        path: PathBuf,
+        action: &'static str,
+        what: &'static str,
+        message: String,
+    },
     #[error("{0}")]
     Other(String),
 }

@@ -42,8 +42,10 @@ pub fn unit_chart(
             .y_label_area_size(50)
             .build_cartesian_2d(frame.x.clone(), 0f64..1f64)
             .map_err(|e| err(e.to_string()))?;
+        // every x of these charts is a count (iterations, timesteps): integer tick labels
         chart
             .configure_mesh()
+            .x_label_formatter(&|x| format!("{}", x.round() as i64))
             .x_desc(frame.x_desc)
             .y_desc(frame.y_desc)
             .draw()

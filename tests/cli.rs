@@ -491,6 +491,21 @@ fn train_eval_bench_and_pso_grid_smoke() {
     ]);
     assert_eq!(e["episodes"], 5);
     assert_eq!(e["objects"], "test");
+    // another resolution than the checkpoint's is refused by name, before any weight loads
+    fails_with(
+        &[
+            "eval",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--resolution",
+            "32",
+            "--episodes",
+            "2",
+        ],
+        &["image resolution", "is 16 there but 32 here"],
+    );
     let g = ok_json(&[
         "pso-grid",
         "--device",
@@ -685,6 +700,46 @@ fn train_eval_bench_and_pso_grid_smoke() {
     let (lo, hi) = (h["q_min"].as_f64().unwrap(), h["q_max"].as_f64().unwrap());
     assert!(0.0 <= lo && lo <= hi && hi <= 1.0, "Q range [{lo}, {hi}]");
     assert!(std::fs::metadata(&hm).unwrap().len() > 1000, "a PNG");
+    assert_eq!(h["out"], hm.to_str().unwrap());
+    // a directory: heatmap.png inside it
+    let hd = dir.path().join("hm_dir");
+    let h = ok_json(&[
+        "heatmap",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--dataset",
+        d,
+        "--out",
+        hd.to_str().unwrap(),
+        "--steps",
+        "0",
+        "--grid",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(h["out"], hd.join("heatmap.png").to_str().unwrap());
+    assert!(hd.join("heatmap.png").exists());
+    // a step beyond every trajectory is an error naming the longest length, and writes nothing
+    let hx = dir.path().join("hm_none");
+    fails_with(
+        &[
+            "heatmap",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--dataset",
+            d,
+            "--out",
+            hx.to_str().unwrap(),
+            "--steps",
+            "99",
+        ],
+        &["steps", "[99]", "longest trajectory"],
+    );
+    assert_absent(&hx);
     fails_with(
         &[
             "heatmap",

@@ -219,9 +219,14 @@ fn corrupted_or_missing_data_gives_clear_errors() {
     let f = dir.join("shard-00001.safetensors");
     let bytes = std::fs::read(&f).unwrap();
     std::fs::write(&f, &bytes[..bytes.len() / 2]).unwrap();
-    let e = DatasetReader::open(&dir).err().unwrap().to_string();
+    let err = DatasetReader::open(&dir).err().unwrap();
     assert!(
-        e.contains("shard-00001.safetensors") && e.contains("checksum"),
+        matches!(err, grasplab::Error::Checksum { .. }),
+        "its own variant: {err:?}"
+    );
+    let e = err.to_string();
+    assert!(
+        e.contains("shard-00001.safetensors") && e.contains("checksum") && !e.contains("config"),
         "{e}"
     );
     // flipped byte, same size

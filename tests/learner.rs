@@ -314,7 +314,10 @@ fn act_with_picks_the_network_the_policy_uses_and_is_saved() {
         q.step(&b);
     }
     let (online, target) = (float_tensors(&q.online), float_tensors(&q.target));
-    assert_ne!(online, target, "3 steps at tau 0.1 separate the two networks");
+    assert_ne!(
+        online, target,
+        "3 steps at tau 0.1 separate the two networks"
+    );
     assert_eq!(q.file.train.act_with, ActWith::Online, "the default");
     assert_eq!(float_tensors(&q.policy_net()), online);
     q.file.train.act_with = ActWith::Target;

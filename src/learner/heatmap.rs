@@ -50,7 +50,26 @@ fn colour(v: f32) -> plotters::style::RGBColor {
     plotters::style::RGBColor(r, g, b)
 }
 
-/// Draw one row per state: camera image | Q heatmap. `images` [S, 4, H, W] in [0, 1].
+/// Where `heatmap --out OUT` writes: OUT itself when it ends in `.png`, else the file
+/// `heatmap.png` in the directory OUT (created).
+pub fn output_png(out: &Path) -> Result<std::path::PathBuf> {
+    if out
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"))
+    {
+        if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+            crate::io::ensure_dir(parent)?;
+        }
+        Ok(out.to_path_buf())
+    } else {
+        crate::io::ensure_dir(out)?;
+        Ok(out.join("heatmap.png"))
+    }
+}
+
+/// Draw one row per state: camera image | Q heatmap, and a colour bar of Q on the right.
+/// `images` [S, 4, H, W] in [0, 1]; `frame` names the action frame of dx, dy.
+#[allow(clippy::too_many_arguments)]
 pub fn draw(
     path: &Path,
     images: &[f32],
@@ -58,14 +77,16 @@ pub fn draw(
     q: &[f32],
     grid: usize,
     labels: &[String],
+    frame: crate::config::ActionFrame,
 ) -> Result<()> {
     use plotters::prelude::*;
     let s = labels.len();
     let cell = 4usize;
     let side = (res * cell).max(grid * 6);
+    let bar_x = (2 * side + 60) as i32; // the colour bar, right of the heatmaps
     let (w, h) = (
-        (2 * side + 60).max(720) as u32,
-        (s * (side + 30) + 10) as u32,
+        (2 * side + 160).max(720) as u32,
+        (s * (side + 30) + 30) as u32,
     );
     let err = |e: String| Error::Image {
         path: path.to_path_buf(),
@@ -118,8 +139,36 @@ pub fn draw(
                 }
             }
         }
+        // colour bar: Q from qmin (bottom) to qmax (top), five labelled ticks
+        let (bar_top, bar_h) = (25i32, (side as i32).max(60));
+        for y in 0..bar_h {
+            let n = 1.0 - y as f32 / (bar_h - 1) as f32;
+            root.draw(&Rectangle::new(
+                [(bar_x, bar_top + y), (bar_x + 16, bar_top + y + 1)],
+                colour(n).filled(),
+            ))
+            .map_err(|e| err(e.to_string()))?;
+        }
+        for k in 0..5 {
+            let n = k as f32 / 4.0;
+            let y = bar_top + ((1.0 - n) * (bar_h - 1) as f32) as i32;
+            root.draw(&Text::new(
+                format!("{:.3}", qmin + n * (qmax - qmin)),
+                (bar_x + 20, y - 6),
+                ("sans-serif", 12),
+            ))
+            .map_err(|e| err(e.to_string()))?;
+        }
+        root.draw(&Text::new("Q", (bar_x, bar_top - 16), ("sans-serif", 14)))
+            .map_err(|e| err(e.to_string()))?;
+        let axes = match frame {
+            crate::config::ActionFrame::World => {
+                "world-frame dx (right), dy (up); the camera image turns with the gripper"
+            }
+            crate::config::ActionFrame::Gripper => "gripper-frame dx (image right), dy (image up)",
+        };
         root.draw(&Text::new(
-            format!("right: Q over world-frame dx (right), dy (up); the camera image turns with the gripper. Q {qmin:.3} (dark) .. {qmax:.3} (bright)"),
+            format!("right: Q over {axes}"),
             (10, h as i32 - 14),
             ("sans-serif", 12),
         ))
@@ -135,7 +184,7 @@ pub fn trajectory_states(
     data: &DatasetReader,
     steps: &[usize],
     t_max: f32,
-) -> (Vec<f32>, Vec<f32>, Vec<usize>) {
+) -> Result<(Vec<f32>, Vec<f32>, Vec<usize>)> {
     let res = data.resolution as usize;
     let per = 4 * res * res;
     let want = steps.iter().copied().max().unwrap_or(0) + 1;
@@ -144,23 +193,35 @@ pub fn trajectory_states(
         .shards
         .first()
         .map_or(0, |s| s.trajectories as usize);
-    let mut pick = 0;
+    // the first trajectory of the first shard that has every asked-for step
+    // (its frames: one per step plus the final observation)
+    let mut pick = None;
+    let mut longest = 0;
     for k in 0..n {
-        if data.trajectory_frames(0, k).len() / per > want {
-            pick = k;
+        let frames = data.trajectory_frames(0, k).len() / per;
+        longest = longest.max(frames.saturating_sub(1));
+        if frames > want {
+            pick = Some(k);
             break;
         }
     }
+    let Some(pick) = pick else {
+        return Err(Error::invalid(
+            "steps",
+            format!("{steps:?}"),
+            &format!(
+                "0..{longest} (0-based steps; the longest trajectory of the first shard has {longest} steps)"
+            ),
+        ));
+    };
     let f = data.trajectory_frames(0, pick);
-    let len = f.len() / per;
     let mut frames = Vec::new();
     let mut ts = Vec::new();
     let mut used = Vec::new();
     for &s in steps {
-        let s = s.min(len - 1);
         frames.extend_from_slice(&f[s * per..(s + 1) * per]);
         ts.push(s as f32 / t_max);
         used.push(s);
     }
-    (frames, ts, used)
+    Ok((frames, ts, used))
 }

@@ -141,6 +141,19 @@ pub struct TrainConfig {
     pub seed: u64,
 }
 
+impl TrainConfig {
+    /// The variant as the paper writes it: "QT-Opt(CEM)", "QT-Opt(PSO)",
+    /// "QT-Opt(PSO)+Regular" (a CQL term).
+    pub fn paper_name(&self) -> String {
+        let m = match self.maximizer {
+            MaximizerKind::Cem => "CEM",
+            MaximizerKind::Pso => "PSO",
+        };
+        let reg = if self.cql_alpha > 0.0 { "+Regular" } else { "" };
+        format!("QT-Opt({m}){reg}")
+    }
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
@@ -488,6 +501,21 @@ pub struct QtOpt {
     pub action_frame: ActionFrame,
 }
 
+/// A checkpoint's `state.json`. Keys added later are optional, so older checkpoints load
+/// (they are read as world-frame, with no resolution or t_max check).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckpointState {
+    pub iteration: u64,
+    /// ln alpha of the CQL term at this iteration.
+    pub log_alpha: Option<f32>,
+    pub action_frame: Option<ActionFrame>,
+    /// Image side the networks were built for.
+    pub resolution: Option<usize>,
+    /// Episode length the timestep input is normalised by.
+    pub t_max: Option<u32>,
+    pub config: TrainFile,
+}
+
 /// The CQL(H) gap on logits: mean over the batch of
 /// T logsumexp_j(sampled[b, j] / T) - T ln N - data[b]. `sampled` [B, N], `data` [B] -> [1].
 pub fn cql_gap(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) -> Tensor<1> {
@@ -794,33 +822,38 @@ impl QtOpt {
     /// Save networks, optimizer state and iteration into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
         crate::io::ensure_dir(dir)?;
-        let rec = |e: burn::store::RecordError, what: &str| {
-            Error::Other(format!("saving {what} in {}: {e:?}", dir.display()))
+        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            action: "save",
+            what,
+            message: e.to_string(),
         };
         // valid() commits the BatchNorm running statistics of the last training forward
         self.online
             .valid()
             .save_file(dir.join("online"))
-            .map_err(|e| rec(e, "online"))?;
+            .map_err(|e| rec(e, "online network"))?;
         self.target
             .clone()
             .save_file(dir.join("target"))
-            .map_err(|e| rec(e, "target"))?;
+            .map_err(|e| rec(e, "target network"))?;
         self.optim
             .to_record()
             .save(dir.join("adam"))
-            .map_err(|e| rec(e, "adam"))?;
+            .map_err(|e| rec(e, "Adam state"))?;
         if let Some(t2) = &self.target2 {
             t2.clone()
                 .save_file(dir.join("target2"))
-                .map_err(|e| rec(e, "target2"))?;
+                .map_err(|e| rec(e, "lagged target network"))?;
         }
-        let state = serde_json::json!({
-            "iteration": self.iteration,
-            "log_alpha": self.log_alpha,
-            "action_frame": self.action_frame,
-            "config": self.file,
-        });
+        let state = CheckpointState {
+            iteration: self.iteration,
+            log_alpha: Some(self.log_alpha),
+            action_frame: Some(self.action_frame),
+            resolution: Some(self.resolution),
+            t_max: Some(self.t_max as u32),
+            config: self.file.clone(),
+        };
         crate::io::write_atomic(
             &dir.join("state.json"),
             serde_json::to_string_pretty(&state)
@@ -829,22 +862,49 @@ impl QtOpt {
         )
     }
 
-    /// Restore a learner saved by [`QtOpt::save`].
-    pub fn load(dir: &Path, resolution: usize, t_max: u32, dev: &Device) -> Result<Self> {
+    /// Read a checkpoint's `state.json`.
+    pub fn read_state(dir: &Path) -> Result<CheckpointState> {
         let sp = dir.join("state.json");
         let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
+        serde_json::from_str(&text).map_err(|e| Error::Config {
             path: sp.clone(),
             message: e.to_string(),
-        })?;
-        let file: TrainFile =
-            serde_json::from_value(v["config"].clone()).map_err(|e| Error::Config {
-                path: sp.clone(),
-                message: e.to_string(),
-            })?;
-        let mut q = QtOpt::new(file, resolution, t_max, dev)?;
-        let rec = |e: burn::store::RecordError, what: &str| {
-            Error::Other(format!("loading {what} from {}: {e:?}", dir.display()))
+        })
+    }
+
+    /// Restore a learner saved by [`QtOpt::save`], for images of side `resolution` and
+    /// episodes of `t_max` steps; a checkpoint trained for others is refused by name.
+    pub fn load(dir: &Path, resolution: usize, t_max: u32, dev: &Device) -> Result<Self> {
+        let st = Self::read_state(dir)?;
+        if let Some(r) = st.resolution.filter(|&r| r != resolution) {
+            return Err(Error::Mismatch {
+                path: dir.to_path_buf(),
+                what: "the image resolution",
+                found: r.to_string(),
+                expected: resolution.to_string(),
+                hint: "use data, --resolution or a config with the checkpoint's resolution",
+            });
+        }
+        if let Some(t) = st.t_max.filter(|&t| t != t_max) {
+            return Err(Error::Mismatch {
+                path: dir.to_path_buf(),
+                what: "sim.t_max",
+                found: t.to_string(),
+                expected: t_max.to_string(),
+                hint: "the timestep input is t / t_max; use the checkpoint's t_max",
+            });
+        }
+        let mut q = QtOpt::new(st.config, resolution, t_max, dev)?;
+        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            action: "load",
+            what,
+            message: if st.resolution.is_none() {
+                // checkpoints older than the `resolution` key: a shape error is the likely cause
+                format!("{e} (was it trained at another resolution than {resolution}?)")
+            } else {
+                e.to_string()
+            },
         };
         let ad = dev.clone().autodiff();
         q.online = q
@@ -852,36 +912,30 @@ impl QtOpt {
             .qnet
             .init(resolution, &ad)
             .try_load_file(dir.join("online"))
-            .map_err(|e| rec(e, "online"))?;
+            .map_err(|e| rec(e, "online network"))?;
         q.target = q
             .file
             .qnet
             .init(resolution, dev)
             .try_load_file(dir.join("target"))
-            .map_err(|e| rec(e, "target"))?;
+            .map_err(|e| rec(e, "target network"))?;
         if q.target2.is_some() {
             q.target2 = Some(
                 q.file
                     .qnet
                     .init(resolution, dev)
                     .try_load_file(dir.join("target2"))
-                    .map_err(|e| rec(e, "target2"))?,
+                    .map_err(|e| rec(e, "lagged target network"))?,
             );
         }
-        let r = OptimizerRecord::load(dir.join("adam")).map_err(|e| rec(e, "adam"))?;
+        let r = OptimizerRecord::load(dir.join("adam")).map_err(|e| rec(e, "Adam state"))?;
         q.optim = q.optim.load_record(r);
-        q.iteration = v["iteration"].as_u64().unwrap_or(0);
-        if let Some(la) = v["log_alpha"].as_f64() {
-            q.log_alpha = la as f32;
+        q.iteration = st.iteration;
+        if let Some(la) = st.log_alpha {
+            q.log_alpha = la;
         }
         // checkpoints written before the key existed were trained on world-frame data
-        if !v["action_frame"].is_null() {
-            q.action_frame =
-                serde_json::from_value(v["action_frame"].clone()).map_err(|e| Error::Config {
-                    path: sp.clone(),
-                    message: format!("action_frame: {e}"),
-                })?;
-        }
+        q.action_frame = st.action_frame.unwrap_or(ActionFrame::World);
         Ok(q)
     }
 
@@ -898,13 +952,13 @@ impl QtOpt {
         if self.action_frame == frame {
             return Ok(());
         }
-        Err(Error::Other(format!(
-            "{}: the network was trained on {:?}-frame actions but sim.action_frame is {:?}; \
-             collect and evaluate in the frame of the training data",
-            ckpt.display(),
-            self.action_frame,
-            frame
-        )))
+        Err(Error::Mismatch {
+            path: ckpt.to_path_buf(),
+            what: "the action frame of the training data (sim.action_frame)",
+            found: format!("{:?}", self.action_frame).to_lowercase(),
+            expected: format!("{frame:?}").to_lowercase(),
+            hint: "collect and evaluate in the frame of the training data",
+        })
     }
 }
 

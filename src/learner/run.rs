@@ -464,10 +464,12 @@ pub fn train(
     let plot_err = plot_curve(
         &png,
         &format!(
-            "QT-Opt({:?}) alpha={} on {}",
-            cfg.maximizer,
-            cfg.cql_alpha,
-            opts.dataset.display()
+            "{} on {}",
+            cfg.paper_name(),
+            opts.dataset.file_name().map_or_else(
+                || opts.dataset.display().to_string(),
+                |n| n.to_string_lossy().into_owned()
+            )
         ),
         &points,
     )
