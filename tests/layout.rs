@@ -9,8 +9,11 @@ use grasplab::sim::types::{EnvState, Object, SimParams, StepInfo, Template};
 use std::collections::BTreeMap;
 use std::mem::{offset_of, size_of};
 
-/// name -> (size, [(member, offset)]) of every struct in a WGSL module.
-fn wgsl_structs(src: &str) -> BTreeMap<String, (u32, Vec<(String, u32)>)> {
+/// A struct's size and its members' (name, offset).
+type Layout = (u32, Vec<(String, u32)>);
+
+/// name -> layout of every struct in a WGSL module.
+fn wgsl_structs(src: &str) -> BTreeMap<String, Layout> {
     let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{e}"));
     let mut out = BTreeMap::new();
     for (_, ty) in module.types.iter() {
@@ -31,11 +34,7 @@ macro_rules! rust_layout {
     };
 }
 
-fn check(
-    structs: &BTreeMap<String, (u32, Vec<(String, u32)>)>,
-    name: &str,
-    rust: (u32, Vec<(String, u32)>),
-) {
+fn check(structs: &BTreeMap<String, Layout>, name: &str, rust: Layout) {
     let (span, members) = structs
         .get(name)
         .unwrap_or_else(|| panic!("struct {name} not in the WGSL module"));
