@@ -268,6 +268,22 @@ fn corrupted_or_missing_data_gives_clear_errors() {
 
 #[test]
 fn python_snippet_in_the_docs_reads_a_shard() {
+    // An optional tool: without python3 + numpy + safetensors the test says so and passes,
+    // except under CI (CI=true), where .ci/run installs them and their absence is a failure.
+    let have = std::process::Command::new("python3")
+        .args(["-c", "import numpy, safetensors"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !have {
+        assert!(
+            std::env::var("CI").map_or(true, |v| v != "true"),
+            "CI must provide python3 with numpy and safetensors"
+        );
+        eprintln!(
+            "python3 with numpy and safetensors not found; the docs' Python reader is not checked (pip install numpy safetensors)"
+        );
+        return;
+    }
     let d = tempfile::tempdir().unwrap();
     let dir = d.path().join("py");
     collect(&spec(12, PolicyKind::Random), &opts(&dir, 12), None).unwrap();
