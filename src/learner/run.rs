@@ -63,6 +63,48 @@ impl RunDir {
     pub fn checkpoint_tmp(&self) -> PathBuf {
         self.0.join("checkpoints").join("latest.tmp")
     }
+    /// The previous checkpoint during the swap (see [`RunDir::save_checkpoint`]).
+    pub fn checkpoint_old(&self) -> PathBuf {
+        self.0.join("checkpoints").join("latest.old")
+    }
+
+    /// Save `q` as the latest checkpoint without ever leaving a partial one: written into
+    /// `latest.tmp` (removed again if the save fails, e.g. on a full disk), then the old
+    /// checkpoint is moved to `latest.old`, the new one renamed into place, the old removed.
+    pub fn save_checkpoint(&self, q: &QtOpt) -> Result<()> {
+        let (ckpt, tmp, old) = (
+            self.checkpoint(),
+            self.checkpoint_tmp(),
+            self.checkpoint_old(),
+        );
+        let _ = std::fs::remove_dir_all(&tmp);
+        if let Err(e) = q.save(&tmp) {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+        let _ = std::fs::remove_dir_all(&old);
+        if ckpt.exists() {
+            std::fs::rename(&ckpt, &old).map_err(|e| Error::io(&ckpt, e))?;
+        }
+        std::fs::rename(&tmp, &ckpt).map_err(|e| Error::io(&ckpt, e))?;
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(())
+    }
+
+    /// Finish a swap that a kill interrupted: with no `latest` but a `latest.old`, the old
+    /// checkpoint is the latest complete one. Leftover `latest.tmp` is removed.
+    pub fn recover_checkpoint(&self) -> Result<()> {
+        let (ckpt, tmp, old) = (
+            self.checkpoint(),
+            self.checkpoint_tmp(),
+            self.checkpoint_old(),
+        );
+        if !ckpt.exists() && old.join("state.json").exists() {
+            std::fs::rename(&old, &ckpt).map_err(|e| Error::io(&old, e))?;
+        }
+        let _ = std::fs::remove_dir_all(&tmp);
+        Ok(())
+    }
     /// An experiment cell's failure record.
     pub fn failed(&self) -> PathBuf {
         self.0.join("failed.json")
@@ -160,17 +202,35 @@ fn csv_line(s: &StepStats) -> String {
     )
 }
 
-/// Keep the first lines of a log whose first field (iteration) is <= `upto`.
-fn truncate_log(path: &Path, upto: u64, key: impl Fn(&str) -> Option<u64>) -> Result<()> {
+/// Keep the lines of a log that `keep` accepts for iteration `upto` (a resumed run's logs
+/// end at its checkpoint; a line cut short by a kill or a full disk is dropped).
+fn truncate_log(path: &Path, upto: u64, keep: impl Fn(&str, u64) -> bool) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let kept: Vec<&str> = text
-        .lines()
-        .filter(|l| key(l).is_none_or(|i| i <= upto))
-        .collect();
-    write_atomic(path, (kept.join("\n") + "\n").as_bytes())
+    let kept: Vec<&str> = text.lines().filter(|l| keep(l, upto)).collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    write_atomic(path, out.as_bytes())
+}
+
+/// A train-log line to keep: the header, or a complete row of an iteration <= `upto`.
+fn keep_csv(line: &str, upto: u64) -> bool {
+    if line == CSV_HEADER {
+        return true;
+    }
+    let fields: Vec<&str> = line.split(',').collect();
+    fields.len() == CSV_HEADER.split(',').count()
+        && fields.iter().all(|f| f.parse::<f64>().is_ok())
+        && fields[0].parse::<u64>().is_ok_and(|i| i <= upto)
+}
+
+/// An eval-log line to keep: a complete JSON record of an iteration <= `upto`.
+fn keep_eval(line: &str, upto: u64) -> bool {
+    eval_iter(line).is_some_and(|i| i <= upto)
 }
 
 fn eval_iter(line: &str) -> Option<u64> {
@@ -286,6 +346,9 @@ pub fn train(
     let out = &opts.out;
     let rd = RunDir::new(out);
     let ckpt = rd.checkpoint();
+    if opts.resume {
+        rd.recover_checkpoint()?;
+    }
     let resuming = opts.resume && ckpt.join("state.json").exists();
     if rd.config().exists() && !opts.resume && !opts.force {
         return Err(Error::Other(format!(
@@ -328,10 +391,8 @@ pub fn train(
     let csv_path = rd.train_log();
     let eval_path = rd.eval_log();
     if resuming {
-        truncate_log(&csv_path, q.iteration, |l| {
-            l.split(',').next()?.parse().ok()
-        })?;
-        truncate_log(&eval_path, q.iteration, eval_iter)?;
+        truncate_log(&csv_path, q.iteration, keep_csv)?;
+        truncate_log(&eval_path, q.iteration, keep_eval)?;
     } else {
         write_atomic(&csv_path, format!("{CSV_HEADER}\n").as_bytes())?;
         write_atomic(&eval_path, b"")?;
@@ -402,12 +463,7 @@ pub fn train(
             {
                 csv.flush().map_err(|e| Error::io(&csv_path, e))?;
                 evl.flush().map_err(|e| Error::io(&eval_path, e))?;
-                // write the new checkpoint beside the old one, then swap it in
-                let tmp = rd.checkpoint_tmp();
-                let _ = std::fs::remove_dir_all(&tmp);
-                q.save(&tmp)?;
-                let _ = std::fs::remove_dir_all(&ckpt);
-                std::fs::rename(&tmp, &ckpt).map_err(|e| Error::io(&ckpt, e))?;
+                rd.save_checkpoint(&q)?;
             }
             pb.set_position(q.iteration);
             pb.set_message(format!(
