@@ -150,10 +150,11 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
                     }
                 }
             } else if !same {
-                return Err(Error::Other(format!(
-                    "{}: holds a different dataset (its {SPEC_FILE} differs); use another directory or --force",
-                    out.display()
-                )));
+                return Err(Error::Occupied {
+                    path: out.to_path_buf(),
+                    holds: format!("a different dataset (its {SPEC_FILE} differs)"),
+                    hint: "use another directory or --force",
+                });
             } else if opts.resume {
                 // temporary files of the interrupted run are incomplete by construction
                 for e in &entries {
@@ -162,21 +163,22 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
                     }
                 }
             } else {
-                return Err(Error::Other(format!(
-                    "{}: already holds this dataset{}; use --resume to continue it or --force to start over",
-                    out.display(),
-                    if out.join(MANIFEST).exists() {
-                        ""
+                return Err(Error::Occupied {
+                    path: out.to_path_buf(),
+                    holds: if out.join(MANIFEST).exists() {
+                        "this dataset".into()
                     } else {
-                        " (interrupted)"
-                    }
-                )));
+                        "this dataset (interrupted)".into()
+                    },
+                    hint: "use --resume to continue it or --force to start over",
+                });
             }
         } else if !entries.is_empty() {
-            return Err(Error::Other(format!(
-                "{}: not empty and not a grasplab dataset; refusing to write into it",
-                out.display()
-            )));
+            return Err(Error::Occupied {
+                path: out.to_path_buf(),
+                holds: "files that are not a grasplab dataset".into(),
+                hint: "refusing to write into it; use an empty or new directory",
+            });
         }
     }
     ensure_dir(out)?;
@@ -444,9 +446,7 @@ pub fn collect_with(
 /// (shard files are hard-linked, or copied across file systems).
 pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     if parts.is_empty() {
-        return Err(Error::Other(
-            "dataset merge needs at least one part directory".into(),
-        ));
+        return Err(Error::Merge("needs at least one part directory".into()));
     }
     let ms: Vec<Manifest> = parts
         .iter()
@@ -460,7 +460,7 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     let spec = strip(&ms[0].spec);
     for (p, m) in parts.iter().zip(&ms) {
         if strip(&m.spec) != spec {
-            return Err(Error::Other(format!(
+            return Err(Error::Merge(format!(
                 "{}: a part of a different dataset",
                 p.display()
             )));
@@ -471,7 +471,7 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     for (p, m) in parts.iter().zip(&ms) {
         for s in &m.shards {
             if by_index.insert(s.index, (p.clone(), s.clone())).is_some() {
-                return Err(Error::Other(format!(
+                return Err(Error::Merge(format!(
                     "shard {} appears in more than one part",
                     s.index
                 )));
@@ -481,7 +481,7 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     let total = ms[0].total_shards;
     if by_index.len() as u32 != total {
         let missing: Vec<u32> = (0..total).filter(|i| !by_index.contains_key(i)).collect();
-        return Err(Error::Other(format!(
+        return Err(Error::Merge(format!(
             "parts cover {} of {total} shards; missing {:?}",
             by_index.len(),
             missing

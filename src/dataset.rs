@@ -149,10 +149,9 @@ impl Manifest {
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
         if !dir.is_dir() {
-            return Err(Error::Other(format!(
-                "{}: no such dataset directory",
-                dir.display()
-            )));
+            return Err(Error::NoDataset {
+                path: dir.to_path_buf(),
+            });
         }
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
         let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::Config {

@@ -59,6 +59,29 @@ pub enum Error {
         what: &'static str,
         message: String,
     },
+    /// An output directory that already holds a run or dataset.
+    #[error("{path}: already holds {holds}; {hint}")]
+    Occupied {
+        path: PathBuf,
+        holds: String,
+        hint: &'static str,
+    },
+    /// Training produced a non-finite loss (the experiment runner records the cell as
+    /// diverged).
+    #[error("training diverged at iteration {iteration}: loss {loss} (see {log})")]
+    Diverged {
+        iteration: u64,
+        loss: f32,
+        log: PathBuf,
+    },
+    #[error("{path}: no such dataset directory")]
+    NoDataset { path: PathBuf },
+    /// An experiment plan that cannot run as written.
+    #[error("experiment plan: {0}")]
+    Plan(String),
+    /// Dataset parts that do not join into one dataset.
+    #[error("dataset merge: {0}")]
+    Merge(String),
     #[error("{0}")]
     Other(String),
 }

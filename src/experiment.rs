@@ -157,14 +157,14 @@ impl Plan {
         )?;
         crate::config::check_range_u("eval_episodes", self.eval_episodes, 1, 100_000)?;
         if self.seeds.is_empty() || self.datasets.is_empty() || self.variants.is_empty() {
-            return Err(Error::Other(
-                "a plan needs at least one seed, one dataset and one variant".into(),
+            return Err(Error::Plan(
+                "needs at least one seed, one dataset and one variant".into(),
             ));
         }
         let mut seen = std::collections::BTreeSet::new();
         for s in &self.seeds {
             if !seen.insert(*s) {
-                return Err(Error::Other(format!("seed {s} is listed twice")));
+                return Err(Error::Plan(format!("seed {s} is listed twice")));
             }
         }
         let mut names = std::collections::BTreeSet::new();
@@ -186,7 +186,7 @@ impl Plan {
                 ));
             }
             DatasetReader::open(dir)
-                .map_err(|e| Error::Other(format!("dataset {name} ({}): {e}", dir.display())))?;
+                .map_err(|e| Error::Plan(format!("dataset {name} ({}): {e}", dir.display())))?;
         }
         let mut cells = Vec::new();
         for v in &self.variants {
@@ -243,6 +243,8 @@ fn cell_state(dir: &Path, iterations: u64) -> CellState {
 pub struct FailedCell {
     pub cell: String,
     pub error: String,
+    /// The loss went non-finite (rather than an I/O or config failure).
+    pub diverged: bool,
 }
 
 /// What `experiment run` did.
@@ -298,11 +300,11 @@ pub fn run(
     let pp = out.join("plan.json");
     match std::fs::read_to_string(&pp) {
         Ok(old) if old != resolved => {
-            return Err(Error::Other(format!(
-                "{}: holds the cells of a different plan ({}); use another --out",
-                out.display(),
-                pp.display()
-            )));
+            return Err(Error::Occupied {
+                path: out.to_path_buf(),
+                holds: format!("the cells of a different plan ({})", pp.display()),
+                hint: "use another --out",
+            });
         }
         Ok(_) => {}
         Err(_) => write_atomic(&pp, resolved.as_bytes())?,
@@ -367,10 +369,11 @@ pub fn run(
             Err(e) => {
                 ensure_dir(&dir)?;
                 let msg = e.to_string();
+                let diverged = matches!(e, Error::Diverged { .. });
                 write_atomic(
                     &RunDir::new(&dir).failed(),
                     serde_json::to_string_pretty(
-                        &serde_json::json!({"cell": c.name(), "error": msg}),
+                        &serde_json::json!({"cell": c.name(), "error": msg, "diverged": diverged}),
                     )
                     .expect("json")
                     .as_bytes(),
@@ -381,6 +384,7 @@ pub fn run(
                 rep.failed.push(FailedCell {
                     cell: c.name(),
                     error: msg,
+                    diverged,
                 });
             }
         }

@@ -446,6 +446,37 @@ fn train_eval_bench_and_pso_grid_smoke() {
         .map(|l| l.split(',').next().unwrap())
         .collect();
     assert_eq!(its, ["1", "2", "3", "4", "5", "6"]);
+    // resuming with another config is refused, naming the keys that differ
+    let changed = dir.path().join("changed.toml");
+    std::fs::write(
+        &changed,
+        std::fs::read_to_string(&cfg)
+            .unwrap()
+            .replace("batch_size = 8", "batch_size = 8\nlr = 0.01"),
+    )
+    .unwrap();
+    fails_with(
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--config",
+            changed.to_str().unwrap(),
+            "--dataset",
+            d,
+            "--out",
+            r,
+            "--iterations",
+            "6",
+            "--resume",
+        ],
+        &[
+            "training config",
+            "train.lr = 0.0003",
+            "train.lr = 0.01",
+            "--force",
+        ],
+    );
     // a re-run without --resume/--force is refused
     fails_with(
         &[

@@ -220,7 +220,10 @@ fn checkpoint_records_the_action_frame_and_loaders_check_it() {
         .check_frame(ActionFrame::World, &dir)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("Gripper") && e.contains("World"), "{e}");
+    assert!(
+        e.contains("action frame") && e.contains("gripper there but world here"),
+        "{e}"
+    );
 }
 
 fn tiny_dataset(dir: &Path, trajectories: u64) -> DatasetReader {

@@ -202,6 +202,41 @@ fn csv_line(s: &StepStats) -> String {
     )
 }
 
+/// The keys (`table.key = value`) where two learner configs differ, from `a` (`left`) or
+/// `b`, joined by ", ".
+fn config_diff(a: &TrainFile, b: &TrainFile, left: bool) -> String {
+    fn flat(v: &toml::Value, prefix: &str, out: &mut std::collections::BTreeMap<String, String>) {
+        match v {
+            toml::Value::Table(t) => {
+                for (k, x) in t {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    flat(x, &key, out);
+                }
+            }
+            other => {
+                out.insert(prefix.to_string(), other.to_string());
+            }
+        }
+    }
+    let (mut fa, mut fb) = (Default::default(), Default::default());
+    flat(&toml::Value::try_from(a).expect("toml"), "", &mut fa);
+    flat(&toml::Value::try_from(b).expect("toml"), "", &mut fb);
+    let keys: std::collections::BTreeSet<&String> = fa.keys().chain(fb.keys()).collect();
+    let none = "(unset)".to_string();
+    keys.into_iter()
+        .filter(|k| fa.get(*k) != fb.get(*k))
+        .map(|k| {
+            let v = if left { fa.get(k) } else { fb.get(k) };
+            format!("{k} = {}", v.unwrap_or(&none))
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// Keep the lines of a log that `keep` accepts for iteration `upto` (a resumed run's logs
 /// end at its checkpoint; a line cut short by a kill or a full disk is dropped).
 fn truncate_log(path: &Path, upto: u64, keep: impl Fn(&str, u64) -> bool) -> Result<()> {
@@ -351,10 +386,11 @@ pub fn train(
     }
     let resuming = opts.resume && ckpt.join("state.json").exists();
     if rd.config().exists() && !opts.resume && !opts.force {
-        return Err(Error::Other(format!(
-            "{}: already holds a run; use --resume to continue it or --force to start over",
-            out.display()
-        )));
+        return Err(Error::Occupied {
+            path: out.to_path_buf(),
+            holds: "a run".into(),
+            hint: "use --resume to continue it or --force to start over",
+        });
     }
     ensure_dir(out)?;
     let mut q = if resuming {
@@ -370,10 +406,13 @@ pub fn train(
     let mut same = q.file.clone();
     same.train.iterations = file.train.iterations;
     if resuming && same != file {
-        return Err(Error::Other(format!(
-            "{}: the checkpoint was trained with a different config; resume with the same config or use --force",
-            ckpt.display()
-        )));
+        return Err(Error::Mismatch {
+            path: ckpt.clone(),
+            what: "the training config",
+            found: format!("{{{}}}", config_diff(&q.file, &file, true)),
+            expected: format!("{{{}}}", config_diff(&q.file, &file, false)),
+            hint: "resume with the same config, or use --force to start over",
+        });
     }
     q.file.train.iterations = file.train.iterations;
     write_atomic(
@@ -445,12 +484,11 @@ pub fn train(
             train_secs += t.elapsed().as_secs_f64();
             writeln!(csv, "{}", csv_line(&st)).map_err(|e| Error::io(&csv_path, e))?;
             if !st.loss.is_finite() {
-                return Err(Error::Other(format!(
-                    "training diverged at iteration {}: loss {} (see {})",
-                    st.iteration,
-                    st.loss,
-                    csv_path.display()
-                )));
+                return Err(Error::Diverged {
+                    iteration: st.iteration,
+                    loss: st.loss,
+                    log: csv_path.clone(),
+                });
             }
             if cfg.eval_every > 0 && (q.iteration % cfg.eval_every == 0 || q.iteration == total) {
                 let t = std::time::Instant::now();
