@@ -51,6 +51,23 @@ def main():
             print(f"{v['name']}/{ds}: rliable IQM {point['v'][0]:.4f} CI {ci['v'][:, 0]}, "
                   f"grasplab {row['final_gsr_iqm']:.4f} CI {row['final_gsr_ci95']}: {'ok' if ok else 'MISMATCH'}")
             bad += not ok
+        # per variant: IQM over all (seed, dataset) scores, rliable's stratified bootstrap
+        # (runs resampled within each task); needs the same number of runs per task
+        counts = {len(x) for x in per_task.values()}
+        row = next((r for r in rep["variants"] if r["variant"] == v["name"]), None)
+        if row is None or len(counts) != 1 or 0 in counts:
+            continue
+        m = np.array([per_task[ds] for ds in sorted(per_task)]).T  # [runs, tasks]
+        point, ci = rly.get_interval_estimates(
+            {"v": m}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000
+        )
+        ok = abs(point["v"][0] - row["final_gsr_iqm"]) < 1e-9 and all(
+            abs(a - b) < 0.05 for a, b in zip(ci["v"][:, 0], row["final_gsr_ci95"])
+        )
+        print(f"{v['name']} (all datasets, stratified): rliable IQM {point['v'][0]:.4f} "
+              f"CI {ci['v'][:, 0]}, grasplab {row['final_gsr_iqm']:.4f} CI {row['final_gsr_ci95']}: "
+              f"{'ok' if ok else 'MISMATCH'}")
+        bad += not ok
     return 1 if bad else 0
 
 
