@@ -843,6 +843,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn every_shipped_plan_and_its_variant_configs_parse() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let mut plans = 0;
+        for e in std::fs::read_dir(root.join("configs/experiments")).unwrap() {
+            let p = e.unwrap().path();
+            let text = std::fs::read_to_string(&p).unwrap();
+            if !text.contains("[[variants]]") {
+                continue; // a variant config, checked through its plan
+            }
+            let plan = Plan::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            for v in &plan.variants {
+                let mut v = v.clone();
+                v.config = root.join(&v.config);
+                plan.train_file(&v, 0)
+                    .unwrap_or_else(|e| panic!("{} variant {}: {e}", p.display(), v.name));
+            }
+            plans += 1;
+        }
+        assert!(plans >= 4, "{plans} plans");
+    }
+
+    #[test]
     fn iqm_matches_scipy_trim_mean() {
         // scipy.stats.trim_mean(x, 0.25)
         assert_eq!(iqm(&[1.0, 2.0, 3.0]), 2.0); // n = 3 trims nothing
