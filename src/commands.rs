@@ -318,6 +318,7 @@ pub fn do_collect_with(
             maxi,
             dev: &dev,
             seed: spec.seed,
+            id_base: None,
             checkpoint: Some(dir),
         },
         None => &behaviour,

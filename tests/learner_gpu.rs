@@ -161,6 +161,7 @@ fn device_resident_evaluation_matches_cpu_evaluation() {
             maxi: &q.maxi,
             dev,
             seed: 9,
+            id_base: None,
             checkpoint: None,
         };
         let stats = rollout(&mut sim, &policy, None).unwrap();

@@ -33,7 +33,8 @@ pub fn act(
 /// A Q-network's greedy policy (`net` in eval mode, on `dev`, which on the GPU path must
 /// be the burn device of the simulator's own context).
 ///
-/// The search at timestep t of global env e is keyed by (seed ^ t << 40, e), so an env's
+/// The search at timestep t of env e is keyed by (seed ^ t << 40, id_base + e), with
+/// `id_base` the env's global id base (`None`: the simulator's `env_base`), so an env's
 /// trajectory does not depend on the batch it runs in (up to floating-point differences
 /// between batch sizes).
 pub struct Greedy<'a> {
@@ -41,6 +42,9 @@ pub struct Greedy<'a> {
     pub maxi: &'a Maximizer,
     pub dev: &'a Device,
     pub seed: u64,
+    /// First search id (see above). Evaluation uses 0, as it always has, so that evaluation
+    /// figures stay comparable with earlier runs; collection uses the trajectory ids.
+    pub id_base: Option<u32>,
     /// The checkpoint it was loaded from, if any (recorded by collection).
     pub checkpoint: Option<&'a std::path::Path>,
 }
@@ -57,7 +61,8 @@ impl ActionSource for Greedy<'_> {
     fn step(&self, sim: &mut AnySim, t: u32, keep: bool) -> Result<Option<Vec<[f32; 4]>>> {
         let p = sim.params();
         let (n, res, t_max) = (p.num_envs as usize, p.resolution as usize, p.t_max);
-        let ids: Vec<u32> = (0..n as u32).map(|i| p.env_base.wrapping_add(i)).collect();
+        let base = self.id_base.unwrap_or(p.env_base);
+        let ids: Vec<u32> = (0..n as u32).map(|i| base.wrapping_add(i)).collect();
         let obs = match &*sim {
             AnySim::Gpu(g) => obs_tensor(g, self.dev)?,
             AnySim::Cpu(c) => {
@@ -120,6 +125,7 @@ pub fn evaluate(
         maxi,
         dev,
         seed,
+        id_base: Some(0),
         checkpoint: None,
     };
     rollout(&mut sim, &policy, None)
