@@ -70,6 +70,46 @@ fn qnet_shapes_gradients_and_split_identity() {
 }
 
 #[test]
+fn recalibrated_batchnorm_equals_the_training_forward_on_that_batch() {
+    // eval mode with statistics recomputed from a batch == training-mode BatchNorm (batch
+    // statistics) on the same batch; and it differs from the untouched running statistics
+    let d = dev();
+    let ad = d.clone().autodiff();
+    let net = QNetConfig::default().init(16, &ad);
+    let obs = Tensor::<4>::random([12, 4, 16, 16], Distribution::Default, &d);
+    let t = Tensor::<1>::zeros([12], &d);
+    let train = vec1(
+        net.features(obs.clone().to_device(&ad), t.clone().to_device(&ad))
+            .without_autodiff()
+            .reshape([-1]),
+    );
+    let eval_net = net.valid();
+    let plain = vec1(eval_net.features(obs.clone(), t.clone()).reshape([-1]));
+    let recal = vec1(
+        eval_net
+            .recalibrated(obs.clone())
+            .features(obs, t)
+            .reshape([-1]),
+    );
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    // the training forward normalises with the biased batch variance, as `recalibrated` does
+    assert!(
+        max_diff(&train, &recal) < 1e-3,
+        "{}",
+        max_diff(&train, &recal)
+    );
+    assert!(
+        max_diff(&train, &plain) > 1e-2,
+        "running statistics differ at init"
+    );
+}
+
+#[test]
 fn cql_gap_matches_a_hand_computation() {
     let d = dev();
     let sampled = Tensor::<2>::from_data(

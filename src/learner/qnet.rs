@@ -261,6 +261,42 @@ impl QNet {
         Tensor::cat(vec![x, tt], 1)
     }
 
+    /// A copy of this (eval-mode) network whose BatchNorm running statistics are recomputed
+    /// from the states `obs` [B, 4, H, W], layer by layer (SWA's "BN update"). A Polyak
+    /// average of networks keeps the average of their running statistics, which is not the
+    /// statistics of the averaged weights' activations; this makes them consistent again.
+    /// Statistics over [B, h, w] per channel, biased variance.
+    pub fn recalibrated(&self, obs: Tensor<4>) -> QNet {
+        let x = if self.rgbd { obs } else { obs.narrow(1, 0, 3) }; // [B, C, H, W]
+        let mut net = self.clone();
+        let (x, bn1) = self.recalibrated_block(&self.conv1, &self.bn1, x);
+        let (x, bn2) = self.recalibrated_block(&self.conv2, &self.bn2, x);
+        let (_, bn3) = self.recalibrated_block(&self.conv3, &self.bn3, x);
+        net.bn1 = bn1;
+        net.bn2 = bn2;
+        net.bn3 = bn3;
+        net
+    }
+
+    fn recalibrated_block(
+        &self,
+        conv: &Conv2d,
+        bn: &BatchNorm,
+        x: Tensor<4>,
+    ) -> (Tensor<4>, BatchNorm) {
+        use burn::module::RunningState;
+        let z = conv.forward(x.clone()); // [B, O, h, w]
+        let [b, o, h, w] = z.dims();
+        let zz = z.swap_dims(0, 1).reshape([o, b * h * w]); // [O, B h w]
+        let mean = zz.clone().mean_dim(1); // [O, 1]
+        let var = (zz - mean.clone()).powi_scalar(2).mean_dim(1); // [O, 1]
+        let mut nb = bn.clone();
+        nb.running_mean = RunningState::new(mean.reshape([o]));
+        nb.running_var = RunningState::new(var.reshape([o]));
+        let y = self.block(conv, &nb, x); // [B, O, h, w] with the new statistics
+        (y, nb)
+    }
+
     /// The per-state part of the first head layer: W flatten(f) + b, [B, H1].
     pub fn encode(&self, obs: Tensor<4>, t: Tensor<1>) -> Tensor<2> {
         let f = self.features(obs, t);

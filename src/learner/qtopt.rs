@@ -74,6 +74,19 @@ pub enum ActWith {
     Target,
 }
 
+/// The BatchNorm statistics the target network scores s' with (`train.target_bn`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TargetBn {
+    /// Its running statistics: the Polyak average of the online network's (the founding
+    /// sessions' choice). They are not the statistics of the averaged weights' activations.
+    #[default]
+    Running,
+    /// The statistics of the minibatch's s' under the target's own weights, recomputed every
+    /// step ([`QNet::recalibrated`]); one more encoder pass over s'.
+    Batch,
+}
+
 /// `[train]` table: the training protocol and the algorithm's hyperparameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -129,6 +142,9 @@ pub struct TrainConfig {
     /// The network the greedy policy uses: "online" or "target" (see [`ActWith`]).
     /// Default "online".
     pub act_with: ActWith,
+    /// The target network's BatchNorm statistics in the Bellman target: "running" or
+    /// "batch" (see [`TargetBn`]). Default "running".
+    pub target_bn: TargetBn,
     /// Evaluate every this many iterations (0: never). Default 200 (paper).
     pub eval_every: u64,
     /// Episodes per evaluation, 1..=100000. Default 100 (paper).
@@ -176,6 +192,7 @@ impl Default for TrainConfig {
             cql_alpha_min: 1e-4,
             double_q_lag: 0,
             act_with: ActWith::Online,
+            target_bn: TargetBn::Running,
             eval_every: 200,
             eval_episodes: 100,
             eval_test_objects: true,
@@ -629,8 +646,18 @@ impl QtOpt {
         let t_next = b.timestep.clone().add_scalar(1.0).div_scalar(self.t_max); // [B]
 
         // 1. Bellman target on the target network (eval mode, no autodiff).
-        let tgt = &self.target;
-        let tgt2 = self.target2.as_ref();
+        let (tgt_batch, tgt2_batch);
+        let (tgt, tgt2) = match cfg.target_bn {
+            TargetBn::Running => (&self.target, self.target2.as_ref()),
+            TargetBn::Batch => {
+                tgt_batch = self.target.recalibrated(b.next_obs.clone());
+                tgt2_batch = self
+                    .target2
+                    .as_ref()
+                    .map(|t2| t2.recalibrated(b.next_obs.clone()));
+                (&tgt_batch, tgt2_batch.as_ref())
+            }
+        };
         let maxi = &self.maxi;
         let dev = &self.dev;
         let target_search = || {
