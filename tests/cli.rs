@@ -64,6 +64,15 @@ fn info_reports_the_adapter() {
     }
     let v = ok_json(&["info", "--json"]);
     assert!(v["name"].as_str().is_some_and(|s| !s.is_empty()));
+    // a headless machine's stderr stays clean (no libwayland "XDG_RUNTIME_DIR" lines)
+    let out = Command::new(env!("CARGO_BIN_EXE_grasplab"))
+        .args(["info", "--json"])
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("XDG_RUNTIME_DIR"), "{err}");
     assert!(v["max_storage_buffer_binding_size"].as_u64().unwrap() > 0);
     assert!(v["software"].is_boolean());
 }
