@@ -9,7 +9,8 @@
 
 use crate::config::SimConfig;
 use crate::dataset::{
-    FORMAT_VERSION, MANIFEST, Manifest, ShardData, ShardEntry, check_shard_file, crc32_file,
+    DatasetSpec, FORMAT_VERSION, MANIFEST, Manifest, ShardData, ShardEntry, check_shard_file,
+    crc32_file,
 };
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -120,7 +121,7 @@ fn part_name(shard: (u32, u32)) -> String {
 }
 
 /// Prepare the output directory; returns the shard indices already complete.
-fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> {
+fn prepare_out(spec_json: &DatasetSpec, opts: &CollectOpts) -> Result<()> {
     let out = &opts.out;
     if out.exists() && !out.is_dir() {
         return Err(Error::Other(format!(
@@ -137,7 +138,7 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
         if spec_path.exists() {
             let text = std::fs::read_to_string(&spec_path).map_err(|e| Error::io(&spec_path, e))?;
             // compared as text: a float parsed back from JSON may differ in its last bit
-            let same = text == serde_json::to_string_pretty(spec_json).expect("json");
+            let same = text == spec_json.to_json();
             if opts.force {
                 for e in &entries {
                     let name = e.file_name().to_string_lossy().to_string();
@@ -182,12 +183,7 @@ fn prepare_out(spec_json: &serde_json::Value, opts: &CollectOpts) -> Result<()> 
         }
     }
     ensure_dir(out)?;
-    write_atomic(
-        &out.join(SPEC_FILE),
-        serde_json::to_string_pretty(spec_json)
-            .expect("json")
-            .as_bytes(),
-    )
+    write_atomic(&out.join(SPEC_FILE), spec_json.to_json().as_bytes())
 }
 
 /// Records every active env's observation, action, reward and end into its trajectory.
@@ -329,19 +325,19 @@ pub fn collect_with(
     let mine: Vec<u32> = ((k as u64 * m as u64 / nparts as u64) as u32
         ..((k as u64 + 1) * m as u64 / nparts as u64) as u32)
         .collect();
-    let spec_json = serde_json::json!({
-        "format": "grasplab", "format_version": FORMAT_VERSION,
-        "sim": spec.sim, "policy": spec.policy, "policy_cfg": spec.policy_cfg,
-        "trajectories": spec.trajectories, "shard_trajectories": spec.shard_trajectories,
-        "seed": spec.seed, "part": part_name(opts.shard),
-    });
-    let mut spec_json = spec_json;
-    if source.policy_name() != spec.policy.name() {
-        spec_json["policy"] = source.policy_name().into();
-        if let Some(origin) = source.origin() {
-            spec_json["learned_checkpoint"] = origin.into();
-        }
-    }
+    let learned = source.policy_name() != spec.policy.name();
+    let spec_json = DatasetSpec {
+        format: "grasplab".into(),
+        format_version: FORMAT_VERSION,
+        sim: spec.sim.clone(),
+        policy: source.policy_name(),
+        policy_cfg: spec.policy_cfg.clone(),
+        trajectories: spec.trajectories,
+        shard_trajectories: spec.shard_trajectories,
+        seed: spec.seed,
+        part: part_name(opts.shard),
+        learned_checkpoint: if learned { source.origin() } else { None },
+    };
     prepare_out(&spec_json, opts)?;
     let out = &opts.out;
     // complete shards from an interrupted run
@@ -452,10 +448,9 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
         .iter()
         .map(|p| Manifest::load(p))
         .collect::<Result<_>>()?;
-    let strip = |v: &serde_json::Value| {
-        let mut v = v.clone();
-        v.as_object_mut().map(|o| o.remove("part"));
-        v
+    let strip = |v: &DatasetSpec| DatasetSpec {
+        part: String::new(),
+        ..v.clone()
     };
     let spec = strip(&ms[0].spec);
     for (p, m) in parts.iter().zip(&ms) {
@@ -505,7 +500,7 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
         shards.push(s);
     }
     let mut spec_out = spec;
-    spec_out["part"] = "all".into();
+    spec_out.part = "all".into();
     let m = Manifest {
         format: "grasplab".into(),
         format_version: FORMAT_VERSION,
@@ -521,12 +516,7 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
             .collect::<Vec<_>>()
             .join(", "),
     };
-    write_atomic(
-        &out.join(SPEC_FILE),
-        serde_json::to_string_pretty(&spec_out)
-            .expect("json")
-            .as_bytes(),
-    )?;
+    write_atomic(&out.join(SPEC_FILE), spec_out.to_json().as_bytes())?;
     m.save(out)?;
     Ok(m)
 }

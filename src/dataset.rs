@@ -120,14 +120,65 @@ pub struct ShardEntry {
     pub crc32: String,
 }
 
+/// What a dataset is (`manifest.json`'s `spec`, also `spec.json`): equal for every part of
+/// one dataset except `part`. Written with its keys sorted, as the untyped JSON it replaces.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSpec {
+    pub format: String,
+    pub format_version: u32,
+    /// The simulator that collected it. Specs written before `sim.action_frame` existed
+    /// read as world-frame.
+    #[serde(deserialize_with = "sim_compat")]
+    pub sim: crate::config::SimConfig,
+    /// The behaviour policy ("uniform", "random", "expert", "mixed"), or "learned".
+    pub policy: String,
+    pub policy_cfg: crate::sim::PolicyConfig,
+    pub trajectories: u64,
+    pub shard_trajectories: u32,
+    pub seed: u64,
+    /// "all", or "k/n" for one worker's part.
+    pub part: String,
+    /// The checkpoint a learned policy was loaded from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learned_checkpoint: Option<String>,
+}
+
+fn sim_compat<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<crate::config::SimConfig, D::Error> {
+    let v = serde_json::Value::deserialize(d)?;
+    crate::config::sim_from_spec(&v).map_err(serde::de::Error::custom)
+}
+
+/// Serialise through a JSON value, whose maps are sorted: the bytes the untyped spec had.
+fn sorted<S: serde::Serializer>(spec: &DatasetSpec, s: S) -> std::result::Result<S::Ok, S::Error> {
+    serde_json::to_value(spec)
+        .map_err(serde::ser::Error::custom)?
+        .serialize(s)
+}
+
+impl DatasetSpec {
+    /// The behaviour policy, where the data came from one.
+    pub fn behaviour_policy(&self) -> Option<crate::sim::PolicyKind> {
+        serde_json::from_value(serde_json::Value::from(self.policy.clone())).ok()
+    }
+
+    /// `spec.json`'s text.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(&serde_json::to_value(self).expect("json")).expect("json")
+    }
+}
+
 /// `manifest.json` of a dataset (or of one `--shard k/n` part).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Manifest {
     pub format: String,
     pub format_version: u32,
-    /// What was collected: identical for all parts of one dataset.
-    pub spec: serde_json::Value,
+    /// What was collected: identical for all parts of one dataset (but `part`).
+    #[serde(serialize_with = "sorted")]
+    pub spec: DatasetSpec,
     /// Which parts this manifest covers ("all" or "k/n", or "merged").
     pub part: String,
     pub total_shards: u32,
@@ -336,11 +387,7 @@ impl DatasetReader {
     pub fn open(dir: &Path) -> Result<Self> {
         let manifest = Manifest::load(dir)?;
         manifest.verify(dir)?;
-        let sim =
-            crate::config::sim_from_spec(&manifest.spec["sim"]).map_err(|e| Error::Config {
-                path: dir.join(MANIFEST),
-                message: format!("spec.sim: {e}"),
-            })?;
+        let sim = manifest.spec.sim.clone();
         sim.validate()?;
         let resolution = sim.resolution;
         let mut maps = Vec::new();
@@ -564,7 +611,7 @@ pub struct Stats {
     pub bytes: u64,
     pub bytes_per_transition: f64,
     pub shards: usize,
-    pub policy: serde_json::Value,
+    pub policy: String,
     pub scene: crate::config::Scene,
     pub action_frame: crate::config::ActionFrame,
     pub length_histogram: BTreeMap<i32, u64>,
@@ -605,7 +652,7 @@ pub fn stats(r: &DatasetReader) -> Stats {
         bytes,
         bytes_per_transition: bytes as f64 / t,
         shards: r.shard_count(),
-        policy: r.manifest.spec["policy"].clone(),
+        policy: r.manifest.spec.policy.clone(),
         scene: r.sim.scene,
         action_frame: r.sim.action_frame,
         length_histogram: hist,

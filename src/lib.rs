@@ -5,14 +5,13 @@
 //! - [`gpu`]: the one wgpu device, shared with burn;
 //! - [`sim`]: the simulator (model, CPU reference, WGSL path);
 //! - [`rng`]: counter-based random streams keyed by (seed, env, episode, draw);
-//! - [`config`], [`catalog`]: the simulator's typed config and the object catalogue;
+//! - [`config`]: the simulator's typed config;
 //! - [`settings`]: the one config file every command reads;
 //! - [`bench`]: throughput measurements; [`io`]: atomic output files;
 //! - [`commands`], [`experiment`]: each command's work as a library function;
 //! - [`cli`]: the command line (clap structs and dispatch), used by `src/main.rs`.
 
 pub mod bench;
-pub mod catalog;
 pub mod cli;
 pub mod collect;
 pub mod commands;

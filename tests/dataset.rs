@@ -322,3 +322,29 @@ fn python_snippet_in_the_docs_reads_a_shard() {
         "{stdout}"
     );
 }
+
+#[test]
+fn typed_spec_reads_old_specs_rejects_unknown_keys_and_writes_sorted_keys() {
+    use grasplab::dataset::DatasetSpec;
+    let mut sim = serde_json::to_value(grasplab::config::SimConfig::default()).unwrap();
+    sim.as_object_mut().unwrap().remove("action_frame"); // written before the key existed
+    let v = serde_json::json!({
+        "format": "grasplab", "format_version": 1, "sim": sim, "policy": "random",
+        "policy_cfg": serde_json::to_value(PolicyConfig::default()).unwrap(),
+        "trajectories": 10, "shard_trajectories": 5, "seed": 3, "part": "all",
+    });
+    let s: DatasetSpec = serde_json::from_value(v.clone()).unwrap();
+    assert_eq!(s.sim.action_frame, grasplab::config::ActionFrame::World);
+    assert_eq!(s.behaviour_policy(), Some(PolicyKind::Random));
+    assert_eq!(s.learned_checkpoint, None);
+    // written back: the sorted-key JSON of the untyped spec (plus the key it lacked)
+    let mut want = v.clone();
+    want["sim"]["action_frame"] = "world".into();
+    assert_eq!(s.to_json(), serde_json::to_string_pretty(&want).unwrap());
+    let mut bad = v;
+    bad["polcy"] = "random".into();
+    let e = serde_json::from_value::<DatasetSpec>(bad)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("polcy"), "{e}");
+}

@@ -592,12 +592,14 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
         cal.held_out = canon(&d) != canon(&opts.dataset);
     }
     sim.objects = opts.objects;
-    let policy: PolicyKind =
-        serde_json::from_value(data.manifest.spec["policy"].clone()).unwrap_or(PolicyKind::Random);
+    // the data's behaviour policy (a learned policy's data: the heuristic random one)
+    let policy = data
+        .manifest
+        .spec
+        .behaviour_policy()
+        .unwrap_or(PolicyKind::Random);
     let mut setup = SimSetup::new(sim, policy, opts.seed);
-    if let Ok(pc) = serde_json::from_value(data.manifest.spec["policy_cfg"].clone()) {
-        setup.policy_cfg = pc;
-    }
+    setup.policy_cfg = data.manifest.spec.policy_cfg.clone();
     setup.env_base = EVAL_ENV_BASE;
     ensure_dir(&opts.out)?;
     let dump = opts.out.join("episodes.jsonl");

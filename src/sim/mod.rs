@@ -8,6 +8,7 @@
 //!   whose first observation is what `obs` then holds;
 //! - `reset(mask)`: start a new episode in the chosen envs.
 
+pub mod catalog;
 pub mod cpu;
 pub mod gpu;
 pub mod model;
@@ -15,9 +16,9 @@ pub mod pack;
 pub mod rollout;
 pub mod types;
 
-use crate::catalog::Catalog;
 use crate::config::{MAX_OBJECTS, SimConfig};
 use crate::error::{Error, Result};
+use catalog::Catalog;
 use serde::{Deserialize, Serialize};
 pub use types::*;
 

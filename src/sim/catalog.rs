@@ -7,7 +7,7 @@ use serde::Deserialize;
 use std::path::Path;
 
 /// The catalogue shipped in `assets/`, compiled in so the binary runs anywhere.
-pub const BUILTIN: &str = include_str!("../assets/objects.toml");
+pub const BUILTIN: &str = include_str!("../../assets/objects.toml");
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
