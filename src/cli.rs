@@ -376,18 +376,33 @@ fn context(g: &Global) -> Result<Option<Arc<GpuContext>>> {
     }
 }
 
-fn emit(g: &Global, value: &serde_json::Value, human: &str) {
+/// Print a command's report: one JSON object with `--json`, else its human form.
+fn emit<R: serde::Serialize + std::fmt::Display>(g: &Global, r: &R) {
     if g.json {
-        println!("{value}");
+        println!("{}", serde_json::to_value(r).expect("report serialises"));
     } else {
-        println!("{human}");
+        println!("{r}");
+    }
+}
+
+/// A report whose human form is composed at the call site; its JSON is `value`'s.
+#[derive(serde::Serialize)]
+#[serde(transparent)]
+struct Said<T: serde::Serialize> {
+    value: T,
+    #[serde(skip)]
+    human: String,
+}
+
+impl<T: serde::Serialize> std::fmt::Display for Said<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.human)
     }
 }
 
 fn cmd_info(g: &Global) -> Result<()> {
     let ctx = GpuContext::new(g.adapter.as_deref())?;
     let r = ctx.report();
-    let v = serde_json::to_value(&r).expect("report serialises");
     let human = format!(
         "adapter  {}\nbackend  {}\ntype     {} (software: {})\ndriver   {} {}\nmax_buffer_size                  {}\nmax_storage_buffer_binding_size  {}\nmax_storage_buffers_per_stage    {}\nmax_workgroups_per_dimension     {}\nmax_invocations_per_workgroup    {}",
         r.name,
@@ -402,7 +417,7 @@ fn cmd_info(g: &Global) -> Result<()> {
         r.max_compute_workgroups_per_dimension,
         r.max_compute_invocations_per_workgroup
     );
-    emit(g, &v, &human);
+    emit(g, &Said { value: r, human });
     Ok(())
 }
 
@@ -468,15 +483,7 @@ pub fn run(cli: Cli) -> Result<()> {
             check_range_u("steps", steps, 0, 64)?;
             let ctx = context(g)?;
             let v = do_render(&cfg, sim.seed, envs, steps, policy, &out, ctx)?;
-            emit(
-                g,
-                &v,
-                &format!(
-                    "wrote {} PNGs to {}",
-                    v["files"].as_array().map_or(0, |f| f.len()),
-                    out.display()
-                ),
-            );
+            emit(g, &v);
             Ok(())
         }
         Cmd::Bench {
@@ -500,11 +507,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 policy,
             };
             let b = do_bench_sim(&cfg, sim.seed, args, ctx)?;
-            emit(
-                g,
-                &serde_json::to_value(&b).expect("json"),
-                &bench_human(&b),
-            );
+            emit(g, &b);
             Ok(())
         }
         Cmd::PolicyTable {
@@ -515,7 +518,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let cfg = load_config(g, &sim)?;
             let ctx = context(g)?;
             let v = do_policy_table(&cfg, sim.seed, episodes, batch, ctx)?;
-            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            emit(g, &v);
             Ok(())
         }
         Cmd::Collect {
@@ -552,7 +555,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 ctx,
                 policy_checkpoint.as_deref(),
             )?;
-            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            emit(g, &v);
             Ok(())
         }
         Cmd::Experiment { what } => match what {
@@ -564,7 +567,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 let p = crate::experiment::Plan::load(&plan)?;
                 let ctx = context(g)?;
                 let r = crate::experiment::run(&p, &out, shard, ctx, !g.json)?;
-                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                emit(g, &r);
                 if r.failed.is_empty() {
                     Ok(())
                 } else {
@@ -585,7 +588,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     None
                 };
                 let r = crate::experiment::report(&dir, lat)?;
-                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                emit(g, &r);
                 Ok(())
             }
         },
@@ -608,17 +611,13 @@ pub fn run(cli: Cli) -> Result<()> {
                 };
                 let ctx = context(g)?;
                 let r = crate::collect::make_all(&base, &out, envs, ctx, !g.json)?;
-                emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+                emit(g, &r);
                 Ok(())
             }
             DatasetCmd::Stats { dir } => {
                 let r = DatasetReader::open(&dir)?;
                 let s = stats(&r);
-                emit(
-                    g,
-                    &serde_json::to_value(&s).expect("json"),
-                    &stats_human(&s),
-                );
+                emit(g, &s);
                 Ok(())
             }
             DatasetCmd::Show {
@@ -627,22 +626,19 @@ pub fn run(cli: Cli) -> Result<()> {
                 trajectories,
             } => {
                 let v = do_show(&dir, &out, trajectories)?;
-                emit(g, &v, &format!("wrote {}", out.display()));
+                emit(g, &v);
                 Ok(())
             }
             DatasetCmd::Merge { out, parts, force } => {
                 let m = merge(&out, &parts, force)?;
-                let v = json!({"command": "dataset merge", "out": out, "shards": m.shards.len(), "trajectories": m.trajectories, "transitions": m.transitions});
-                emit(
-                    g,
-                    &v,
-                    &format!(
-                        "merged {} shards ({} trajectories) into {}",
-                        m.shards.len(),
-                        m.trajectories,
-                        out.display()
-                    ),
+                let human = format!(
+                    "merged {} shards ({} trajectories) into {}",
+                    m.shards.len(),
+                    m.trajectories,
+                    out.display()
                 );
+                let value = json!({"command": "dataset merge", "out": out, "shards": m.shards.len(), "trajectories": m.trajectories, "transitions": m.transitions});
+                emit(g, &Said { value, human });
                 Ok(())
             }
         },
@@ -651,7 +647,7 @@ pub fn run(cli: Cli) -> Result<()> {
         } => {
             let ctx = context(g)?;
             let v = do_bench_dataset(&dir, batch, iters, ctx)?;
-            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            emit(g, &v);
             Ok(())
         }
         Cmd::Train {
@@ -691,7 +687,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 progress: !g.json,
             };
             let v = train(file, &opts, ctx)?;
-            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            emit(g, &v);
             Ok(())
         }
         Cmd::Eval {
@@ -703,27 +699,23 @@ pub fn run(cli: Cli) -> Result<()> {
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
             let p = eval_checkpoint(&checkpoint, &sc, sc.objects, episodes, sim.seed, ctx)?;
-            let v = serde_json::to_value(&p).expect("json");
-            emit(
-                g,
-                &v,
-                &format!(
-                    "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
-                    sc.scene,
-                    p.objects,
-                    100.0 * p.gsr,
-                    100.0 * p.ci95.0,
-                    100.0 * p.ci95.1,
-                    p.episodes,
-                    p.mean_length
-                ),
+            let human = format!(
+                "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
+                sc.scene,
+                p.objects,
+                100.0 * p.gsr,
+                100.0 * p.ci95.0,
+                100.0 * p.ci95.1,
+                p.episodes,
+                p.mean_length
             );
+            emit(g, &Said { value: p, human });
             Ok(())
         }
         Cmd::Diagnose(opts) => {
             let ctx = context(g)?;
             let r = diagnose(&opts, &ctx)?;
-            emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+            emit(g, &r);
             Ok(())
         }
         Cmd::Heatmap {
@@ -737,7 +729,7 @@ pub fn run(cli: Cli) -> Result<()> {
         } => {
             let ctx = context(g)?;
             let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
-            emit(g, &serde_json::to_value(&r).expect("json"), &r.to_string());
+            emit(g, &r);
             Ok(())
         }
         Cmd::PsoGrid {
@@ -748,7 +740,7 @@ pub fn run(cli: Cli) -> Result<()> {
         } => {
             let ctx = context(g)?;
             let v = do_pso_grid(&checkpoint, &dataset, states, episodes, &ctx)?;
-            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            emit(g, &v);
             Ok(())
         }
         Cmd::Bench {
@@ -757,7 +749,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let cfg = load_config(g, &sim)?;
             let ctx = context(g)?;
             let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx)?;
-            emit(g, &serde_json::to_value(&v).expect("json"), &v.to_string());
+            emit(g, &v);
             Ok(())
         }
         Cmd::Bench {
@@ -782,11 +774,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 steps,
                 baseline,
             )?;
-            emit(
-                g,
-                &serde_json::to_value(&r).expect("report serialises"),
-                &r.to_string(),
-            );
+            emit(g, &r);
             Ok(())
         }
         Cmd::Quickstart {
@@ -804,7 +792,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let cfg = load_config(g, &flags)?;
             let ctx = context(g)?;
             let v = quickstart(&cfg, &out, seed, learner_gpu, ctx, !g.json)?;
-            emit(g, &v, &format!("results in {}", out.display()));
+            emit(g, &v);
             Ok(())
         }
     }

@@ -21,7 +21,6 @@ use crate::sim::rollout::{ActionSource, Behaviour};
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use rand::SeedableRng;
 use serde::Serialize;
-use serde_json::json;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -43,7 +42,7 @@ pub fn do_render(
     policy: PolicyKind,
     out: &Path,
     ctx: Option<Arc<GpuContext>>,
-) -> Result<serde_json::Value> {
+) -> Result<RenderReport> {
     crate::config::check_range_u("envs", envs, 1, 1024)?;
     crate::config::check_range_u("steps", steps, 0, 64)?;
     let mut setup = SimSetup::new(cfg.sim.clone(), policy, seed);
@@ -65,14 +64,63 @@ pub fn do_render(
         files.push(f_rgb.display().to_string());
         files.push(f_depth.display().to_string());
     }
-    let v = json!({
-        "command": "render", "scene": cfg.sim.scene, "envs": envs, "steps": steps,
-        "policy": policy.name(), "seed": seed, "resolution": cfg.sim.resolution,
-        "device": if matches!(sim, AnySim::Gpu(_)) { "gpu" } else { "cpu" },
-        "files": files,
-    });
-    save_config(out, cfg, &v)?;
-    Ok(v)
+    let r = RenderReport {
+        command: "render",
+        scene: cfg.sim.scene,
+        envs,
+        steps,
+        policy: policy.name(),
+        seed,
+        resolution: cfg.sim.resolution,
+        device: if matches!(sim, AnySim::Gpu(_)) {
+            "gpu"
+        } else {
+            "cpu"
+        },
+        files,
+        out: out.to_path_buf(),
+    };
+    save_config(out, cfg, &serde_json::to_value(&r).expect("json"))?;
+    Ok(r)
+}
+
+/// What `render` wrote.
+#[derive(Clone, Debug, Serialize)]
+pub struct RenderReport {
+    pub command: &'static str,
+    pub scene: Scene,
+    pub envs: u32,
+    pub steps: u32,
+    pub policy: &'static str,
+    pub seed: u64,
+    pub resolution: u32,
+    pub device: &'static str,
+    pub files: Vec<String>,
+    #[serde(skip)]
+    pub out: std::path::PathBuf,
+}
+
+impl std::fmt::Display for RenderReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "wrote {} PNGs to {}",
+            self.files.len(),
+            self.out.display()
+        )
+    }
+}
+
+impl std::fmt::Display for SimBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&bench_human(self))
+    }
+}
+
+impl std::fmt::Display for Stats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&stats_human(self))
+    }
 }
 
 /// Sizes of one `bench sim` run.
@@ -388,7 +436,21 @@ pub fn stats_human(s: &Stats) -> String {
     )
 }
 
-pub fn do_show(dir: &Path, out: &Path, trajectories: u32) -> Result<serde_json::Value> {
+/// What `dataset show` wrote.
+#[derive(Clone, Debug, Serialize)]
+pub struct ShowReport {
+    pub command: &'static str,
+    pub out: std::path::PathBuf,
+    pub trajectories: usize,
+}
+
+impl std::fmt::Display for ShowReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "wrote {}", self.out.display())
+    }
+}
+
+pub fn do_show(dir: &Path, out: &Path, trajectories: u32) -> Result<ShowReport> {
     crate::config::check_range_u("trajectories", trajectories, 1, 64)?;
     let r = DatasetReader::open(dir)?;
     let res = r.resolution as usize;
@@ -418,7 +480,11 @@ pub fn do_show(dir: &Path, out: &Path, trajectories: u32) -> Result<serde_json::
     }
     let (w, h, rgb, _) = obs_grid(&frames, rows * cols, res, cols);
     write_png(out, w, h, 3, &rgb)?;
-    Ok(json!({"command": "dataset show", "out": out, "trajectories": rows}))
+    Ok(ShowReport {
+        command: "dataset show",
+        out: out.to_path_buf(),
+        trajectories: rows,
+    })
 }
 
 /// `bench dataset`: minibatch sampling rate, on the host and with the upload to the device.
@@ -720,6 +786,26 @@ pub fn do_pso_grid(
     })
 }
 
+/// Everything the quickstart measured.
+#[derive(Debug, Serialize)]
+pub struct QuickstartReport {
+    pub command: &'static str,
+    pub out: std::path::PathBuf,
+    pub renders: Vec<RenderReport>,
+    pub policy_table: PolicyTable,
+    pub collect: CollectReport,
+    pub dataset_stats: Stats,
+    pub train: crate::learner::run::TrainSummary,
+    pub eval: Vec<crate::learner::run::EvalPoint>,
+    pub bench_sim: SimBench,
+}
+
+impl std::fmt::Display for QuickstartReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "results in {}", self.out.display())
+    }
+}
+
 /// The main job end to end on a small default (README's first command): renders of both
 /// scenes, the behaviour-policy table, a 300-trajectory dataset, 120 iterations of
 /// QT-Opt(PSO)+CQL evaluated on train and test objects, and the simulator benchmark, all
@@ -731,7 +817,7 @@ pub fn quickstart(
     learner_gpu: bool,
     ctx: Option<Arc<GpuContext>>,
     progress: bool,
-) -> Result<serde_json::Value> {
+) -> Result<QuickstartReport> {
     let cfg = cfg.clone();
     let out = out.to_path_buf();
     ensure_dir(&out)?;
@@ -845,9 +931,19 @@ pub fn quickstart(
     };
     let b = do_bench_sim(&cfg, seed, args, ctx)?;
     eprintln!("{}", bench_human(&b));
-    let v = json!({"command": "quickstart", "out": out, "renders": renders, "policy_table": table, "collect": collected, "dataset_stats": ds_stats, "train": trained, "eval": evals, "bench_sim": b});
-    save_config(&out, &cfg, &v)?;
-    Ok(v)
+    let r = QuickstartReport {
+        command: "quickstart",
+        out: out.clone(),
+        renders,
+        policy_table: table,
+        collect: collected,
+        dataset_stats: ds_stats,
+        train: trained,
+        eval: evals,
+        bench_sim: b,
+    };
+    save_config(&out, &cfg, &serde_json::to_value(&r).expect("json"))?;
+    Ok(r)
 }
 
 /// What `heatmap` wrote.

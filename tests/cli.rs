@@ -197,9 +197,10 @@ fn quickstart_runs_end_to_end() {
     let out2 = dir.path().join("qs2");
     let cfg = grasplab::settings::Config::default();
     let v = grasplab::commands::quickstart(&cfg, &out2, 0, false, ctx, false).unwrap();
-    assert_eq!(v["command"], "quickstart");
-    assert_eq!(v["train"]["iterations"], 120);
-    assert_eq!(v["eval"].as_array().unwrap().len(), 2);
+    assert_eq!(v.command, "quickstart");
+    assert_eq!(v.train.iterations, 120);
+    assert_eq!(v.eval.len(), 2);
+    assert_eq!(v.renders.len(), 2, "both scenes rendered");
     assert!(out2.join("run_pso_cql").join("success_curve.png").exists());
     assert!(out2.join("config.toml").exists());
 }
