@@ -345,6 +345,37 @@ fn soft_update_blends_parameters_and_batchnorm_statistics() {
 }
 
 #[test]
+fn hard_target_updates_copy_every_n_steps_and_hold_in_between() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let mut f = small_file(MaximizerKind::Cem, 0.0, 16);
+    f.train.target_update_every = 3;
+    let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+    let init = float_tensors(&q.target);
+    for it in 1..=6u64 {
+        let before = float_tensors(&q.target);
+        let b = q.sample(&data);
+        q.step(&b);
+        let after = float_tensors(&q.target);
+        if it % 3 == 0 {
+            // the copy: the online network's weights and BatchNorm statistics
+            assert_eq!(after, float_tensors(&q.online), "iteration {it}");
+        } else {
+            assert_eq!(after, before, "iteration {it}: no update in between");
+        }
+    }
+    assert_ne!(float_tensors(&q.target), init);
+    let mut bad = small_file(MaximizerKind::Cem, 0.0, 16);
+    bad.train.target_update_every = 200_000;
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("train.target_update_every") && e.contains("0..=100000"),
+        "{e}"
+    );
+}
+
+#[test]
 fn act_with_picks_the_network_the_policy_uses_and_is_saved() {
     let d = dev();
     let tmp = tempfile::tempdir().unwrap();

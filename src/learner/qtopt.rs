@@ -142,6 +142,10 @@ pub struct TrainConfig {
     /// The network the greedy policy uses: "online" or "target" (see [`ActWith`]).
     /// Default "online".
     pub act_with: ActWith,
+    /// Hard target updates: when > 0, the target network is an exact copy of the online
+    /// network taken every this many iterations (dql_grasping copies every 50-100 steps) and
+    /// `tau` is unused; 0 (default): the Polyak update with `tau` every step. 0..=100000.
+    pub target_update_every: u64,
     /// The target network's BatchNorm statistics in the Bellman target: "running" or
     /// "batch" (see [`TargetBn`]). Default "running".
     pub target_bn: TargetBn,
@@ -192,6 +196,7 @@ impl Default for TrainConfig {
             cql_alpha_min: 1e-4,
             double_q_lag: 0,
             act_with: ActWith::Online,
+            target_update_every: 0,
             target_bn: TargetBn::Running,
             eval_every: 200,
             eval_episodes: 100,
@@ -284,6 +289,12 @@ impl TrainFile {
             "train.double_q_lag",
             t.double_q_lag <= 100_000,
             t.double_q_lag,
+            "0..=100000",
+        )?;
+        Error::check(
+            "train.target_update_every",
+            t.target_update_every <= 100_000,
+            t.target_update_every,
             "0..=100000",
         )?;
         Error::check(
@@ -781,7 +792,13 @@ impl QtOpt {
         self.online = self.optim.step(cfg.lr, online, grads);
         mark(|p| &mut p.optimizer_ms);
         let target = self.target.clone();
-        self.target = soft_update(target, &self.online, cfg.tau);
+        self.target = match cfg.target_update_every {
+            // Polyak averaging every step
+            0 => soft_update(target, &self.online, cfg.tau),
+            // a hard copy every N steps: weights and BatchNorm statistics stay consistent
+            n if (self.iteration + 1).is_multiple_of(n) => soft_update(target, &self.online, 1.0),
+            _ => target,
+        };
         if cfg.double_q_lag > 0 && (self.iteration + 1).is_multiple_of(cfg.double_q_lag) {
             self.target2 = Some(self.target.clone());
         }
