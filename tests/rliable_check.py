@@ -8,7 +8,10 @@ the IQM of the final GSR per (variant, dataset) and per variant over datasets wi
 stratified bootstrap, and compares them with EXPERIMENT_DIR/report.json: the IQMs must agree
 exactly (same definition: scipy.stats.trim_mean(x, 0.25)), the 95% CI ends within 0.05 (the
 two bootstraps draw different resamples). Exits 0 with a message when rliable is not
-installed (pip install rliable), 1 on a mismatch.
+installed (pip install rliable "pandas<3": rliable's `arch` dependency breaks on pandas 3),
+1 on a mismatch. Besides each (variant, dataset) cell it checks each variant over all
+datasets with rliable's stratified bootstrap. Run on configs/experiments/statcheck.toml
+(docs/results.md, "rliable cross-check").
 """
 import json
 import os
