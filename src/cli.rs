@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::learner::diagnose::{DiagnoseOpts, diagnose};
 use crate::learner::qtopt::TrainFile;
-use crate::learner::run::{RunDir, TrainOpts, burn_device, device_name, eval_checkpoint, train};
+use crate::learner::run::{TrainOpts, burn_device, device_name, eval_checkpoint, train};
 use crate::settings::Config;
 use crate::sim::PolicyKind;
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -428,27 +428,15 @@ fn train_file(g: &Global) -> Result<TrainFile> {
 
 /// The simulator settings of a run (from its dataset), with flags on top.
 fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
-    let run_dir = if RunDir::new(ckpt).run_json().exists() {
-        ckpt.to_path_buf()
-    } else {
-        ckpt.parent()
-            .and_then(|p| p.parent())
-            .map(Path::to_path_buf)
-            .unwrap_or_default()
-    };
-    let rj = RunDir::new(&run_dir).run_json();
-    let mut sim: SimConfig = match std::fs::read_to_string(&rj) {
-        Ok(t) => {
-            let v: serde_json::Value = serde_json::from_str(&t).map_err(|e| Error::Config {
-                path: rj.clone(),
-                message: e.to_string(),
-            })?;
-            crate::config::sim_from_spec(&v["dataset_spec"]["sim"]).map_err(|e| Error::Config {
-                path: rj.clone(),
-                message: e,
-            })?
+    let mut sim = match crate::learner::run::RunInfo::find(ckpt)? {
+        Some(r) => r.dataset_spec.sim,
+        None => {
+            eprintln!(
+                "note: {} has no run.json; using the default simulator settings with the flags",
+                ckpt.display()
+            );
+            SimConfig::default()
         }
-        Err(_) => SimConfig::default(),
     };
     if let Some(s) = f.scene {
         sim.scene = s;

@@ -580,13 +580,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
         &dev,
     )?;
     // held out unless the run's own dataset: run.json sits two levels above a checkpoint
-    let trained_on = dir
-        .ancestors()
-        .map(|a| super::run::RunDir::new(a).run_json())
-        .find(|p| p.exists())
-        .and_then(|p| std::fs::read_to_string(p).ok())
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["dataset"].as_str().map(PathBuf::from));
+    let trained_on = super::run::RunInfo::find(&dir)?.map(|r| r.dataset);
     if let Some(d) = trained_on {
         let canon = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
         cal.held_out = canon(&d) != canon(&opts.dataset);

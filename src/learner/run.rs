@@ -21,6 +21,36 @@ use std::sync::Arc;
 /// dataset trajectories (ids 0..trajectories), and every evaluation uses the same scenes.
 pub const EVAL_ENV_BASE: u32 = 0x8000_0000;
 
+/// A run's `run.json`: what it trained on and where.
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct RunInfo {
+    pub dataset: PathBuf,
+    pub dataset_spec: crate::dataset::DatasetSpec,
+    pub device: String,
+}
+
+impl RunInfo {
+    /// The `run.json` of the run that holds `path` (a run directory, or a checkpoint inside
+    /// one), if there is one.
+    pub fn find(path: &Path) -> Result<Option<RunInfo>> {
+        let Some(p) = path
+            .ancestors()
+            .take(3)
+            .map(|a| RunDir::new(a).run_json())
+            .find(|p| p.exists())
+        else {
+            return Ok(None);
+        };
+        let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
+        serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| Error::Config {
+                path: p,
+                message: e.to_string(),
+            })
+    }
+}
+
 /// The layout of a training run's directory, in one place.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RunDir(pub PathBuf);
@@ -421,9 +451,11 @@ pub fn train(
     )?;
     write_atomic(
         &rd.run_json(),
-        serde_json::to_string_pretty(&serde_json::json!({
-            "dataset": opts.dataset, "dataset_spec": data.manifest.spec, "device": device_name(&ctx),
-        }))
+        serde_json::to_string_pretty(&RunInfo {
+            dataset: opts.dataset.clone(),
+            dataset_spec: data.manifest.spec.clone(),
+            device: device_name(&ctx),
+        })
         .expect("json")
         .as_bytes(),
     )?;
