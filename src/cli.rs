@@ -377,12 +377,17 @@ fn context(g: &Global) -> Result<Option<Arc<GpuContext>>> {
 }
 
 /// Print a command's report: one JSON object with `--json`, else its human form.
+/// A closed stdout (`grasplab ... | head`) is not an error worth a panic: the rest is dropped.
 fn emit<R: serde::Serialize + std::fmt::Display>(g: &Global, r: &R) {
-    if g.json {
-        println!("{}", serde_json::to_value(r).expect("report serialises"));
+    use std::io::Write;
+    let text = if g.json {
+        serde_json::to_value(r)
+            .expect("report serialises")
+            .to_string()
     } else {
-        println!("{r}");
-    }
+        r.to_string()
+    };
+    let _ = writeln!(std::io::stdout(), "{text}");
 }
 
 /// A report whose human form is composed at the call site; its JSON is `value`'s.
