@@ -5,6 +5,7 @@ pub mod batchnorm;
 pub mod bench;
 pub mod conv;
 pub mod diagnose;
+pub mod drqv2;
 pub mod eval;
 pub mod heatmap;
 pub mod maximizer;
