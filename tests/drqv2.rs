@@ -97,3 +97,56 @@ fn config_defaults_schedule_and_bad_values() {
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("drqv2.nstep") && e.contains("1..=10"), "{e}");
 }
+
+#[test]
+fn networks_have_drqv2_shapes_and_the_critic_loss_reaches_the_encoder() {
+    use burn::tensor::Distribution;
+    use grasplab::learner::drqv2::encoder_side;
+    assert_eq!(encoder_side(84), 35, "DrQ-v2's 84 x 84 -> 35 x 35");
+    let cfg = DrqV2Config {
+        hidden: 32,
+        ..Default::default()
+    };
+    let ad = dev().autodiff();
+    let res = 24;
+    let side = encoder_side(res);
+    let repr = cfg.conv_channels * side * side;
+    let enc = cfg.encoder(4, &ad);
+    let actor = cfg.actor(repr, &ad);
+    let critic = cfg.critic(repr, &ad);
+    let obs = Tensor::<4>::random([3, 4, res, res], Distribution::Default, &ad);
+    let h = enc.forward(obs);
+    assert_eq!(h.dims(), [3, repr]);
+    let mu = actor.mean(h.clone());
+    assert_eq!(mu.dims(), [3, 4]);
+    assert!(
+        vals(mu.clone().without_autodiff())
+            .iter()
+            .all(|v| v.abs() < 1.0)
+    );
+    let (q1, q2) = critic.forward(h, mu.detach());
+    assert_eq!((q1.dims(), q2.dims()), ([3], [3]));
+    // twin heads are initialised independently
+    assert_ne!(
+        vals(q1.clone().without_autodiff()),
+        vals(q2.clone().without_autodiff())
+    );
+    let loss = (q1.powi_scalar(2) + q2.powi_scalar(2)).mean();
+    let grads = loss.backward();
+    let g = burn::module::Module::num_params(&enc);
+    assert!(g > 0);
+    let mut nonzero = 0;
+    // every encoder conv weight receives a gradient from the critic loss
+    struct Count<'a>(&'a burn::tensor::Gradients, &'a mut usize);
+    impl burn::module::ModuleVisitor for Count<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            if let Some(g) = p.val().grad(self.0) {
+                if vals(g).iter().any(|v| *v != 0.0) {
+                    *self.1 += 1;
+                }
+            }
+        }
+    }
+    burn::module::Module::visit(&enc, &mut Count(&grads, &mut nonzero));
+    assert_eq!(nonzero, 8, "4 conv weights + 4 biases");
+}

@@ -1,16 +1,20 @@
 //! DrQ-v2 (Yarats et al. 2021), the paper's online baseline and the source of its "replay"
 //! datasets (issue 11). One algorithm, one file, like `qtopt.rs`.
 //!
-//! **Status: building blocks only.** This file holds the documented config and the parts of
-//! the update that have known answers: random-shift augmentation on the device, n-step
-//! returns over a trajectory, and the clipped double-Q target. The encoder, actor, critic,
-//! replay buffer, online loop and `grasplab drqv2 train` are not written yet (issue 11 stays
-//! open).
+//! **Status: building blocks.** This file holds the documented config, the networks
+//! (encoder, actor, twin critic, DrQ-v2's shapes) and the parts of the update that have known
+//! answers: random-shift augmentation on the device, n-step returns over a trajectory, and
+//! the clipped double-Q target. The update step, the replay buffer, the online loop and
+//! `grasplab drqv2 train` are not written yet (issue 11 stays open).
 //!
 //! Shapes: observations [B, C, H, W] (the simulator's tensor, RGB or RGB-D), actions [B, 4].
 
 use crate::error::{Error, Result};
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::{relu, tanh};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 /// `[drqv2]` table: DrQ-v2's hyperparameters (defaults from the paper's reference code,
@@ -42,6 +46,10 @@ pub struct DrqV2Config {
     pub std_clip: f32,
     /// Iterations (one SGD step each) before learning starts. Default 200 (the paper).
     pub warmup_steps: u64,
+    /// Width of the trunk's output (LayerNorm + tanh). Default 50.
+    pub feature_dim: usize,
+    /// Width of the actor's and each critic's two hidden layers. Default 1024.
+    pub hidden: usize,
 }
 
 impl Default for DrqV2Config {
@@ -59,6 +67,8 @@ impl Default for DrqV2Config {
             std_steps: 100_000,
             std_clip: 0.3,
             warmup_steps: 200,
+            feature_dim: 50,
+            hidden: 1024,
         }
     }
 }
@@ -106,6 +116,18 @@ impl DrqV2Config {
             (1..=65536).contains(&self.batch_size),
             self.batch_size,
             "1..=65536",
+        )?;
+        Error::check(
+            "drqv2.feature_dim",
+            (1..=4096).contains(&self.feature_dim),
+            self.feature_dim,
+            "1..=4096",
+        )?;
+        Error::check(
+            "drqv2.hidden",
+            (1..=8192).contains(&self.hidden),
+            self.hidden,
+            "1..=8192",
         )?;
         for (k, v) in [
             ("drqv2.std_init", self.std_init),
@@ -196,4 +218,119 @@ pub fn clipped_target(
     q2: Tensor<1>,
 ) -> Tensor<1> {
     ret + terminal.neg().add_scalar(1.0) * disc * q1.min_pair(q2)
+}
+
+/// Side of the encoder's output for an image side `res`: a 3x3 stride-2 conv, then three 3x3
+/// stride-1 convs, no padding (DrQ-v2: 84 -> 41 -> 35).
+pub fn encoder_side(res: usize) -> usize {
+    (res - 3) / 2 + 1 - 6
+}
+
+/// DrQ-v2's encoder: 4 conv layers of `conv_channels`, the first with stride 2, ReLU, on
+/// the observation shifted to [-0.5, 0.5]. [B, C, H, W] -> [B, conv_channels * s * s].
+#[derive(Module, Debug)]
+pub struct Encoder {
+    convs: Vec<Conv2d>,
+}
+
+/// The actor: trunk (Linear, LayerNorm, tanh) -> 2 x (Linear, ReLU) -> Linear -> tanh mean.
+#[derive(Module, Debug)]
+pub struct Actor {
+    trunk: Linear,
+    ln: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    out: Linear,
+}
+
+/// The twin critic: a shared trunk, then two heads on [features, action].
+#[derive(Module, Debug)]
+pub struct Critic {
+    trunk: Linear,
+    ln: LayerNorm,
+    q1: [Linear; 3],
+    q2: [Linear; 3],
+}
+
+impl DrqV2Config {
+    /// The encoder for `in_channels` (3 RGB, 4 RGB-D) at image side `res` (at least 17).
+    pub fn encoder(&self, in_channels: usize, dev: &Device) -> Encoder {
+        let c = self.conv_channels;
+        let conv = |i: usize, stride: usize| {
+            Conv2dConfig::new([i, c], [3, 3])
+                .with_stride([stride, stride])
+                .init(dev)
+        };
+        Encoder {
+            convs: vec![conv(in_channels, 2), conv(c, 1), conv(c, 1), conv(c, 1)],
+        }
+    }
+
+    /// The actor on encoder features of width `repr`.
+    pub fn actor(&self, repr: usize, dev: &Device) -> Actor {
+        let (f, h) = (self.feature_dim, self.hidden);
+        Actor {
+            trunk: LinearConfig::new(repr, f).init(dev),
+            ln: LayerNormConfig::new(f).init(dev),
+            fc1: LinearConfig::new(f, h).init(dev),
+            fc2: LinearConfig::new(h, h).init(dev),
+            out: LinearConfig::new(h, 4).init(dev),
+        }
+    }
+
+    /// The twin critic on encoder features of width `repr`.
+    pub fn critic(&self, repr: usize, dev: &Device) -> Critic {
+        let (f, h) = (self.feature_dim, self.hidden);
+        let head = || {
+            [
+                LinearConfig::new(f + 4, h).init(dev),
+                LinearConfig::new(h, h).init(dev),
+                LinearConfig::new(h, 1).init(dev),
+            ]
+        };
+        Critic {
+            trunk: LinearConfig::new(repr, f).init(dev),
+            ln: LayerNormConfig::new(f).init(dev),
+            q1: head(),
+            q2: head(),
+        }
+    }
+}
+
+impl Encoder {
+    /// obs [B, C, H, W] in [0, 1] -> features [B, repr].
+    pub fn forward(&self, obs: Tensor<4>) -> Tensor<2> {
+        let mut x = obs.sub_scalar(0.5);
+        for c in &self.convs {
+            x = relu(c.forward(x));
+        }
+        let [b, c, h, w] = x.dims();
+        x.reshape([b, c * h * w])
+    }
+}
+
+impl Actor {
+    /// The policy's mean action [B, 4] in (-1, 1) for features [B, repr].
+    pub fn mean(&self, h: Tensor<2>) -> Tensor<2> {
+        let x = tanh(self.ln.forward(self.trunk.forward(h)));
+        let x = relu(self.fc1.forward(x));
+        let x = relu(self.fc2.forward(x));
+        tanh(self.out.forward(x))
+    }
+}
+
+impl Critic {
+    /// (Q1, Q2) [B] for features [B, repr] and actions [B, 4].
+    pub fn forward(&self, h: Tensor<2>, a: Tensor<2>) -> (Tensor<1>, Tensor<1>) {
+        let x = tanh(self.ln.forward(self.trunk.forward(h)));
+        let x = Tensor::cat(vec![x, a], 1); // [B, feature_dim + 4]
+        let q = |l: &[Linear; 3]| {
+            let y = relu(l[0].forward(x.clone()));
+            let y = relu(l[1].forward(y));
+            let y = l[2].forward(y); // [B, 1]
+            let [b, _] = y.dims();
+            y.reshape([b])
+        };
+        (q(&self.q1), q(&self.q2))
+    }
 }
