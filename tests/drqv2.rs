@@ -140,10 +140,10 @@ fn networks_have_drqv2_shapes_and_the_critic_loss_reaches_the_encoder() {
     struct Count<'a>(&'a burn::tensor::Gradients, &'a mut usize);
     impl burn::module::ModuleVisitor for Count<'_> {
         fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
-            if let Some(g) = p.val().grad(self.0) {
-                if vals(g).iter().any(|v| *v != 0.0) {
-                    *self.1 += 1;
-                }
+            if let Some(g) = p.val().grad(self.0)
+                && vals(g).iter().any(|v| *v != 0.0)
+            {
+                *self.1 += 1;
             }
         }
     }
