@@ -12,7 +12,8 @@ use grasplab::dataset::DatasetReader;
 use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
 use grasplab::learner::qnet::QNetConfig;
 use grasplab::learner::qtopt::{
-    ActWith, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, float_tensors, soft_update,
+    ActWith, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, cql_penalty_per_state, float_tensors,
+    soft_update,
 };
 use grasplab::sim::{PolicyConfig, PolicyKind};
 use rand::SeedableRng;
@@ -373,6 +374,52 @@ fn hard_target_updates_copy_every_n_steps_and_hold_in_between() {
         e.contains("train.target_update_every") && e.contains("0..=100000"),
         "{e}"
     );
+}
+
+#[test]
+fn cql_on_terminal_false_averages_the_term_over_non_final_transitions_only() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let mut f = small_file(MaximizerKind::Cem, 0.5, 32);
+    f.train.cql_uniform = 4;
+    f.train.cql_candidates = 2;
+    f.cem.population = 8;
+    f.cem.elites = 2;
+    let q0 = QtOpt::new(f.clone(), 16, 15, &d).unwrap();
+    q0.save(&tmp.path().join("init")).unwrap();
+    let mut a = QtOpt::load(&tmp.path().join("init"), 16, 15, &d).unwrap();
+    let mut g = f.clone();
+    g.train.cql_on_terminal = false;
+    let mut b = QtOpt::new(g, 16, 15, &d).unwrap();
+    b.online = a.online.clone();
+    b.target = a.target.clone();
+    let batch = a.sample(&data);
+    let done = vec1(batch.done.clone());
+    let finals = done.iter().filter(|&&x| x > 0.5).count();
+    assert!(
+        finals > 0 && finals < done.len(),
+        "{finals} final steps of {}",
+        done.len()
+    );
+    let sa = a.step(&batch);
+    let sb = b.step(&batch);
+    // the same forward: equal Bellman losses; the CQL term over a different set of states
+    assert!((sa.bellman_loss - sb.bellman_loss).abs() < 1e-6);
+    assert!(
+        (sa.cql_gap - sb.cql_gap).abs() > 1e-4,
+        "{} vs {}",
+        sa.cql_gap,
+        sb.cql_gap
+    );
+    // the refactor: the batch mean of the per-state term is the term
+    let s = Tensor::<2>::random([5, 3], Distribution::Default, &d);
+    let l = Tensor::<1>::random([5], Distribution::Default, &d);
+    for form in [CqlForm::Logits, CqlForm::WithData, CqlForm::Probability] {
+        let whole = vec1(cql_penalty(form, s.clone(), l.clone(), 1.0))[0];
+        let mean = vec1(cql_penalty_per_state(form, s.clone(), l.clone(), 1.0).mean())[0];
+        assert!((whole - mean).abs() < 1e-6, "{form:?}");
+    }
 }
 
 #[test]

@@ -142,6 +142,11 @@ pub struct TrainConfig {
     /// The network the greedy policy uses: "online" or "target" (see [`ActWith`]).
     /// Default "online".
     pub act_with: ActWith,
+    /// Whether the CQL term also covers final steps (`done`), whose Bellman target is the
+    /// reward itself: the term raises the data action's logit at every state it covers,
+    /// including failed final actions with target 0. false: the mean over the batch's
+    /// non-final transitions only. Default true (CQL as published).
+    pub cql_on_terminal: bool,
     /// Hard target updates: when > 0, the target network is an exact copy of the online
     /// network taken every this many iterations (dql_grasping copies every 50-100 steps) and
     /// `tau` is unused; 0 (default): the Polyak update with `tau` every step. 0..=100000.
@@ -196,6 +201,7 @@ impl Default for TrainConfig {
             cql_alpha_min: 1e-4,
             double_q_lag: 0,
             act_with: ActWith::Online,
+            cql_on_terminal: true,
             target_update_every: 0,
             target_bn: TargetBn::Running,
             eval_every: 200,
@@ -547,6 +553,11 @@ pub struct CheckpointState {
 /// The CQL(H) gap on logits: mean over the batch of
 /// T logsumexp_j(sampled[b, j] / T) - T ln N - data[b]. `sampled` [B, N], `data` [B] -> [1].
 pub fn cql_gap(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) -> Tensor<1> {
+    cql_gap_per_state(sampled, data, temperature).mean()
+}
+
+/// [`cql_gap`] before the mean over the batch: [B, N], [B] -> [B].
+pub fn cql_gap_per_state(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) -> Tensor<1> {
     let [b, n] = sampled.dims();
     let ls = sampled.div_scalar(temperature); // [B, N]
     let m = ls.clone().max_dim(1).detach(); // [B, 1], for a stable logsumexp
@@ -555,7 +566,7 @@ pub fn cql_gap(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) -> Tensor<
         .reshape([b])
         .mul_scalar(temperature)
         .sub_scalar(temperature * (n as f32).ln()); // [B]
-    (soft - data).mean()
+    soft - data
 }
 
 /// The CQL(H) term of `train.cql_form` (before the factor alpha), mean over the batch.
@@ -568,14 +579,24 @@ pub fn cql_gap(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) -> Tensor<
 /// - `Probability`: [`cql_gap`] on Q = sigmoid(logit) instead of the logits; each term's
 ///   gradient carries a factor Q (1 - Q): bounded.
 pub fn cql_penalty(form: CqlForm, sampled: Tensor<2>, data: Tensor<1>, t: f32) -> Tensor<1> {
+    cql_penalty_per_state(form, sampled, data, t).mean()
+}
+
+/// [`cql_penalty`] before the mean over the batch: [B].
+pub fn cql_penalty_per_state(
+    form: CqlForm,
+    sampled: Tensor<2>,
+    data: Tensor<1>,
+    t: f32,
+) -> Tensor<1> {
     match form {
-        CqlForm::Logits => cql_gap(sampled, data, t),
+        CqlForm::Logits => cql_gap_per_state(sampled, data, t),
         CqlForm::WithData => {
             let [b, _] = sampled.dims();
             let all = Tensor::cat(vec![data.clone().reshape([b, 1]), sampled], 1); // [B, N + 1]
-            cql_gap(all, data, t)
+            cql_gap_per_state(all, data, t)
         }
-        CqlForm::Probability => cql_gap(sigmoid(sampled), sigmoid(data), t),
+        CqlForm::Probability => cql_gap_per_state(sigmoid(sampled), sigmoid(data), t),
     }
 }
 
@@ -769,12 +790,19 @@ impl QtOpt {
         };
         let (loss, cql, gap, q_sampled) = if n_all > 1 {
             let sampled = logits.narrow(1, 1, n_all - 1); // [B, N]
-            let gap = cql_penalty(
+            let per_state = cql_penalty_per_state(
                 cfg.cql_form,
                 sampled.clone(),
                 l_data.clone(),
                 cfg.cql_temperature,
-            ); // []
+            ); // [B]
+            let gap = if cfg.cql_on_terminal {
+                per_state.mean()
+            } else {
+                // only states whose target bootstraps: a final step's target is its reward
+                let w = b.done.clone().neg().add_scalar(1.0); // [B]
+                (per_state * w.clone()).sum() / w.sum().clamp_min(1.0)
+            }; // [1]
             let q_s = sigmoid(sampled).mean();
             let cql = gap.clone().mul_scalar(self.alpha());
             (bellman.clone() + cql.clone(), cql, gap, q_s)
