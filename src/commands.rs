@@ -12,9 +12,9 @@ use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, obs_grid, write_atomic, write_png};
 use crate::learner::eval::{Greedy, act};
 use crate::learner::maximizer::{Maximizer, MaximizerKind};
-use crate::learner::qtopt::{QtOpt, TrainFile};
+use crate::learner::qtopt::TrainFile;
 use crate::learner::run::{
-    TrainOpts, burn_device, checkpoint_dir, device_name, eval_checkpoint, eval_point, train,
+    TrainOpts, burn_device, device_name, eval_checkpoint, eval_point, load_checkpoint, train,
 };
 use crate::settings::Config;
 use crate::sim::rollout::{ActionSource, Behaviour};
@@ -347,24 +347,22 @@ pub fn do_collect_with(
         shard_trajectories,
         seed,
     };
-    // A learned policy: the online network of a `train` checkpoint, greedy through its
-    // maximiser, on the simulator's own device.
-    let dev = burn_device(&ctx)?;
+    // A learned policy: the policy network of a `train` checkpoint, greedy through its
+    // maximiser, on the simulator's own device (burn's device only when there is one).
     let loaded = match learned {
         Some(p) => {
-            let dir = checkpoint_dir(p);
-            let q = QtOpt::load(&dir, spec.sim.resolution as usize, spec.sim.t_max, &dev)?;
-            q.check_frame(spec.sim.action_frame, &dir)?;
-            Some((q.policy_net(), q.maxi.clone(), dir))
+            let dev = burn_device(&ctx)?;
+            let (q, dir) = load_checkpoint(p, &spec.sim, &dev)?;
+            Some((q.policy_net(), q.maxi.clone(), dir, dev))
         }
         None => None,
     };
     let behaviour = Behaviour { policy };
     let source: &dyn ActionSource = match &loaded {
-        Some((net, maxi, dir)) => &Greedy {
+        Some((net, maxi, dir, dev)) => &Greedy {
             net,
             maxi,
-            dev: &dev,
+            dev,
             seed: spec.seed,
             id_base: None,
             checkpoint: Some(dir),
@@ -726,9 +724,7 @@ pub fn do_pso_grid(
     let data = DatasetReader::open(dataset)?;
     let sim = data.sim.clone();
     let dev = burn_device(ctx)?;
-    let dir = checkpoint_dir(ckpt);
-    let mut q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
-    q.check_frame(sim.action_frame, &dir)?;
+    let (mut q, dir) = load_checkpoint(ckpt, &sim, &dev)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(99);
     let b = data.sample(states, &mut rng).to_tensors(&dev);
     let net = q.policy_net();
@@ -996,9 +992,7 @@ pub fn do_heatmap(
     let data = DatasetReader::open(dataset)?;
     let sim = data.sim.clone();
     let dev = burn_device(ctx)?;
-    let dir = checkpoint_dir(checkpoint);
-    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
-    q.check_frame(sim.action_frame, &dir)?;
+    let (q, _) = load_checkpoint(checkpoint, &sim, &dev)?;
     let (frames, ts, used) = trajectory_states(&data, steps, sim.t_max as f32)?;
     let res = sim.resolution as usize;
     let n = used.len();

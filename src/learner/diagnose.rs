@@ -18,7 +18,7 @@
 
 use super::qnet::QNet;
 use super::qtopt::QtOpt;
-use super::run::{EVAL_ENV_BASE, burn_device, checkpoint_dir};
+use super::run::{EVAL_ENV_BASE, burn_device};
 use crate::config::ObjectSet;
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
@@ -566,9 +566,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     let data = DatasetReader::open(&opts.dataset)?;
     let mut sim = data.sim.clone();
     let dev = burn_device(ctx)?;
-    let dir = checkpoint_dir(&opts.checkpoint);
-    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
-    q.check_frame(sim.action_frame, &dir)?;
+    let (q, dir) = super::run::load_checkpoint(&opts.checkpoint, &sim, &dev)?;
     let net = q.policy_net();
     let mut cal = calibration(
         &net,

@@ -641,6 +641,16 @@ pub fn checkpoint_dir(path: &Path) -> PathBuf {
     }
 }
 
+/// Load the learner of `ckpt` (a run or checkpoint directory) to act in a simulator set up
+/// as `sim`: its resolution, episode length and action frame must be the checkpoint's.
+/// Returns the learner and its checkpoint directory.
+pub fn load_checkpoint(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(QtOpt, PathBuf)> {
+    let dir = checkpoint_dir(ckpt);
+    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, dev)?;
+    q.check_frame(sim.action_frame, &dir)?;
+    Ok((q, dir))
+}
+
 /// `grasplab eval`: a checkpoint in the simulator.
 pub fn eval_checkpoint(
     ckpt: &Path,
@@ -651,8 +661,6 @@ pub fn eval_checkpoint(
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
     let dev = burn_device(&ctx)?;
-    let dir = checkpoint_dir(ckpt);
-    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, &dev)?;
-    q.check_frame(sim.action_frame, &dir)?;
+    let (q, _) = load_checkpoint(ckpt, sim, &dev)?;
     eval_point(&q, sim, objects, episodes, seed, &ctx)
 }
