@@ -65,14 +65,6 @@ impl Config {
         }
     }
 
-    /// Replace the learner's tables.
-    pub fn set_learner(&mut self, f: TrainFile) {
-        self.train = f.train;
-        self.qnet = f.qnet;
-        self.cem = f.cem;
-        self.pso = f.pso;
-    }
-
     /// The resolved config as TOML (saved next to every output).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
