@@ -285,15 +285,22 @@ impl QNet {
         x: Tensor<4>,
     ) -> (Tensor<4>, BatchNorm) {
         use burn::module::RunningState;
-        let z = conv.forward(x.clone()); // [B, O, h, w]
+        let z = conv.forward(x); // [B, O, h, w]
         let [b, o, h, w] = z.dims();
-        let zz = z.swap_dims(0, 1).reshape([o, b * h * w]); // [O, B h w]
+        let zz = z.clone().swap_dims(0, 1).reshape([o, b * h * w]); // [O, B h w]
         let mean = zz.clone().mean_dim(1); // [O, 1]
         let var = (zz - mean.clone()).powi_scalar(2).mean_dim(1); // [O, 1]
+        let (mean, var) = (mean.reshape([o]), var.reshape([o]));
+        // the block's eval-mode output with these statistics, from z (no second conv)
+        let s = bn.gamma.val() / var.clone().add_scalar(bn.epsilon).sqrt(); // [O]
+        let shift = bn.beta.val() - mean.clone() * s.clone(); // [O]
+        let y = self.act(
+            z * s.reshape([1, o, 1, 1]).expand([b, o, h, w])
+                + shift.reshape([1, o, 1, 1]).expand([b, o, h, w]),
+        ); // [B, O, h, w]
         let mut nb = bn.clone();
-        nb.running_mean = RunningState::new(mean.reshape([o]));
-        nb.running_var = RunningState::new(var.reshape([o]));
-        let y = self.block(conv, &nb, x); // [B, O, h, w] with the new statistics
+        nb.running_mean = RunningState::new(mean);
+        nb.running_var = RunningState::new(var);
         (y, nb)
     }
 
