@@ -221,6 +221,11 @@ pub enum Cmd {
         #[arg(long, default_value_t = 0)]
         episodes: u32,
     },
+    /// The DrQ-v2 baseline (paper Figure 5): online training on the batched simulator.
+    Drqv2 {
+        #[command(subcommand)]
+        what: DrqCmd,
+    },
     /// The main job on a small default: render, policy rates, collect, train, evaluate, benchmark.
     Quickstart {
         #[arg(long, default_value = "out/quickstart")]
@@ -230,6 +235,44 @@ pub enum Cmd {
         learner_gpu: bool,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+}
+
+#[derive(Subcommand)]
+pub enum DrqCmd {
+    /// Train DrQ-v2 online: --envs envs step in parallel with the actor, one SGD step per
+    /// iteration; logs every drqv2.log_every iterations, checkpoints, exact --resume.
+    Train {
+        #[command(flatten)]
+        sim: SimFlags,
+        /// Envs stepped in parallel (overrides drqv2.envs): each iteration steps every env once.
+        #[arg(long)]
+        envs: Option<u32>,
+        /// Override drqv2.iterations.
+        #[arg(long)]
+        iterations: Option<u64>,
+        /// Override drqv2.sgd_per_iteration.
+        #[arg(long)]
+        sgd_per_iteration: Option<u32>,
+        /// Override drqv2.eval_every (0: off).
+        #[arg(long)]
+        eval_every: Option<u64>,
+        /// Override drqv2.eval_episodes.
+        #[arg(long)]
+        eval_episodes: Option<u32>,
+        /// Override drqv2.checkpoint_every.
+        #[arg(long)]
+        checkpoint_every: Option<u64>,
+        /// Override drqv2.replay_capacity (transitions).
+        #[arg(long)]
+        replay_capacity: Option<u64>,
+        /// Run directory (logs, checkpoints, curve, summary).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        resume: bool,
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -680,6 +723,58 @@ pub fn run(cli: Cli) -> Result<()> {
                 progress: !g.json,
             };
             let v = train(file, &opts, ctx)?;
+            emit(g, &v);
+            Ok(())
+        }
+        Cmd::Drqv2 {
+            what:
+                DrqCmd::Train {
+                    sim,
+                    envs,
+                    iterations,
+                    sgd_per_iteration,
+                    eval_every,
+                    eval_episodes,
+                    checkpoint_every,
+                    replay_capacity,
+                    out,
+                    resume,
+                    force,
+                },
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let mut d = cfg.drqv2.clone();
+            d.seed = sim.seed;
+            if let Some(v) = envs {
+                d.envs = v;
+            }
+            if let Some(v) = iterations {
+                d.iterations = v;
+            }
+            if let Some(v) = sgd_per_iteration {
+                d.sgd_per_iteration = v;
+            }
+            if let Some(v) = eval_every {
+                d.eval_every = v;
+            }
+            if let Some(v) = eval_episodes {
+                d.eval_episodes = v;
+            }
+            if let Some(v) = checkpoint_every {
+                d.checkpoint_every = v;
+            }
+            if let Some(v) = replay_capacity {
+                d.replay_capacity = v;
+            }
+            d.validate()?;
+            let ctx = context(g)?;
+            let opts = crate::learner::drqv2::OnlineOpts {
+                out,
+                resume,
+                force,
+                progress: !g.json,
+            };
+            let v = crate::learner::drqv2::train_online(d, cfg.sim, &opts, ctx)?;
             emit(g, &v);
             Ok(())
         }

@@ -3,7 +3,8 @@
 //! - `[sim]` ([`SimConfig`]): the simulator, for every command that simulates or renders;
 //! - `[policy]` ([`PolicyConfig`]): the behaviour policies' constants;
 //! - `[train]`, `[qnet]`, `[cem]`, `[pso]` ([`TrainFile`]): the learner, for `train`,
-//!   `bench act`, `bench train`, the quickstart and experiment variants.
+//!   `bench act`, `bench train`, the quickstart and experiment variants;
+//! - `[drqv2]` ([`DrqV2Config`]): the DrQ-v2 baseline, for `drqv2 train`.
 //!
 //! Every table and key has a documented default, unknown keys are rejected with the line
 //! quoted, and [`Config::validate`] names the key and allowed range of a bad value. A run's
@@ -12,6 +13,7 @@
 
 use crate::config::{SimConfig, toml_message};
 use crate::error::{Error, Result};
+use crate::learner::drqv2::DrqV2Config;
 use crate::learner::maximizer::{CemConfig, PsoConfig};
 use crate::learner::qnet::QNetConfig;
 use crate::learner::qtopt::{TrainConfig, TrainFile};
@@ -29,6 +31,7 @@ pub struct Config {
     pub qnet: QNetConfig,
     pub cem: CemConfig,
     pub pso: PsoConfig,
+    pub drqv2: DrqV2Config,
 }
 
 impl Config {
@@ -52,6 +55,7 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         self.sim.validate()?;
         self.policy.validate()?;
+        self.drqv2.validate()?;
         self.learner().validate()
     }
 

@@ -1,21 +1,47 @@
 //! DrQ-v2 (Yarats et al. 2021), the paper's online baseline and the source of its "replay"
 //! datasets (issue 11). One algorithm, one file, like `qtopt.rs`.
 //!
-//! **Status: building blocks.** This file holds the documented config, the networks
-//! (encoder, actor, twin critic, DrQ-v2's shapes) and the parts of the update that have known
-//! answers: random-shift augmentation on the device, n-step returns over a trajectory, and
-//! the clipped double-Q target. The update step, the replay buffer, the online loop and
-//! `grasplab drqv2 train` are not written yet (issue 11 stays open).
+//! - [`DrqV2Config`]: the hyperparameters (`[drqv2]` table), documented with their defaults.
+//! - Networks: DrQ-v2's encoder (4 conv layers, 32 channels, the first with stride 2), a
+//!   tanh-Gaussian actor with a scheduled std, a twin critic; the encoder learns only from the
+//!   critic loss, the actor sees detached features.
+//! - [`DrqV2::update`]: one SGD step (random shift on the device, n-step clipped double-Q
+//!   target with the target policy's clipped noise, critic then actor, Polyak target).
+//! - [`Replay`]: the replay buffer in host memory (whole trajectories, packed as the dataset
+//!   format packs them), n-step minibatches keyed by (seed, iteration).
+//! - [`train_online`]: `grasplab drqv2 train`: N simulator envs step in parallel with the
+//!   actor's actions, one SGD step per iteration; logs, curve, checkpoints, exact `--resume`.
 //!
-//! Shapes: observations [B, C, H, W] (the simulator's tensor, RGB or RGB-D), actions [B, 4].
+//! **An iteration** is one SGD step (as in the paper), and in online training each iteration
+//! also steps every one of the N envs once: N env steps per iteration (the paper: N = 1).
+//!
+//! Shapes: observations [B, 4, H, W] (the simulator's tensor; the encoder reads RGB or
+//! RGB-D from it), actions [B, 4].
 
+use super::qnet::Channels;
+use super::qtopt::polyak;
+use super::run::{
+    EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, device_name, keep_eval, truncate_log,
+};
+use crate::config::{ObjectSet, SimConfig};
 use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::interop::{actions_into_sim, obs_tensor};
+use crate::io::{ensure_dir, write_atomic};
+use crate::sim::pack::{Packer, pack_cpu};
+use crate::sim::rollout::{ActionSource, rollout};
+use crate::sim::{AnySim, EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup, wilson95};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+use burn::tensor::Transaction;
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// `[drqv2]` table: DrQ-v2's hyperparameters (defaults from the paper's reference code,
 /// `drqv2/cfgs/config.yaml`, unless stated).
@@ -50,6 +76,32 @@ pub struct DrqV2Config {
     pub feature_dim: usize,
     /// Width of the actor's and each critic's two hidden layers. Default 1024.
     pub hidden: usize,
+    /// Image channels the encoder reads: "rgb" or "rgbd". Default "rgb" (as QT-Opt's default).
+    pub channels: Channels,
+    /// Iterations (SGD steps) of a run, 1..=10^9. Default 150,000 (the paper's Figure 5).
+    pub iterations: u64,
+    /// SGD steps per iteration, 1..=64. Default 1 online; the paper's offline runs use 5.
+    pub sgd_per_iteration: u32,
+    /// Simulator envs stepped in parallel online, 1..=65536. Default 16: each iteration
+    /// steps all of them once (16 env steps per SGD step; the paper's N = 1).
+    pub envs: u32,
+    /// Replay capacity in transitions, 1,000..=10^8. Default 100,000 (about 2.1 GB at
+    /// 64 x 64: 20,500 bytes per transition, RGB u8 + depth u16, plus each trajectory's final
+    /// frame). Oldest trajectories are dropped first. A capacity beyond the machine's
+    /// available memory is refused before the run starts.
+    pub replay_capacity: u64,
+    /// Log the paper's Figure 5 quantities every this many iterations, 1..=10^6. Default 200.
+    pub log_every: u64,
+    /// Evaluate the greedy actor (its mean) every this many iterations on `eval_episodes`
+    /// fixed scenes of train and test objects, 0 (off) or 1..=10^6. Default 1,000.
+    pub eval_every: u64,
+    /// Episodes per evaluation, 1..=100,000. Default 100.
+    pub eval_episodes: u32,
+    /// Checkpoint (networks, optimisers, replay buffer, simulator state) every this many
+    /// iterations, 1..=10^9. Default 5,000.
+    pub checkpoint_every: u64,
+    /// Root seed of initialisation, minibatches, augmentation, exploration and scenes.
+    pub seed: u64,
 }
 
 impl Default for DrqV2Config {
@@ -69,6 +121,16 @@ impl Default for DrqV2Config {
             warmup_steps: 200,
             feature_dim: 50,
             hidden: 1024,
+            channels: Channels::Rgb,
+            iterations: 150_000,
+            sgd_per_iteration: 1,
+            envs: 16,
+            replay_capacity: 100_000,
+            log_every: 200,
+            eval_every: 1000,
+            eval_episodes: 100,
+            checkpoint_every: 5000,
+            seed: 0,
         }
     }
 }
@@ -128,6 +190,34 @@ impl DrqV2Config {
             (1..=8192).contains(&self.hidden),
             self.hidden,
             "1..=8192",
+        )?;
+        let r = |k: &str, v: u64, lo: u64, hi: u64| {
+            Error::check(k, (lo..=hi).contains(&v), v, &format!("{lo}..={hi}"))
+        };
+        r("drqv2.iterations", self.iterations, 1, 1_000_000_000)?;
+        r(
+            "drqv2.sgd_per_iteration",
+            self.sgd_per_iteration as u64,
+            1,
+            64,
+        )?;
+        r("drqv2.envs", self.envs as u64, 1, 65536)?;
+        r(
+            "drqv2.replay_capacity",
+            self.replay_capacity,
+            1000,
+            100_000_000,
+        )?;
+        r("drqv2.log_every", self.log_every, 1, 1_000_000)?;
+        if self.eval_every != 0 {
+            r("drqv2.eval_every", self.eval_every, 1, 1_000_000)?;
+        }
+        r("drqv2.eval_episodes", self.eval_episodes as u64, 1, 100_000)?;
+        r(
+            "drqv2.checkpoint_every",
+            self.checkpoint_every,
+            1,
+            1_000_000_000,
         )?;
         for (k, v) in [
             ("drqv2.std_init", self.std_init),
@@ -333,4 +423,1242 @@ impl Critic {
         };
         (q(&self.q1), q(&self.q2))
     }
+}
+
+impl Encoder {
+    /// Image channels the first conv reads (3 RGB, 4 RGB-D).
+    pub fn in_channels(&self) -> usize {
+        self.convs[0].weight.val().dims()[1]
+    }
+}
+
+// ------------------------------------------------------------ the agent
+
+/// The encoder and the twin critic: one optimiser, trained by the critic loss only (DrQ-v2).
+#[derive(Module, Debug)]
+pub struct EncCritic {
+    pub encoder: Encoder,
+    pub critic: Critic,
+}
+
+/// One minibatch of n-step transitions, on the device.
+pub struct DrqBatch {
+    /// s_t [B, 4, H, W] in [0, 1].
+    pub obs: Tensor<4>,
+    /// a_t [B, 4].
+    pub action: Tensor<2>,
+    /// sum_{k<m} gamma^k r_{t+k} [B].
+    pub ret: Tensor<1>,
+    /// gamma^m [B].
+    pub disc: Tensor<1>,
+    /// 1 where the episode ends inside the window (no bootstrap) [B].
+    pub terminal: Tensor<1>,
+    /// s_{t+m} [B, 4, H, W].
+    pub next_obs: Tensor<4>,
+}
+
+/// What one update reports.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct UpdateStats {
+    pub critic_loss: f32,
+    pub actor_loss: f32,
+    /// Mean Q1(s, a_data).
+    pub q: f32,
+    /// Mean critic target.
+    pub target: f32,
+    /// The exploration std of this iteration.
+    pub std: f32,
+}
+
+pub struct DrqV2 {
+    pub cfg: DrqV2Config,
+    pub resolution: usize,
+    /// Encoder + critic, on `dev.autodiff()`.
+    pub enc_critic: EncCritic,
+    /// Actor, on `dev.autodiff()`.
+    pub actor: Actor,
+    /// Polyak-averaged critic (plain device).
+    pub critic_target: Critic,
+    pub opt_critic: ModuleOptimizer,
+    pub opt_actor: ModuleOptimizer,
+    /// Plain device: inputs, acting, the target.
+    pub dev: Device,
+    /// SGD steps taken.
+    pub updates: u64,
+}
+
+/// Standard normal draws from the counter-based stream of (seed, iteration, tag).
+fn normals(seed: u64, it: u64, tag: u32, n: usize) -> Vec<f32> {
+    let key = crate::rng::stream_key(seed ^ it.rotate_left(23), tag, 0xd7e2);
+    (0..n as u32)
+        .map(|i| crate::rng::draw_normal(key, 2 * i))
+        .collect()
+}
+
+/// Per-sample random-shift offsets in 0..=2 pad from the stream of (seed, iteration, tag).
+fn shifts(seed: u64, it: u64, tag: u32, b: usize, pad: usize) -> Vec<(usize, usize)> {
+    let key = crate::rng::stream_key(seed ^ it.rotate_left(29), tag, 0x5a1f);
+    let m = (2 * pad + 1) as u32;
+    (0..b as u32)
+        .map(|i| {
+            (
+                (crate::rng::draw_u32(key, 2 * i) % m) as usize,
+                (crate::rng::draw_u32(key, 2 * i + 1) % m) as usize,
+            )
+        })
+        .collect()
+}
+
+/// The actor's noisy action: clamp(mu + clip(std eps, -clip, clip), -1, 1) with a
+/// straight-through clamp (DrQ-v2's TruncatedNormal.sample), `mu` [B, 4], `eps` [B, 4].
+fn noisy(mu: Tensor<2>, eps: Tensor<2>, std: f32, clip: Option<f32>) -> Tensor<2> {
+    let mut e = eps.mul_scalar(std);
+    if let Some(c) = clip {
+        e = e.clamp(-c, c);
+    }
+    let x = mu + e;
+    let c = x.clone().clamp(-1.0, 1.0);
+    x.clone() - x.detach() + c.detach()
+}
+
+impl DrqV2 {
+    /// A fresh agent for images of side `resolution` on `dev` (networks train on its
+    /// autodiff device).
+    pub fn new(cfg: DrqV2Config, resolution: usize, dev: &Device) -> Result<Self> {
+        cfg.validate()?;
+        if resolution < 17 {
+            return Err(Error::invalid(
+                "sim.resolution",
+                resolution,
+                "17..=256 for DrQ-v2",
+            ));
+        }
+        dev.seed(cfg.seed);
+        let ad = dev.clone().autodiff();
+        let in_ch = match cfg.channels {
+            Channels::Rgb => 3,
+            Channels::Rgbd => 4,
+        };
+        let side = encoder_side(resolution);
+        let repr = cfg.conv_channels * side * side;
+        let enc_critic = EncCritic {
+            encoder: cfg.encoder(in_ch, &ad),
+            critic: cfg.critic(repr, &ad),
+        };
+        let actor = cfg.actor(repr, &ad);
+        let critic_target = enc_critic.critic.valid();
+        Ok(DrqV2 {
+            opt_critic: AdamConfig::new().init(),
+            opt_actor: AdamConfig::new().init(),
+            cfg,
+            resolution,
+            enc_critic,
+            actor,
+            critic_target,
+            dev: dev.clone(),
+            updates: 0,
+        })
+    }
+
+    fn input(&self, obs: Tensor<4>) -> Tensor<4> {
+        let c = self.enc_critic.encoder.in_channels();
+        if c == 4 { obs } else { obs.narrow(1, 0, c) }
+    }
+
+    /// Actions for observations `obs` [N, 4, H, W] (plain device): the actor's mean plus
+    /// `std` Gaussian noise (unclipped, as DrQ-v2 acts), clamped to [-1, 1]; `std` 0 gives
+    /// the greedy mean. Noise from the stream of (seed, `key`). -> [N, 4].
+    pub fn act(&self, obs: Tensor<4>, std: f32, key: u64) -> Tensor<2> {
+        let [n, _, _, _] = obs.dims();
+        let enc = self.enc_critic.encoder.valid();
+        let h = enc.forward(self.input(obs)); // [N, repr]
+        let mu = self.actor.valid().mean(h); // [N, 4]
+        if std == 0.0 {
+            return mu;
+        }
+        let eps = Tensor::<2>::from_data(
+            TensorData::new(normals(self.cfg.seed, key, 7, n * 4), [n, 4]),
+            &self.dev,
+        );
+        (mu + eps.mul_scalar(std)).clamp(-1.0, 1.0)
+    }
+
+    /// One SGD step of critic (with the encoder) and actor on `b`, then the Polyak update of
+    /// the target critic. `it` keys the augmentation and the noise, `std` is the schedule's.
+    pub fn update(&mut self, b: &DrqBatch, it: u64) -> UpdateStats {
+        let cfg = self.cfg.clone();
+        let seed = cfg.seed;
+        let [bs, _, _, _] = b.obs.dims();
+        // augmentation: independent shifts of s and s'
+        let obs = random_shift(
+            self.input(b.obs.clone()),
+            &shifts(seed, it, 1, bs, cfg.shift_pad),
+            cfg.shift_pad,
+        ); // [B, C, H, W]
+        let next_obs = random_shift(
+            self.input(b.next_obs.clone()),
+            &shifts(seed, it, 2, bs, cfg.shift_pad),
+            cfg.shift_pad,
+        );
+        let std = cfg.std_at(it);
+        // 1. target: y = ret + (1 - terminal) disc min(Q1', Q2')(s', a'), a' the noisy
+        //    target action (clipped noise), features of s' without gradient
+        let enc_plain = self.enc_critic.encoder.valid();
+        let h_next = enc_plain.forward(next_obs); // [B, repr]
+        let mu_next = self.actor.valid().mean(h_next.clone()); // [B, 4]
+        let eps = Tensor::<2>::from_data(
+            TensorData::new(normals(seed, it, 3, bs * 4), [bs, 4]),
+            &self.dev,
+        );
+        let a_next = noisy(mu_next, eps, std, Some(cfg.std_clip)); // [B, 4]
+        let (t1, t2) = self.critic_target.forward(h_next, a_next);
+        let y = clipped_target(b.ret.clone(), b.disc.clone(), b.terminal.clone(), t1, t2).detach(); // [B]
+        // 2. critic (and encoder): MSE of both heads
+        let h = self.enc_critic.encoder.forward(obs); // [B, repr], autodiff
+        let (q1, q2) = self.enc_critic.critic.forward(h.clone(), b.action.clone());
+        let d1 = q1.clone() - y.clone();
+        let d2 = q2 - y.clone();
+        let critic_loss = (d1.clone() * d1).mean() + (d2.clone() * d2).mean(); // [1]
+        let grads = GradientsParams::from_grads(critic_loss.backward(), &self.enc_critic);
+        let ec = self.enc_critic.clone();
+        self.enc_critic = self.opt_critic.step(cfg.lr, ec, grads);
+        // 3. actor on detached features, through the updated critic
+        let h = h.detach();
+        let mu = self.actor.mean(h.clone()); // [B, 4]
+        let eps = Tensor::<2>::from_data(
+            TensorData::new(normals(seed, it, 4, bs * 4), [bs, 4]),
+            &self.dev,
+        );
+        let a = noisy(mu, eps, std, Some(cfg.std_clip));
+        let (p1, p2) = self.enc_critic.critic.forward(h, a);
+        let actor_loss = p1.min_pair(p2).mean().neg(); // [1]
+        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
+        let ac = self.actor.clone();
+        self.actor = self.opt_actor.step(cfg.lr, ac, grads);
+        // 4. Polyak target
+        let tgt = self.critic_target.clone();
+        self.critic_target = polyak(tgt, &self.enc_critic.critic.valid(), cfg.tau);
+        self.updates += 1;
+        let plain = |t: Tensor<1>| t.detach().without_autodiff();
+        let vals: Vec<f32> = Transaction::default()
+            .register(plain(critic_loss))
+            .register(plain(actor_loss))
+            .register(plain(q1.mean()))
+            .register(plain(y.mean()))
+            .execute()
+            .into_iter()
+            .map(|d| {
+                d.try_into_vec::<f32>()
+                    .ok()
+                    .and_then(|v| v.first().copied())
+                    .unwrap_or(f32::NAN)
+            })
+            .collect();
+        UpdateStats {
+            critic_loss: vals[0],
+            actor_loss: vals[1],
+            q: vals[2],
+            target: vals[3],
+            std,
+        }
+    }
+
+    /// Save networks and optimiser states into `dir` (files `enc_critic`, `actor`,
+    /// `critic_target`, `adam_critic`, `adam_actor`).
+    pub fn save_nets(&self, dir: &Path) -> Result<()> {
+        crate::io::ensure_dir(dir)?;
+        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            action: "save",
+            what,
+            message: e.to_string(),
+        };
+        self.enc_critic
+            .valid()
+            .save_file(dir.join("enc_critic"))
+            .map_err(|e| rec(e, "encoder and critic"))?;
+        self.actor
+            .valid()
+            .save_file(dir.join("actor"))
+            .map_err(|e| rec(e, "actor"))?;
+        self.critic_target
+            .clone()
+            .save_file(dir.join("critic_target"))
+            .map_err(|e| rec(e, "target critic"))?;
+        self.opt_critic
+            .to_record()
+            .save(dir.join("adam_critic"))
+            .map_err(|e| rec(e, "critic Adam state"))?;
+        self.opt_actor
+            .to_record()
+            .save(dir.join("adam_actor"))
+            .map_err(|e| rec(e, "actor Adam state"))
+    }
+
+    /// Load what [`DrqV2::save_nets`] wrote into an agent built from the same config.
+    pub fn load_nets(&mut self, dir: &Path) -> Result<()> {
+        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            action: "load",
+            what,
+            message: e.to_string(),
+        };
+        self.enc_critic = self
+            .enc_critic
+            .clone()
+            .try_load_file(dir.join("enc_critic"))
+            .map_err(|e| rec(e, "encoder and critic"))?;
+        self.actor = self
+            .actor
+            .clone()
+            .try_load_file(dir.join("actor"))
+            .map_err(|e| rec(e, "actor"))?;
+        self.critic_target = self
+            .critic_target
+            .clone()
+            .try_load_file(dir.join("critic_target"))
+            .map_err(|e| rec(e, "target critic"))?;
+        let r = OptimizerRecord::load(dir.join("adam_critic"))
+            .map_err(|e| rec(e, "critic Adam state"))?;
+        self.opt_critic =
+            std::mem::replace(&mut self.opt_critic, AdamConfig::new().init()).load_record(r);
+        let r = OptimizerRecord::load(dir.join("adam_actor"))
+            .map_err(|e| rec(e, "actor Adam state"))?;
+        self.opt_actor =
+            std::mem::replace(&mut self.opt_actor, AdamConfig::new().init()).load_record(r);
+        Ok(())
+    }
+}
+
+// ------------------------------------------------------------ the replay buffer
+
+/// One trajectory in the replay buffer, packed as the dataset format packs it.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Trajectory {
+    /// Global env id and episode of the simulator's stream.
+    pub env: u32,
+    pub episode: u32,
+    /// RGB frames [F, 3, H, W] u8: s_0 .. s_{T-1}, then (once finished) the final s_T.
+    pub rgb: Vec<u8>,
+    /// Depth frames [F, H, W] u16.
+    pub depth: Vec<u16>,
+    /// a_t [T].
+    pub actions: Vec<[f32; 4]>,
+    /// r_t [T].
+    pub rewards: Vec<f32>,
+    pub success: bool,
+}
+
+impl Trajectory {
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+    fn frames(&self, hw: usize) -> usize {
+        self.depth.len() / hw.max(1)
+    }
+}
+
+/// Bytes the buffer holds per transition at image side `res` (RGB u8 + depth u16 + action
+/// + reward), without the final frame each trajectory adds.
+pub fn bytes_per_transition(res: usize) -> u64 {
+    (res * res * (3 + 2) + 16 + 4) as u64
+}
+
+/// The replay buffer: whole finished trajectories in host memory, oldest dropped first
+/// once more than `capacity` transitions are held.
+#[derive(Clone, Debug, Default)]
+pub struct Replay {
+    pub capacity: u64,
+    pub resolution: usize,
+    pub trajs: std::collections::VecDeque<Trajectory>,
+    /// Transitions held.
+    pub transitions: u64,
+    /// Trajectories ever added (including dropped ones).
+    pub added: u64,
+    prefix: Vec<u64>,
+}
+
+impl Replay {
+    /// An empty buffer; refuses a capacity beyond the machine's available memory.
+    pub fn new(capacity: u64, resolution: usize) -> Result<Self> {
+        let need = capacity * bytes_per_transition(resolution);
+        if let Some(avail) = available_memory() {
+            if need > avail {
+                return Err(Error::invalid(
+                    "drqv2.replay_capacity",
+                    capacity,
+                    &format!(
+                        "at most {} transitions here: {} bytes each at {resolution}x{resolution}, {} GB available",
+                        avail / bytes_per_transition(resolution),
+                        bytes_per_transition(resolution),
+                        avail / 1_000_000_000
+                    ),
+                ));
+            }
+        }
+        Ok(Replay {
+            capacity,
+            resolution,
+            ..Default::default()
+        })
+    }
+
+    pub fn push(&mut self, t: Trajectory) {
+        self.transitions += t.len() as u64;
+        self.added += 1;
+        self.trajs.push_back(t);
+        while self.transitions > self.capacity && self.trajs.len() > 1 {
+            let old = self.trajs.pop_front().expect("non-empty");
+            self.transitions -= old.len() as u64;
+        }
+        self.prefix.clear();
+    }
+
+    /// `b` n-step transitions drawn uniformly from the stream of (seed, iteration), as f32
+    /// host arrays, on `dev`.
+    pub fn sample(
+        &mut self,
+        b: usize,
+        n: usize,
+        gamma: f32,
+        seed: u64,
+        it: u64,
+        dev: &Device,
+    ) -> DrqBatch {
+        if self.prefix.len() != self.trajs.len() {
+            self.prefix.clear();
+            let mut acc = 0u64;
+            for t in &self.trajs {
+                acc += t.len() as u64;
+                self.prefix.push(acc);
+            }
+        }
+        let r = self.resolution;
+        let hw = r * r;
+        let key = crate::rng::stream_key(seed ^ it.rotate_left(31), 5, 0x7e91);
+        let mut obs = Vec::with_capacity(b * 4 * hw);
+        let mut next = Vec::with_capacity(b * 4 * hw);
+        let (mut act, mut ret, mut disc, mut term) = (
+            Vec::with_capacity(b * 4),
+            Vec::with_capacity(b),
+            Vec::with_capacity(b),
+            Vec::with_capacity(b),
+        );
+        let total = self.transitions.max(1);
+        for i in 0..b as u32 {
+            let k = ((crate::rng::draw_u32(key, 2 * i) as u64) << 32
+                | crate::rng::draw_u32(key, 2 * i + 1) as u64)
+                % total;
+            let j = self.prefix.partition_point(|&p| p <= k);
+            let start = if j == 0 { 0 } else { self.prefix[j - 1] };
+            let tr = &self.trajs[j];
+            let t = (k - start) as usize;
+            let (g, d, end) = nstep_return(&tr.rewards, t, n, gamma, true);
+            let m = n.min(tr.len() - t);
+            unpack_frame(tr, t, hw, &mut obs);
+            unpack_frame(tr, (t + m).min(tr.frames(hw) - 1), hw, &mut next);
+            act.extend_from_slice(&tr.actions[t]);
+            ret.push(g);
+            disc.push(d);
+            term.push(end as u8 as f32);
+        }
+        let t4 = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [b, 4, r, r]), dev);
+        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), dev);
+        DrqBatch {
+            obs: t4(obs),
+            action: Tensor::<2>::from_data(TensorData::new(act, [b, 4]), dev),
+            ret: t1(ret),
+            disc: t1(disc),
+            terminal: t1(term),
+            next_obs: t4(next),
+        }
+    }
+}
+
+/// Append frame `f` of `tr` as f32 [4, H, W] (RGB / 255, depth / 65535) to `out`.
+fn unpack_frame(tr: &Trajectory, f: usize, hw: usize, out: &mut Vec<f32>) {
+    out.extend(
+        tr.rgb[f * 3 * hw..(f + 1) * 3 * hw]
+            .iter()
+            .map(|&v| v as f32 / 255.0),
+    );
+    out.extend(
+        tr.depth[f * hw..(f + 1) * hw]
+            .iter()
+            .map(|&v| v as f32 / 65535.0),
+    );
+}
+
+/// MemAvailable of /proc/meminfo in bytes, where there is one.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+// ------------------------------------------------------------ binary snapshots
+
+/// Little-endian writer/reader of the replay snapshot (`replay.bin`) of a checkpoint.
+mod snap {
+    use super::Trajectory;
+    pub const MAGIC: &[u8; 8] = b"GLRPLY01";
+
+    pub fn put_traj(out: &mut Vec<u8>, t: &Trajectory) {
+        for v in [
+            t.env,
+            t.episode,
+            t.actions.len() as u32,
+            t.depth.len() as u32,
+            t.success as u32,
+        ] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        for a in &t.actions {
+            out.extend_from_slice(bytemuck::cast_slice(a));
+        }
+        out.extend_from_slice(bytemuck::cast_slice(&t.rewards));
+        out.extend_from_slice(&t.rgb);
+        out.extend_from_slice(bytemuck::cast_slice(&t.depth));
+    }
+
+    pub struct Rd<'a>(pub &'a [u8]);
+    impl Rd<'_> {
+        pub fn take(&mut self, n: usize) -> Option<&[u8]> {
+            if self.0.len() < n {
+                return None;
+            }
+            let (a, b) = self.0.split_at(n);
+            self.0 = b;
+            Some(a)
+        }
+        pub fn u32(&mut self) -> Option<u32> {
+            Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
+        }
+        pub fn u64(&mut self) -> Option<u64> {
+            Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
+        }
+        pub fn traj(&mut self, hw: usize) -> Option<Trajectory> {
+            let env = self.u32()?;
+            let episode = self.u32()?;
+            let len = self.u32()? as usize;
+            let dlen = self.u32()? as usize;
+            let success = self.u32()? != 0;
+            let actions: Vec<[f32; 4]> = bytemuck::pod_collect_to_vec(self.take(16 * len)?);
+            let rewards: Vec<f32> = bytemuck::pod_collect_to_vec(self.take(4 * len)?);
+            let rgb = self.take(3 * dlen)?.to_vec();
+            let depth: Vec<u16> = bytemuck::pod_collect_to_vec(self.take(2 * dlen)?);
+            if hw > 0 && dlen % hw != 0 {
+                return None;
+            }
+            Some(Trajectory {
+                env,
+                episode,
+                rgb,
+                depth,
+                actions,
+                rewards,
+                success,
+            })
+        }
+    }
+}
+
+// ------------------------------------------------------------ the greedy actor as a policy
+
+/// The actor's mean action as a rollout [`ActionSource`] (evaluation, and collection of the
+/// paper's "expert" datasets). On the GPU path the observation, the actor and the action
+/// write stay on the device.
+pub struct ActorPolicy<'a> {
+    pub agent: &'a DrqV2,
+    /// Exploration std (0: the greedy mean).
+    pub std: f32,
+    /// Keys the noise (with the timestep).
+    pub key: u64,
+    pub checkpoint: Option<&'a Path>,
+}
+
+/// The simulator's observation tensor [N, 4, H, W] on `dev` (device-resident on the GPU path).
+fn sim_obs(sim: &AnySim, dev: &Device) -> Result<Tensor<4>> {
+    let p = sim.params();
+    let (n, res) = (p.num_envs as usize, p.resolution as usize);
+    match sim {
+        AnySim::Gpu(g) => obs_tensor(g, dev),
+        AnySim::Cpu(c) => Ok(Tensor::<4>::from_data(
+            TensorData::new(c.obs.clone(), [n, 4, res, res]),
+            dev,
+        )),
+    }
+}
+
+/// Step `sim` with `a` [N, 4]: on the device on the GPU path. With `keep`, the actions in
+/// host memory.
+fn step_with(
+    sim: &mut AnySim,
+    a: Tensor<2>,
+    dev: &Device,
+    keep: bool,
+) -> Result<Option<Vec<[f32; 4]>>> {
+    let host = |a: Tensor<2>| -> Result<Vec<[f32; 4]>> {
+        let v: Vec<f32> = a
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Other(format!("{e:?}")))?;
+        Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())
+    };
+    match sim {
+        AnySim::Gpu(g) => {
+            actions_into_sim(g, &a, dev)?;
+            g.step_device();
+            if keep {
+                g.read_actions().map(Some)
+            } else {
+                Ok(None)
+            }
+        }
+        AnySim::Cpu(c) => {
+            let v = host(a)?;
+            c.step(&v);
+            Ok(keep.then_some(v))
+        }
+    }
+}
+
+impl ActionSource for ActorPolicy<'_> {
+    fn policy_name(&self) -> String {
+        "drqv2".into()
+    }
+    fn origin(&self) -> Option<String> {
+        self.checkpoint.map(|p| p.display().to_string())
+    }
+    fn step(&self, sim: &mut AnySim, t: u32, keep: bool) -> Result<Option<Vec<[f32; 4]>>> {
+        let dev = &self.agent.dev;
+        let obs = sim_obs(sim, dev)?;
+        let a = self.agent.act(obs, self.std, self.key ^ ((t as u64) << 48));
+        step_with(sim, a, dev, keep)
+    }
+}
+
+// ------------------------------------------------------------ online training
+
+/// `grasplab drqv2 train` (online) options besides the config.
+pub struct OnlineOpts {
+    pub out: PathBuf,
+    pub resume: bool,
+    pub force: bool,
+    pub progress: bool,
+}
+
+/// One line of `train_log.csv`: the paper's Figure 5 quantities at a log point.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct LogRow {
+    pub iteration: u64,
+    pub env_steps: u64,
+    pub episodes: u64,
+    /// Mean episode reward over the last 100 finished episodes (the reward is the sparse
+    /// grasp outcome, so this equals their success rate; both are logged as the paper does).
+    pub episode_reward: f64,
+    pub gsr_last100: f64,
+    pub mean_length_last100: f64,
+    pub critic_loss: f32,
+    pub actor_loss: f32,
+    pub q: f32,
+    pub std: f32,
+    pub replay_transitions: u64,
+}
+
+const LOG_HEADER: &str = "iteration,env_steps,episodes,episode_reward,gsr_last100,mean_length_last100,critic_loss,actor_loss,q,std,replay_transitions";
+
+impl LogRow {
+    fn csv(&self) -> String {
+        format!(
+            "{},{},{},{},{},{},{},{},{},{},{}",
+            self.iteration,
+            self.env_steps,
+            self.episodes,
+            self.episode_reward,
+            self.gsr_last100,
+            self.mean_length_last100,
+            self.critic_loss,
+            self.actor_loss,
+            self.q,
+            self.std,
+            self.replay_transitions
+        )
+    }
+    fn parse(line: &str) -> Option<LogRow> {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != LOG_HEADER.split(',').count() {
+            return None;
+        }
+        Some(LogRow {
+            iteration: f[0].parse().ok()?,
+            env_steps: f[1].parse().ok()?,
+            episodes: f[2].parse().ok()?,
+            episode_reward: f[3].parse().ok()?,
+            gsr_last100: f[4].parse().ok()?,
+            mean_length_last100: f[5].parse().ok()?,
+            critic_loss: f[6].parse().ok()?,
+            actor_loss: f[7].parse().ok()?,
+            q: f[8].parse().ok()?,
+            std: f[9].parse().ok()?,
+            replay_transitions: f[10].parse().ok()?,
+        })
+    }
+}
+
+/// A DrQ-v2 checkpoint's `state.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DrqState {
+    pub iteration: u64,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub episodes: u64,
+    /// Outcomes (success, length) of the last 100 finished episodes, oldest first.
+    pub recent: Vec<(bool, u32)>,
+    pub resolution: usize,
+    pub sim: SimConfig,
+    pub config: DrqV2Config,
+}
+
+/// What `drqv2 train` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct OnlineSummary {
+    pub out: PathBuf,
+    pub device: String,
+    pub iterations: u64,
+    pub envs: u32,
+    /// Env steps per iteration (= envs: every env steps once per iteration).
+    pub env_steps_per_iteration: u32,
+    pub env_steps: u64,
+    pub episodes: u64,
+    /// GSR of the last 100 training episodes at the end.
+    pub final_gsr_last100: f64,
+    /// The greedy actor's last evaluation (train objects), if any.
+    pub final_eval_gsr: Option<f64>,
+    /// Rates of this invocation (after a resume: of the resumed part).
+    pub env_steps_per_s: f64,
+    pub sgd_steps_per_s: f64,
+    pub replay_transitions: u64,
+    pub replay_bytes_per_transition: u64,
+}
+
+impl std::fmt::Display for OnlineSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "DrQ-v2 online: {} iterations x {} envs ({} env steps, {} episodes) on {}; GSR of the last 100 episodes {:.2}",
+            self.iterations,
+            self.envs,
+            self.env_steps,
+            self.episodes,
+            self.device,
+            self.final_gsr_last100
+        )?;
+        if let Some(g) = self.final_eval_gsr {
+            write!(f, ", greedy actor {g:.2}")?;
+        }
+        write!(
+            f,
+            "; {:.0} env steps/s, {:.1} SGD steps/s; replay {} transitions ({} bytes each); results in {}",
+            self.env_steps_per_s,
+            self.sgd_steps_per_s,
+            self.replay_transitions,
+            self.replay_bytes_per_transition,
+            self.out.display()
+        )
+    }
+}
+
+/// Save the whole online state into `dir`: networks and optimisers, `state.json`, the
+/// replay buffer and the envs' unfinished trajectories (`replay.bin`), and the simulator's
+/// states and objects (`scene.bin`).
+fn save_online(
+    dir: &Path,
+    agent: &DrqV2,
+    state: &DrqState,
+    replay: &Replay,
+    pending: &[Trajectory],
+    sim: &AnySim,
+) -> Result<()> {
+    agent.save_nets(dir)?;
+    let mut buf =
+        Vec::with_capacity((replay.transitions * bytes_per_transition(replay.resolution)) as usize);
+    buf.extend_from_slice(snap::MAGIC);
+    buf.extend_from_slice(&replay.added.to_le_bytes());
+    buf.extend_from_slice(&(replay.trajs.len() as u64).to_le_bytes());
+    buf.extend_from_slice(&(pending.len() as u64).to_le_bytes());
+    for t in replay.trajs.iter().chain(pending) {
+        snap::put_traj(&mut buf, t);
+    }
+    crate::io::write_atomic(&dir.join("replay.bin"), &buf)?;
+    let (states, objects) = sim.scene()?;
+    let mut sc = Vec::new();
+    sc.extend_from_slice(&(states.len() as u64).to_le_bytes());
+    sc.extend_from_slice(bytemuck::cast_slice(&states));
+    sc.extend_from_slice(bytemuck::cast_slice(&objects));
+    crate::io::write_atomic(&dir.join("scene.bin"), &sc)?;
+    crate::io::write_atomic(
+        &dir.join("state.json"),
+        serde_json::to_string_pretty(state)
+            .expect("json")
+            .as_bytes(),
+    )
+}
+
+fn corrupt(path: &Path) -> Error {
+    Error::Checkpoint {
+        path: path.to_path_buf(),
+        action: "load",
+        what: "replay snapshot",
+        message: "truncated or not a grasplab replay snapshot".into(),
+    }
+}
+
+/// Read `replay.bin`: (trajectories added, finished trajectories, unfinished ones).
+fn load_replay(dir: &Path, hw: usize) -> Result<(u64, Vec<Trajectory>, Vec<Trajectory>)> {
+    let p = dir.join("replay.bin");
+    let bytes = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+    let mut r = snap::Rd(&bytes);
+    if r.take(8) != Some(&snap::MAGIC[..]) {
+        return Err(corrupt(&p));
+    }
+    let added = r.u64().ok_or_else(|| corrupt(&p))?;
+    let nf = r.u64().ok_or_else(|| corrupt(&p))? as usize;
+    let np = r.u64().ok_or_else(|| corrupt(&p))? as usize;
+    let mut fin = Vec::with_capacity(nf);
+    for _ in 0..nf {
+        fin.push(r.traj(hw).ok_or_else(|| corrupt(&p))?);
+    }
+    let mut pend = Vec::with_capacity(np);
+    for _ in 0..np {
+        pend.push(r.traj(hw).ok_or_else(|| corrupt(&p))?);
+    }
+    Ok((added, fin, pend))
+}
+
+fn load_scene(dir: &Path, n: usize) -> Result<(Vec<EnvState>, Vec<Object>)> {
+    let p = dir.join("scene.bin");
+    let bytes = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+    let bad = || Error::Checkpoint {
+        path: p.clone(),
+        action: "load",
+        what: "simulator scene",
+        message: format!("not a scene of {n} envs"),
+    };
+    let mut r = snap::Rd(&bytes);
+    if r.u64().ok_or_else(bad)? as usize != n {
+        return Err(bad());
+    }
+    let s = std::mem::size_of::<EnvState>() * n;
+    let o = std::mem::size_of::<Object>() * n * OBJ_SLOTS;
+    let states = bytemuck::pod_collect_to_vec(r.take(s).ok_or_else(bad)?);
+    let objects = bytemuck::pod_collect_to_vec(r.take(o).ok_or_else(bad)?);
+    Ok((states, objects))
+}
+
+/// The simulator setup of online training: scene `sim`, auto-reset, the run's seed.
+fn online_setup(sim: &SimConfig, seed: u64) -> SimSetup {
+    let mut s = SimSetup::new(sim.clone(), PolicyKind::Random, seed);
+    s.auto_reset = true;
+    s.render = true;
+    s
+}
+
+/// Greedy evaluation of the actor on `episodes` fixed scenes (the same scenes as QT-Opt's
+/// evaluation: global ids from [`EVAL_ENV_BASE`]).
+pub fn eval_actor(
+    agent: &DrqV2,
+    sim: &SimConfig,
+    objects: ObjectSet,
+    episodes: u32,
+    seed: u64,
+    iteration: u64,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<EvalPoint> {
+    let t0 = std::time::Instant::now();
+    let mut s = sim.clone();
+    s.objects = objects;
+    let mut setup = SimSetup::new(s, PolicyKind::Random, seed);
+    setup.env_base = EVAL_ENV_BASE;
+    setup.auto_reset = false;
+    let mut sim = AnySim::new(&setup, episodes, ctx.clone())?;
+    let policy = ActorPolicy {
+        agent,
+        std: 0.0,
+        key: 0,
+        checkpoint: None,
+    };
+    let st = rollout(&mut sim, &policy, None)?;
+    Ok(EvalPoint {
+        iteration,
+        objects,
+        episodes: st.episodes,
+        successes: st.successes,
+        gsr: st.success_rate(),
+        ci95: wilson95(st.successes, st.episodes),
+        mean_length: st.mean_length(),
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Uniform actions in [-1, 1]^4 for the warm-up, from the stream of (seed, iteration).
+fn uniform(seed: u64, it: u64, n: usize) -> Vec<[f32; 4]> {
+    let key = crate::rng::stream_key(seed ^ it.rotate_left(37), 11, 0x3c5);
+    (0..n as u32)
+        .map(|i| {
+            let d = |k: u32| crate::rng::draw_range(key, 4 * i + k, -1.0, 1.0);
+            [d(0), d(1), d(2), d(3)]
+        })
+        .collect()
+}
+
+/// `grasplab drqv2 train` online: `cfg.envs` envs of `sim` step in parallel with the
+/// actor's noisy actions (uniform during the warm-up), every finished trajectory enters the
+/// replay buffer, and each iteration takes `sgd_per_iteration` SGD steps once the warm-up
+/// is over. Resumes exactly from the last checkpoint with `resume`.
+pub fn train_online(
+    cfg: DrqV2Config,
+    sim_cfg: SimConfig,
+    opts: &OnlineOpts,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<OnlineSummary> {
+    cfg.validate()?;
+    sim_cfg.validate()?;
+    let res = sim_cfg.resolution as usize;
+    let hw = res * res;
+    let n = cfg.envs as usize;
+    let rd = RunDir::new(&opts.out);
+    rd.recover_checkpoint()?;
+    let ckpt = rd.checkpoint();
+    let resuming = opts.resume && ckpt.join("state.json").exists();
+    if rd.config().exists() && !opts.resume && !opts.force {
+        return Err(Error::Occupied {
+            path: opts.out.clone(),
+            holds: "a run".into(),
+            hint: "use --resume to continue it or --force to start over",
+        });
+    }
+    let mut replay = Replay::new(cfg.replay_capacity, res)?;
+    let dev = burn_device(&ctx)?;
+    let mut agent = DrqV2::new(cfg.clone(), res, &dev)?;
+    let mut sim = AnySim::new(&online_setup(&sim_cfg, cfg.seed), cfg.envs, ctx.clone())?;
+    let mut state = DrqState {
+        iteration: 0,
+        updates: 0,
+        env_steps: 0,
+        episodes: 0,
+        recent: Vec::new(),
+        resolution: res,
+        sim: sim_cfg.clone(),
+        config: cfg.clone(),
+    };
+    let mut pending: Vec<Trajectory> = (0..n as u32)
+        .map(|i| Trajectory {
+            env: i,
+            episode: 0,
+            ..Default::default()
+        })
+        .collect();
+    if resuming {
+        let text = std::fs::read_to_string(ckpt.join("state.json"))
+            .map_err(|e| Error::io(&ckpt.join("state.json"), e))?;
+        let st: DrqState = serde_json::from_str(&text).map_err(|e| Error::Config {
+            path: ckpt.join("state.json"),
+            message: e.to_string(),
+        })?;
+        let mut same = st.config.clone();
+        same.iterations = cfg.iterations;
+        if same != cfg || st.sim != sim_cfg {
+            return Err(Error::Mismatch {
+                path: ckpt.clone(),
+                what: "the DrQ-v2 or simulator config",
+                found: format!("{:?} / {:?}", st.config, st.sim.scene),
+                expected: format!("{:?} / {:?}", cfg, sim_cfg.scene),
+                hint: "resume with the same config, or use --force to start over",
+            });
+        }
+        agent.load_nets(&ckpt)?;
+        agent.updates = st.updates;
+        let (added, fin, pend) = load_replay(&ckpt, hw)?;
+        for t in fin {
+            replay.push(t);
+        }
+        replay.added = added;
+        if pend.len() != n {
+            return Err(corrupt(&ckpt.join("replay.bin")));
+        }
+        pending = pend;
+        let (states, objects) = load_scene(&ckpt, n)?;
+        sim.set_scene(&states, &objects)?;
+        state = st;
+        state.config.iterations = cfg.iterations;
+    }
+    ensure_dir(&opts.out)?;
+    write_atomic(
+        &rd.config(),
+        toml::to_string_pretty(&DrqFile {
+            sim: sim_cfg.clone(),
+            drqv2: cfg.clone(),
+        })
+        .expect("toml")
+        .as_bytes(),
+    )?;
+    let csv_path = rd.train_log();
+    let eval_path = rd.eval_log();
+    if resuming {
+        truncate_log(&csv_path, state.iteration, |l, upto| {
+            l == LOG_HEADER || LogRow::parse(l).is_some_and(|r| r.iteration <= upto)
+        })?;
+        truncate_log(&eval_path, state.iteration, keep_eval)?;
+    } else {
+        write_atomic(&csv_path, format!("{LOG_HEADER}\n").as_bytes())?;
+        write_atomic(&eval_path, b"")?;
+    }
+    let open = |p: &Path| {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(p)
+            .map_err(|e| Error::io(p, e))
+    };
+    let mut csv = open(&csv_path)?;
+    let mut evl = open(&eval_path)?;
+    let pb = crate::io::progress_bar(cfg.iterations, "it", opts.progress);
+    pb.set_position(state.iteration);
+    let packer = match &sim {
+        AnySim::Gpu(g) => Some(Packer::new(&g.ctx.device)),
+        AnySim::Cpu(_) => None,
+    };
+    let pack = |sim: &AnySim, final_frames: bool| -> Result<(Vec<u8>, Vec<u16>)> {
+        match (sim, &packer) {
+            (AnySim::Gpu(g), Some(p)) => p.pack(g, final_frames),
+            (AnySim::Cpu(c), _) => Ok(pack_cpu(
+                if final_frames { &c.final_obs } else { &c.obs },
+                n,
+                hw,
+            )),
+            _ => Err(Error::Other("no packer for the GPU simulator".into())),
+        }
+    };
+    let do_eval = |agent: &DrqV2, it: u64, evl: &mut std::fs::File| -> Result<Option<f64>> {
+        let mut first = None;
+        for set in [ObjectSet::Train, ObjectSet::Test] {
+            let p = eval_actor(agent, &sim_cfg, set, cfg.eval_episodes, cfg.seed, it, &ctx)?;
+            writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
+                .map_err(|e| Error::io(&eval_path, e))?;
+            first.get_or_insert(p.gsr);
+        }
+        Ok(first)
+    };
+    let mut last_eval = None;
+    if state.iteration == 0 && cfg.eval_every > 0 {
+        last_eval = do_eval(&agent, 0, &mut evl)?;
+    }
+    let t_start = std::time::Instant::now();
+    let (start_it, start_steps) = (state.iteration, state.env_steps);
+    let mut last = UpdateStats::default();
+    while state.iteration < cfg.iterations {
+        let it = state.iteration;
+        // act: uniform during the warm-up, then the actor with the scheduled std
+        let (rgb, depth) = pack(&sim, false)?;
+        let actions = if it < cfg.warmup_steps {
+            let a = uniform(cfg.seed, it, n);
+            sim.step(&a);
+            a
+        } else {
+            let obs = sim_obs(&sim, &dev)?;
+            let a = agent.act(obs, cfg.std_at(it), it);
+            step_with(&mut sim, a, &dev, true)?.expect("kept")
+        };
+        let info = sim.info()?;
+        let any_done = info.iter().any(|i| i.done != 0);
+        let fin = if any_done {
+            Some(pack(&sim, true)?)
+        } else {
+            None
+        };
+        for i in 0..n {
+            let p = &mut pending[i];
+            p.rgb.extend_from_slice(&rgb[i * 3 * hw..(i + 1) * 3 * hw]);
+            p.depth.extend_from_slice(&depth[i * hw..(i + 1) * hw]);
+            p.actions.push(actions[i]);
+            p.rewards.push(info[i].reward);
+            if info[i].done != 0 {
+                let (frgb, fdep) = fin.as_ref().expect("packed");
+                p.rgb.extend_from_slice(&frgb[i * 3 * hw..(i + 1) * 3 * hw]);
+                p.depth.extend_from_slice(&fdep[i * hw..(i + 1) * hw]);
+                p.success = info[i].success != 0;
+                let next = Trajectory {
+                    env: p.env,
+                    episode: p.episode + 1,
+                    ..Default::default()
+                };
+                let done = std::mem::replace(p, next);
+                state.recent.push((done.success, done.len() as u32));
+                if state.recent.len() > 100 {
+                    state.recent.remove(0);
+                }
+                state.episodes += 1;
+                replay.push(done);
+            }
+        }
+        state.env_steps += n as u64;
+        // learn
+        if it >= cfg.warmup_steps && replay.transitions > 0 {
+            for k in 0..cfg.sgd_per_iteration as u64 {
+                let key = it * cfg.sgd_per_iteration as u64 + k;
+                let b = replay.sample(cfg.batch_size, cfg.nstep, cfg.gamma, cfg.seed, key, &dev);
+                last = agent.update(&b, it);
+                if !last.critic_loss.is_finite() {
+                    return Err(Error::Diverged {
+                        iteration: it + 1,
+                        loss: last.critic_loss,
+                        log: csv_path.clone(),
+                    });
+                }
+            }
+        }
+        state.iteration += 1;
+        state.updates = agent.updates;
+        let it = state.iteration;
+        if it % cfg.log_every == 0 || it == cfg.iterations {
+            let m = state.recent.len().max(1) as f64;
+            let gsr = state.recent.iter().filter(|r| r.0).count() as f64 / m;
+            let len = state.recent.iter().map(|r| r.1 as f64).sum::<f64>() / m + 0.0;
+            let row = LogRow {
+                iteration: it,
+                env_steps: state.env_steps,
+                episodes: state.episodes,
+                episode_reward: gsr,
+                gsr_last100: gsr,
+                mean_length_last100: len,
+                critic_loss: last.critic_loss,
+                actor_loss: last.actor_loss,
+                q: last.q,
+                std: cfg.std_at(it),
+                replay_transitions: replay.transitions,
+            };
+            writeln!(csv, "{}", row.csv()).map_err(|e| Error::io(&csv_path, e))?;
+            pb.set_message(format!(
+                "GSR(last 100) {gsr:.2} q {:.3} std {:.2}",
+                last.q, row.std
+            ));
+        }
+        if cfg.eval_every > 0 && (it % cfg.eval_every == 0 || it == cfg.iterations) {
+            last_eval = do_eval(&agent, it, &mut evl)?;
+        }
+        if it % cfg.checkpoint_every == 0 || it == cfg.iterations {
+            csv.flush().map_err(|e| Error::io(&csv_path, e))?;
+            evl.flush().map_err(|e| Error::io(&eval_path, e))?;
+            rd.save_checkpoint_with(|d| save_online(d, &agent, &state, &replay, &pending, &sim))?;
+        }
+        pb.set_position(it);
+    }
+    pb.finish_and_clear();
+    drop(csv);
+    drop(evl);
+    let secs = t_start.elapsed().as_secs_f64().max(1e-9);
+    plot_online(&rd, &csv_path, &eval_path)?;
+    let m = state.recent.len().max(1) as f64;
+    let summary = OnlineSummary {
+        out: opts.out.clone(),
+        device: device_name(&ctx),
+        iterations: state.iteration,
+        envs: cfg.envs,
+        env_steps_per_iteration: cfg.envs,
+        env_steps: state.env_steps,
+        episodes: state.episodes,
+        final_gsr_last100: state.recent.iter().filter(|r| r.0).count() as f64 / m,
+        final_eval_gsr: last_eval,
+        env_steps_per_s: (state.env_steps - start_steps) as f64 / secs,
+        sgd_steps_per_s: (state.iteration - start_it) as f64 * cfg.sgd_per_iteration as f64 / secs,
+        replay_transitions: replay.transitions,
+        replay_bytes_per_transition: bytes_per_transition(res),
+    };
+    write_atomic(
+        &rd.summary(),
+        serde_json::to_string_pretty(&summary)
+            .expect("json")
+            .as_bytes(),
+    )?;
+    Ok(summary)
+}
+
+/// A DrQ-v2 run's resolved `config.toml`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DrqFile {
+    pub sim: SimConfig,
+    pub drqv2: DrqV2Config,
+}
+
+/// `online_curve.png`: the GSR of the last 100 training episodes (Figure 5) and the greedy
+/// actor's evaluations.
+fn plot_online(rd: &RunDir, csv: &Path, evl: &Path) -> Result<()> {
+    use crate::plot::{Frame, band_line, line, unit_chart};
+    use plotters::style::{BLACK, BLUE, Color, RED};
+    let text = std::fs::read_to_string(csv).map_err(|e| Error::io(csv, e))?;
+    let rows: Vec<LogRow> = text.lines().filter_map(LogRow::parse).collect();
+    let etext = std::fs::read_to_string(evl).map_err(|e| Error::io(evl, e))?;
+    let pts: Vec<EvalPoint> = etext
+        .lines()
+        .filter_map(|l| serde_json::from_str::<EvalPointRead>(l).ok())
+        .map(|p| EvalPoint {
+            iteration: p.iteration,
+            objects: p.objects,
+            episodes: p.episodes,
+            successes: p.successes,
+            gsr: p.gsr,
+            ci95: p.ci95,
+            mean_length: p.mean_length,
+            seconds: p.seconds,
+        })
+        .collect();
+    let xmax = rows.iter().map(|r| r.iteration).max().unwrap_or(1).max(1) as f64;
+    let frame = Frame {
+        size: (900, 540),
+        caption: "DrQ-v2 online",
+        caption_font: 22,
+        x: 0.0..xmax,
+        x_desc: "iteration (one SGD step; every env steps once)",
+        y_desc: "grasp success rate",
+    };
+    unit_chart(&rd.path().join("online_curve.png"), &frame, |chart| {
+        line(
+            chart,
+            rows.iter().map(|r| (r.iteration as f64, r.gsr_last100)),
+            BLACK.to_rgba(),
+            "training episodes (last 100)".into(),
+        )?;
+        for (set, colour) in [(ObjectSet::Train, BLUE), (ObjectSet::Test, RED)] {
+            let p: Vec<(f64, f64, f64, f64)> = pts
+                .iter()
+                .filter(|p| p.objects == set)
+                .map(|p| (p.iteration as f64, p.gsr, p.ci95.0, p.ci95.1))
+                .collect();
+            if !p.is_empty() {
+                band_line(
+                    chart,
+                    &p,
+                    colour.to_rgba(),
+                    format!("greedy actor, {set:?} objects"),
+                )?;
+            }
+        }
+        Ok(())
+    })
+}
+
+#[derive(Deserialize)]
+struct EvalPointRead {
+    iteration: u64,
+    objects: ObjectSet,
+    episodes: u64,
+    successes: u64,
+    gsr: f64,
+    ci95: (f64, f64),
+    mean_length: f64,
+    seconds: f64,
 }

@@ -390,6 +390,12 @@ impl ModuleMapper for Polyak {
 
 /// Polyak-average `online` into `target` (same architecture), running statistics included.
 pub fn soft_update(target: QNet, online: &QNet, tau: f32) -> QNet {
+    polyak(target, online, tau)
+}
+
+/// [`soft_update`] for any module: `target` <- (1 - tau) `target` + tau `online`, float tensor
+/// by float tensor in visit order (the two must share one architecture).
+pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
     let mut c = Collect(Vec::new());
     online.valid().visit(&mut c);
     target.map(&mut Polyak {

@@ -102,13 +102,19 @@ impl RunDir {
     /// `latest.tmp` (removed again if the save fails, e.g. on a full disk), then the old
     /// checkpoint is moved to `latest.old`, the new one renamed into place, the old removed.
     pub fn save_checkpoint(&self, q: &QtOpt) -> Result<()> {
+        self.save_checkpoint_with(|tmp| q.save(tmp))
+    }
+
+    /// [`RunDir::save_checkpoint`] for any learner: `save` writes the checkpoint's files
+    /// into the directory it is given.
+    pub fn save_checkpoint_with(&self, save: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
         let (ckpt, tmp, old) = (
             self.checkpoint(),
             self.checkpoint_tmp(),
             self.checkpoint_old(),
         );
         let _ = std::fs::remove_dir_all(&tmp);
-        if let Err(e) = q.save(&tmp) {
+        if let Err(e) = save(&tmp) {
             let _ = std::fs::remove_dir_all(&tmp);
             return Err(e);
         }
@@ -269,7 +275,7 @@ fn config_diff(a: &TrainFile, b: &TrainFile, left: bool) -> String {
 
 /// Keep the lines of a log that `keep` accepts for iteration `upto` (a resumed run's logs
 /// end at its checkpoint; a line cut short by a kill or a full disk is dropped).
-fn truncate_log(path: &Path, upto: u64, keep: impl Fn(&str, u64) -> bool) -> Result<()> {
+pub(crate) fn truncate_log(path: &Path, upto: u64, keep: impl Fn(&str, u64) -> bool) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }
@@ -294,7 +300,7 @@ fn keep_csv(line: &str, upto: u64) -> bool {
 }
 
 /// An eval-log line to keep: a complete JSON record of an iteration <= `upto`.
-fn keep_eval(line: &str, upto: u64) -> bool {
+pub(crate) fn keep_eval(line: &str, upto: u64) -> bool {
     eval_iter(line).is_some_and(|i| i <= upto)
 }
 

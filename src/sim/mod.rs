@@ -298,6 +298,44 @@ impl AnySim {
         }
     }
 
+    /// One step of every env with host-provided actions ([N] x 4).
+    pub fn step(&mut self, actions: &[[f32; 4]]) {
+        match self {
+            AnySim::Cpu(s) => s.step(actions),
+            AnySim::Gpu(s) => s.step(actions),
+        }
+    }
+
+    /// Every env's state and objects ([N] and [N, OBJ_SLOTS]): what a checkpoint of an
+    /// online run saves to resume the simulator exactly.
+    pub fn scene(&self) -> Result<(Vec<EnvState>, Vec<Object>)> {
+        match self {
+            AnySim::Cpu(s) => Ok((s.states.clone(), s.objs.clone())),
+            AnySim::Gpu(s) => Ok((s.read_states()?, s.read_objects()?)),
+        }
+    }
+
+    /// Overwrite every env's state and objects (from [`AnySim::scene`]) and re-render.
+    pub fn set_scene(&mut self, states: &[EnvState], objects: &[Object]) -> Result<()> {
+        let n = self.num_envs() as usize;
+        if states.len() != n || objects.len() != n * OBJ_SLOTS {
+            return Err(Error::Other(format!(
+                "a scene of {} envs and {} object slots does not fit {n} envs",
+                states.len(),
+                objects.len()
+            )));
+        }
+        match self {
+            AnySim::Cpu(s) => {
+                s.states.copy_from_slice(states);
+                s.objs.copy_from_slice(objects);
+                s.render_all();
+            }
+            AnySim::Gpu(s) => s.write_scene(states, objects),
+        }
+        Ok(())
+    }
+
     /// Wait for the device (no-op on the CPU).
     pub fn wait(&self) -> Result<()> {
         match self {
