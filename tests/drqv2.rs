@@ -107,6 +107,9 @@ fn networks_have_drqv2_shapes_and_the_critic_loss_reaches_the_encoder() {
         hidden: 32,
         ..Default::default()
     };
+    // burn's RNG is one per device: hold the learners' init lock so that the online tests
+    // running beside this one build the same networks as when run alone
+    let _init = grasplab::learner::INIT_LOCK.lock();
     let ad = dev().autodiff();
     let res = 24;
     let side = encoder_side(res);
@@ -149,4 +152,188 @@ fn networks_have_drqv2_shapes_and_the_critic_loss_reaches_the_encoder() {
     }
     burn::module::Module::visit(&enc, &mut Count(&grads, &mut nonzero));
     assert_eq!(nonzero, 8, "4 conv weights + 4 biases");
+}
+
+// ------------------------------------------------------------ replay and online training
+
+use grasplab::config::SimConfig;
+use grasplab::learner::drqv2::{OnlineOpts, Replay, Trajectory, train_online};
+
+/// A trajectory of `len` steps whose frame k has every RGB byte = k (and depth = 1000 k).
+fn traj(len: usize, hw: usize, reward_at_end: f32) -> Trajectory {
+    let mut t = Trajectory::default();
+    for k in 0..=len {
+        t.rgb.extend(std::iter::repeat_n(k as u8, 3 * hw));
+        t.depth.extend(std::iter::repeat_n(1000 * k as u16, hw));
+    }
+    for k in 0..len {
+        t.actions.push([k as f32 / 10.0, 0.0, -1.0, 0.0]);
+        t.rewards
+            .push(if k + 1 == len { reward_at_end } else { 0.0 });
+    }
+    t.success = reward_at_end > 0.0;
+    t
+}
+
+#[test]
+fn replay_samples_nstep_transitions_and_drops_the_oldest() {
+    let res = 4;
+    let hw = res * res;
+    let mut r = Replay::new(1000, res).unwrap();
+    r.push(traj(5, hw, 1.0));
+    assert_eq!(r.transitions, 5);
+    let b = r.sample(64, 3, 0.5, 7, 0, &dev());
+    let obs = vals(b.obs);
+    let next = vals(b.next_obs);
+    let act = vals(b.action);
+    let (ret, disc, term) = (vals(b.ret), vals(b.disc), vals(b.terminal));
+    for i in 0..64 {
+        // frame index t from the stored pixel value and the action
+        let t = (obs[i * 4 * hw] * 255.0).round() as usize;
+        assert_eq!(act[i * 4], t as f32 / 10.0, "action of step {t}");
+        assert!((obs[i * 4 * hw + 3 * hw] - 1000.0 * t as f32 / 65535.0).abs() < 1e-6);
+        let m = 3.min(5 - t);
+        let tn = (next[i * 4 * hw] * 255.0).round() as usize;
+        assert_eq!(tn, t + m, "s_(t+m)");
+        // the reward (1 at step 4) enters the window from t = 2 on, discounted
+        let want = if t + m == 5 {
+            0.5f32.powi((4 - t) as i32)
+        } else {
+            0.0
+        };
+        assert_eq!(ret[i], want, "t = {t}");
+        assert_eq!(disc[i], 0.5f32.powi(m as i32));
+        assert_eq!(term[i], (t + m == 5) as u8 as f32);
+    }
+    // capacity: 1000 transitions; 300 trajectories of 5 drop the oldest 100
+    for _ in 0..300 {
+        r.push(traj(5, hw, 0.0));
+    }
+    assert_eq!(r.transitions, 1000);
+    assert_eq!(r.trajs.len(), 200);
+    assert_eq!(r.added, 301);
+    // a capacity beyond this machine's memory is refused, naming the key
+    let e = Replay::new(100_000_000, 256).unwrap_err().to_string();
+    assert!(e.contains("drqv2.replay_capacity"), "{e}");
+}
+
+/// The easy scene of the learning test: the object under the camera, one or two steps
+/// above the grasp height, any depth below the object's top and any offset across the jaw.
+fn easy_sim() -> SimConfig {
+    SimConfig {
+        start_height: 0.1,
+        depth_fraction: 0.0,
+        spawn_half: 0.01,
+        center_tolerance: 1.0,
+        resolution: 32,
+        t_max: 5,
+        ..Default::default()
+    }
+}
+
+fn tiny_cfg() -> DrqV2Config {
+    DrqV2Config {
+        batch_size: 16,
+        hidden: 32,
+        warmup_steps: 6,
+        envs: 4,
+        iterations: 24,
+        log_every: 4,
+        eval_every: 12,
+        eval_episodes: 8,
+        checkpoint_every: 12,
+        ..Default::default()
+    }
+}
+
+fn opts(out: &std::path::Path, resume: bool) -> OnlineOpts {
+    OnlineOpts {
+        out: out.to_path_buf(),
+        resume,
+        force: !resume,
+        progress: false,
+    }
+}
+
+#[test]
+fn online_training_resumes_exactly() {
+    let tmp = std::env::temp_dir().join(format!("grasplab-drq-resume-{}", std::process::id()));
+    let (a, b) = (tmp.join("a"), tmp.join("b"));
+    let cfg = tiny_cfg();
+    let full = train_online(cfg.clone(), easy_sim(), &opts(&a, false), None).unwrap();
+    assert_eq!(full.iterations, 24);
+    assert_eq!(full.env_steps, 24 * 4);
+    // the same run killed after its checkpoint at 12, then resumed
+    let half = DrqV2Config {
+        iterations: 12,
+        ..cfg.clone()
+    };
+    train_online(half, easy_sim(), &opts(&b, false), None).unwrap();
+    // a log line written after the checkpoint (as by a kill) is dropped on resume
+    let log = b.join("train_log.csv");
+    let mut text = std::fs::read_to_string(&log).unwrap();
+    text.push_str("16,64,3,0,0,2");
+    std::fs::write(&log, text).unwrap();
+    let resumed = train_online(cfg, easy_sim(), &opts(&b, true), None).unwrap();
+    assert_eq!(resumed.env_steps, full.env_steps);
+    assert_eq!(resumed.episodes, full.episodes);
+    let read = |d: &std::path::Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    assert_eq!(read(&a, "train_log.csv"), read(&b, "train_log.csv"));
+    // evaluations agree except their wall-clock seconds
+    let strip = |s: String| -> Vec<String> {
+        s.lines()
+            .map(|l| l.split(",\"seconds\"").next().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(
+        strip(read(&a, "eval_log.jsonl")),
+        strip(read(&b, "eval_log.jsonl"))
+    );
+    let bin = |d: &std::path::Path| std::fs::read(d.join("checkpoints/latest/replay.bin")).unwrap();
+    assert_eq!(
+        bin(&a),
+        bin(&b),
+        "replay buffers and unfinished trajectories"
+    );
+    // occupied without --resume / --force
+    let mut o = opts(&a, false);
+    o.force = false;
+    let e = train_online(tiny_cfg(), easy_sim(), &o, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--resume"), "{e}");
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+#[test]
+fn online_training_beats_the_uniform_policy_on_an_easy_scene() {
+    use grasplab::sim::{PolicyKind, SimSetup, run_episodes};
+    let sim = easy_sim();
+    // the uniform policy on 2,000 scenes of this configuration: about 2.5%
+    let setup = SimSetup::new(sim.clone(), PolicyKind::Uniform, 0);
+    let u = run_episodes(&setup, 2000, 2000, None)
+        .unwrap()
+        .success_rate();
+    assert!(u < 0.05, "uniform {u}");
+    let cfg = DrqV2Config {
+        batch_size: 128,
+        hidden: 256,
+        warmup_steps: 50,
+        std_steps: 500,
+        lr: 3e-4,
+        envs: 32,
+        iterations: 200,
+        log_every: 50,
+        eval_every: 200,
+        eval_episodes: 200,
+        checkpoint_every: 200,
+        ..Default::default()
+    };
+    let tmp = std::env::temp_dir().join(format!("grasplab-drq-learn-{}", std::process::id()));
+    let s = train_online(cfg, sim, &opts(&tmp, false), None).unwrap();
+    let g = s.final_eval_gsr.unwrap();
+    // measured 0.355 at 200 iterations (200 episodes, 95% CI 0.29-0.42), seed 0
+    assert!(g > 0.15 && g > 4.0 * u, "greedy actor {g} vs uniform {u}");
+    assert!(tmp.join("online_curve.png").exists());
+    let _ = std::fs::remove_dir_all(&tmp);
 }

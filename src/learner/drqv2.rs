@@ -19,7 +19,7 @@
 //! RGB-D from it), actions [B, 4].
 
 use super::qnet::Channels;
-use super::qtopt::polyak;
+use super::qtopt::{init_params, polyak};
 use super::run::{
     EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, device_name, keep_eval, truncate_log,
 };
@@ -533,6 +533,7 @@ impl DrqV2 {
                 "17..=256 for DrQ-v2",
             ));
         }
+        let _init = super::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         dev.seed(cfg.seed);
         let ad = dev.clone().autodiff();
         let in_ch = match cfg.channels {
@@ -546,6 +547,8 @@ impl DrqV2 {
             critic: cfg.critic(repr, &ad),
         };
         let actor = cfg.actor(repr, &ad);
+        init_params(&enc_critic);
+        init_params(&actor);
         let critic_target = enc_critic.critic.valid();
         Ok(DrqV2 {
             opt_critic: AdamConfig::new().init(),
@@ -785,19 +788,19 @@ impl Replay {
     /// An empty buffer; refuses a capacity beyond the machine's available memory.
     pub fn new(capacity: u64, resolution: usize) -> Result<Self> {
         let need = capacity * bytes_per_transition(resolution);
-        if let Some(avail) = available_memory() {
-            if need > avail {
-                return Err(Error::invalid(
-                    "drqv2.replay_capacity",
-                    capacity,
-                    &format!(
-                        "at most {} transitions here: {} bytes each at {resolution}x{resolution}, {} GB available",
-                        avail / bytes_per_transition(resolution),
-                        bytes_per_transition(resolution),
-                        avail / 1_000_000_000
-                    ),
-                ));
-            }
+        if let Some(avail) = available_memory()
+            && need > avail
+        {
+            return Err(Error::invalid(
+                "drqv2.replay_capacity",
+                capacity,
+                &format!(
+                    "at most {} transitions here: {} bytes each at {resolution}x{resolution}, {} GB available",
+                    avail / bytes_per_transition(resolution),
+                    bytes_per_transition(resolution),
+                    avail / 1_000_000_000
+                ),
+            ));
         }
         Ok(Replay {
             capacity,
@@ -951,7 +954,7 @@ mod snap {
             let rewards: Vec<f32> = bytemuck::pod_collect_to_vec(self.take(4 * len)?);
             let rgb = self.take(3 * dlen)?.to_vec();
             let depth: Vec<u16> = bytemuck::pod_collect_to_vec(self.take(2 * dlen)?);
-            if hw > 0 && dlen % hw != 0 {
+            if hw > 0 && !dlen.is_multiple_of(hw) {
                 return None;
             }
             Some(Trajectory {
@@ -1365,7 +1368,7 @@ pub fn train_online(
         .collect();
     if resuming {
         let text = std::fs::read_to_string(ckpt.join("state.json"))
-            .map_err(|e| Error::io(&ckpt.join("state.json"), e))?;
+            .map_err(|e| Error::io(ckpt.join("state.json"), e))?;
         let st: DrqState = serde_json::from_str(&text).map_err(|e| Error::Config {
             path: ckpt.join("state.json"),
             message: e.to_string(),
@@ -1524,7 +1527,7 @@ pub fn train_online(
         state.iteration += 1;
         state.updates = agent.updates;
         let it = state.iteration;
-        if it % cfg.log_every == 0 || it == cfg.iterations {
+        if it.is_multiple_of(cfg.log_every) || it == cfg.iterations {
             let m = state.recent.len().max(1) as f64;
             let gsr = state.recent.iter().filter(|r| r.0).count() as f64 / m;
             let len = state.recent.iter().map(|r| r.1 as f64).sum::<f64>() / m + 0.0;
@@ -1547,10 +1550,10 @@ pub fn train_online(
                 last.q, row.std
             ));
         }
-        if cfg.eval_every > 0 && (it % cfg.eval_every == 0 || it == cfg.iterations) {
+        if cfg.eval_every > 0 && (it.is_multiple_of(cfg.eval_every) || it == cfg.iterations) {
             last_eval = do_eval(&agent, it, &mut evl)?;
         }
-        if it % cfg.checkpoint_every == 0 || it == cfg.iterations {
+        if it.is_multiple_of(cfg.checkpoint_every) || it == cfg.iterations {
             csv.flush().map_err(|e| Error::io(&csv_path, e))?;
             evl.flush().map_err(|e| Error::io(&eval_path, e))?;
             rd.save_checkpoint_with(|d| save_online(d, &agent, &state, &replay, &pending, &sim))?;

@@ -12,3 +12,8 @@ pub mod maximizer;
 pub mod qnet;
 pub mod qtopt;
 pub mod run;
+
+/// Held while a learner seeds burn's device RNG and initialises its networks: the RNG is
+/// one per device, so two learners built at once on different threads (tests, an in-process
+/// experiment runner) would otherwise interleave its draws and get other initial weights.
+pub static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());

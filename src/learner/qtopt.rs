@@ -404,6 +404,15 @@ pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
     })
 }
 
+/// Draw every parameter's initial value now. burn initialises parameters lazily, at their
+/// first use, from the device's one RNG; a learner calls this while it holds
+/// [`super::INIT_LOCK`], so its initial weights depend on its seed only, not on what other
+/// threads draw in between.
+pub fn init_params<M: Module>(m: &M) {
+    let mut c = Collect(Vec::new());
+    m.visit(&mut c);
+}
+
 /// All float tensors of a module, flattened, in visit order (for tests and checks).
 pub fn float_tensors(m: &QNet) -> Vec<Vec<f32>> {
     let mut c = Collect(Vec::new());
@@ -620,9 +629,11 @@ impl QtOpt {
     pub fn new(file: TrainFile, resolution: usize, t_max: u32, dev: &Device) -> Result<Self> {
         file.validate()?;
         crate::retain_freed_memory();
+        let _init = super::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         dev.seed(file.train.seed);
         let ad = dev.clone().autodiff();
         let online = file.qnet.init(resolution, &ad);
+        init_params(&online);
         let target = online.valid(); // same ids, own storage (running stats not shared)
         let mut adam = AdamConfig::new().with_epsilon(1e-5);
         if file.train.grad_clip > 0.0 {
