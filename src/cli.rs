@@ -266,6 +266,9 @@ pub enum DrqCmd {
         /// Override drqv2.replay_capacity (transitions).
         #[arg(long)]
         replay_capacity: Option<u64>,
+        /// Train offline from this dataset (paper Figure 8) instead of online.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
         /// Run directory (logs, checkpoints, curve, summary).
         #[arg(long)]
         out: PathBuf,
@@ -737,6 +740,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     eval_episodes,
                     checkpoint_every,
                     replay_capacity,
+                    dataset,
                     out,
                     resume,
                     force,
@@ -768,6 +772,18 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             d.validate()?;
             let ctx = context(g)?;
+            if let Some(dataset) = dataset {
+                let opts = crate::learner::drqv2::OfflineOpts {
+                    dataset,
+                    out,
+                    resume,
+                    force,
+                    progress: !g.json,
+                };
+                let v = crate::learner::drqv2::train_offline(d, &opts, ctx)?;
+                emit(g, &v);
+                return Ok(());
+            }
             let opts = crate::learner::drqv2::OnlineOpts {
                 out,
                 resume,

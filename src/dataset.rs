@@ -534,6 +534,47 @@ impl DatasetReader {
         self.gather(&idx)
     }
 
+    /// Every trajectory of shard `s` whole, packed as stored: (id, RGB frames
+    /// [T + 1, 3, H, W] with the final frame last, depth frames [T + 1, H, W], actions [T],
+    /// rewards [T], success).
+    #[allow(clippy::type_complexity)]
+    pub fn shard_trajectories(
+        &self,
+        s: usize,
+    ) -> Vec<(i64, Vec<u8>, Vec<u16>, Vec<[f32; 4]>, Vec<f32>, bool)> {
+        let hw = (self.resolution * self.resolution) as usize;
+        let ids: Vec<i64> = bytemuck::pod_collect_to_vec(self.bytes(s, "traj_id"));
+        let starts: Vec<i64> = bytemuck::pod_collect_to_vec(self.bytes(s, "traj_start"));
+        let lens: Vec<i32> = bytemuck::pod_collect_to_vec(self.bytes(s, "traj_len"));
+        let succ = self.bytes(s, "success");
+        let (rgb, depth) = (self.bytes(s, "obs_rgb"), self.bytes(s, "obs_depth"));
+        let (frgb, fdep) = (self.bytes(s, "final_rgb"), self.bytes(s, "final_depth"));
+        let act: Vec<f32> = bytemuck::pod_collect_to_vec(self.bytes(s, "action"));
+        let rew: Vec<f32> = bytemuck::pod_collect_to_vec(self.bytes(s, "reward"));
+        (0..ids.len())
+            .map(|k| {
+                let (a, n) = (starts[k] as usize, lens[k] as usize);
+                let mut r = rgb[a * 3 * hw..(a + n) * 3 * hw].to_vec();
+                r.extend_from_slice(&frgb[k * 3 * hw..(k + 1) * 3 * hw]);
+                let mut d: Vec<u16> =
+                    bytemuck::pod_collect_to_vec(&depth[a * 2 * hw..(a + n) * 2 * hw]);
+                d.extend(bytemuck::pod_collect_to_vec::<u8, u16>(
+                    &fdep[k * 2 * hw..(k + 1) * 2 * hw],
+                ));
+                let acts = act[a * 4..(a + n) * 4]
+                    .chunks(4)
+                    .map(|c| [c[0], c[1], c[2], c[3]])
+                    .collect();
+                (ids[k], r, d, acts, rew[a..a + n].to_vec(), succ[k] != 0)
+            })
+            .collect()
+    }
+
+    /// Number of shards.
+    pub fn shards(&self) -> usize {
+        self.maps.len()
+    }
+
     /// Per-trajectory records (id, length, success) of every shard.
     pub fn trajectories(&self) -> Vec<(i64, i32, u8)> {
         let mut out = Vec::new();

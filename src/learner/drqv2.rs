@@ -21,9 +21,11 @@
 use super::qnet::Channels;
 use super::qtopt::{init_params, polyak};
 use super::run::{
-    EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, device_name, keep_eval, truncate_log,
+    CurveSummary, EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, curve_summary, device_name,
+    keep_eval, parse_eval_points, plot_curve, truncate_log,
 };
 use crate::config::{ObjectSet, SimConfig};
+use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::interop::{actions_into_sim, obs_tensor};
@@ -1664,4 +1666,267 @@ struct EvalPointRead {
     ci95: (f64, f64),
     mean_length: f64,
     seconds: f64,
+}
+
+// ------------------------------------------------------------ offline training
+
+/// `grasplab drqv2 train --dataset` options besides the config.
+pub struct OfflineOpts {
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub force: bool,
+    pub progress: bool,
+}
+
+/// A DrQ-v2 offline checkpoint's `state.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OfflineState {
+    pub iteration: u64,
+    pub updates: u64,
+    pub resolution: usize,
+    pub dataset: PathBuf,
+    pub config: DrqV2Config,
+}
+
+/// What `drqv2 train --dataset` reports (RUN/summary.json): the same curve summaries as
+/// QT-Opt's `train`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OfflineSummary {
+    pub command: String,
+    pub out: PathBuf,
+    pub dataset: PathBuf,
+    pub iterations: u64,
+    pub sgd_per_iteration: u32,
+    pub train: CurveSummary,
+    pub test: CurveSummary,
+    pub ms_per_iteration: f64,
+    pub device: String,
+}
+
+impl std::fmt::Display for OfflineSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let gsr = |g: Option<f64>| g.map_or("-".to_string(), |v| format!("{v:.2}"));
+        write!(
+            f,
+            "DrQ-v2 offline: {} iterations x {} SGD steps ({:.1} ms/iteration on {}); train objects: AUGSRC {:.1}, CV {:.1}, final GSR {}; test objects: AUGSRC {:.1}; results in {}",
+            self.iterations,
+            self.sgd_per_iteration,
+            self.ms_per_iteration,
+            self.device,
+            self.train.augsrc,
+            self.train.cv,
+            gsr(self.train.final_gsr),
+            self.test.augsrc,
+            self.out.display()
+        )
+    }
+}
+
+const OFFLINE_HEADER: &str = "iteration,critic_loss,actor_loss,q,target,std,ms";
+
+/// The whole dataset as a replay buffer (every trajectory, no eviction).
+pub fn replay_from_dataset(data: &DatasetReader) -> Result<Replay> {
+    let res = data.resolution as usize;
+    let mut r = Replay::new(data.len().max(1000), res)?;
+    for s in 0..data.shards() {
+        for (id, rgb, depth, actions, rewards, success) in data.shard_trajectories(s) {
+            r.push(Trajectory {
+                env: id as u32,
+                episode: 0,
+                rgb,
+                depth,
+                actions,
+                rewards,
+                success,
+            });
+        }
+    }
+    Ok(r)
+}
+
+/// DrQ-v2 offline (paper Figure 8): `sgd_per_iteration` SGD steps per iteration on
+/// n-step minibatches of a fixed dataset, evaluated every `eval_every` iterations on the
+/// dataset's scene (train and test objects), with QT-Opt's evaluation scenes. There is no
+/// exploration: the std schedule only shapes the target and actor noise, as online.
+pub fn train_offline(
+    cfg: DrqV2Config,
+    opts: &OfflineOpts,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<OfflineSummary> {
+    cfg.validate()?;
+    let data = DatasetReader::open(&opts.dataset)?;
+    let sim = data.sim.clone();
+    let res = sim.resolution as usize;
+    let rd = RunDir::new(&opts.out);
+    rd.recover_checkpoint()?;
+    let ckpt = rd.checkpoint();
+    let resuming = opts.resume && ckpt.join("state.json").exists();
+    if rd.config().exists() && !opts.resume && !opts.force {
+        return Err(Error::Occupied {
+            path: opts.out.clone(),
+            holds: "a run".into(),
+            hint: "use --resume to continue it or --force to start over",
+        });
+    }
+    let dev = burn_device(&ctx)?;
+    let mut agent = DrqV2::new(cfg.clone(), res, &dev)?;
+    let mut it = 0u64;
+    if resuming {
+        let sp = ckpt.join("state.json");
+        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+        let st: OfflineState = serde_json::from_str(&text).map_err(|e| Error::Config {
+            path: sp.clone(),
+            message: e.to_string(),
+        })?;
+        let mut same = st.config.clone();
+        same.iterations = cfg.iterations;
+        if same != cfg || st.resolution != res {
+            return Err(Error::Mismatch {
+                path: ckpt.clone(),
+                what: "the DrQ-v2 config",
+                found: format!("{:?}", st.config),
+                expected: format!("{cfg:?}"),
+                hint: "resume with the same config, or use --force to start over",
+            });
+        }
+        agent.load_nets(&ckpt)?;
+        agent.updates = st.updates;
+        it = st.iteration;
+    }
+    let mut replay = replay_from_dataset(&data)?;
+    ensure_dir(&opts.out)?;
+    write_atomic(
+        &rd.config(),
+        toml::to_string_pretty(&DrqFile {
+            sim: sim.clone(),
+            drqv2: cfg.clone(),
+        })
+        .expect("toml")
+        .as_bytes(),
+    )?;
+    let csv_path = rd.train_log();
+    let eval_path = rd.eval_log();
+    if resuming {
+        truncate_log(&csv_path, it, |l, upto| {
+            l == OFFLINE_HEADER
+                || (l.split(',').count() == OFFLINE_HEADER.split(',').count()
+                    && l.split(',').all(|f| f.parse::<f64>().is_ok())
+                    && l.split(',')
+                        .next()
+                        .and_then(|f| f.parse::<u64>().ok())
+                        .is_some_and(|i| i <= upto))
+        })?;
+        truncate_log(&eval_path, it, keep_eval)?;
+    } else {
+        write_atomic(&csv_path, format!("{OFFLINE_HEADER}\n").as_bytes())?;
+        write_atomic(&eval_path, b"")?;
+    }
+    let open = |p: &Path| {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(p)
+            .map_err(|e| Error::io(p, e))
+    };
+    let mut csv = open(&csv_path)?;
+    let mut evl = open(&eval_path)?;
+    let do_eval = |agent: &DrqV2, it: u64, evl: &mut std::fs::File| -> Result<()> {
+        for set in [ObjectSet::Train, ObjectSet::Test] {
+            let p = eval_actor(agent, &sim, set, cfg.eval_episodes, cfg.seed, it, &ctx)?;
+            writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
+                .map_err(|e| Error::io(&eval_path, e))?;
+        }
+        Ok(())
+    };
+    if it == 0 && cfg.eval_every > 0 {
+        do_eval(&agent, 0, &mut evl)?;
+    }
+    let pb = crate::io::progress_bar(cfg.iterations, "it", opts.progress);
+    pb.set_position(it);
+    let (start_it, mut train_secs) = (it, 0.0);
+    let save = |agent: &DrqV2, it: u64| {
+        rd.save_checkpoint_with(|d| {
+            agent.save_nets(d)?;
+            let st = OfflineState {
+                iteration: it,
+                updates: agent.updates,
+                resolution: res,
+                dataset: opts.dataset.clone(),
+                config: cfg.clone(),
+            };
+            write_atomic(
+                &d.join("state.json"),
+                serde_json::to_string_pretty(&st).expect("json").as_bytes(),
+            )
+        })
+    };
+    while it < cfg.iterations {
+        let t0 = std::time::Instant::now();
+        let mut last = UpdateStats::default();
+        for k in 0..cfg.sgd_per_iteration as u64 {
+            let key = it * cfg.sgd_per_iteration as u64 + k;
+            let b = replay.sample(cfg.batch_size, cfg.nstep, cfg.gamma, cfg.seed, key, &dev);
+            last = agent.update(&b, it);
+        }
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        train_secs += ms / 1e3;
+        it += 1;
+        writeln!(
+            csv,
+            "{it},{},{},{},{},{},{ms:.3}",
+            last.critic_loss, last.actor_loss, last.q, last.target, last.std
+        )
+        .map_err(|e| Error::io(&csv_path, e))?;
+        if !last.critic_loss.is_finite() {
+            return Err(Error::Diverged {
+                iteration: it,
+                loss: last.critic_loss,
+                log: csv_path.clone(),
+            });
+        }
+        if cfg.eval_every > 0 && (it.is_multiple_of(cfg.eval_every) || it == cfg.iterations) {
+            do_eval(&agent, it, &mut evl)?;
+        }
+        if it.is_multiple_of(cfg.checkpoint_every) || it == cfg.iterations {
+            csv.flush().map_err(|e| Error::io(&csv_path, e))?;
+            evl.flush().map_err(|e| Error::io(&eval_path, e))?;
+            save(&agent, it)?;
+        }
+        pb.set_position(it);
+        pb.set_message(format!("critic {:.4} q {:.3}", last.critic_loss, last.q));
+    }
+    pb.finish_and_clear();
+    drop(csv);
+    drop(evl);
+    let text = std::fs::read_to_string(&eval_path).map_err(|e| Error::io(&eval_path, e))?;
+    let points = parse_eval_points(&text);
+    let name = opts.dataset.file_name().map_or_else(
+        || opts.dataset.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    if let Err(e) = plot_curve(
+        &rd.curve_png(),
+        &format!("DrQ-v2 offline on {name}"),
+        &points,
+    ) {
+        eprintln!("warning: curve not drawn: {e}");
+    }
+    let summary = OfflineSummary {
+        command: "drqv2 train --dataset".into(),
+        out: opts.out.clone(),
+        dataset: opts.dataset.clone(),
+        iterations: it,
+        sgd_per_iteration: cfg.sgd_per_iteration,
+        train: curve_summary(&points, ObjectSet::Train),
+        test: curve_summary(&points, ObjectSet::Test),
+        ms_per_iteration: 1e3 * train_secs / (it - start_it).max(1) as f64,
+        device: device_name(&ctx),
+    };
+    write_atomic(
+        &rd.summary(),
+        serde_json::to_string_pretty(&summary)
+            .expect("json")
+            .as_bytes(),
+    )?;
+    Ok(summary)
 }

@@ -404,6 +404,46 @@ impl std::fmt::Display for TrainSummary {
     }
 }
 
+/// The evaluation points of an `eval_log.jsonl` text (incomplete lines are skipped).
+pub fn parse_eval_points(text: &str) -> Vec<EvalPoint> {
+    text.lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+            Some(EvalPoint {
+                iteration: v["iteration"].as_u64()?,
+                objects: serde_json::from_value(v["objects"].clone()).ok()?,
+                episodes: v["episodes"].as_u64()?,
+                successes: v["successes"].as_u64()?,
+                gsr: v["gsr"].as_f64()?,
+                ci95: (v["ci95"][0].as_f64()?, v["ci95"][1].as_f64()?),
+                mean_length: v["mean_length"].as_f64()?,
+                seconds: v["seconds"].as_f64()?,
+            })
+        })
+        .collect()
+}
+
+/// AUGSRC, CV, final and best GSR of one object set's points.
+pub fn curve_summary(points: &[EvalPoint], set: ObjectSet) -> CurveSummary {
+    let c: Vec<f64> = points
+        .iter()
+        .filter(|p| p.objects == set)
+        .map(|p| p.gsr)
+        .collect();
+    let best = points
+        .iter()
+        .filter(|p| p.objects == set)
+        .max_by(|a, b| a.gsr.total_cmp(&b.gsr));
+    CurveSummary {
+        points: c.len(),
+        augsrc: augsrc(&c),
+        cv: cv(&c),
+        final_gsr: c.last().copied(),
+        best_gsr: best.map(|p| p.gsr),
+        best_iteration: best.map(|p| p.iteration),
+    }
+}
+
 /// Train with the paper's protocol; returns the summary (also written to RUN/summary.json).
 pub fn train(
     file: TrainFile,
@@ -554,44 +594,8 @@ pub fn train(
     drop(evl);
     // summary over the whole evaluation log (including points before a resume)
     let text = std::fs::read_to_string(&eval_path).map_err(|e| Error::io(&eval_path, e))?;
-    let points: Vec<EvalPoint> = text
-        .lines()
-        .filter_map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).ok()?;
-            Some(EvalPoint {
-                iteration: v["iteration"].as_u64()?,
-                objects: serde_json::from_value(v["objects"].clone()).ok()?,
-                episodes: v["episodes"].as_u64()?,
-                successes: v["successes"].as_u64()?,
-                gsr: v["gsr"].as_f64()?,
-                ci95: (v["ci95"][0].as_f64()?, v["ci95"][1].as_f64()?),
-                mean_length: v["mean_length"].as_f64()?,
-                seconds: v["seconds"].as_f64()?,
-            })
-        })
-        .collect();
-    let curve = |set: ObjectSet| {
-        points
-            .iter()
-            .filter(|p| p.objects == set)
-            .map(|p| p.gsr)
-            .collect::<Vec<f64>>()
-    };
-    let summary_of = |set: ObjectSet| {
-        let c = curve(set);
-        let best = points
-            .iter()
-            .filter(|p| p.objects == set)
-            .max_by(|a, b| a.gsr.total_cmp(&b.gsr));
-        CurveSummary {
-            points: c.len(),
-            augsrc: augsrc(&c),
-            cv: cv(&c),
-            final_gsr: c.last().copied(),
-            best_gsr: best.map(|p| p.gsr),
-            best_iteration: best.map(|p| p.iteration),
-        }
-    };
+    let points = parse_eval_points(&text);
+    let summary_of = |set: ObjectSet| curve_summary(&points, set);
     let png = rd.curve_png();
     let plot_err = plot_curve(
         &png,
