@@ -240,6 +240,21 @@ pub enum Cmd {
 
 #[derive(Subcommand)]
 pub enum DrqCmd {
+    /// Write an online run's replay buffer (its latest checkpoint) as a dataset
+    /// (policy "drqv2-replay": the paper's "replay" datasets).
+    ExportReplay {
+        /// The online run (or its checkpoint directory).
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Trajectories per shard file.
+        #[arg(long, default_value_t = 500)]
+        shard_trajectories: u32,
+        /// Replace a dataset already in OUT.
+        #[arg(long)]
+        force: bool,
+    },
     /// Train DrQ-v2 online: --envs envs step in parallel with the actor, one SGD step per
     /// iteration; logs every drqv2.log_every iterations, checkpoints, exact --resume.
     Train {
@@ -727,6 +742,45 @@ pub fn run(cli: Cli) -> Result<()> {
             };
             let v = train(file, &opts, ctx)?;
             emit(g, &v);
+            Ok(())
+        }
+        Cmd::Drqv2 {
+            what:
+                DrqCmd::ExportReplay {
+                    run,
+                    out,
+                    shard_trajectories,
+                    force,
+                },
+        } => {
+            check_range_u("shard-trajectories", shard_trajectories, 1, 1_000_000)?;
+            let opts = CollectOpts {
+                out: out.clone(),
+                envs: 1,
+                shard: (0, 1),
+                resume: false,
+                force,
+                progress: false,
+            };
+            let m = crate::learner::drqv2::export_replay(&run, &opts, shard_trajectories)?;
+            let successes: u64 = m.shards.iter().map(|s| s.successes).sum();
+            let human = format!(
+                "wrote {} trajectories ({} transitions, {} successes) of {} as a dataset in {}",
+                m.trajectories,
+                m.transitions,
+                successes,
+                run.display(),
+                out.display()
+            );
+            let value = json!({
+                "command": "drqv2 export-replay",
+                "out": out,
+                "trajectories": m.trajectories,
+                "transitions": m.transitions,
+                "successes": successes,
+                "shards": m.shards.len(),
+            });
+            emit(g, &Said { value, human });
             Ok(())
         }
         Cmd::Drqv2 {

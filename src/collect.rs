@@ -270,9 +270,9 @@ fn run_batch(
     Ok(rec.trajs)
 }
 
-fn build_shard(spec: &CollectSpec, first: u64, trajs: Vec<Traj>) -> ShardData {
+fn build_shard(resolution: u32, first: u64, trajs: Vec<Traj>) -> ShardData {
     let mut d = ShardData {
-        resolution: spec.sim.resolution,
+        resolution,
         ..Default::default()
     };
     for (k, tr) in trajs.into_iter().enumerate() {
@@ -396,7 +396,7 @@ pub fn collect_with(
                 let trs: Vec<Traj> = (a..b)
                     .map(|id| done_trajs.remove(&id).expect("collected"))
                     .collect();
-                let data = build_shard(spec, a, trs);
+                let data = build_shard(spec.sim.resolution, a, trs);
                 write_atomic(&out.join(shard_file(s)), &data.to_bytes()?)?;
                 next_shard += 1;
             }
@@ -604,4 +604,106 @@ pub fn make_all(
         command: "dataset make-all",
         datasets,
     })
+}
+
+/// One trajectory handed to [`write_dataset`]: RGB frames [T + 1, 3, H, W] and depth frames
+/// [T + 1, H, W] with the final observation last, actions [T], rewards [T], success.
+pub struct OwnedTrajectory {
+    pub rgb: Vec<u8>,
+    pub depth: Vec<u16>,
+    pub actions: Vec<[f32; 4]>,
+    pub rewards: Vec<f32>,
+    pub success: bool,
+}
+
+/// Write trajectories that were not collected by `collect` (a replay buffer) as an ordinary
+/// dataset in `opts.out`: shards of `spec.shard_trajectories`, then the manifest. `spec`
+/// says where they came from (its `trajectories` is set to the count given).
+pub fn write_dataset(
+    mut spec: DatasetSpec,
+    trajs: Vec<OwnedTrajectory>,
+    opts: &CollectOpts,
+) -> Result<Manifest> {
+    if trajs.is_empty() {
+        return Err(Error::Other("no finished trajectories to write".into()));
+    }
+    let res = spec.sim.resolution;
+    let hw = (res * res) as usize;
+    for (k, t) in trajs.iter().enumerate() {
+        let f = t.actions.len() + 1;
+        if t.rewards.len() != t.actions.len()
+            || t.rgb.len() != 3 * hw * f
+            || t.depth.len() != hw * f
+        {
+            return Err(Error::Other(format!(
+                "trajectory {k}: {} actions, {} rewards and {} frames do not fit {res}x{res} images",
+                t.actions.len(),
+                t.rewards.len(),
+                t.depth.len() / hw.max(1)
+            )));
+        }
+    }
+    spec.trajectories = trajs.len() as u64;
+    spec.part = part_name((0, 1));
+    prepare_out(&spec, opts)?;
+    let st = spec.shard_trajectories.max(1) as usize;
+    let mut shards = Vec::new();
+    let mut iter = trajs.into_iter();
+    let mut first = 0u64;
+    let mut index = 0u32;
+    loop {
+        let chunk: Vec<Traj> = iter
+            .by_ref()
+            .take(st)
+            .map(|t| {
+                let n = t.actions.len();
+                let mut done = vec![0u8; n];
+                done[n - 1] = 1;
+                Traj {
+                    rgb: t.rgb[..3 * hw * n].to_vec(),
+                    depth: t.depth[..hw * n].to_vec(),
+                    action: t.actions.iter().flatten().copied().collect(),
+                    reward: t.rewards,
+                    done,
+                    final_rgb: t.rgb[3 * hw * n..].to_vec(),
+                    final_depth: t.depth[hw * n..].to_vec(),
+                    success: t.success as u8,
+                }
+            })
+            .collect();
+        if chunk.is_empty() {
+            break;
+        }
+        let k = chunk.len() as u64;
+        let d = build_shard(res, first, chunk);
+        let p = opts.out.join(shard_file(index));
+        write_atomic(&p, &d.to_bytes()?)?;
+        let (t, kk, succ) = check_shard_file(&p, res)?;
+        let (crc, bytes) = crc32_file(&p)?;
+        shards.push(ShardEntry {
+            file: shard_file(index),
+            index,
+            first_trajectory: first,
+            trajectories: kk,
+            transitions: t,
+            successes: succ,
+            bytes,
+            crc32: crc,
+        });
+        first += k;
+        index += 1;
+    }
+    let manifest = Manifest {
+        format: "grasplab".into(),
+        format_version: FORMAT_VERSION,
+        spec,
+        part: part_name((0, 1)),
+        total_shards: index,
+        trajectories: shards.iter().map(|s| s.trajectories).sum(),
+        transitions: shards.iter().map(|s| s.transitions).sum(),
+        shards,
+        device: "replay".into(),
+    };
+    manifest.save(&opts.out)?;
+    Ok(manifest)
 }

@@ -349,6 +349,18 @@ pub fn do_collect_with(
     };
     // A learned policy: the policy network of a `train` checkpoint, greedy through its
     // maximiser, on the simulator's own device (burn's device only when there is one).
+    // a DrQ-v2 run: its actor's mean action (the paper's "expert" datasets)
+    if let Some(p) = learned.filter(|p| crate::learner::drqv2::is_drqv2(p)) {
+        let dev = burn_device(&ctx)?;
+        let (agent, dir) = crate::learner::drqv2::load_agent(p, &spec.sim, &dev)?;
+        let source = crate::learner::drqv2::ActorPolicy {
+            agent: &agent,
+            std: 0.0,
+            key: 0,
+            checkpoint: Some(&dir),
+        };
+        return collect_report(&spec, opts, ctx, &source);
+    }
     let loaded = match learned {
         Some(p) => {
             let dev = burn_device(&ctx)?;
@@ -369,9 +381,19 @@ pub fn do_collect_with(
         },
         None => &behaviour,
     };
+    collect_report(&spec, opts, ctx, source)
+}
+
+/// Collect with `source` and report the figures.
+fn collect_report(
+    spec: &CollectSpec,
+    opts: CollectOpts,
+    ctx: Option<Arc<GpuContext>>,
+    source: &dyn ActionSource,
+) -> Result<CollectReport> {
     let disk = disk_write_rate(&opts.out)?;
     let t0 = std::time::Instant::now();
-    let m = collect_with(&spec, &opts, ctx, source)?;
+    let m = collect_with(spec, &opts, ctx, source)?;
     let secs = t0.elapsed().as_secs_f64();
     let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
     Ok(CollectReport {

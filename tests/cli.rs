@@ -1008,3 +1008,142 @@ fn dataset_make_all_collects_the_six_datasets_and_reuses_them() {
         "a finished dataset is reused, not rewritten"
     );
 }
+
+#[test]
+fn drqv2_online_export_collect_and_offline_smoke() {
+    let dir = std::env::temp_dir().join(format!("grasplab-cli-drq-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        "[sim]\nresolution = 24\nt_max = 4\nstart_height = 0.1\n[drqv2]\nbatch_size = 8\nhidden = 16\nwarmup_steps = 4\nlog_every = 4\n",
+    )
+    .unwrap();
+    let (cfg, run) = (cfg.to_str().unwrap(), dir.join("run"));
+    let run_s = run.to_str().unwrap();
+    let v = ok_json(&[
+        "--device",
+        "cpu",
+        "--config",
+        cfg,
+        "drqv2",
+        "train",
+        "--envs",
+        "3",
+        "--iterations",
+        "12",
+        "--eval-every",
+        "12",
+        "--eval-episodes",
+        "4",
+        "--out",
+        run_s,
+        "--json",
+    ]);
+    assert_eq!(v["iterations"], 12);
+    assert_eq!(v["env_steps"], 36);
+    assert_eq!(v["env_steps_per_iteration"], 3);
+    assert!(run.join("online_curve.png").exists());
+    assert_eq!(
+        std::fs::read_to_string(run.join("train_log.csv"))
+            .unwrap()
+            .lines()
+            .count(),
+        4,
+        "header + iterations 4, 8, 12"
+    );
+    // the replay buffer as a dataset
+    let replay = dir.join("replay");
+    let r = ok_json(&[
+        "drqv2",
+        "export-replay",
+        "--run",
+        run_s,
+        "--out",
+        replay.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(r["trajectories"].as_u64().unwrap() > 0);
+    let m = std::fs::read_to_string(replay.join("manifest.json")).unwrap();
+    assert!(m.contains("\"policy\": \"drqv2-replay\""), "{m}");
+    let s = ok_json(&[
+        "--device",
+        "cpu",
+        "dataset",
+        "stats",
+        replay.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(s["trajectories"], r["trajectories"]);
+    // the actor's greedy policy collects a dataset (the "expert" datasets)
+    let expert = dir.join("expert");
+    ok_json(&[
+        "--device",
+        "cpu",
+        "--config",
+        cfg,
+        "collect",
+        "--policy-checkpoint",
+        run_s,
+        "--trajectories",
+        "6",
+        "--envs",
+        "6",
+        "--out",
+        expert.to_str().unwrap(),
+        "--json",
+    ]);
+    let m = std::fs::read_to_string(expert.join("manifest.json")).unwrap();
+    assert!(
+        m.contains("\"policy\": \"drqv2\"") && m.contains("learned_checkpoint"),
+        "{m}"
+    );
+    // offline on the replay dataset, 2 SGD steps per iteration
+    let off = dir.join("offline");
+    let o = ok_json(&[
+        "--device",
+        "cpu",
+        "--config",
+        cfg,
+        "drqv2",
+        "train",
+        "--dataset",
+        replay.to_str().unwrap(),
+        "--iterations",
+        "4",
+        "--sgd-per-iteration",
+        "2",
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        "4",
+        "--out",
+        off.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(o["iterations"], 4);
+    assert_eq!(o["train"]["points"], 3, "evaluations at 0, 2 and 4");
+    // bad values name the key and its range; an occupied run needs --resume or --force
+    fails_with(
+        &[
+            "--device", "cpu", "drqv2", "train", "--envs", "0", "--out", run_s,
+        ],
+        &["drqv2.envs", "1..=65536"],
+    );
+    fails_with(
+        &[
+            "--device",
+            "cpu",
+            "--config",
+            cfg,
+            "drqv2",
+            "train",
+            "--iterations",
+            "12",
+            "--out",
+            run_s,
+        ],
+        &["--resume"],
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

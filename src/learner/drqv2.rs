@@ -20,12 +20,14 @@
 
 use super::qnet::Channels;
 use super::qtopt::{init_params, polyak};
+use super::run::checkpoint_dir;
 use super::run::{
     CurveSummary, EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, curve_summary, device_name,
     keep_eval, parse_eval_points, plot_curve, truncate_log,
 };
+use crate::collect::{CollectOpts, OwnedTrajectory, write_dataset};
 use crate::config::{ObjectSet, SimConfig};
-use crate::dataset::DatasetReader;
+use crate::dataset::{DatasetReader, DatasetSpec, FORMAT_VERSION, Manifest};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::interop::{actions_into_sim, obs_tensor};
@@ -1685,6 +1687,9 @@ pub struct OfflineState {
     pub iteration: u64,
     pub updates: u64,
     pub resolution: usize,
+    /// The dataset's simulator settings (action frame and episode length are checked by
+    /// whoever acts with the actor).
+    pub sim: SimConfig,
     pub dataset: PathBuf,
     pub config: DrqV2Config,
 }
@@ -1851,6 +1856,7 @@ pub fn train_offline(
                 iteration: it,
                 updates: agent.updates,
                 resolution: res,
+                sim: sim.clone(),
                 dataset: opts.dataset.clone(),
                 config: cfg.clone(),
             };
@@ -1929,4 +1935,93 @@ pub fn train_offline(
             .as_bytes(),
     )?;
     Ok(summary)
+}
+
+// ------------------------------------------------------------ loading, export
+
+/// True if `dir` (a run or checkpoint directory) holds a DrQ-v2 checkpoint.
+pub fn is_drqv2(dir: &Path) -> bool {
+    checkpoint_dir(dir).join("enc_critic.bpk").exists()
+}
+
+/// The agent of a DrQ-v2 run or checkpoint (online or offline), to act in a simulator set
+/// up as `sim`: its resolution and action frame must be the checkpoint's.
+pub fn load_agent(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(DrqV2, PathBuf)> {
+    let dir = checkpoint_dir(ckpt);
+    let sp = dir.join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+    #[derive(Deserialize)]
+    struct Common {
+        resolution: usize,
+        sim: SimConfig,
+        config: DrqV2Config,
+    }
+    let st: Common = serde_json::from_str(&text).map_err(|e| Error::Config {
+        path: sp.clone(),
+        message: e.to_string(),
+    })?;
+    let checks = [
+        (
+            "the image resolution",
+            st.resolution.to_string(),
+            sim.resolution.to_string(),
+        ),
+        (
+            "sim.action_frame",
+            format!("{:?}", st.sim.action_frame),
+            format!("{:?}", sim.action_frame),
+        ),
+    ];
+    for (what, found, expected) in checks {
+        if found != expected {
+            return Err(Error::Mismatch {
+                path: dir.clone(),
+                what,
+                found,
+                expected,
+                hint: "act in a simulator set up as the checkpoint was trained",
+            });
+        }
+    }
+    let mut agent = DrqV2::new(st.config, st.resolution, dev)?;
+    agent.load_nets(&dir)?;
+    Ok((agent, dir))
+}
+
+/// `grasplab drqv2 export-replay`: the finished trajectories of an online run's replay
+/// buffer (its latest checkpoint) as an ordinary dataset, `policy = "drqv2-replay"`, the
+/// run named in `learned_checkpoint` (the paper's "replay" datasets).
+pub fn export_replay(run: &Path, opts: &CollectOpts, shard_trajectories: u32) -> Result<Manifest> {
+    let dir = checkpoint_dir(run);
+    let sp = dir.join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+    let st: DrqState = serde_json::from_str(&text).map_err(|e| Error::Config {
+        path: sp.clone(),
+        message: format!("not an online DrQ-v2 checkpoint: {e}"),
+    })?;
+    let hw = st.resolution * st.resolution;
+    let (_, fin, _) = load_replay(&dir, hw)?;
+    let trajs = fin
+        .into_iter()
+        .map(|t| OwnedTrajectory {
+            rgb: t.rgb,
+            depth: t.depth,
+            actions: t.actions,
+            rewards: t.rewards,
+            success: t.success,
+        })
+        .collect();
+    let spec = DatasetSpec {
+        format: "grasplab".into(),
+        format_version: FORMAT_VERSION,
+        sim: st.sim,
+        policy: "drqv2-replay".into(),
+        policy_cfg: Default::default(),
+        trajectories: 0,
+        shard_trajectories,
+        seed: st.config.seed,
+        part: "all".into(),
+        learned_checkpoint: Some(dir.display().to_string()),
+    };
+    write_dataset(spec, trajs, opts)
 }
