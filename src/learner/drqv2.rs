@@ -537,8 +537,11 @@ impl DrqV2 {
                 "17..=256 for DrQ-v2",
             ));
         }
+        // initial weights are drawn on the host (flex) and moved to `dev`: the same seed
+        // gives the same networks on every device
         let _init = super::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-        dev.seed(cfg.seed);
+        let host = Device::flex();
+        host.seed(cfg.seed);
         let ad = dev.clone().autodiff();
         let in_ch = match cfg.channels {
             Channels::Rgb => 3,
@@ -546,13 +549,19 @@ impl DrqV2 {
         };
         let side = encoder_side(resolution);
         let repr = cfg.conv_channels * side * side;
+        let init = EncCritic {
+            encoder: cfg.encoder(in_ch, &host),
+            critic: cfg.critic(repr, &host),
+        };
+        let init_actor = cfg.actor(repr, &host);
+        init_params(&init);
+        init_params(&init_actor);
         let enc_critic = EncCritic {
             encoder: cfg.encoder(in_ch, &ad),
             critic: cfg.critic(repr, &ad),
-        };
-        let actor = cfg.actor(repr, &ad);
-        init_params(&enc_critic);
-        init_params(&actor);
+        }
+        .load_record(init.into_record());
+        let actor = cfg.actor(repr, &ad).load_record(init_actor.into_record());
         let critic_target = enc_critic.critic.valid();
         Ok(DrqV2 {
             opt_critic: AdamConfig::new().init(),
