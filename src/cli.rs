@@ -226,6 +226,11 @@ pub enum Cmd {
         #[command(subcommand)]
         what: DrqCmd,
     },
+    /// The Decision Transformer baseline (paper Figure 9): offline on a dataset.
+    Dt {
+        #[command(subcommand)]
+        what: DtCmd,
+    },
     /// The main job on a small default: render, policy rates, collect, train, evaluate, benchmark.
     Quickstart {
         #[arg(long, default_value = "out/quickstart")]
@@ -235,6 +240,42 @@ pub enum Cmd {
         learner_gpu: bool,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+}
+
+#[derive(Subcommand)]
+pub enum DtCmd {
+    /// Train the Decision Transformer offline on a dataset, evaluating every dt.eval_every
+    /// iterations in the dataset's scene like `train`; checkpoints and exact --resume.
+    Train {
+        /// Dataset directory (from `collect`).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Run directory (logs, checkpoints, curve, summary).
+        #[arg(long)]
+        out: PathBuf,
+        /// Override dt.seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override dt.iterations.
+        #[arg(long)]
+        iterations: Option<u64>,
+        /// Override dt.eval_every (0: off).
+        #[arg(long)]
+        eval_every: Option<u64>,
+        /// Override dt.eval_episodes.
+        #[arg(long)]
+        eval_episodes: Option<u32>,
+        /// Override dt.checkpoint_every.
+        #[arg(long)]
+        checkpoint_every: Option<u64>,
+        /// Override dt.target_return (the return evaluation conditions on).
+        #[arg(long)]
+        target_return: Option<f32>,
+        #[arg(long)]
+        resume: bool,
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -845,6 +886,53 @@ pub fn run(cli: Cli) -> Result<()> {
                 progress: !g.json,
             };
             let v = crate::learner::drqv2::train_online(d, cfg.sim, &opts, ctx)?;
+            emit(g, &v);
+            Ok(())
+        }
+        Cmd::Dt {
+            what:
+                DtCmd::Train {
+                    dataset,
+                    out,
+                    seed,
+                    iterations,
+                    eval_every,
+                    eval_episodes,
+                    checkpoint_every,
+                    target_return,
+                    resume,
+                    force,
+                },
+        } => {
+            let mut d = base_config(g)?.dt;
+            if let Some(v) = seed {
+                d.seed = v;
+            }
+            if let Some(v) = iterations {
+                d.iterations = v;
+            }
+            if let Some(v) = eval_every {
+                d.eval_every = v;
+            }
+            if let Some(v) = eval_episodes {
+                d.eval_episodes = v;
+            }
+            if let Some(v) = checkpoint_every {
+                d.checkpoint_every = v;
+            }
+            if let Some(v) = target_return {
+                d.target_return = v;
+            }
+            d.validate()?;
+            let ctx = context(g)?;
+            let opts = crate::learner::dt::DtOpts {
+                dataset,
+                out,
+                resume,
+                force,
+                progress: !g.json,
+            };
+            let v = crate::learner::dt::train_dt(d, &opts, ctx)?;
             emit(g, &v);
             Ok(())
         }

@@ -4,7 +4,8 @@
 //! - `[policy]` ([`PolicyConfig`]): the behaviour policies' constants;
 //! - `[train]`, `[qnet]`, `[cem]`, `[pso]` ([`TrainFile`]): the learner, for `train`,
 //!   `bench act`, `bench train`, the quickstart and experiment variants;
-//! - `[drqv2]` ([`DrqV2Config`]): the DrQ-v2 baseline, for `drqv2 train`.
+//! - `[drqv2]` ([`DrqV2Config`]): the DrQ-v2 baseline, for `drqv2 train`;
+//! - `[dt]` ([`DtConfig`]): the Decision Transformer baseline, for `dt train`.
 //!
 //! Every table and key has a documented default, unknown keys are rejected with the line
 //! quoted, and [`Config::validate`] names the key and allowed range of a bad value. A run's
@@ -14,6 +15,7 @@
 use crate::config::{SimConfig, toml_message};
 use crate::error::{Error, Result};
 use crate::learner::drqv2::DrqV2Config;
+use crate::learner::dt::DtConfig;
 use crate::learner::maximizer::{CemConfig, PsoConfig};
 use crate::learner::qnet::QNetConfig;
 use crate::learner::qtopt::{TrainConfig, TrainFile};
@@ -32,6 +34,7 @@ pub struct Config {
     pub cem: CemConfig,
     pub pso: PsoConfig,
     pub drqv2: DrqV2Config,
+    pub dt: DtConfig,
 }
 
 impl Config {
@@ -56,6 +59,7 @@ impl Config {
         self.sim.validate()?;
         self.policy.validate()?;
         self.drqv2.validate()?;
+        self.dt.validate()?;
         self.learner().validate()
     }
 

@@ -1147,3 +1147,56 @@ fn drqv2_online_export_collect_and_offline_smoke() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn dt_train_smoke_and_bad_input() {
+    let dir = std::env::temp_dir().join(format!("grasplab-cli-dt-{}", std::process::id()));
+    let data = dir.join("d");
+    collect_tiny(data.to_str().unwrap(), 12);
+    let cfg = dir.join("dt.toml");
+    std::fs::write(
+        &cfg,
+        "[dt]\nd_model = 16\nbatch_size = 4\nconv_widths = [4, 4, 4]\n",
+    )
+    .unwrap();
+    let run = dir.join("run");
+    let v = ok_json(&[
+        "--device",
+        "cpu",
+        "--config",
+        cfg.to_str().unwrap(),
+        "dt",
+        "train",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--iterations",
+        "4",
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        "3",
+        "--out",
+        run.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(v["iterations"], 4);
+    assert_eq!(v["target_return"], 1.0);
+    assert_eq!(v["train"]["points"], 3);
+    assert!(run.join("success_curve.png").exists() && run.join("summary.json").exists());
+    fails_with(
+        &[
+            "--device",
+            "cpu",
+            "dt",
+            "train",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--target-return",
+            "2",
+            "--out",
+            dir.join("x").to_str().unwrap(),
+        ],
+        &["dt.target_return", "[0, 1]"],
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -998,7 +998,7 @@ pub struct ActorPolicy<'a> {
 }
 
 /// The simulator's observation tensor [N, 4, H, W] on `dev` (device-resident on the GPU path).
-fn sim_obs(sim: &AnySim, dev: &Device) -> Result<Tensor<4>> {
+pub(crate) fn sim_obs(sim: &AnySim, dev: &Device) -> Result<Tensor<4>> {
     let p = sim.params();
     let (n, res) = (p.num_envs as usize, p.resolution as usize);
     match sim {
@@ -1012,7 +1012,7 @@ fn sim_obs(sim: &AnySim, dev: &Device) -> Result<Tensor<4>> {
 
 /// Step `sim` with `a` [N, 4]: on the device on the GPU path. With `keep`, the actions in
 /// host memory.
-fn step_with(
+pub(crate) fn step_with(
     sim: &mut AnySim,
     a: Tensor<2>,
     dev: &Device,

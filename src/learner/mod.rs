@@ -6,6 +6,7 @@ pub mod bench;
 pub mod conv;
 pub mod diagnose;
 pub mod drqv2;
+pub mod dt;
 pub mod eval;
 pub mod heatmap;
 pub mod maximizer;
