@@ -378,6 +378,108 @@ fn centred_aligned_grasp_succeeds_and_misaligned_fails() {
     assert!(!model::grasp_success(&p, &st, &[bar], 0.5));
 }
 
+#[test]
+fn grasp_failure_names_the_broken_condition_and_required_rotation_has_known_answers() {
+    use model::GraspFailure::*;
+    let mut s = setup(Scene::Single, PolicyKind::Random, 0, 16);
+    s.sim.slip_prob = 0.5;
+    let p = s.params(1);
+    let bar = Object {
+        kind: KIND_BOX,
+        sa: 0.015,
+        sb: 0.05,
+        sc: 0.02,
+        top: 0.04,
+        bound: 0.052,
+        ..Default::default()
+    };
+    let mut st = start_state(&p);
+    st.z = 0.0;
+    let why = |st: &EnvState, u: f32| model::grasp_failure(&p, st, &[bar], u);
+    assert_eq!(why(&st, 0.9), None, "centred and aligned");
+    assert_eq!(
+        why(&st, 0.1),
+        Some(Slipped),
+        "the slip draw below slip_prob"
+    );
+    let mut t = st;
+    t.phi = std::f32::consts::FRAC_PI_2;
+    assert_eq!(
+        why(&t, 0.9),
+        Some(FingerOnObject),
+        "along the long side, at the floor"
+    );
+    t.z = bar.top + 0.01; // above it: the jaw does not span the bar (the first broken condition)
+    assert_eq!(
+        why(&t, 0.9),
+        Some(NotBetweenFingers),
+        "closing along the long side"
+    );
+    let mut t = st;
+    t.z = 0.035;
+    assert_eq!(why(&t, 0.9), Some(TooShallow));
+    let mut t = st;
+    t.y = 0.04;
+    assert_eq!(why(&t, 0.9), Some(OffCentre));
+    // a finger standing on the bar: the gripper offset along the closing axis by the finger
+    // offset, fingertips at the bar's top
+    let mut t = st;
+    t.x = model::finger_offset(&p);
+    t.z = bar.top;
+    assert_eq!(why(&t, 0.9), Some(FingerOnObject));
+    // None exactly where grasp_success holds, over a grid of poses
+    for i in 0..21 {
+        for j in 0..9 {
+            let mut t = st;
+            t.y = -0.05 + 0.005 * i as f32;
+            t.phi = 0.2 * j as f32;
+            for u in [0.1, 0.9] {
+                assert_eq!(
+                    why(&t, u).is_none(),
+                    model::grasp_success(&p, &t, &[bar], u),
+                    "{t:?}"
+                );
+            }
+        }
+    }
+    // the rotation to the narrow side: a capsule along x needs a quarter turn from phi 0,
+    // one along y none, one at 45 degrees an eighth; round objects none
+    let cap = |yaw: f32| Object {
+        kind: KIND_CAPSULE,
+        sa: 0.01,
+        sb: 0.03,
+        yaw,
+        ..Default::default()
+    };
+    let deg = |r: f32| r.to_degrees().round();
+    assert_eq!(deg(model::required_rotation(&cap(0.0), 0.0)), 90.0);
+    assert_eq!(
+        deg(model::required_rotation(
+            &cap(std::f32::consts::FRAC_PI_2),
+            0.0
+        )),
+        0.0
+    );
+    assert_eq!(
+        deg(model::required_rotation(
+            &cap(std::f32::consts::FRAC_PI_4),
+            0.0
+        )),
+        45.0
+    );
+    assert_eq!(
+        deg(model::required_rotation(&bar, 0.0)),
+        0.0,
+        "the bar's narrow side faces x"
+    );
+    let ball = Object {
+        kind: KIND_SPHERE,
+        sa: 0.02,
+        ..Default::default()
+    };
+    assert_eq!(model::required_rotation(&ball, 0.3), 0.0);
+}
+
 // ------------------------------------------------------------ GPU: shaders, parity, determinism
 
 #[test]

@@ -131,6 +131,23 @@ pub struct Behaviour {
     pub mean_abs_phi_at_close: f64,
     /// |phi| at closing in 8 bins of pi/8 over [0, pi].
     pub abs_phi_at_close_hist: Vec<u64>,
+    /// Episodes by outcome: success, timeout, or the grasp condition that failed
+    /// (`sim::model::GraspFailure`: finger_on_object, not_between_fingers, off_centre,
+    /// too_shallow, too_narrow, slipped).
+    pub outcomes: std::collections::BTreeMap<String, u64>,
+    /// (successes, episodes) by the kind of the scene's first object.
+    pub by_kind: std::collections::BTreeMap<String, (u64, u64)>,
+    /// Boxes and capsules by how far the jaw had to turn from its start pose to grasp the
+    /// object across its narrow side (`sim::model::required_rotation`, radians).
+    pub by_required_rotation: Vec<RotationBin>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct RotationBin {
+    pub from: f64,
+    pub to: f64,
+    pub successes: u64,
+    pub episodes: u64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -206,6 +223,29 @@ impl fmt::Display for DiagnoseReport {
             b.mean_dz,
             b.mean_abs_dphi,
             b.mean_abs_phi_at_close
+        )?;
+        let o: Vec<String> = b.outcomes.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        writeln!(f, "outcomes: {}", o.join(", "))?;
+        let k: Vec<String> = b
+            .by_kind
+            .iter()
+            .map(|(k, (s, n))| format!("{k} {s}/{n}"))
+            .collect();
+        writeln!(f, "success by object kind: {}", k.join(", "))?;
+        let r: Vec<String> = b
+            .by_required_rotation
+            .iter()
+            .map(|r| {
+                format!(
+                    "{:.1}-{:.1} rad {}/{}",
+                    r.from, r.to, r.successes, r.episodes
+                )
+            })
+            .collect();
+        writeln!(
+            f,
+            "boxes and capsules by the rotation they needed: {}",
+            r.join(", ")
         )?;
         write!(f, "files: {}", self.files.join(", "))
     }
@@ -390,6 +430,13 @@ fn episodes(
                 .collect()
         })
         .collect();
+    // the rotation each scene's first object needs from the start pose
+    let start_rot: Vec<f64> = (0..nn)
+        .map(|i| model::required_rotation(&sim.objs[i * OBJ_SLOTS], sim.states[i].phi) as f64)
+        .collect();
+    let mut outcomes = std::collections::BTreeMap::new();
+    let mut by_kind = std::collections::BTreeMap::new();
+    let mut by_rot = [(0u64, 0u64); 4];
     let (mut qe, mut qb, mut qg, mut above, mut states) = (0f64, 0f64, 0f64, 0u64, 0u64);
     let (mut dz, mut dphi, mut acts) = (0f64, 0f64, 0u64);
     let mut ended: Vec<Option<serde_json::Value>> = vec![None; nn];
@@ -473,12 +520,43 @@ fn episodes(
             succ += ok as u64;
             len_sum += st.t as u64;
             timeouts += timeout as u64;
+            let objs = &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no];
+            let slip = crate::rng::draw_unit(
+                model::key_of(&p, i as u32, st.episode),
+                crate::rng::DRAW_GRASP,
+            );
+            let why = if timeout {
+                "timeout".to_string()
+            } else {
+                match model::grasp_failure(&p, st, objs, slip) {
+                    None => "success".to_string(),
+                    Some(f) => serde_json::to_value(f)
+                        .expect("json")
+                        .as_str()
+                        .unwrap_or("?")
+                        .to_string(),
+                }
+            };
+            *outcomes.entry(why.clone()).or_insert(0) += 1;
+            // success by object kind, and by the rotation the start pose needed (elongated kinds)
+            if let Some(o) = objs.first() {
+                let kind = kind_name(o.kind).to_string();
+                let e = by_kind.entry(kind).or_insert((0, 0));
+                e.0 += ok as u64;
+                e.1 += 1;
+                if o.kind == crate::sim::KIND_BOX || o.kind == crate::sim::KIND_CAPSULE {
+                    let r = start_rot[i];
+                    let k = ((r / 0.4) as usize).min(3);
+                    by_rot[k].0 += ok as u64;
+                    by_rot[k].1 += 1;
+                }
+            }
             let ap = st.phi.abs() as f64;
             phi_sum += ap;
             hist[((ap / (std::f64::consts::PI / 8.0)) as usize).min(7)] += 1;
             *end = Some(serde_json::json!({
                 "pose": [st.x, st.y, st.z, st.phi], "success": ok, "length": st.t,
-                "timeout": timeout,
+                "timeout": timeout, "outcome": why,
             }));
         }
     }
@@ -515,6 +593,22 @@ fn episodes(
             mean_abs_dphi: dphi / acts.max(1) as f64,
             mean_abs_phi_at_close: phi_sum / ne,
             abs_phi_at_close_hist: hist,
+            outcomes,
+            by_kind,
+            by_required_rotation: by_rot
+                .iter()
+                .enumerate()
+                .map(|(k, &(s, n))| RotationBin {
+                    from: 0.4 * k as f64,
+                    to: if k == 3 {
+                        std::f64::consts::FRAC_PI_2
+                    } else {
+                        0.4 * (k + 1) as f64
+                    },
+                    successes: s,
+                    episodes: n,
+                })
+                .collect(),
         },
     ))
 }

@@ -224,6 +224,95 @@ pub fn grasp_success(p: &SimParams, st: &EnvState, objs: &[Object], slip_u: f32)
     held && slip_u >= p.slip_prob
 }
 
+/// Why a grasp at the current pose fails, for diagnostics: the first condition of
+/// [`grasp_success`] that the best-placed object breaks (the object breaking the fewest).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GraspFailure {
+    /// A finger stands on an object (it cannot close around anything).
+    FingerOnObject,
+    /// The object is not between the fingers along the closing axis (offset or too long
+    /// along it: usually the jaw's orientation).
+    NotBetweenFingers,
+    /// The closing line misses the object's centre across the closing axis.
+    OffCentre,
+    /// The fingertips are not deep enough below the object's top.
+    TooShallow,
+    /// The object is narrower along the closing axis than the jaw can hold.
+    TooNarrow,
+    /// The geometry holds but the grasp slipped (the slip draw).
+    Slipped,
+}
+
+/// [`grasp_success`]'s verdict explained: `None` where it succeeds.
+pub fn grasp_failure(
+    p: &SimParams,
+    st: &EnvState,
+    objs: &[Object],
+    slip_u: f32,
+) -> Option<GraspFailure> {
+    if grasp_success(p, st, objs, slip_u) {
+        return None;
+    }
+    let ux = st.phi.cos();
+    let uy = st.phi.sin();
+    let fo = finger_offset(p);
+    let sf = support(objs, st.x + fo * ux, st.y + fo * uy, p.finger_r).max(support(
+        objs,
+        st.x - fo * ux,
+        st.y - fo * uy,
+        p.finger_r,
+    ));
+    if sf > 1e-4 && sf >= st.z - 1e-4 {
+        return Some(GraspFailure::FingerOnObject);
+    }
+    let mut best: Option<(usize, GraspFailure)> = None;
+    for o in objs {
+        let rx = o.x - st.x;
+        let ry = o.y - st.y;
+        let a = rx * ux + ry * uy;
+        let b = -rx * uy + ry * ux;
+        let (ea, eb) = half_extents(o, st.phi);
+        let fails = [
+            (
+                a.abs() + ea > 0.5 * p.opening,
+                GraspFailure::NotBetweenFingers,
+            ),
+            (b.abs() > p.center_tol * eb, GraspFailure::OffCentre),
+            (
+                st.z > o.top * (1.0 - p.depth_frac),
+                GraspFailure::TooShallow,
+            ),
+            (2.0 * ea < p.min_width, GraspFailure::TooNarrow),
+        ];
+        let n = fails.iter().filter(|f| f.0).count();
+        if let Some(first) = fails.iter().find(|f| f.0)
+            && best.is_none_or(|(m, _)| n < m)
+        {
+            best = Some((n, first.1));
+        }
+    }
+    Some(best.map_or(GraspFailure::Slipped, |b| b.1))
+}
+
+/// The smallest |rotation| of the jaw from angle `phi` that minimises an object's extent
+/// along the closing axis (how far the gripper must turn to grasp it across its narrow
+/// side), in [0, pi/2]; 0 for round objects. Scanned in 1-degree steps.
+pub fn required_rotation(o: &Object, phi: f32) -> f32 {
+    if o.kind != KIND_BOX && o.kind != KIND_CAPSULE {
+        return 0.0;
+    }
+    let mut best = (f32::INFINITY, 0.0f32);
+    for d in -90..=90 {
+        let r = (d as f32).to_radians();
+        let ea = half_extents(o, phi + r).0;
+        if ea < best.0 - 1e-7 || ((ea - best.0).abs() <= 1e-7 && r.abs() < best.1.abs()) {
+            best = (ea, r);
+        }
+    }
+    best.1.abs()
+}
+
 /// An action's (dx, dy) in world axes: itself in the world frame; in the gripper frame dx
 /// runs along the finger axis (cos phi, sin phi), the image's columns, and dy across it
 /// (-sin phi, cos phi).
