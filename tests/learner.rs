@@ -28,6 +28,66 @@ fn vec1(t: Tensor<1>) -> Vec<f32> {
 }
 
 #[test]
+fn spatial_head_scores_candidates_as_single_forwards_and_trains() {
+    use grasplab::learner::qnet::Head;
+    let d = dev();
+    let ad = d.clone().autodiff();
+    let cfg = QNetConfig {
+        head: Head::Spatial,
+        spatial_channels: 6,
+        ..Default::default()
+    };
+    let net = cfg.init(24, &ad);
+    let (b, k) = (3, 5);
+    let obs = Tensor::<4>::random([b, 4, 24, 24], Distribution::Default, &ad);
+    let t = Tensor::<1>::from_data(TensorData::new(vec![0.0, 0.3, 0.6], [b]), &ad);
+    let cands = Tensor::<3>::random([b, k, 4], Distribution::Uniform(-1.0, 1.0), &ad);
+    let enc = net.encode(obs.clone(), t.clone());
+    assert_eq!(enc.dims(), [b, 3 * 3 * 6], "h w S per state");
+    let batched = vec1(
+        net.head(enc, cands.clone())
+            .reshape([b * k])
+            .without_autodiff(),
+    );
+    // each candidate alone, through forward
+    let cv = cands
+        .clone()
+        .without_autodiff()
+        .into_data()
+        .try_into_vec::<f32>()
+        .unwrap();
+    for j in 0..k {
+        let a: Vec<f32> = (0..b)
+            .flat_map(|i| cv[(i * k + j) * 4..(i * k + j + 1) * 4].to_vec())
+            .collect();
+        let a = Tensor::<2>::from_data(TensorData::new(a, [b, 4]), &ad);
+        let one = vec1(net.forward(obs.clone(), t.clone(), a).without_autodiff());
+        for i in 0..b {
+            assert!(
+                (one[i] - batched[i * k + j]).abs() < 1e-4,
+                "state {i} candidate {j}"
+            );
+        }
+    }
+    // gradients reach the per-location layer and its action part
+    let l = net.forward(obs, t, cands.narrow(1, 0, 1).reshape([b, 4]));
+    let gp = burn::optim::GradientsParams::from_grads(sigmoid(l).sum().backward(), &net);
+    assert!(gp.len() >= 12, "{} parameter gradients", gp.len());
+    // a bad width is named
+    let e = QNetConfig {
+        spatial_channels: 0,
+        ..Default::default()
+    }
+    .validate()
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("qnet.spatial_channels") && e.contains("1..=256"),
+        "{e}"
+    );
+}
+
+#[test]
 fn qnet_shapes_gradients_and_split_identity() {
     let d = dev();
     let ad = d.clone().autodiff();

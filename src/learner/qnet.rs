@@ -52,6 +52,22 @@ pub enum Activation {
     Silu,
 }
 
+/// How the action enters the head (`qnet.head`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Head {
+    /// The paper's: the action latent is broadcast-added to the feature map, which is
+    /// flattened into the first linear layer, so that layer is linear in the latent.
+    #[default]
+    Additive,
+    /// A per-location nonlinearity after the add (dql_grasping's conv layers after the
+    /// merge, as a 1x1 conv): relu(W_f f(x, y) + W_a z(a)) at every feature-map position,
+    /// then flatten and the same linear blocks. The action can then switch features on or
+    /// off where the object is. W_f f is computed once per state; each candidate costs
+    /// `spatial_channels` x h x w additions and the first layer's product.
+    Spatial,
+}
+
 /// Q-network shape (`[qnet]` table).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -66,6 +82,11 @@ pub struct QNetConfig {
     pub activation: Activation,
     /// conv2d implementation: "fast" or "burn" (same function; see [`ConvImpl`]). Default "fast".
     pub conv: ConvImpl,
+    /// How the action enters: "additive" (the paper) or "spatial" (see [`Head`]).
+    /// Default "additive".
+    pub head: Head,
+    /// Channels of the spatial head's per-location layer, 1..=256. Default 16.
+    pub spatial_channels: usize,
 }
 
 impl Default for QNetConfig {
@@ -76,6 +97,8 @@ impl Default for QNetConfig {
             hidden: [64, 64],
             activation: Activation::Relu,
             conv: ConvImpl::Fast,
+            head: Head::Additive,
+            spatial_channels: 16,
         }
     }
 }
@@ -90,6 +113,13 @@ impl QNetConfig {
                     "1..=256",
                 ));
             }
+        }
+        if !(1..=256).contains(&self.spatial_channels) {
+            return Err(crate::Error::invalid(
+                "qnet.spatial_channels",
+                self.spatial_channels,
+                "1..=256",
+            ));
         }
         for (i, &w) in self.hidden.iter().enumerate() {
             if !(1..=4096).contains(&w) {
@@ -129,7 +159,16 @@ impl QNetConfig {
         };
         let side = Self::feature_side(resolution);
         let f1 = c[2] + 1;
+        let spatial = self.head == Head::Spatial;
+        let sc = self.spatial_channels;
+        let first_in = if spatial {
+            sc * side * side
+        } else {
+            f1 * side * side
+        };
         QNet {
+            mix: spatial.then(|| LinearConfig::new(f1, sc).init(dev)),
+            act_mix: spatial.then(|| LinearConfig::new(f1, sc).with_bias(false).init(dev)),
             conv1: conv(self.in_channels(), c[0]),
             bn1: BatchNormConfig::new(c[0]).init(dev),
             conv2: conv(c[0], c[1]),
@@ -138,7 +177,7 @@ impl QNetConfig {
             bn3: BatchNormConfig::new(c[2]).init(dev),
             act_fc: LinearConfig::new(4, f1).init(dev),
             act_ln: LayerNormConfig::new(f1).init(dev),
-            fc1: LinearConfig::new(f1 * side * side, self.hidden[0]).init(dev),
+            fc1: LinearConfig::new(first_in, self.hidden[0]).init(dev),
             ln1: LayerNormConfig::new(self.hidden[0]).init(dev),
             fc2: LinearConfig::new(self.hidden[0], self.hidden[1]).init(dev),
             ln2: LayerNormConfig::new(self.hidden[1]).init(dev),
@@ -153,6 +192,9 @@ impl QNetConfig {
 
 #[derive(Module, Debug)]
 pub struct QNet {
+    /// The spatial head's per-location layer on the features, and its action part.
+    mix: Option<Linear>,
+    act_mix: Option<Linear>,
     conv1: Conv2d,
     bn1: BatchNorm,
     conv2: Conv2d,
@@ -304,11 +346,20 @@ impl QNet {
         (y, nb)
     }
 
-    /// The per-state part of the first head layer: W flatten(f) + b, [B, H1].
+    /// The per-state part of the head, computed once per state: W flatten(f) + b, [B, H1]
+    /// (additive head), or the spatial head's W_f f + b_f at every position, [B, h w S].
     pub fn encode(&self, obs: Tensor<4>, t: Tensor<1>) -> Tensor<2> {
         let f = self.features(obs, t);
         let [b, c, h, w] = f.dims();
-        self.fc1.forward(f.reshape([b, c * h * w]))
+        match &self.mix {
+            None => self.fc1.forward(f.reshape([b, c * h * w])),
+            Some(mix) => {
+                let x = f.reshape([b, c, h * w]).swap_dims(1, 2); // [B, h w, F+1]
+                let y = mix.forward(x); // [B, h w, S]
+                let s = y.dims()[2];
+                y.reshape([b, h * w * s])
+            }
+        }
     }
 
     /// W_sum [F+1, H1]: the first head layer's weights summed over spatial positions.
@@ -331,8 +382,18 @@ impl QNet {
         let e = enc
             .unsqueeze_dim::<3>(1)
             .expand([b, k, h1])
-            .reshape([b * k, h1]); // [B*K, H1]
-        let x = e + z.matmul(self.w_sum()); // [B*K, H1]
+            .reshape([b * k, h1]); // [B*K, H1] (additive) or [B*K, h w S] (spatial)
+        let x = match &self.act_mix {
+            None => e + z.matmul(self.w_sum()), // [B*K, H1]
+            Some(am) => {
+                let za = am.forward(z); // [B*K, S]
+                let sc = za.dims()[1];
+                let hw = h1 / sc;
+                let x =
+                    e.reshape([b * k, hw, sc]) + za.reshape([b * k, 1, sc]).expand([b * k, hw, sc]);
+                self.fc1.forward(self.act(x).reshape([b * k, hw * sc])) // [B*K, H1]
+            }
+        };
         let x = self.act(self.ln1.forward(x));
         let x = self.act(self.ln2.forward(self.fc2.forward(x)));
         self.out.forward(x).reshape([b, k]) // [B, K]
@@ -346,7 +407,11 @@ impl QNet {
     }
 
     /// The unsplit network (broadcast-add, flatten, first layer), for tests. [B].
+    /// (The spatial head has no split to check: it is [`QNet::forward`].)
     pub fn forward_full(&self, obs: Tensor<4>, t: Tensor<1>, action: Tensor<2>) -> Tensor<1> {
+        if self.mix.is_some() {
+            return self.forward(obs, t, action);
+        }
         let f = self.features(obs, t);
         let [b, c, h, w] = f.dims();
         let z = self.act(self.act_ln.forward(self.act_fc.forward(action))); // [B, F+1]
