@@ -23,7 +23,7 @@ use super::qtopt::{init_params, polyak};
 use super::run::checkpoint_dir;
 use super::run::{
     CurveSummary, EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, curve_summary, device_name,
-    keep_eval, parse_eval_points, plot_curve, truncate_log,
+    open_logs, open_run, parse_eval_points, plot_curve, read_state,
 };
 use crate::collect::{CollectOpts, OwnedTrajectory, write_dataset};
 use crate::config::{ObjectSet, SimConfig};
@@ -683,12 +683,7 @@ impl DrqV2 {
     /// `critic_target`, `adam_critic`, `adam_actor`).
     pub fn save_nets(&self, dir: &Path) -> Result<()> {
         crate::io::ensure_dir(dir)?;
-        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
-            path: dir.to_path_buf(),
-            action: "save",
-            what,
-            message: e.to_string(),
-        };
+        let rec = |e, what| super::run::record_error(dir, "save", what, e);
         self.enc_critic
             .valid()
             .save_file(dir.join("enc_critic"))
@@ -713,12 +708,7 @@ impl DrqV2 {
 
     /// Load what [`DrqV2::save_nets`] wrote into an agent built from the same config.
     pub fn load_nets(&mut self, dir: &Path) -> Result<()> {
-        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
-            path: dir.to_path_buf(),
-            action: "load",
-            what,
-            message: e.to_string(),
-        };
+        let rec = |e, what| super::run::record_error(dir, "load", what, e);
         self.enc_critic = self
             .enc_critic
             .clone()
@@ -1347,17 +1337,8 @@ pub fn train_online(
     let res = sim_cfg.resolution as usize;
     let hw = res * res;
     let n = cfg.envs as usize;
-    let rd = RunDir::new(&opts.out);
-    rd.recover_checkpoint()?;
+    let (rd, resuming) = open_run(&opts.out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
-    let resuming = opts.resume && ckpt.join("state.json").exists();
-    if rd.config().exists() && !opts.resume && !opts.force {
-        return Err(Error::Occupied {
-            path: opts.out.clone(),
-            holds: "a run".into(),
-            hint: "use --resume to continue it or --force to start over",
-        });
-    }
     let mut replay = Replay::new(cfg.replay_capacity, res)?;
     let dev = burn_device(&ctx)?;
     let mut agent = DrqV2::new(cfg.clone(), res, &dev)?;
@@ -1380,12 +1361,7 @@ pub fn train_online(
         })
         .collect();
     if resuming {
-        let text = std::fs::read_to_string(ckpt.join("state.json"))
-            .map_err(|e| Error::io(ckpt.join("state.json"), e))?;
-        let st: DrqState = serde_json::from_str(&text).map_err(|e| Error::Config {
-            path: ckpt.join("state.json"),
-            message: e.to_string(),
-        })?;
+        let st: DrqState = read_state(&ckpt)?;
         let mut same = st.config.clone();
         same.iterations = cfg.iterations;
         if same != cfg || st.sim != sim_cfg {
@@ -1423,25 +1399,8 @@ pub fn train_online(
         .expect("toml")
         .as_bytes(),
     )?;
-    let csv_path = rd.train_log();
-    let eval_path = rd.eval_log();
-    if resuming {
-        truncate_log(&csv_path, state.iteration, |l, upto| {
-            l == LOG_HEADER || LogRow::parse(l).is_some_and(|r| r.iteration <= upto)
-        })?;
-        truncate_log(&eval_path, state.iteration, keep_eval)?;
-    } else {
-        write_atomic(&csv_path, format!("{LOG_HEADER}\n").as_bytes())?;
-        write_atomic(&eval_path, b"")?;
-    }
-    let open = |p: &Path| {
-        std::fs::OpenOptions::new()
-            .append(true)
-            .open(p)
-            .map_err(|e| Error::io(p, e))
-    };
-    let mut csv = open(&csv_path)?;
-    let mut evl = open(&eval_path)?;
+    let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
+    let (mut csv, mut evl) = open_logs(&rd, resuming, state.iteration, LOG_HEADER)?;
     let pb = crate::io::progress_bar(cfg.iterations, "it", opts.progress);
     pb.set_position(state.iteration);
     let packer = match &sim {
@@ -1772,27 +1731,13 @@ pub fn train_offline(
     let data = DatasetReader::open(&opts.dataset)?;
     let sim = data.sim.clone();
     let res = sim.resolution as usize;
-    let rd = RunDir::new(&opts.out);
-    rd.recover_checkpoint()?;
+    let (rd, resuming) = open_run(&opts.out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
-    let resuming = opts.resume && ckpt.join("state.json").exists();
-    if rd.config().exists() && !opts.resume && !opts.force {
-        return Err(Error::Occupied {
-            path: opts.out.clone(),
-            holds: "a run".into(),
-            hint: "use --resume to continue it or --force to start over",
-        });
-    }
     let dev = burn_device(&ctx)?;
     let mut agent = DrqV2::new(cfg.clone(), res, &dev)?;
     let mut it = 0u64;
     if resuming {
-        let sp = ckpt.join("state.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-        let st: OfflineState = serde_json::from_str(&text).map_err(|e| Error::Config {
-            path: sp.clone(),
-            message: e.to_string(),
-        })?;
+        let st: OfflineState = read_state(&ckpt)?;
         let mut same = st.config.clone();
         same.iterations = cfg.iterations;
         if same != cfg || st.resolution != res {
@@ -1819,31 +1764,8 @@ pub fn train_offline(
         .expect("toml")
         .as_bytes(),
     )?;
-    let csv_path = rd.train_log();
-    let eval_path = rd.eval_log();
-    if resuming {
-        truncate_log(&csv_path, it, |l, upto| {
-            l == OFFLINE_HEADER
-                || (l.split(',').count() == OFFLINE_HEADER.split(',').count()
-                    && l.split(',').all(|f| f.parse::<f64>().is_ok())
-                    && l.split(',')
-                        .next()
-                        .and_then(|f| f.parse::<u64>().ok())
-                        .is_some_and(|i| i <= upto))
-        })?;
-        truncate_log(&eval_path, it, keep_eval)?;
-    } else {
-        write_atomic(&csv_path, format!("{OFFLINE_HEADER}\n").as_bytes())?;
-        write_atomic(&eval_path, b"")?;
-    }
-    let open = |p: &Path| {
-        std::fs::OpenOptions::new()
-            .append(true)
-            .open(p)
-            .map_err(|e| Error::io(p, e))
-    };
-    let mut csv = open(&csv_path)?;
-    let mut evl = open(&eval_path)?;
+    let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
+    let (mut csv, mut evl) = open_logs(&rd, resuming, it, OFFLINE_HEADER)?;
     let do_eval = |agent: &DrqV2, it: u64, evl: &mut std::fs::File| -> Result<()> {
         for set in [ObjectSet::Train, ObjectSet::Test] {
             let p = eval_actor(agent, &sim, set, cfg.eval_episodes, cfg.seed, it, &ctx)?;
@@ -1957,18 +1879,13 @@ pub fn is_drqv2(dir: &Path) -> bool {
 /// up as `sim`: its resolution and action frame must be the checkpoint's.
 pub fn load_agent(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(DrqV2, PathBuf)> {
     let dir = checkpoint_dir(ckpt);
-    let sp = dir.join("state.json");
-    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
     #[derive(Deserialize)]
     struct Common {
         resolution: usize,
         sim: SimConfig,
         config: DrqV2Config,
     }
-    let st: Common = serde_json::from_str(&text).map_err(|e| Error::Config {
-        path: sp.clone(),
-        message: e.to_string(),
-    })?;
+    let st: Common = read_state(&dir)?;
     let checks = [
         (
             "the image resolution",

@@ -20,8 +20,8 @@
 use super::drqv2::{Trajectory, replay_from_dataset, sim_obs, step_with};
 use super::qtopt::init_params;
 use super::run::{
-    CurveSummary, EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, curve_summary, device_name,
-    keep_eval, parse_eval_points, plot_curve, truncate_log,
+    CurveSummary, EVAL_ENV_BASE, EvalPoint, burn_device, curve_summary, device_name, open_logs,
+    open_run, parse_eval_points, plot_curve, read_state,
 };
 use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::DatasetReader;
@@ -402,12 +402,7 @@ impl Dt {
 
     pub fn save(&self, dir: &Path, state: &DtState) -> Result<()> {
         ensure_dir(dir)?;
-        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
-            path: dir.to_path_buf(),
-            action: "save",
-            what,
-            message: e.to_string(),
-        };
+        let rec = |e, what| super::run::record_error(dir, "save", what, e);
         self.net
             .valid()
             .save_file(dir.join("dt"))
@@ -425,12 +420,7 @@ impl Dt {
     }
 
     pub fn load_nets(&mut self, dir: &Path) -> Result<()> {
-        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
-            path: dir.to_path_buf(),
-            action: "load",
-            what,
-            message: e.to_string(),
-        };
+        let rec = |e, what| super::run::record_error(dir, "load", what, e);
         self.net = self
             .net
             .clone()
@@ -601,26 +591,12 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
     let data = DatasetReader::open(&opts.dataset)?;
     let sim = data.sim.clone();
     let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
-    let rd = RunDir::new(&opts.out);
-    rd.recover_checkpoint()?;
+    let (rd, resuming) = open_run(&opts.out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
-    let resuming = opts.resume && ckpt.join("state.json").exists();
-    if rd.config().exists() && !opts.resume && !opts.force {
-        return Err(Error::Occupied {
-            path: opts.out.clone(),
-            holds: "a run".into(),
-            hint: "use --resume to continue it or --force to start over",
-        });
-    }
     let dev = burn_device(&ctx)?;
     let mut dt = Dt::new(cfg.clone(), res, t_max, &dev)?;
     if resuming {
-        let sp = ckpt.join("state.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-        let st: DtState = serde_json::from_str(&text).map_err(|e| Error::Config {
-            path: sp.clone(),
-            message: e.to_string(),
-        })?;
+        let st: DtState = read_state(&ckpt)?;
         let mut same = st.config.clone();
         same.iterations = cfg.iterations;
         if same != cfg || st.resolution != res || st.t_max != t_max {
@@ -646,31 +622,8 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
         .expect("toml")
         .as_bytes(),
     )?;
-    let csv_path = rd.train_log();
-    let eval_path = rd.eval_log();
-    if resuming {
-        truncate_log(&csv_path, dt.iteration, |l, upto| {
-            l == LOG_HEADER
-                || (l.split(',').count() == 4
-                    && l.split(',').all(|f| f.parse::<f64>().is_ok())
-                    && l.split(',')
-                        .next()
-                        .and_then(|f| f.parse::<u64>().ok())
-                        .is_some_and(|i| i <= upto))
-        })?;
-        truncate_log(&eval_path, dt.iteration, keep_eval)?;
-    } else {
-        write_atomic(&csv_path, format!("{LOG_HEADER}\n").as_bytes())?;
-        write_atomic(&eval_path, b"")?;
-    }
-    let open = |p: &Path| {
-        std::fs::OpenOptions::new()
-            .append(true)
-            .open(p)
-            .map_err(|e| Error::io(p, e))
-    };
-    let mut csv = open(&csv_path)?;
-    let mut evl = open(&eval_path)?;
+    let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
+    let (mut csv, mut evl) = open_logs(&rd, resuming, dt.iteration, LOG_HEADER)?;
     let do_eval = |dt: &Dt, evl: &mut std::fs::File| -> Result<()> {
         let net = dt.net.valid();
         let policy = DtPolicy::new(&net, &dt.dev, cfg.target_return);

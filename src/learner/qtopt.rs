@@ -911,12 +911,7 @@ impl QtOpt {
     /// Save networks, optimizer state and iteration into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
         crate::io::ensure_dir(dir)?;
-        let rec = |e: burn::store::RecordError, what: &'static str| Error::Checkpoint {
-            path: dir.to_path_buf(),
-            action: "save",
-            what,
-            message: e.to_string(),
-        };
+        let rec = |e, what| super::run::record_error(dir, "save", what, e);
         // valid() commits the BatchNorm running statistics of the last training forward
         self.online
             .valid()
@@ -953,12 +948,7 @@ impl QtOpt {
 
     /// Read a checkpoint's `state.json`.
     pub fn read_state(dir: &Path) -> Result<CheckpointState> {
-        let sp = dir.join("state.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-        serde_json::from_str(&text).map_err(|e| Error::Config {
-            path: sp.clone(),
-            message: e.to_string(),
-        })
+        super::run::read_state(dir)
     }
 
     /// Restore a learner saved by [`QtOpt::save`], for images of side `resolution` and

@@ -288,15 +288,85 @@ pub(crate) fn truncate_log(path: &Path, upto: u64, keep: impl Fn(&str, u64) -> b
     write_atomic(path, out.as_bytes())
 }
 
-/// A train-log line to keep: the header, or a complete row of an iteration <= `upto`.
-fn keep_csv(line: &str, upto: u64) -> bool {
-    if line == CSV_HEADER {
+/// Open a run directory for training: finish a checkpoint swap a kill interrupted, refuse a
+/// directory that holds a run unless `resume` or `force`, and say whether a checkpoint is
+/// there to resume from.
+pub fn open_run(out: &Path, resume: bool, force: bool) -> Result<(RunDir, bool)> {
+    let rd = RunDir::new(out);
+    if resume {
+        rd.recover_checkpoint()?;
+    }
+    let resuming = resume && rd.checkpoint().join("state.json").exists();
+    if rd.config().exists() && !resume && !force {
+        return Err(Error::Occupied {
+            path: out.to_path_buf(),
+            holds: "a run".into(),
+            hint: "use --resume to continue it or --force to start over",
+        });
+    }
+    Ok((rd, resuming))
+}
+
+/// A CSV log line to keep for `header`: the header, or a complete numeric row of an
+/// iteration (first field) <= `upto`.
+pub fn keep_row(header: &str, line: &str, upto: u64) -> bool {
+    if line == header {
         return true;
     }
     let fields: Vec<&str> = line.split(',').collect();
-    fields.len() == CSV_HEADER.split(',').count()
+    fields.len() == header.split(',').count()
         && fields.iter().all(|f| f.parse::<f64>().is_ok())
         && fields[0].parse::<u64>().is_ok_and(|i| i <= upto)
+}
+
+/// The run's train log (CSV with `header`) and evaluation log, opened for appending: cut
+/// back to iteration `upto` when resuming, started afresh otherwise.
+pub fn open_logs(
+    rd: &RunDir,
+    resuming: bool,
+    upto: u64,
+    header: &str,
+) -> Result<(std::fs::File, std::fs::File)> {
+    let (csv, evl) = (rd.train_log(), rd.eval_log());
+    if resuming {
+        truncate_log(&csv, upto, |l, u| keep_row(header, l, u))?;
+        truncate_log(&evl, upto, keep_eval)?;
+    } else {
+        write_atomic(&csv, format!("{header}\n").as_bytes())?;
+        write_atomic(&evl, b"")?;
+    }
+    let open = |p: &Path| {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(p)
+            .map_err(|e| Error::io(p, e))
+    };
+    Ok((open(&csv)?, open(&evl)?))
+}
+
+/// A checkpoint's `state.json` (any learner's typed state).
+pub fn read_state<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T> {
+    let sp = dir.join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Config {
+        path: sp,
+        message: e.to_string(),
+    })
+}
+
+/// burn's error saving or loading part `what` of the checkpoint in `dir`, as a sentence.
+pub fn record_error(
+    dir: &Path,
+    action: &'static str,
+    what: &'static str,
+    e: burn::store::RecordError,
+) -> Error {
+    Error::Checkpoint {
+        path: dir.to_path_buf(),
+        action,
+        what,
+        message: e.to_string(),
+    }
 }
 
 /// An eval-log line to keep: a complete JSON record of an iteration <= `upto`.
@@ -455,19 +525,8 @@ pub fn train(
     let sim = data.sim.clone();
     let dev = burn_device(&ctx)?;
     let out = &opts.out;
-    let rd = RunDir::new(out);
+    let (rd, resuming) = open_run(out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
-    if opts.resume {
-        rd.recover_checkpoint()?;
-    }
-    let resuming = opts.resume && ckpt.join("state.json").exists();
-    if rd.config().exists() && !opts.resume && !opts.force {
-        return Err(Error::Occupied {
-            path: out.to_path_buf(),
-            holds: "a run".into(),
-            hint: "use --resume to continue it or --force to start over",
-        });
-    }
     ensure_dir(out)?;
     let mut q = if resuming {
         let q = QtOpt::load(&ckpt, sim.resolution as usize, sim.t_max, &dev)?;
@@ -505,23 +564,8 @@ pub fn train(
         .expect("json")
         .as_bytes(),
     )?;
-    let csv_path = rd.train_log();
-    let eval_path = rd.eval_log();
-    if resuming {
-        truncate_log(&csv_path, q.iteration, keep_csv)?;
-        truncate_log(&eval_path, q.iteration, keep_eval)?;
-    } else {
-        write_atomic(&csv_path, format!("{CSV_HEADER}\n").as_bytes())?;
-        write_atomic(&eval_path, b"")?;
-    }
-    let open = |p: &Path| {
-        std::fs::OpenOptions::new()
-            .append(true)
-            .open(p)
-            .map_err(|e| Error::io(p, e))
-    };
-    let mut csv = open(&csv_path)?;
-    let mut evl = open(&eval_path)?;
+    let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
+    let (mut csv, mut evl) = open_logs(&rd, resuming, q.iteration, CSV_HEADER)?;
     let cfg = q.file.train.clone();
     let total = cfg.iterations;
     let pb = crate::io::progress_bar(total, "it", opts.progress);
