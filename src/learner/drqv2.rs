@@ -18,6 +18,7 @@
 //! Shapes: observations [B, 4, H, W] (the simulator's tensor; the encoder reads RGB or
 //! RGB-D from it), actions [B, 4].
 
+use super::eval::{sim_obs, step_with};
 use super::qnet::Channels;
 use super::qtopt::{init_params, polyak};
 use super::run::checkpoint_dir;
@@ -30,7 +31,6 @@ use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::{DatasetReader, DatasetSpec, FORMAT_VERSION, Manifest};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
-use crate::interop::{actions_into_sim, obs_tensor};
 use crate::io::{ensure_dir, write_atomic};
 use crate::sim::pack::{Packer, pack_cpu};
 use crate::sim::rollout::{ActionSource, rollout};
@@ -985,52 +985,6 @@ pub struct ActorPolicy<'a> {
     /// Keys the noise (with the timestep).
     pub key: u64,
     pub checkpoint: Option<&'a Path>,
-}
-
-/// The simulator's observation tensor [N, 4, H, W] on `dev` (device-resident on the GPU path).
-pub(crate) fn sim_obs(sim: &AnySim, dev: &Device) -> Result<Tensor<4>> {
-    let p = sim.params();
-    let (n, res) = (p.num_envs as usize, p.resolution as usize);
-    match sim {
-        AnySim::Gpu(g) => obs_tensor(g, dev),
-        AnySim::Cpu(c) => Ok(Tensor::<4>::from_data(
-            TensorData::new(c.obs.clone(), [n, 4, res, res]),
-            dev,
-        )),
-    }
-}
-
-/// Step `sim` with `a` [N, 4]: on the device on the GPU path. With `keep`, the actions in
-/// host memory.
-pub(crate) fn step_with(
-    sim: &mut AnySim,
-    a: Tensor<2>,
-    dev: &Device,
-    keep: bool,
-) -> Result<Option<Vec<[f32; 4]>>> {
-    let host = |a: Tensor<2>| -> Result<Vec<[f32; 4]>> {
-        let v: Vec<f32> = a
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| Error::Other(format!("{e:?}")))?;
-        Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())
-    };
-    match sim {
-        AnySim::Gpu(g) => {
-            actions_into_sim(g, &a, dev)?;
-            g.step_device();
-            if keep {
-                g.read_actions().map(Some)
-            } else {
-                Ok(None)
-            }
-        }
-        AnySim::Cpu(c) => {
-            let v = host(a)?;
-            c.step(&v);
-            Ok(keep.then_some(v))
-        }
-    }
 }
 
 impl ActionSource for ActorPolicy<'_> {

@@ -17,7 +17,8 @@
 //!
 //! Shapes: observations [B, T, 4, H, W] (the simulator's tensor per step), actions [B, T, 4].
 
-use super::drqv2::{Trajectory, replay_from_dataset, sim_obs, step_with};
+use super::drqv2::{Trajectory, replay_from_dataset};
+use super::eval::{sim_obs, step_with};
 use super::qtopt::init_params;
 use super::run::{
     CurveSummary, EVAL_ENV_BASE, EvalPoint, burn_device, curve_summary, device_name, open_logs,

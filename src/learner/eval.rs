@@ -60,15 +60,10 @@ impl ActionSource for Greedy<'_> {
 
     fn step(&self, sim: &mut AnySim, t: u32, keep: bool) -> Result<Option<Vec<[f32; 4]>>> {
         let p = sim.params();
-        let (n, res, t_max) = (p.num_envs as usize, p.resolution as usize, p.t_max);
+        let (n, t_max) = (p.num_envs as usize, p.t_max);
         let base = self.id_base.unwrap_or(p.env_base);
         let ids: Vec<u32> = (0..n as u32).map(|i| base.wrapping_add(i)).collect();
-        let obs = match &*sim {
-            AnySim::Gpu(g) => obs_tensor(g, self.dev)?,
-            AnySim::Cpu(c) => {
-                Tensor::<4>::from_data(TensorData::new(c.obs.clone(), [n, 4, res, res]), self.dev)
-            }
-        };
+        let obs = sim_obs(sim, self.dev)?;
         let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, self.dev);
         let a = act(
             self.net,
@@ -79,29 +74,7 @@ impl ActionSource for Greedy<'_> {
             tt,
             self.dev,
         ); // [N, 4]
-        let host = |a: Tensor<2>| -> Result<Vec<[f32; 4]>> {
-            let v: Vec<f32> = a
-                .into_data()
-                .try_into_vec::<f32>()
-                .map_err(|e| Error::Other(format!("{e:?}")))?;
-            Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())
-        };
-        match sim {
-            AnySim::Gpu(g) => {
-                actions_into_sim(g, &a, self.dev)?;
-                g.step_device();
-                if keep {
-                    g.read_actions().map(Some)
-                } else {
-                    Ok(None)
-                }
-            }
-            AnySim::Cpu(c) => {
-                let v = host(a)?;
-                c.step(&v);
-                Ok(keep.then_some(v))
-            }
-        }
+        step_with(sim, a, self.dev, keep)
     }
 }
 
@@ -129,4 +102,50 @@ pub fn evaluate(
         checkpoint: None,
     };
     rollout(&mut sim, &policy, None)
+}
+
+/// The simulator's observation tensor [N, 4, H, W] on `dev` (device-resident on the GPU path).
+pub fn sim_obs(sim: &AnySim, dev: &Device) -> Result<Tensor<4>> {
+    let p = sim.params();
+    let (n, res) = (p.num_envs as usize, p.resolution as usize);
+    match sim {
+        AnySim::Gpu(g) => obs_tensor(g, dev),
+        AnySim::Cpu(c) => Ok(Tensor::<4>::from_data(
+            TensorData::new(c.obs.clone(), [n, 4, res, res]),
+            dev,
+        )),
+    }
+}
+
+/// Step `sim` with `a` [N, 4]: on the device on the GPU path. With `keep`, the actions in
+/// host memory.
+pub fn step_with(
+    sim: &mut AnySim,
+    a: Tensor<2>,
+    dev: &Device,
+    keep: bool,
+) -> Result<Option<Vec<[f32; 4]>>> {
+    let host = |a: Tensor<2>| -> Result<Vec<[f32; 4]>> {
+        let v: Vec<f32> = a
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Other(format!("{e:?}")))?;
+        Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())
+    };
+    match sim {
+        AnySim::Gpu(g) => {
+            actions_into_sim(g, &a, dev)?;
+            g.step_device();
+            if keep {
+                g.read_actions().map(Some)
+            } else {
+                Ok(None)
+            }
+        }
+        AnySim::Cpu(c) => {
+            let v = host(a)?;
+            c.step(&v);
+            Ok(keep.then_some(v))
+        }
+    }
 }

@@ -191,19 +191,24 @@ pub fn half_extents(o: &Object, phi: f32) -> (f32, f32) {
     }
 }
 
-/// The one function that decides a grasp, from geometry (see docs/sim-model.md).
-pub fn grasp_success(p: &SimParams, st: &EnvState, objs: &[Object], slip_u: f32) -> bool {
-    let ux = st.phi.cos();
-    let uy = st.phi.sin();
+/// A finger stands on an object (of any kind): it cannot close around anything.
+pub fn finger_on_object(p: &SimParams, st: &EnvState, objs: &[Object]) -> bool {
+    let (ux, uy) = (st.phi.cos(), st.phi.sin());
     let fo = finger_offset(p);
-    // A finger standing on an object (of any kind) cannot close around anything.
     let sf = support(objs, st.x + fo * ux, st.y + fo * uy, p.finger_r).max(support(
         objs,
         st.x - fo * ux,
         st.y - fo * uy,
         p.finger_r,
     ));
-    if sf > 1e-4 && sf >= st.z - 1e-4 {
+    sf > 1e-4 && sf >= st.z - 1e-4
+}
+
+/// The one function that decides a grasp, from geometry (see docs/sim-model.md).
+pub fn grasp_success(p: &SimParams, st: &EnvState, objs: &[Object], slip_u: f32) -> bool {
+    let ux = st.phi.cos();
+    let uy = st.phi.sin();
+    if finger_on_object(p, st, objs) {
         return false;
     }
     let mut held = false;
@@ -254,18 +259,10 @@ pub fn grasp_failure(
     if grasp_success(p, st, objs, slip_u) {
         return None;
     }
-    let ux = st.phi.cos();
-    let uy = st.phi.sin();
-    let fo = finger_offset(p);
-    let sf = support(objs, st.x + fo * ux, st.y + fo * uy, p.finger_r).max(support(
-        objs,
-        st.x - fo * ux,
-        st.y - fo * uy,
-        p.finger_r,
-    ));
-    if sf > 1e-4 && sf >= st.z - 1e-4 {
+    if finger_on_object(p, st, objs) {
         return Some(GraspFailure::FingerOnObject);
     }
+    let (ux, uy) = (st.phi.cos(), st.phi.sin());
     let mut best: Option<(usize, GraspFailure)> = None;
     for o in objs {
         let rx = o.x - st.x;
