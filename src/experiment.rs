@@ -31,7 +31,7 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::learner::qtopt::TrainFile;
-use crate::learner::run::{RunDir, TrainOpts, TrainSummary, train};
+use crate::learner::run::{RunDir, TrainOpts, train};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -51,11 +51,40 @@ fn default_eval_episodes() -> u32 {
 pub struct VariantSpec {
     /// Directory name of the variant: letters, digits, '_', '-', '.'.
     pub name: String,
+    /// The learner: "qtopt" (`train`, the default), "drqv2" (`drqv2 train --dataset`,
+    /// its `[drqv2]` table) or "dt" (`dt train`, its `[dt]` table). The plan's iterations,
+    /// evaluation settings and seed override the table's.
+    #[serde(default)]
+    pub algorithm: Algorithm,
     /// A `train --config` file.
     pub config: PathBuf,
     /// Tables merged into the config (deep merge, these win).
     #[serde(default)]
     pub overrides: toml::Table,
+}
+
+/// Which learner a variant trains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    #[default]
+    Qtopt,
+    Drqv2,
+    Dt,
+}
+
+/// What the runner and the report read from any learner's `summary.json`.
+#[derive(Clone, Debug, Deserialize)]
+pub struct CellSummary {
+    pub iterations: u64,
+    pub train: crate::learner::run::CurveSummary,
+    pub test: crate::learner::run::CurveSummary,
+}
+
+impl CellSummary {
+    pub fn load(run: &Path) -> Result<Self> {
+        crate::learner::run::read_json(&RunDir::new(run).summary())
+    }
 }
 
 /// An experiment plan (see the module documentation).
@@ -79,7 +108,11 @@ pub struct Cell {
     pub dataset: String,
     pub seed: u64,
     pub dataset_dir: PathBuf,
+    pub algorithm: Algorithm,
+    /// The QT-Opt learner tables (for "qtopt").
     pub file: TrainFile,
+    /// The whole resolved config (the baselines read their tables from it).
+    pub config: crate::settings::Config,
 }
 
 impl Cell {
@@ -125,6 +158,16 @@ impl Plan {
 
     /// The training config of one variant for one seed, validated.
     pub fn train_file(&self, v: &VariantSpec, seed: u64) -> Result<TrainFile> {
+        Ok(self.variant_config(v, seed)?.0)
+    }
+
+    /// The variant's learner tables and whole config for one seed, the plan's length,
+    /// evaluation and seed written into the table of its algorithm, validated.
+    pub fn variant_config(
+        &self,
+        v: &VariantSpec,
+        seed: u64,
+    ) -> Result<(TrainFile, crate::settings::Config)> {
         let text = std::fs::read_to_string(&v.config).map_err(|e| Error::io(&v.config, e))?;
         let bad = |m: String| Error::Config {
             path: v.config.clone(),
@@ -137,13 +180,30 @@ impl Plan {
         let c: crate::settings::Config = toml::Value::Table(t)
             .try_into()
             .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        let mut c = c;
         let mut f = c.learner();
         f.train.iterations = self.iterations;
         f.train.eval_every = self.eval_every;
         f.train.eval_episodes = self.eval_episodes;
         f.train.seed = seed;
         f.validate().map_err(|e| bad(e.to_string()))?;
-        Ok(f)
+        match v.algorithm {
+            Algorithm::Qtopt => {}
+            Algorithm::Drqv2 => {
+                let d = &mut c.drqv2;
+                (d.iterations, d.eval_every, d.eval_episodes, d.seed) =
+                    (self.iterations, self.eval_every, self.eval_episodes, seed);
+                d.checkpoint_every = d.checkpoint_every.min(self.iterations);
+                d.validate().map_err(|e| bad(e.to_string()))?;
+            }
+            Algorithm::Dt => {
+                let d = &mut c.dt;
+                (d.iterations, d.eval_every, d.eval_episodes, d.seed) =
+                    (self.iterations, self.eval_every, self.eval_episodes, seed);
+                d.validate().map_err(|e| bad(e.to_string()))?;
+            }
+        }
+        Ok((f, c))
     }
 
     /// Every cell in the plan's order (variants, then datasets by name, then seeds), after
@@ -197,7 +257,9 @@ impl Plan {
                         dataset: d.clone(),
                         seed,
                         dataset_dir: dir.clone(),
-                        file: self.train_file(v, seed)?,
+                        algorithm: v.algorithm,
+                        file: self.variant_config(v, seed)?.0,
+                        config: self.variant_config(v, seed)?.1,
                     });
                 }
             }
@@ -227,7 +289,7 @@ pub enum CellState {
 }
 
 fn cell_state(dir: &Path, iterations: u64) -> CellState {
-    let done = TrainSummary::load(dir).is_ok_and(|s| s.iterations >= iterations);
+    let done = CellSummary::load(dir).is_ok_and(|s| s.iterations >= iterations);
     if done {
         CellState::Done
     } else if RunDir::new(dir).failed().exists() {
@@ -359,10 +421,34 @@ pub fn run(
             progress,
         };
         let t = std::time::Instant::now();
-        match train(c.file.clone(), &opts, ctx.clone()) {
-            Ok(s) => {
+        let result = match c.algorithm {
+            Algorithm::Qtopt => train(c.file.clone(), &opts, ctx.clone()).map(|s| s.iterations),
+            Algorithm::Drqv2 => {
+                let o = crate::learner::drqv2::OfflineOpts {
+                    dataset: opts.dataset.clone(),
+                    out: opts.out.clone(),
+                    resume: true,
+                    force: false,
+                    progress,
+                };
+                crate::learner::drqv2::train_offline(c.config.drqv2.clone(), &o, ctx.clone())
+                    .map(|s| s.iterations)
+            }
+            Algorithm::Dt => {
+                let o = crate::learner::dt::DtOpts {
+                    dataset: opts.dataset.clone(),
+                    out: opts.out.clone(),
+                    resume: true,
+                    force: false,
+                    progress,
+                };
+                crate::learner::dt::train_dt(c.config.dt.clone(), &o, ctx.clone())
+                    .map(|s| s.iterations)
+            }
+        };
+        match result {
+            Ok(done) => {
                 rep.completed += 1;
-                let done = s.iterations;
                 secs += t.elapsed().as_secs_f64();
                 iters += done.min(plan.iterations);
             }
@@ -723,7 +809,7 @@ pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<Experime
                     }
                     _ => continue,
                 }
-                let s = TrainSummary::load(&cd)?; // Done: it parsed
+                let s = CellSummary::load(&cd)?; // Done: it parsed
                 if let Some(g) = s.train.final_gsr {
                     aug.push(s.train.augsrc);
                     cvs.push(s.train.cv);

@@ -1200,3 +1200,84 @@ fn dt_train_smoke_and_bad_input() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn experiment_schedules_the_baselines_as_variants() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    ok_json(&[
+        "collect",
+        "--device",
+        "cpu",
+        "--policy",
+        "mixed",
+        "--resolution",
+        "24",
+        "--trajectories",
+        "12",
+        "--envs",
+        "12",
+        "--out",
+        ds.to_str().unwrap(),
+        "--json",
+    ]);
+    let plan = dir.path().join("plan.toml");
+    std::fs::write(
+        &plan,
+        format!(
+            r#"iterations = 2
+eval_every = 2
+eval_episodes = 2
+seeds = [0]
+[datasets]
+single = "{}"
+[[variants]]
+name = "drqv2"
+algorithm = "drqv2"
+config = "configs/experiments/smoke-net.toml"
+overrides = {{ drqv2 = {{ batch_size = 4, hidden = 8, feature_dim = 8, conv_channels = 4, sgd_per_iteration = 2 }} }}
+[[variants]]
+name = "dt"
+algorithm = "dt"
+config = "configs/experiments/smoke-net.toml"
+overrides = {{ dt = {{ d_model = 8, batch_size = 2, conv_widths = [4, 4, 4] }} }}
+"#,
+            ds.display()
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("exp");
+    let args = [
+        "experiment",
+        "run",
+        plan.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--device",
+        "cpu",
+        "--json",
+    ];
+    let r = ok_json(&args);
+    assert_eq!(r["completed"], 2, "{r}");
+    let s = std::fs::read_to_string(out.join("drqv2/single/seed0/summary.json")).unwrap();
+    assert!(s.contains("drqv2 train --dataset"), "{s}");
+    let s = std::fs::read_to_string(out.join("dt/single/seed0/summary.json")).unwrap();
+    assert!(s.contains("dt train"), "{s}");
+    // finished cells are skipped on a rerun, and the report reads both
+    assert_eq!(ok_json(&args)["skipped"], 2);
+    let rep = ok_json(&[
+        "experiment",
+        "report",
+        out.to_str().unwrap(),
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert_eq!(rep["rows"].as_array().map(|a| a.len()), Some(2), "{rep}");
+    // an unknown algorithm is named before anything runs
+    let bad = std::fs::read_to_string(&plan)
+        .unwrap()
+        .replace("algorithm = \"dt\"", "algorithm = \"ppo\"");
+    std::fs::write(&plan, bad).unwrap();
+    fails_with(&args, &["ppo", "qtopt"]);
+}

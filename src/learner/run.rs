@@ -346,10 +346,14 @@ pub fn open_logs(
 
 /// A checkpoint's `state.json` (any learner's typed state).
 pub fn read_state<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T> {
-    let sp = dir.join("state.json");
-    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+    read_json(&dir.join("state.json"))
+}
+
+/// A typed JSON file.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     serde_json::from_str(&text).map_err(|e| Error::Config {
-        path: sp,
+        path: path.to_path_buf(),
         message: e.to_string(),
     })
 }
