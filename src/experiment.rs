@@ -1,5 +1,6 @@
 //! `grasplab experiment run | report`: a grid of (variant, dataset, seed) cells, each an
-//! ordinary `train` run under `OUT/<variant>/<dataset>/seed<k>/`.
+//! ordinary `train` run (or, with a variant's `algorithm`, a `drqv2 train --dataset` or
+//! `dt train` run) under `OUT/<variant>/<dataset>/seed<k>/`.
 //!
 //! - **run** validates the whole plan first (unknown keys, missing datasets, variant configs
 //!   that fail validation), then runs its cells in a fixed order: finished cells are skipped,
@@ -24,6 +25,7 @@
 //! name = "pso_cql"
 //! config = "configs/qtopt_pso_cql.toml"
 //! overrides = { train = { cql_target_gap = 0.0 } }   # optional, merged into the config
+//! algorithm = "qtopt"       # optional: "qtopt" (default), "drqv2" or "dt"
 //! ```
 
 use crate::dataset::DatasetReader;
