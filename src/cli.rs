@@ -348,7 +348,8 @@ pub enum DatasetCmd {
         trajectories: u32,
     },
     /// The paper's six datasets ({single, multi} x {random, expert, mixed}) into
-    /// OUT/<scene>_<policy>, reusing finished ones; "mixed" stands in for "replay".
+    /// OUT/<scene>_<policy>, reusing finished ones; with a DrQ-v2 run also the replay and
+    /// DrQ-v2-expert datasets (without one, "mixed" stands in for "replay").
     MakeAll {
         #[arg(long)]
         out: PathBuf,
@@ -360,6 +361,13 @@ pub enum DatasetCmd {
         envs: u32,
         #[arg(long, default_value_t = 500)]
         shard_trajectories: u32,
+        /// An online DrQ-v2 run on the single scene: adds single_replay (its replay buffer)
+        /// and single_drqv2 (its greedy actor), the paper's replay and expert datasets.
+        #[arg(long)]
+        drqv2_single: Option<PathBuf>,
+        /// The same for the multi scene (multi_replay, multi_drqv2).
+        #[arg(long)]
+        drqv2_multi: Option<PathBuf>,
     },
     /// Join the parts of a `--shard k/n` collection into one dataset.
     Merge {
@@ -694,6 +702,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 trajectories,
                 envs,
                 shard_trajectories,
+                drqv2_single,
+                drqv2_multi,
             } => {
                 let cfg = load_config(g, &sim)?;
                 let base = CollectSpec {
@@ -705,7 +715,8 @@ pub fn run(cli: Cli) -> Result<()> {
                     seed: sim.seed,
                 };
                 let ctx = context(g)?;
-                let r = crate::collect::make_all(&base, &out, envs, ctx, !g.json)?;
+                let runs = [(Scene::Single, drqv2_single), (Scene::Multi, drqv2_multi)];
+                let r = do_make_all(&cfg, &base, &out, envs, ctx, !g.json, &runs)?;
                 emit(g, &r);
                 Ok(())
             }

@@ -21,7 +21,7 @@ use crate::sim::rollout::{ActionSource, Behaviour};
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};
 use rand::SeedableRng;
 use serde::Serialize;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub fn save_config(out: &Path, cfg: &Config, extra: &serde_json::Value) -> Result<()> {
@@ -1035,4 +1035,82 @@ pub fn do_heatmap(
         q_min: qv.iter().cloned().fold(f32::MAX, f32::min),
         q_max: qv.iter().cloned().fold(f32::MIN, f32::max),
     })
+}
+
+/// `dataset make-all`: the six behaviour-policy datasets ([`crate::collect::make_all`]),
+/// plus, for each scene with an online DrQ-v2 run, `<scene>_replay` (the run's replay
+/// buffer) and `<scene>_drqv2` (`base.trajectories` episodes of its greedy actor): the
+/// paper's "replay" and "expert" datasets. Finished datasets are reused.
+pub fn do_make_all(
+    cfg: &Config,
+    base: &CollectSpec,
+    out: &Path,
+    envs: u32,
+    ctx: Option<Arc<GpuContext>>,
+    progress: bool,
+    drqv2_runs: &[(crate::config::Scene, Option<PathBuf>)],
+) -> Result<crate::collect::MakeAllReport> {
+    let mut r = crate::collect::make_all(base, out, envs, ctx.clone(), progress)?;
+    for (scene, run) in drqv2_runs {
+        let Some(run) = run else { continue };
+        let name = |kind: &str| format!("{}_{kind}", format!("{scene:?}").to_lowercase());
+        let made = |name: String, dir: PathBuf, m: &crate::dataset::Manifest, secs: f64| {
+            crate::collect::MadeDataset {
+                name,
+                dir,
+                trajectories: m.trajectories,
+                transitions: m.transitions,
+                successes: m.shards.iter().map(|s| s.successes).sum(),
+                seconds: secs,
+            }
+        };
+        // the replay buffer (written once; a finished one is reused)
+        let dir = out.join(name("replay"));
+        let t0 = std::time::Instant::now();
+        let m = match crate::dataset::Manifest::load(&dir) {
+            Ok(m) => m,
+            Err(_) => {
+                let opts = CollectOpts {
+                    out: dir.clone(),
+                    envs: 1,
+                    shard: (0, 1),
+                    resume: false,
+                    force: true,
+                    progress: false,
+                };
+                crate::learner::drqv2::export_replay(run, &opts, base.shard_trajectories)?
+            }
+        };
+        r.datasets
+            .push(made(name("replay"), dir, &m, t0.elapsed().as_secs_f64()));
+        // the trained actor's episodes
+        let dir = out.join(name("drqv2"));
+        let mut c = cfg.clone();
+        c.sim.scene = *scene;
+        let opts = CollectOpts {
+            out: dir.clone(),
+            envs,
+            shard: (0, 1),
+            resume: true,
+            force: false,
+            progress,
+        };
+        let t0 = std::time::Instant::now();
+        do_collect_with(
+            &c,
+            base.seed,
+            (
+                PolicyKind::Random,
+                base.trajectories,
+                base.shard_trajectories,
+            ),
+            opts,
+            ctx.clone(),
+            Some(run),
+        )?;
+        let m = crate::dataset::Manifest::load(&dir)?;
+        r.datasets
+            .push(made(name("drqv2"), dir, &m, t0.elapsed().as_secs_f64()));
+    }
+    Ok(r)
 }

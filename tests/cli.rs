@@ -1098,6 +1098,36 @@ fn drqv2_online_export_collect_and_offline_smoke() {
         m.contains("\"policy\": \"drqv2\"") && m.contains("learned_checkpoint"),
         "{m}"
     );
+    // make-all adds the replay and the actor's datasets to the six
+    let all = dir.join("all");
+    let m = ok_json(&[
+        "--device",
+        "cpu",
+        "--config",
+        cfg,
+        "dataset",
+        "make-all",
+        "--out",
+        all.to_str().unwrap(),
+        "--trajectories",
+        "4",
+        "--envs",
+        "4",
+        "--drqv2-single",
+        run_s,
+        "--json",
+    ]);
+    let names: Vec<&str> = m["datasets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names.len(), 8, "{names:?}");
+    assert!(
+        names.contains(&"single_replay") && names.contains(&"single_drqv2"),
+        "{names:?}"
+    );
     // offline on the replay dataset, 2 SGD steps per iteration
     let off = dir.join("offline");
     let o = ok_json(&[
