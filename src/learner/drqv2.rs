@@ -23,8 +23,8 @@ use super::qnet::Channels;
 use super::qtopt::{init_params, polyak};
 use super::run::checkpoint_dir;
 use super::run::{
-    CurveSummary, EVAL_ENV_BASE, EvalPoint, RunDir, burn_device, curve_summary, device_name,
-    open_logs, open_run, parse_eval_points, plot_curve, read_state,
+    CurveSummary, EvalPoint, RunDir, burn_device, curve_summary, device_name, open_logs, open_run,
+    parse_eval_points, plot_curve, read_state,
 };
 use crate::collect::{CollectOpts, OwnedTrajectory, write_dataset};
 use crate::config::{ObjectSet, SimConfig};
@@ -33,8 +33,8 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::sim::pack::{Packer, pack_cpu};
-use crate::sim::rollout::{ActionSource, rollout};
-use crate::sim::{AnySim, EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup, wilson95};
+use crate::sim::rollout::ActionSource;
+use crate::sim::{AnySim, EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -1239,30 +1239,13 @@ pub fn eval_actor(
     iteration: u64,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
-    let t0 = std::time::Instant::now();
-    let mut s = sim.clone();
-    s.objects = objects;
-    let mut setup = SimSetup::new(s, PolicyKind::Random, seed);
-    setup.env_base = EVAL_ENV_BASE;
-    setup.auto_reset = false;
-    let mut sim = AnySim::new(&setup, episodes, ctx.clone())?;
     let policy = ActorPolicy {
         agent,
         std: 0.0,
         key: 0,
         checkpoint: None,
     };
-    let st = rollout(&mut sim, &policy, None)?;
-    Ok(EvalPoint {
-        iteration,
-        objects,
-        episodes: st.episodes,
-        successes: st.successes,
-        gsr: st.success_rate(),
-        ci95: wilson95(st.successes, st.episodes),
-        mean_length: st.mean_length(),
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    super::run::eval_source(&policy, sim, objects, episodes, seed, iteration, ctx)
 }
 
 /// Uniform actions in [-1, 1]^4 for the warm-up, from the stream of (seed, iteration).

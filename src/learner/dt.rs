@@ -21,8 +21,8 @@ use super::drqv2::{Trajectory, replay_from_dataset};
 use super::eval::{sim_obs, step_with};
 use super::qtopt::init_params;
 use super::run::{
-    CurveSummary, EVAL_ENV_BASE, EvalPoint, burn_device, curve_summary, device_name, open_logs,
-    open_run, parse_eval_points, plot_curve, read_state,
+    CurveSummary, EvalPoint, burn_device, curve_summary, device_name, open_logs, open_run,
+    parse_eval_points, plot_curve, read_state,
 };
 use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::DatasetReader;
@@ -30,8 +30,8 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::learner::qnet::Channels;
-use crate::sim::rollout::{ActionSource, rollout};
-use crate::sim::{AnySim, PolicyKind, SimSetup, wilson95};
+use crate::sim::AnySim;
+use crate::sim::rollout::ActionSource;
 use burn::module::Module;
 use burn::nn::attention::generate_autoregressive_mask;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -512,24 +512,7 @@ pub fn eval_dt(
     iteration: u64,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
-    let t0 = std::time::Instant::now();
-    let mut s = sim.clone();
-    s.objects = objects;
-    let mut setup = SimSetup::new(s, PolicyKind::Random, seed);
-    setup.env_base = EVAL_ENV_BASE;
-    setup.auto_reset = false;
-    let mut sim = AnySim::new(&setup, episodes, ctx.clone())?;
-    let st = rollout(&mut sim, policy, None)?;
-    Ok(EvalPoint {
-        iteration,
-        objects,
-        episodes: st.episodes,
-        successes: st.successes,
-        gsr: st.success_rate(),
-        ci95: wilson95(st.successes, st.episodes),
-        mean_length: st.mean_length(),
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    super::run::eval_source(policy, sim, objects, episodes, seed, iteration, ctx)
 }
 
 // ------------------------------------------------------------ dt train

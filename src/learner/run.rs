@@ -182,6 +182,39 @@ pub fn device_name(ctx: &Option<Arc<GpuContext>>) -> String {
         .map_or("cpu (flex)".to_string(), |c| c.info.name.clone())
 }
 
+/// One evaluation point of any policy: episode 0 of `episodes` fixed scenes of `sim`'s
+/// scene with `objects` (global ids from [`EVAL_ENV_BASE`], the same scenes for every
+/// learner and every evaluation), driven by `source`.
+pub fn eval_source(
+    source: &dyn crate::sim::rollout::ActionSource,
+    sim: &SimConfig,
+    objects: ObjectSet,
+    episodes: u32,
+    seed: u64,
+    iteration: u64,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<EvalPoint> {
+    let t0 = std::time::Instant::now();
+    let mut s = sim.clone();
+    s.objects = objects;
+    let mut setup = SimSetup::new(s, PolicyKind::Random, seed);
+    setup.env_base = EVAL_ENV_BASE;
+    setup.auto_reset = false;
+    setup.render = true;
+    let mut env = crate::sim::AnySim::new(&setup, episodes, ctx.clone())?;
+    let st = crate::sim::rollout::rollout(&mut env, source, None)?;
+    Ok(EvalPoint {
+        iteration,
+        objects,
+        episodes: st.episodes,
+        successes: st.successes,
+        gsr: st.success_rate(),
+        ci95: wilson95(st.successes, st.episodes),
+        mean_length: st.mean_length(),
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn eval_point(
     q: &QtOpt,
