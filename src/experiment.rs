@@ -55,8 +55,9 @@ pub struct VariantSpec {
     pub name: String,
     /// The learner: "qtopt" (`train`, the default), "drqv2" (`drqv2 train --dataset`,
     /// its `[drqv2]` table) or "dt" (`dt train`, its `[dt]` table). The plan's iterations,
-    /// evaluation settings and seed override the table's.
-    #[serde(default)]
+    /// evaluation settings and seed override the table's. Left out of `plan.json` when it
+    /// is the default, so directories of plans written before the key resume.
+    #[serde(default, skip_serializing_if = "Algorithm::is_default")]
     pub algorithm: Algorithm,
     /// A `train --config` file.
     pub config: PathBuf,
@@ -73,6 +74,12 @@ pub enum Algorithm {
     Qtopt,
     Drqv2,
     Dt,
+}
+
+impl Algorithm {
+    fn is_default(&self) -> bool {
+        *self == Algorithm::Qtopt
+    }
 }
 
 /// What the runner and the report read from any learner's `summary.json`.
@@ -990,5 +997,21 @@ mod tests {
     #[test]
     fn smoothing_is_a_centred_moving_average() {
         assert_eq!(smooth(&[0.0, 3.0, 6.0, 3.0], 3), vec![1.5, 3.0, 4.0, 4.5]);
+    }
+}
+
+#[cfg(test)]
+mod plan_json_tests {
+    use super::*;
+
+    #[test]
+    fn a_default_algorithm_is_left_out_of_plan_json() {
+        // a directory started before the `algorithm` key resumes: its plan.json is unchanged
+        let text = "iterations = 4\nseeds = [0]\n[datasets]\nd = \"x\"\n[[variants]]\nname = \"a\"\nconfig = \"c.toml\"\n[[variants]]\nname = \"b\"\nconfig = \"c.toml\"\nalgorithm = \"dt\"\n";
+        let plan: Plan = toml::from_str(text).unwrap();
+        let json = serde_json::to_value(&plan).unwrap();
+        let v = json["variants"].as_array().unwrap();
+        assert!(v[0].get("algorithm").is_none(), "{json}");
+        assert_eq!(v[1]["algorithm"], "dt");
     }
 }
