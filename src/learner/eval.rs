@@ -7,12 +7,10 @@
 use super::maximizer::Maximizer;
 use super::qnet::QNet;
 use crate::error::{Error, Result};
-use crate::gpu::GpuContext;
 use crate::interop::{actions_into_sim, obs_tensor};
-use crate::sim::rollout::{ActionSource, rollout};
-use crate::sim::{AnySim, EpisodeStats, SimSetup};
+use crate::sim::rollout::ActionSource;
+use crate::sim::AnySim;
 use burn::tensor::{Device, Tensor, TensorData};
-use std::sync::Arc;
 
 /// The greedy action of `net` (maximiser over its Q) for a batch: obs [N, 4, H, W],
 /// t [N] (normalised timestep) -> [N, 4]. `ids` [N] key each search's random stream.
@@ -76,32 +74,6 @@ impl ActionSource for Greedy<'_> {
         ); // [N, 4]
         step_with(sim, a, self.dev, keep)
     }
-}
-
-/// Run episode 0 of `episodes` envs (global ids from `setup.env_base`) with the greedy
-/// policy. `net` must be in eval mode (`valid()`), on `dev`.
-pub fn evaluate(
-    net: &QNet,
-    maxi: &Maximizer,
-    setup: &SimSetup,
-    episodes: u32,
-    seed: u64,
-    ctx: Option<Arc<GpuContext>>,
-    dev: &Device,
-) -> Result<EpisodeStats> {
-    let mut s = setup.clone();
-    s.auto_reset = false;
-    s.render = true;
-    let mut sim = AnySim::new(&s, episodes, ctx)?;
-    let policy = Greedy {
-        net,
-        maxi,
-        dev,
-        seed,
-        id_base: Some(0),
-        checkpoint: None,
-    };
-    rollout(&mut sim, &policy, None)
 }
 
 /// The simulator's observation tensor [N, 4, H, W] on `dev` (device-resident on the GPU path).

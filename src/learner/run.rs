@@ -3,7 +3,6 @@
 //! per-iteration CSV and per-evaluation JSONL logs, checkpoints with exact `--resume`,
 //! AUGSRC and CV at the end, a success-rate curve PNG, and a JSON summary.
 
-use super::eval::evaluate;
 use super::qtopt::{QtOpt, StepStats, TrainFile, augsrc, cv, with_prefetch};
 use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::DatasetReader;
@@ -215,7 +214,7 @@ pub fn eval_source(
     })
 }
 
-#[allow(clippy::too_many_arguments)]
+/// One evaluation point of a QT-Opt learner's greedy policy ([`eval_source`]).
 pub fn eval_point(
     q: &QtOpt,
     sim: &SimConfig,
@@ -224,31 +223,16 @@ pub fn eval_point(
     seed: u64,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
-    let t0 = std::time::Instant::now();
-    let mut s = sim.clone();
-    s.objects = objects;
-    let mut setup = SimSetup::new(s, PolicyKind::Random, seed);
-    setup.env_base = EVAL_ENV_BASE;
     let net = q.policy_net();
-    let st = evaluate(
-        &net,
-        &q.maxi,
-        &setup,
-        episodes,
-        seed ^ 0xe7a1,
-        ctx.clone(),
-        &q.dev,
-    )?;
-    Ok(EvalPoint {
-        iteration: q.iteration,
-        objects,
-        episodes: st.episodes,
-        successes: st.successes,
-        gsr: st.success_rate(),
-        ci95: wilson95(st.successes, st.episodes),
-        mean_length: st.mean_length(),
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    let policy = super::eval::Greedy {
+        net: &net,
+        maxi: &q.maxi,
+        dev: &q.dev,
+        seed: seed ^ 0xe7a1,
+        id_base: Some(0),
+        checkpoint: None,
+    };
+    eval_source(&policy, sim, objects, episodes, seed, q.iteration, ctx)
 }
 
 const CSV_HEADER: &str = "iteration,loss,bellman_loss,cql_loss,td_error,q_data,q_sampled,cql_gap,target,lr,step_ms,cql_alpha";
