@@ -8,8 +8,8 @@ use super::maximizer::Maximizer;
 use super::qnet::QNet;
 use crate::error::{Error, Result};
 use crate::interop::{actions_into_sim, obs_tensor};
-use crate::sim::rollout::ActionSource;
 use crate::sim::AnySim;
+use crate::sim::rollout::ActionSource;
 use burn::tensor::{Device, Tensor, TensorData};
 
 /// The greedy action of `net` (maximiser over its Q) for a batch: obs [N, 4, H, W],
