@@ -312,6 +312,11 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     pub done: Vec<f32>,
     pub timestep: Vec<f32>,
+    /// Steps of the episode after this one (0 on its final step).
+    pub steps_left: Vec<f32>,
+    /// The episode's final reward (1 for a grasp, else 0); with `steps_left` it gives the
+    /// Monte-Carlo return gamma^steps_left * outcome (the simulator rewards only the last step).
+    pub outcome: Vec<f32>,
 }
 
 /// A minibatch as burn tensors on `dev` (the learner's input).
@@ -328,6 +333,10 @@ pub struct BatchTensors {
     pub done: burn::tensor::Tensor<1>,
     /// [B]
     pub timestep: burn::tensor::Tensor<1>,
+    /// [B]
+    pub steps_left: burn::tensor::Tensor<1>,
+    /// [B]
+    pub outcome: burn::tensor::Tensor<1>,
 }
 
 impl Batch {
@@ -345,6 +354,8 @@ impl Batch {
             next_obs: t4(self.next_obs),
             done: t1(self.done),
             timestep: t1(self.timestep),
+            steps_left: t1(self.steps_left),
+            outcome: t1(self.outcome),
         }
     }
 
@@ -363,6 +374,8 @@ impl Batch {
             next_obs: t4(&self.next_obs),
             done: t1(&self.done),
             timestep: t1(&self.timestep),
+            steps_left: t1(&self.steps_left),
+            outcome: t1(&self.outcome),
         }
     }
 }
@@ -471,6 +484,8 @@ impl DatasetReader {
             reward: vec![0.0; b],
             done: vec![0.0; b],
             timestep: vec![0.0; b],
+            steps_left: vec![0.0; b],
+            outcome: vec![0.0; b],
         };
         let put = |dst: &mut [f32], rgb: &[u8], depth: &[u8]| {
             for (d, &v) in dst[..3 * hw].iter_mut().zip(rgb) {
@@ -503,11 +518,22 @@ impl DatasetReader {
             out.timestep[n] =
                 i32::from_le_bytes([ts[4 * li], ts[4 * li + 1], ts[4 * li + 2], ts[4 * li + 3]])
                     as f32;
+            let ep = self.bytes(s, "episode");
+            let id = i64::from_le_bytes(ep[8 * li..8 * li + 8].try_into().unwrap());
+            let k = (id as u64 - self.manifest.shards[s].first_trajectory) as usize;
+            let i64_at = |name: &str| {
+                let d = self.bytes(s, name);
+                i64::from_le_bytes(d[8 * k..8 * k + 8].try_into().unwrap())
+            };
+            let len = {
+                let d = self.bytes(s, "traj_len");
+                i32::from_le_bytes(d[4 * k..4 * k + 4].try_into().unwrap()) as i64
+            };
+            let end = i64_at("traj_start") + len; // one past the episode's last transition
+            out.steps_left[n] = (end - 1 - li as i64).max(0) as f32;
+            out.outcome[n] = f32_at("reward", (end - 1).max(0) as usize);
             let dst = &mut out.next_obs[n * 4 * hw..(n + 1) * 4 * hw];
             if done != 0 {
-                let ep = self.bytes(s, "episode");
-                let id = i64::from_le_bytes(ep[8 * li..8 * li + 8].try_into().unwrap());
-                let k = (id as u64 - self.manifest.shards[s].first_trajectory) as usize;
                 let frgb = self.bytes(s, "final_rgb");
                 let fdep = self.bytes(s, "final_depth");
                 put(

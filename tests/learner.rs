@@ -12,7 +12,7 @@ use grasplab::dataset::DatasetReader;
 use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
 use grasplab::learner::qnet::QNetConfig;
 use grasplab::learner::qtopt::{
-    ActWith, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, cql_penalty_per_state, float_tensors,
+    ActWith, Backup, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, cql_penalty_per_state, float_tensors,
     soft_update,
 };
 use grasplab::sim::{PolicyConfig, PolicyKind};
@@ -434,6 +434,64 @@ fn hard_target_updates_copy_every_n_steps_and_hold_in_between() {
         e.contains("train.target_update_every") && e.contains("0..=100000"),
         "{e}"
     );
+}
+
+#[test]
+fn batches_carry_the_episode_return_and_the_monte_carlo_backups_regress_on_it() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    // every transition in storage order: steps_left counts down to 0 at the episode's end,
+    // and outcome is the final step's reward throughout the episode
+    let n = data.len();
+    let all = data.gather(&(0..n).collect::<Vec<_>>());
+    let mut successes = 0.0;
+    for i in 0..n as usize {
+        assert_eq!(all.done[i] > 0.5, all.steps_left[i] == 0.0, "transition {i}");
+        if all.done[i] > 0.5 {
+            assert_eq!(all.outcome[i], all.reward[i], "transition {i}");
+            successes += all.outcome[i];
+        } else {
+            assert_eq!(all.steps_left[i], all.steps_left[i + 1] + 1.0, "transition {i}");
+            assert_eq!(all.outcome[i], all.outcome[i + 1], "transition {i}");
+            assert_eq!(all.reward[i], 0.0);
+        }
+    }
+    let expected: u64 = data.trajectories().iter().map(|t| t.2 as u64).sum();
+    assert_eq!(successes as u64, expected);
+    assert!(expected > 0 && expected < 40, "{expected} successes of 40");
+
+    // the logged target mean is the batch's discounted return under "monte_carlo", and
+    // "max_mc" lies above both that and the Bellman target of the same nets and batch
+    let mut f = small_file(MaximizerKind::Cem, 0.0, 64);
+    f.train.cql_candidates = 2;
+    f.cem.population = 8;
+    f.cem.elites = 2;
+    QtOpt::new(f.clone(), 16, 15, &d)
+        .unwrap()
+        .save(&tmp.path().join("init"))
+        .unwrap();
+    let mut stats = Vec::new();
+    for backup in [Backup::Bellman, Backup::MonteCarlo, Backup::MaxMc] {
+        let mut q = QtOpt::load(&tmp.path().join("init"), 16, 15, &d).unwrap();
+        q.file.train.backup = backup;
+        let batch = q.sample(&data);
+        let (sl, oc) = (vec1(batch.steps_left.clone()), vec1(batch.outcome.clone()));
+        let g = f.train.gamma;
+        let mc: f32 = sl.iter().zip(&oc).map(|(&k, &o)| g.powf(k) * o).sum::<f32>() / 64.0;
+        stats.push((q.step(&batch).target, mc));
+    }
+    let [(bellman, mc), (mc_target, _), (max_target, _)] = stats[..] else {
+        unreachable!()
+    };
+    assert!((mc_target - mc).abs() < 1e-5, "{mc_target} vs {mc}");
+    assert!(mc > 0.0);
+    assert!(max_target >= bellman - 1e-6 && max_target >= mc - 1e-6);
+    assert!(max_target > bellman.min(mc) + 1e-4, "{max_target} {bellman} {mc}");
+    // a backup that is not one of the three is refused, naming the allowed values
+    let bad = toml::from_str::<TrainFile>("[train]\nbackup = \"td_lambda\"\n").unwrap_err();
+    let msg = bad.to_string();
+    assert!(msg.contains("monte_carlo") && msg.contains("max_mc"), "{msg}");
 }
 
 #[test]

@@ -87,6 +87,25 @@ pub enum TargetBn {
     Batch,
 }
 
+/// The regression target of Q(s, a) (`train.backup`). With G = gamma^(steps left) *
+/// outcome, the discounted Monte-Carlo return of the data's own episode (the simulator
+/// rewards only the last step):
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backup {
+    /// y = r + gamma (1 - done) max_a' Q_target(s', a') (QT-Opt).
+    #[default]
+    Bellman,
+    /// y = G: no bootstrap, no target search. Q then estimates the behaviour policy's value
+    /// Q^beta, and acting greedily on it is one step of policy improvement; a diagnostic of
+    /// the backup (issue 8) and a baseline.
+    MonteCarlo,
+    /// y = max(Bellman target, G). In a deterministic simulator a return the data achieved
+    /// is a lower bound on Q*(s, a), so this only lifts targets that the bootstrap
+    /// under-values (lower-bound Q-learning; Oh et al. 2018's self-imitation bound).
+    MaxMc,
+}
+
 /// `[train]` table: the training protocol and the algorithm's hyperparameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -107,6 +126,10 @@ pub struct TrainConfig {
     pub loss: Loss,
     /// Action maximiser, "cem" or "pso". Default "pso".
     pub maximizer: MaximizerKind,
+    /// The regression target: "bellman" (QT-Opt), "monte_carlo" (the data's discounted
+    /// return, no bootstrap) or "max_mc" (the larger of the two); see [`Backup`].
+    /// Default "bellman".
+    pub backup: Backup,
     /// CQL weight alpha, [0, 100]; 0 = plain QT-Opt. Default 1.0.
     pub cql_alpha: f32,
     /// Uniform actions in the CQL logsumexp, 0..=1024. Default 10 (CQL).
@@ -190,6 +213,7 @@ impl Default for TrainConfig {
             grad_clip: 10.0,
             loss: Loss::Bce,
             maximizer: MaximizerKind::Pso,
+            backup: Backup::Bellman,
             cql_alpha: 1.0,
             cql_uniform: 10,
             cql_candidates: 10,
@@ -725,6 +749,19 @@ impl QtOpt {
             }; // [B]
             let q_next = sigmoid(l_next); // [B]
             b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * cfg.gamma // [B]
+        };
+        // the data's discounted return gamma^(steps left) * outcome
+        let mc_return = || {
+            b.steps_left
+                .clone()
+                .mul_scalar(cfg.gamma.max(1e-30).ln())
+                .exp()
+                * b.outcome.clone() // [B]
+        };
+        let target_search = || match cfg.backup {
+            Backup::Bellman => target_search(),
+            Backup::MonteCarlo => mc_return(),
+            Backup::MaxMc => target_search().max_pair(mc_return()),
         };
         // 3. The CQL candidates: the best of a search at s on the online network in eval mode.
         let eval_net = self.online.valid();
