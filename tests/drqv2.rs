@@ -157,7 +157,7 @@ fn networks_have_drqv2_shapes_and_the_critic_loss_reaches_the_encoder() {
 // ------------------------------------------------------------ replay and online training
 
 use grasplab::config::SimConfig;
-use grasplab::learner::drqv2::{OnlineOpts, Replay, Trajectory, train_online};
+use grasplab::learner::drqv2::{OnlineOpts, Replay, Trajectory, WarmupPolicy, train_online};
 
 /// A trajectory of `len` steps whose frame k has every RGB byte = k (and depth = 1000 k).
 fn traj(len: usize, hw: usize, reward_at_end: f32) -> Trajectory {
@@ -253,6 +253,42 @@ fn opts(out: &std::path::Path, resume: bool) -> OnlineOpts {
         force: !resume,
         progress: false,
     }
+}
+
+#[test]
+fn a_behaviour_policy_warm_up_fills_the_replay_with_its_grasps_on_the_default_scene() {
+    let tmp = std::env::temp_dir().join(format!("grasplab-drq-warm-{}", std::process::id()));
+    // the default scene (only smaller images): the uniform policy almost never grasps here
+    let sim = SimConfig {
+        resolution: 24,
+        ..Default::default()
+    };
+    let run = |policy: WarmupPolicy, name: &str| {
+        let cfg = DrqV2Config {
+            warmup_policy: policy,
+            warmup_steps: 40,
+            iterations: 40,
+            envs: 8,
+            eval_every: 0,
+            ..tiny_cfg()
+        };
+        train_online(cfg, sim.clone(), &opts(&tmp.join(name), false), None).unwrap()
+    };
+    let expert = run(WarmupPolicy::Expert, "expert");
+    let uniform = run(WarmupPolicy::Uniform, "uniform");
+    // the expert grasps in a few steps; its episodes are in the replay and count in the log
+    assert!(expert.episodes >= 40, "{} episodes", expert.episodes);
+    assert!(
+        expert.final_gsr_last100 > 0.6,
+        "expert warm-up GSR {}",
+        expert.final_gsr_last100
+    );
+    assert!(uniform.final_gsr_last100 < 0.1, "{}", uniform.final_gsr_last100);
+    assert!(uniform.episodes < expert.episodes);
+    // an unknown warm-up policy is refused, naming the allowed ones
+    let bad = toml::from_str::<DrqV2Config>("warmup_policy = \"greedy\"\n").unwrap_err();
+    assert!(bad.to_string().contains("uniform"), "{bad}");
+    let _ = std::fs::remove_dir_all(&tmp);
 }
 
 #[test]

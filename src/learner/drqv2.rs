@@ -47,6 +47,29 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+/// The warm-up's actor (`drqv2.warmup_policy`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WarmupPolicy {
+    #[default]
+    Uniform,
+    Random,
+    Expert,
+    Mixed,
+}
+
+impl WarmupPolicy {
+    /// The simulator's behaviour policy, if this is one.
+    pub fn behaviour(self) -> Option<PolicyKind> {
+        match self {
+            WarmupPolicy::Uniform => None,
+            WarmupPolicy::Random => Some(PolicyKind::Random),
+            WarmupPolicy::Expert => Some(PolicyKind::Expert),
+            WarmupPolicy::Mixed => Some(PolicyKind::Mixed),
+        }
+    }
+}
+
 /// `[drqv2]` table: DrQ-v2's hyperparameters (defaults from the paper's reference code,
 /// `drqv2/cfgs/config.yaml`, unless stated).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -76,6 +99,13 @@ pub struct DrqV2Config {
     pub std_clip: f32,
     /// Iterations (one SGD step each) before learning starts. Default 200 (the paper).
     pub warmup_steps: u64,
+    /// Who acts during the warm-up: "uniform" (every component uniform in [-1, 1], DrQ-v2 as
+    /// published) or one of the simulator's behaviour policies, "random" (the paper's
+    /// heuristic), "expert" or "mixed". On the default grasping scene the uniform policy almost
+    /// never grasps (0 of 2,000 episodes), so online DrQ-v2 sees no reward; a behaviour
+    /// policy's warm-up is an exploration aid, and a run that uses one says so. Default
+    /// "uniform".
+    pub warmup_policy: WarmupPolicy,
     /// Width of the trunk's output (LayerNorm + tanh). Default 50.
     pub feature_dim: usize,
     /// Width of the actor's and each critic's two hidden layers. Default 1024.
@@ -123,6 +153,7 @@ impl Default for DrqV2Config {
             std_steps: 100_000,
             std_clip: 0.3,
             warmup_steps: 200,
+            warmup_policy: WarmupPolicy::Uniform,
             feature_dim: 50,
             hidden: 1024,
             channels: Channels::Rgb,
@@ -1221,8 +1252,9 @@ fn load_scene(dir: &Path, n: usize) -> Result<(Vec<EnvState>, Vec<Object>)> {
 }
 
 /// The simulator setup of online training: scene `sim`, auto-reset, the run's seed.
-fn online_setup(sim: &SimConfig, seed: u64) -> SimSetup {
-    let mut s = SimSetup::new(sim.clone(), PolicyKind::Random, seed);
+fn online_setup(sim: &SimConfig, warmup: WarmupPolicy, seed: u64) -> SimSetup {
+    let policy = warmup.behaviour().unwrap_or(PolicyKind::Random);
+    let mut s = SimSetup::new(sim.clone(), policy, seed);
     s.auto_reset = true;
     s.render = true;
     s
@@ -1279,7 +1311,11 @@ pub fn train_online(
     let mut replay = Replay::new(cfg.replay_capacity, res)?;
     let dev = burn_device(&ctx)?;
     let mut agent = DrqV2::new(cfg.clone(), res, &dev)?;
-    let mut sim = AnySim::new(&online_setup(&sim_cfg, cfg.seed), cfg.envs, ctx.clone())?;
+    let mut sim = AnySim::new(
+        &online_setup(&sim_cfg, cfg.warmup_policy, cfg.seed),
+        cfg.envs,
+        ctx.clone(),
+    )?;
     let mut state = DrqState {
         iteration: 0,
         updates: 0,
@@ -1374,12 +1410,19 @@ pub fn train_online(
     let mut last = UpdateStats::default();
     while state.iteration < cfg.iterations {
         let it = state.iteration;
-        // act: uniform during the warm-up, then the actor with the scheduled std
+        // act: the warm-up's policy, then the actor with the scheduled std
         let (rgb, depth) = pack(&sim, false)?;
         let actions = if it < cfg.warmup_steps {
-            let a = uniform(cfg.seed, it, n);
-            sim.step(&a);
-            a
+            match cfg.warmup_policy.behaviour() {
+                None => {
+                    let a = uniform(cfg.seed, it, n);
+                    sim.step(&a);
+                    a
+                }
+                Some(policy) => crate::sim::rollout::Behaviour { policy }
+                    .step(&mut sim, 0, true)?
+                    .expect("kept"),
+            }
         } else {
             let obs = sim_obs(&sim, &dev)?;
             let a = agent.act(obs, cfg.std_at(it), it);
