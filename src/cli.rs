@@ -183,6 +183,13 @@ pub enum Cmd {
         sim: SimFlags,
         #[arg(long, default_value_t = 1000)]
         episodes: u32,
+        /// Act with this many PSO particles (CEM: population) instead of the checkpoint's
+        /// `[act]` / `[pso]` budget.
+        #[arg(long)]
+        search_population: Option<usize>,
+        /// Act with this many PSO (CEM) iterations instead of the checkpoint's.
+        #[arg(long)]
+        search_iterations: Option<usize>,
     },
     /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
     /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
@@ -951,11 +958,28 @@ pub fn run(cli: Cli) -> Result<()> {
             checkpoint,
             sim,
             episodes,
+            search_population,
+            search_iterations,
         } => {
             check_range_u("episodes", episodes, 1, 1_000_000)?;
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
-            let p = eval_checkpoint(&checkpoint, &sc, sc.objects, episodes, sim.seed, ctx)?;
+            // the checkpoint's [act] budget, where these flags override it
+            let search = (search_population.is_some() || search_iterations.is_some()).then(|| {
+                crate::learner::qtopt::ActConfig {
+                    population: search_population,
+                    iterations: search_iterations,
+                }
+            });
+            let p = eval_checkpoint(
+                &checkpoint,
+                &sc,
+                sc.objects,
+                episodes,
+                sim.seed,
+                search,
+                ctx,
+            )?;
             let human = format!(
                 "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
                 sc.scene,

@@ -365,7 +365,7 @@ pub fn do_collect_with(
         Some(p) => {
             let dev = burn_device(&ctx)?;
             let (q, dir) = load_checkpoint(p, &spec.sim, &dev)?;
-            Some((q.policy_net(), q.maxi.clone(), dir, dev))
+            Some((q.policy_net(), q.act_maxi.clone(), dir, dev))
         }
         None => None,
     };
@@ -787,7 +787,7 @@ pub fn do_pso_grid(
                     gsr: None,
                 };
                 if episodes > 0 {
-                    q.maxi = maxi;
+                    q.act_maxi = maxi;
                     let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx)?;
                     row.gsr = Some(p.gsr);
                 }
@@ -927,6 +927,7 @@ pub fn quickstart(
                 set,
                 100,
                 seed,
+                None,
                 learner_ctx.clone(),
             )
         })

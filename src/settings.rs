@@ -2,7 +2,7 @@
 //!
 //! - `[sim]` ([`SimConfig`]): the simulator, for every command that simulates or renders;
 //! - `[policy]` ([`PolicyConfig`]): the behaviour policies' constants;
-//! - `[train]`, `[qnet]`, `[cem]`, `[pso]` ([`TrainFile`]): the learner, for `train`,
+//! - `[train]`, `[qnet]`, `[cem]`, `[pso]`, `[act]` ([`TrainFile`]): the learner, for `train`,
 //!   `bench act`, `bench train`, the quickstart and experiment variants;
 //! - `[drqv2]` ([`DrqV2Config`]): the DrQ-v2 baseline, for `drqv2 train`;
 //! - `[dt]` ([`DtConfig`]): the Decision Transformer baseline, for `dt train`.
@@ -18,7 +18,7 @@ use crate::learner::drqv2::DrqV2Config;
 use crate::learner::dt::DtConfig;
 use crate::learner::maximizer::{CemConfig, PsoConfig};
 use crate::learner::qnet::QNetConfig;
-use crate::learner::qtopt::{TrainConfig, TrainFile};
+use crate::learner::qtopt::{ActConfig, TrainConfig, TrainFile};
 use crate::sim::PolicyConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -33,6 +33,7 @@ pub struct Config {
     pub qnet: QNetConfig,
     pub cem: CemConfig,
     pub pso: PsoConfig,
+    pub act: ActConfig,
     pub drqv2: DrqV2Config,
     pub dt: DtConfig,
 }
@@ -70,6 +71,7 @@ impl Config {
             qnet: self.qnet.clone(),
             cem: self.cem.clone(),
             pso: self.pso.clone(),
+            act: self.act,
         }
     }
 
@@ -108,6 +110,15 @@ mod tests {
         let e = Config::parse("[train]\ngamma = 1.5\n", Path::new("x.toml")).unwrap_err();
         let s = e.to_string();
         assert!(s.contains("train.gamma") && s.contains("[0, 1)"), "{s}");
+        let e = Config::parse("[act]\niterations = 0\n", Path::new("x.toml")).unwrap_err();
+        let s = e.to_string();
+        assert!(s.contains("act.iterations") && s.contains("1..=64"), "{s}");
+        let e = Config::parse(
+            "[act]\npopulation = 5\n[train]\nmaximizer = \"cem\"\n",
+            Path::new("x"),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("more than cem.elites"), "{e}");
     }
 
     #[test]

@@ -532,6 +532,36 @@ fn train_eval_bench_and_pso_grid_smoke() {
     ]);
     assert_eq!(e["episodes"], 5);
     assert_eq!(e["objects"], "test");
+    // a larger acting search at evaluation; a budget out of the maximiser's range is named
+    let wide = ok_json(&[
+        "eval",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--episodes",
+        "5",
+        "--search-population",
+        "24",
+        "--search-iterations",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(wide["episodes"], 5);
+    fails_with(
+        &[
+            "eval",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--episodes",
+            "5",
+            "--search-population",
+            "1",
+        ],
+        &["pso.particles", "2..=4096"],
+    );
     // another resolution than the checkpoint's is refused by name, before any weight loads
     fails_with(
         &[

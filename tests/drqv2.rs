@@ -283,7 +283,11 @@ fn a_behaviour_policy_warm_up_fills_the_replay_with_its_grasps_on_the_default_sc
         "expert warm-up GSR {}",
         expert.final_gsr_last100
     );
-    assert!(uniform.final_gsr_last100 < 0.1, "{}", uniform.final_gsr_last100);
+    assert!(
+        uniform.final_gsr_last100 < 0.1,
+        "{}",
+        uniform.final_gsr_last100
+    );
     assert!(uniform.episodes < expert.episodes);
     // an unknown warm-up policy is refused, naming the allowed ones
     let bad = toml::from_str::<DrqV2Config>("warmup_policy = \"greedy\"\n").unwrap_err();

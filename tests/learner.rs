@@ -12,8 +12,8 @@ use grasplab::dataset::DatasetReader;
 use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
 use grasplab::learner::qnet::QNetConfig;
 use grasplab::learner::qtopt::{
-    ActWith, Backup, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, cql_penalty_per_state, float_tensors,
-    soft_update,
+    ActWith, Backup, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, cql_penalty_per_state,
+    float_tensors, soft_update,
 };
 use grasplab::sim::{PolicyConfig, PolicyKind};
 use rand::SeedableRng;
@@ -447,12 +447,20 @@ fn batches_carry_the_episode_return_and_the_monte_carlo_backups_regress_on_it() 
     let all = data.gather(&(0..n).collect::<Vec<_>>());
     let mut successes = 0.0;
     for i in 0..n as usize {
-        assert_eq!(all.done[i] > 0.5, all.steps_left[i] == 0.0, "transition {i}");
+        assert_eq!(
+            all.done[i] > 0.5,
+            all.steps_left[i] == 0.0,
+            "transition {i}"
+        );
         if all.done[i] > 0.5 {
             assert_eq!(all.outcome[i], all.reward[i], "transition {i}");
             successes += all.outcome[i];
         } else {
-            assert_eq!(all.steps_left[i], all.steps_left[i + 1] + 1.0, "transition {i}");
+            assert_eq!(
+                all.steps_left[i],
+                all.steps_left[i + 1] + 1.0,
+                "transition {i}"
+            );
             assert_eq!(all.outcome[i], all.outcome[i + 1], "transition {i}");
             assert_eq!(all.reward[i], 0.0);
         }
@@ -478,7 +486,12 @@ fn batches_carry_the_episode_return_and_the_monte_carlo_backups_regress_on_it() 
         let batch = q.sample(&data);
         let (sl, oc) = (vec1(batch.steps_left.clone()), vec1(batch.outcome.clone()));
         let g = f.train.gamma;
-        let mc: f32 = sl.iter().zip(&oc).map(|(&k, &o)| g.powf(k) * o).sum::<f32>() / 64.0;
+        let mc: f32 = sl
+            .iter()
+            .zip(&oc)
+            .map(|(&k, &o)| g.powf(k) * o)
+            .sum::<f32>()
+            / 64.0;
         stats.push((q.step(&batch).target, mc));
     }
     let [(bellman, mc), (mc_target, _), (max_target, _)] = stats[..] else {
@@ -487,11 +500,17 @@ fn batches_carry_the_episode_return_and_the_monte_carlo_backups_regress_on_it() 
     assert!((mc_target - mc).abs() < 1e-5, "{mc_target} vs {mc}");
     assert!(mc > 0.0);
     assert!(max_target >= bellman - 1e-6 && max_target >= mc - 1e-6);
-    assert!(max_target > bellman.min(mc) + 1e-4, "{max_target} {bellman} {mc}");
+    assert!(
+        max_target > bellman.min(mc) + 1e-4,
+        "{max_target} {bellman} {mc}"
+    );
     // a backup that is not one of the three is refused, naming the allowed values
     let bad = toml::from_str::<TrainFile>("[train]\nbackup = \"td_lambda\"\n").unwrap_err();
     let msg = bad.to_string();
-    assert!(msg.contains("monte_carlo") && msg.contains("max_mc"), "{msg}");
+    assert!(
+        msg.contains("monte_carlo") && msg.contains("max_mc"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -566,6 +585,39 @@ fn act_with_picks_the_network_the_policy_uses_and_is_saved() {
     let back = QtOpt::load(&tmp.path().join("c"), 16, 15, &d).unwrap();
     assert_eq!(back.file.train.act_with, ActWith::Target);
     assert_eq!(float_tensors(&back.policy_net()), target);
+}
+
+#[test]
+fn the_act_table_sets_the_greedy_search_budget_only_and_travels_with_the_checkpoint() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut f = small_file(MaximizerKind::Pso, 0.0, 16);
+    f.act.population = Some(40);
+    f.act.iterations = Some(3);
+    let q = QtOpt::new(f, 16, 15, &d).unwrap();
+    // the training searches keep [pso]; the policy's search takes [act]
+    assert_eq!((q.maxi.pso.particles, q.maxi.pso.iterations), (16, 8));
+    assert_eq!(
+        (q.act_maxi.pso.particles, q.act_maxi.pso.iterations),
+        (40, 3)
+    );
+    assert_eq!(q.act_maxi.pso.w0, q.maxi.pso.w0);
+    q.save(&tmp.path().join("c")).unwrap();
+    let mut back = QtOpt::load(&tmp.path().join("c"), 16, 15, &d).unwrap();
+    assert_eq!(back.act_maxi.pso.particles, 40);
+    // an override (eval --search-iterations) is checked by name
+    let e = back
+        .set_act(grasplab::learner::qtopt::ActConfig {
+            population: Some(40),
+            iterations: Some(65),
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("act.iterations") && e.contains("1..=64"), "{e}");
+    assert_eq!(
+        back.act_maxi.pso.iterations, 3,
+        "a refused override changes nothing"
+    );
 }
 
 #[test]

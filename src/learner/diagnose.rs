@@ -447,7 +447,7 @@ fn episodes(
         let tt = Tensor::<1>::full([nn], t as f32 / t_max as f32, dev);
         let enc = net.encode(obs, tt); // [N, H1]
         let greedy = q
-            .maxi
+            .act_maxi
             .search(seed ^ ((t as u64) << 40), &ids, dev, |x| {
                 net.head(enc.clone(), x)
             })

@@ -237,7 +237,22 @@ impl Default for TrainConfig {
     }
 }
 
-/// A training config file: `[train]`, `[qnet]`, `[cem]`, `[pso]` (the simulator
+/// `[act]` table: the greedy policy's search budget, where it differs from the training
+/// searches' (`[pso]` / `[cem]`). It is used wherever the policy acts: evaluation during
+/// and after training, collection, `diagnose`, `heatmap`. The Bellman target's and the CQL
+/// candidates' searches keep the `[pso]` / `[cem]` budget. Acting costs one search per env
+/// step, training one per minibatch state per SGD step, so a larger acting search is cheap
+/// (docs/results.md, sixth session: it finds actions the training budget misses).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActConfig {
+    /// PSO particles (CEM: population) when acting; unset: the `[pso]` / `[cem]` value.
+    pub population: Option<usize>,
+    /// PSO (CEM) iterations when acting; unset: the `[pso]` / `[cem]` value.
+    pub iterations: Option<usize>,
+}
+
+/// A training config file: `[train]`, `[qnet]`, `[cem]`, `[pso]`, `[act]` (the simulator
 /// settings come from the dataset's manifest).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -246,6 +261,7 @@ pub struct TrainFile {
     pub qnet: QNetConfig,
     pub cem: CemConfig,
     pub pso: PsoConfig,
+    pub act: ActConfig,
 }
 
 impl TrainFile {
@@ -354,6 +370,7 @@ impl TrainFile {
         self.qnet.validate()?;
         self.cem.validate()?;
         self.pso.validate()?;
+        self.acting_maximizer()?;
         let k = match t.maximizer {
             MaximizerKind::Cem => self.cem.population,
             MaximizerKind::Pso => self.pso.particles,
@@ -373,6 +390,35 @@ impl TrainFile {
             cem: self.cem.clone(),
             pso: self.pso.clone(),
         }
+    }
+
+    /// The greedy policy's maximiser: [`TrainFile::maximizer`] with the `[act]` budget.
+    pub fn acting_maximizer(&self) -> Result<Maximizer> {
+        let mut m = self.maximizer();
+        let cem = m.kind == MaximizerKind::Cem;
+        if let Some(p) = self.act.population {
+            Error::check("act.population", (2..=4096).contains(&p), p, "2..=4096")?;
+            if cem {
+                Error::check(
+                    "act.population",
+                    p > m.cem.elites,
+                    p,
+                    "more than cem.elites",
+                )?;
+                m.cem.population = p;
+            } else {
+                m.pso.particles = p;
+            }
+        }
+        if let Some(i) = self.act.iterations {
+            Error::check("act.iterations", (1..=64).contains(&i), i, "1..=64")?;
+            if cem {
+                m.cem.iterations = i;
+            } else {
+                m.pso.iterations = i;
+            }
+        }
+        Ok(m)
     }
 }
 
@@ -556,7 +602,10 @@ impl PhaseClock {
 
 pub struct QtOpt {
     pub file: TrainFile,
+    /// The training searches' maximiser (Bellman target, CQL candidates).
     pub maxi: Maximizer,
+    /// The greedy policy's maximiser (`[act]`).
+    pub act_maxi: Maximizer,
     pub online: QNet,
     pub target: QNet,
     /// The lagged second target network of clipped double Q (`train.double_q_lag` > 0).
@@ -669,6 +718,7 @@ impl QtOpt {
         let double_q = file.train.double_q_lag > 0;
         Ok(QtOpt {
             maxi: file.maximizer(),
+            act_maxi: file.acting_maximizer()?,
             file,
             online,
             target2: double_q.then(|| target.clone()),
@@ -689,6 +739,15 @@ impl QtOpt {
             None => self.file.train.cql_alpha,
             Some(_) => self.log_alpha.exp(),
         }
+    }
+
+    /// Set the acting search's budget (`[act]`), checked; e.g. `eval --search-population`.
+    pub fn set_act(&mut self, act: ActConfig) -> Result<()> {
+        let mut f = self.file.clone();
+        f.act = act;
+        self.act_maxi = f.acting_maximizer()?;
+        self.file = f;
+        Ok(())
     }
 
     /// One SGD step on a minibatch already on the device.

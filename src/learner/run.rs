@@ -226,7 +226,7 @@ pub fn eval_point(
     let net = q.policy_net();
     let policy = super::eval::Greedy {
         net: &net,
-        maxi: &q.maxi,
+        maxi: &q.act_maxi,
         dev: &q.dev,
         seed: seed ^ 0xe7a1,
         id_base: Some(0),
@@ -733,9 +733,17 @@ pub fn eval_checkpoint(
     objects: ObjectSet,
     episodes: u32,
     seed: u64,
+    act: Option<super::qtopt::ActConfig>,
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
     let dev = burn_device(&ctx)?;
-    let (q, _) = load_checkpoint(ckpt, sim, &dev)?;
+    let (mut q, _) = load_checkpoint(ckpt, sim, &dev)?;
+    if let Some(a) = act {
+        let old = q.file.act;
+        q.set_act(super::qtopt::ActConfig {
+            population: a.population.or(old.population),
+            iterations: a.iterations.or(old.iterations),
+        })?;
+    }
     eval_point(&q, sim, objects, episodes, seed, &ctx)
 }
