@@ -560,7 +560,7 @@ fn train_eval_bench_and_pso_grid_smoke() {
             "--search-population",
             "1",
         ],
-        &["pso.particles", "2..=4096"],
+        &["act.population", "2..=4096"],
     );
     // another resolution than the checkpoint's is refused by name, before any weight loads
     fails_with(
