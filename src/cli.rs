@@ -965,12 +965,12 @@ pub fn run(cli: Cli) -> Result<()> {
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
             // the checkpoint's [act] budget, where these flags override it
-            let search = (search_population.is_some() || search_iterations.is_some()).then(|| {
+            let search = (search_population.is_some() || search_iterations.is_some()).then_some(
                 crate::learner::qtopt::ActConfig {
                     population: search_population,
                     iterations: search_iterations,
-                }
-            });
+                },
+            );
             let p = eval_checkpoint(
                 &checkpoint,
                 &sc,

@@ -518,38 +518,9 @@ fn train_eval_bench_and_pso_grid_smoke() {
         ],
         &["train.gamma", "[0, 1)"],
     );
-    let e = ok_json(&[
-        "eval",
-        "--device",
-        "cpu",
-        "--checkpoint",
-        r,
-        "--episodes",
-        "5",
-        "--objects",
-        "test",
-        "--json",
-    ]);
-    assert_eq!(e["episodes"], 5);
-    assert_eq!(e["objects"], "test");
-    // a larger acting search at evaluation; a budget out of the maximiser's range is named
-    let wide = ok_json(&[
-        "eval",
-        "--device",
-        "cpu",
-        "--checkpoint",
-        r,
-        "--episodes",
-        "5",
-        "--search-population",
-        "24",
-        "--search-iterations",
-        "3",
-        "--json",
-    ]);
-    assert_eq!(wide["episodes"], 5);
-    fails_with(
-        &[
+    // `eval` of the run on 5 episodes, with more flags
+    let eval = |more: &[&'static str]| -> Vec<&str> {
+        let mut a = vec![
             "eval",
             "--device",
             "cpu",
@@ -557,9 +528,24 @@ fn train_eval_bench_and_pso_grid_smoke() {
             r,
             "--episodes",
             "5",
-            "--search-population",
-            "1",
-        ],
+        ];
+        a.extend_from_slice(more);
+        a
+    };
+    let e = ok_json(&eval(&["--objects", "test", "--json"]));
+    assert_eq!(e["episodes"], 5);
+    assert_eq!(e["objects"], "test");
+    // a larger acting search at evaluation; a budget out of the maximiser's range is named
+    let wide = ok_json(&eval(&[
+        "--search-population",
+        "24",
+        "--search-iterations",
+        "3",
+        "--json",
+    ]));
+    assert_eq!(wide["episodes"], 5);
+    fails_with(
+        &eval(&["--search-population", "1"]),
         &["act.population", "2..=4096"],
     );
     // another resolution than the checkpoint's is refused by name, before any weight loads
