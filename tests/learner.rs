@@ -621,6 +621,46 @@ fn the_act_table_sets_the_greedy_search_budget_only_and_travels_with_the_checkpo
 }
 
 #[test]
+fn the_cql_candidate_search_can_take_the_acting_budget() {
+    use grasplab::learner::qtopt::CqlSearchBudget;
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_uniform = 0;
+    f.train.cql_candidates = 4;
+    f.pso.particles = 4;
+    f.pso.iterations = 1;
+    f.act.population = Some(48);
+    f.act.iterations = Some(4);
+    QtOpt::new(f.clone(), 16, 15, &d)
+        .unwrap()
+        .save(&tmp.path().join("init"))
+        .unwrap();
+    // the same nets and batch: only the CQL candidates differ, so the Bellman loss is equal
+    // and the larger search finds candidates with higher logits (a larger CQL term)
+    let mut out = Vec::new();
+    for budget in [CqlSearchBudget::Train, CqlSearchBudget::Act] {
+        let mut q = QtOpt::load(&tmp.path().join("init"), 16, 15, &d).unwrap();
+        q.file.train.cql_search_budget = budget;
+        let b = q.sample(&data);
+        out.push(q.step(&b));
+    }
+    assert!((out[0].bellman_loss - out[1].bellman_loss).abs() < 1e-6);
+    assert!(
+        out[1].cql_gap > out[0].cql_gap,
+        "act-budget gap {} vs train-budget gap {}",
+        out[1].cql_gap,
+        out[0].cql_gap
+    );
+    // more candidates than the acting search has particles is refused by name
+    f.train.cql_search_budget = CqlSearchBudget::Act;
+    f.act.population = Some(3);
+    let e = f.validate().unwrap_err().to_string();
+    assert!(e.contains("train.cql_candidates"), "{e}");
+}
+
+#[test]
 fn checkpoint_round_trip_and_exact_resume() {
     let d = dev();
     let tmp = tempfile::tempdir().unwrap();

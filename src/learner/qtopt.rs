@@ -61,6 +61,17 @@ pub enum SearchFeatures {
     Train,
 }
 
+/// The CQL candidate search's budget (`train.cql_search_budget`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CqlSearchBudget {
+    /// `[pso]` / `[cem]`: the training searches' budget.
+    #[default]
+    Train,
+    /// `[act]`: the greedy policy's budget.
+    Act,
+}
+
 /// Which network a checkpoint acts with (`train.act_with`): in evaluation, collection,
 /// diagnostics and heatmaps.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -143,6 +154,11 @@ pub struct TrainConfig {
     /// "train" (the training forward's own encoding, detached: BatchNorm with the batch's
     /// statistics; saves that pass). Default "eval".
     pub cql_search_features: SearchFeatures,
+    /// The budget of the CQL candidate search at s: "train" (`[pso]` / `[cem]`, as the
+    /// Bellman target's search) or "act" (the greedy policy's `[act]` budget), so that the
+    /// term pushes down the actions the policy's own, larger search would pick. Default
+    /// "train".
+    pub cql_search_budget: CqlSearchBudget,
     /// The CQL term's form: "logits" (the founding sessions' form, unbounded), "with_data"
     /// (the data action inside the logsumexp) or "probability" (on Q instead of logits);
     /// see [`cql_penalty`]. Default "logits" until issue 8's runs choose.
@@ -219,6 +235,7 @@ impl Default for TrainConfig {
             cql_candidates: 10,
             cql_temperature: 1.0,
             cql_search_features: SearchFeatures::Eval,
+            cql_search_budget: CqlSearchBudget::Train,
             cql_form: CqlForm::Logits,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
@@ -370,10 +387,14 @@ impl TrainFile {
         self.qnet.validate()?;
         self.cem.validate()?;
         self.pso.validate()?;
-        self.acting_maximizer()?;
+        let act = self.acting_maximizer()?;
+        let cql_maxi = match t.cql_search_budget {
+            CqlSearchBudget::Train => self.maximizer(),
+            CqlSearchBudget::Act => act,
+        };
         let k = match t.maximizer {
-            MaximizerKind::Cem => self.cem.population,
-            MaximizerKind::Pso => self.pso.particles,
+            MaximizerKind::Cem => cql_maxi.cem.population,
+            MaximizerKind::Pso => cql_maxi.pso.particles,
         };
         Error::check(
             "train.cql_candidates",
@@ -824,8 +845,12 @@ impl QtOpt {
         };
         // 3. The CQL candidates: the best of a search at s on the online network in eval mode.
         let eval_net = self.online.valid();
+        let cql_maxi = match cfg.cql_search_budget {
+            CqlSearchBudget::Train => &self.maxi,
+            CqlSearchBudget::Act => &self.act_maxi,
+        };
         let cql_search = |enc_s: Tensor<2>| {
-            let r = maxi.search(cfg.seed ^ (it << 1) ^ 1, &ids, dev, |x| {
+            let r = cql_maxi.search(cfg.seed ^ (it << 1) ^ 1, &ids, dev, |x| {
                 eval_net.head(enc_s.clone(), x)
             });
             let (_, idx) = r.candidate_values.topk_with_indices(cfg.cql_candidates, 1); // [B, Nc]
