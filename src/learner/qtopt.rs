@@ -256,8 +256,9 @@ impl Default for TrainConfig {
 
 /// `[act]` table: the greedy policy's search budget, where it differs from the training
 /// searches' (`[pso]` / `[cem]`). It is used wherever the policy acts: evaluation during
-/// and after training, collection, `diagnose`, `heatmap`. The Bellman target's and the CQL
-/// candidates' searches keep the `[pso]` / `[cem]` budget. Acting costs one search per env
+/// and after training, collection, `diagnose`. The Bellman target's search keeps the
+/// `[pso]` / `[cem]` budget, and so do the CQL candidates' unless
+/// `train.cql_search_budget = "act"`. Acting costs one search per env
 /// step, training one per minibatch state per SGD step, so a larger acting search is cheap
 /// (docs/results.md, sixth session: it finds actions the training budget misses).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
