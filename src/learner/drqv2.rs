@@ -21,11 +21,11 @@
 use super::eval::{sim_obs, step_with};
 use super::qnet::Channels;
 use super::qtopt::{init_params, polyak};
-use super::run::checkpoint_dir;
 use super::run::{
     CurveSummary, EvalPoint, RunDir, burn_device, curve_summary, device_name, open_logs, open_run,
     parse_eval_points, plot_curve, read_state,
 };
+use super::run::{checkpoint_dir, load_net, load_optim, save_net, save_optim};
 use crate::collect::{CollectOpts, OwnedTrajectory, write_dataset};
 use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::{DatasetReader, DatasetSpec, FORMAT_VERSION, Manifest};
@@ -38,7 +38,7 @@ use crate::sim::{AnySim, EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::Transaction;
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -714,53 +714,40 @@ impl DrqV2 {
     /// `critic_target`, `adam_critic`, `adam_actor`).
     pub fn save_nets(&self, dir: &Path) -> Result<()> {
         crate::io::ensure_dir(dir)?;
-        let rec = |e, what| super::run::record_error(dir, "save", what, e);
-        self.enc_critic
-            .valid()
-            .save_file(dir.join("enc_critic"))
-            .map_err(|e| rec(e, "encoder and critic"))?;
-        self.actor
-            .valid()
-            .save_file(dir.join("actor"))
-            .map_err(|e| rec(e, "actor"))?;
-        self.critic_target
-            .clone()
-            .save_file(dir.join("critic_target"))
-            .map_err(|e| rec(e, "target critic"))?;
-        self.opt_critic
-            .to_record()
-            .save(dir.join("adam_critic"))
-            .map_err(|e| rec(e, "critic Adam state"))?;
-        self.opt_actor
-            .to_record()
-            .save(dir.join("adam_actor"))
-            .map_err(|e| rec(e, "actor Adam state"))
+        save_net(
+            dir,
+            "enc_critic",
+            "encoder and critic",
+            self.enc_critic.valid(),
+        )?;
+        save_net(dir, "actor", "actor", self.actor.valid())?;
+        save_net(
+            dir,
+            "critic_target",
+            "target critic",
+            self.critic_target.clone(),
+        )?;
+        let what = "critic Adam state";
+        save_optim(dir, "adam_critic", what, self.opt_critic.to_record())?;
+        save_optim(
+            dir,
+            "adam_actor",
+            "actor Adam state",
+            self.opt_actor.to_record(),
+        )
     }
 
     /// Load what [`DrqV2::save_nets`] wrote into an agent built from the same config.
     pub fn load_nets(&mut self, dir: &Path) -> Result<()> {
-        let rec = |e, what| super::run::record_error(dir, "load", what, e);
-        self.enc_critic = self
-            .enc_critic
-            .clone()
-            .try_load_file(dir.join("enc_critic"))
-            .map_err(|e| rec(e, "encoder and critic"))?;
-        self.actor = self
-            .actor
-            .clone()
-            .try_load_file(dir.join("actor"))
-            .map_err(|e| rec(e, "actor"))?;
-        self.critic_target = self
-            .critic_target
-            .clone()
-            .try_load_file(dir.join("critic_target"))
-            .map_err(|e| rec(e, "target critic"))?;
-        let r = OptimizerRecord::load(dir.join("adam_critic"))
-            .map_err(|e| rec(e, "critic Adam state"))?;
+        let what = "encoder and critic";
+        self.enc_critic = load_net(dir, "enc_critic", what, self.enc_critic.clone())?;
+        self.actor = load_net(dir, "actor", "actor", self.actor.clone())?;
+        let what = "target critic";
+        self.critic_target = load_net(dir, "critic_target", what, self.critic_target.clone())?;
+        let r = load_optim(dir, "adam_critic", "critic Adam state")?;
         self.opt_critic =
             std::mem::replace(&mut self.opt_critic, AdamConfig::new().init()).load_record(r);
-        let r = OptimizerRecord::load(dir.join("adam_actor"))
-            .map_err(|e| rec(e, "actor Adam state"))?;
+        let r = load_optim(dir, "adam_actor", "actor Adam state")?;
         self.opt_actor =
             std::mem::replace(&mut self.opt_actor, AdamConfig::new().init()).load_record(r);
         Ok(())

@@ -41,7 +41,7 @@ use burn::nn::transformer::{
 use burn::nn::{
     Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d,
 };
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -402,16 +402,10 @@ impl Dt {
     }
 
     pub fn save(&self, dir: &Path, state: &DtState) -> Result<()> {
+        use super::run::{save_net, save_optim};
         ensure_dir(dir)?;
-        let rec = |e, what| super::run::record_error(dir, "save", what, e);
-        self.net
-            .valid()
-            .save_file(dir.join("dt"))
-            .map_err(|e| rec(e, "decision transformer"))?;
-        self.optim
-            .to_record()
-            .save(dir.join("adamw"))
-            .map_err(|e| rec(e, "AdamW state"))?;
+        save_net(dir, "dt", "decision transformer", self.net.valid())?;
+        save_optim(dir, "adamw", "AdamW state", self.optim.to_record())?;
         write_atomic(
             &dir.join("state.json"),
             serde_json::to_string_pretty(state)
@@ -421,13 +415,9 @@ impl Dt {
     }
 
     pub fn load_nets(&mut self, dir: &Path) -> Result<()> {
-        let rec = |e, what| super::run::record_error(dir, "load", what, e);
-        self.net = self
-            .net
-            .clone()
-            .try_load_file(dir.join("dt"))
-            .map_err(|e| rec(e, "decision transformer"))?;
-        let r = OptimizerRecord::load(dir.join("adamw")).map_err(|e| rec(e, "AdamW state"))?;
+        use super::run::{load_net, load_optim};
+        self.net = load_net(dir, "dt", "decision transformer", self.net.clone())?;
+        let r = load_optim(dir, "adamw", "AdamW state")?;
         self.optim = std::mem::replace(&mut self.optim, AdamWConfig::new().init()).load_record(r);
         Ok(())
     }

@@ -1032,25 +1032,14 @@ impl QtOpt {
 
     /// Save networks, optimizer state and iteration into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
+        use super::run::{save_net, save_optim};
         crate::io::ensure_dir(dir)?;
-        let rec = |e, what| super::run::record_error(dir, "save", what, e);
         // valid() commits the BatchNorm running statistics of the last training forward
-        self.online
-            .valid()
-            .save_file(dir.join("online"))
-            .map_err(|e| rec(e, "online network"))?;
-        self.target
-            .clone()
-            .save_file(dir.join("target"))
-            .map_err(|e| rec(e, "target network"))?;
-        self.optim
-            .to_record()
-            .save(dir.join("adam"))
-            .map_err(|e| rec(e, "Adam state"))?;
+        save_net(dir, "online", "online network", self.online.valid())?;
+        save_net(dir, "target", "target network", self.target.clone())?;
+        save_optim(dir, "adam", "Adam state", self.optim.to_record())?;
         if let Some(t2) = &self.target2 {
-            t2.clone()
-                .save_file(dir.join("target2"))
-                .map_err(|e| rec(e, "lagged target network"))?;
+            save_net(dir, "target2", "lagged target network", t2.clone())?;
         }
         let state = CheckpointState {
             iteration: self.iteration,

@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::sim::{PolicyKind, SimSetup, wilson95};
+use burn::module::Module;
 use burn::tensor::Device;
 use serde::Serialize;
 use std::io::Write;
@@ -376,6 +377,39 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 }
 
 /// burn's error saving or loading part `what` of the checkpoint in `dir`, as a sentence.
+/// Save one network of a checkpoint as `dir/name`; `what` names it in errors.
+pub fn save_net(dir: &Path, name: &str, what: &'static str, net: impl Module) -> Result<()> {
+    net.save_file(dir.join(name))
+        .map_err(|e| record_error(dir, "save", what, e))
+}
+
+/// Load `dir/name` (written by [`save_net`]) into `net`, a network of the same shapes.
+pub fn load_net<M: Module>(dir: &Path, name: &str, what: &'static str, net: M) -> Result<M> {
+    net.try_load_file(dir.join(name))
+        .map_err(|e| record_error(dir, "load", what, e))
+}
+
+/// Save an optimiser's state as `dir/name`.
+pub fn save_optim(
+    dir: &Path,
+    name: &str,
+    what: &'static str,
+    rec: burn::optim::OptimizerRecord,
+) -> Result<()> {
+    rec.save(dir.join(name))
+        .map_err(|e| record_error(dir, "save", what, e))
+}
+
+/// Load an optimiser's state written by [`save_optim`].
+pub fn load_optim(
+    dir: &Path,
+    name: &str,
+    what: &'static str,
+) -> Result<burn::optim::OptimizerRecord> {
+    burn::optim::OptimizerRecord::load(dir.join(name))
+        .map_err(|e| record_error(dir, "load", what, e))
+}
+
 pub fn record_error(
     dir: &Path,
     action: &'static str,
