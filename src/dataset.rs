@@ -472,6 +472,15 @@ impl DatasetReader {
 
     /// Gather transitions by global index into a host batch.
     pub fn gather(&self, idx: &[u64]) -> Batch {
+        self.gather_nstep(idx, 1, 1.0)
+    }
+
+    /// [`DatasetReader::gather`] with n-step transitions: `reward` is the discounted sum
+    /// sum_{k < m} gamma^k r_{t+k} over the m = min(n, steps left + 1) steps that remain,
+    /// `done` is set where the episode ends within those n steps (its `next_obs` is then the
+    /// final frame), and otherwise `next_obs` is s_{t+n}. n = 1 is the one-step batch.
+    pub fn gather_nstep(&self, idx: &[u64], nstep: usize, gamma: f32) -> Batch {
+        let nstep = nstep.max(1);
         let r = self.resolution as usize;
         let hw = r * r;
         let b = idx.len();
@@ -511,13 +520,6 @@ impl DatasetReader {
             for c in 0..4 {
                 out.action[n * 4 + c] = f32_at("action", li * 4 + c);
             }
-            out.reward[n] = f32_at("reward", li);
-            let done = self.bytes(s, "done")[li];
-            out.done[n] = done as f32;
-            let ts = self.bytes(s, "timestep");
-            out.timestep[n] =
-                i32::from_le_bytes([ts[4 * li], ts[4 * li + 1], ts[4 * li + 2], ts[4 * li + 3]])
-                    as f32;
             let ep = self.bytes(s, "episode");
             let id = i64::from_le_bytes(ep[8 * li..8 * li + 8].try_into().unwrap());
             let k = (id as u64 - self.manifest.shards[s].first_trajectory) as usize;
@@ -530,8 +532,24 @@ impl DatasetReader {
                 i32::from_le_bytes(d[4 * k..4 * k + 4].try_into().unwrap()) as i64
             };
             let end = i64_at("traj_start") + len; // one past the episode's last transition
-            out.steps_left[n] = (end - 1 - li as i64).max(0) as f32;
+            let steps_left = (end - 1 - li as i64).max(0) as usize;
+            out.steps_left[n] = steps_left as f32;
             out.outcome[n] = f32_at("reward", (end - 1).max(0) as usize);
+            let m = nstep.min(steps_left + 1);
+            out.reward[n] = (0..m)
+                .map(|j| gamma.powi(j as i32) * f32_at("reward", li + j))
+                .sum();
+            // the stored flag for one step; for n steps, whether the episode ends within them
+            let done = if nstep == 1 {
+                self.bytes(s, "done")[li]
+            } else {
+                (steps_left < nstep) as u8
+            };
+            out.done[n] = done as f32;
+            let ts = self.bytes(s, "timestep");
+            out.timestep[n] =
+                i32::from_le_bytes([ts[4 * li], ts[4 * li + 1], ts[4 * li + 2], ts[4 * li + 3]])
+                    as f32;
             let dst = &mut out.next_obs[n * 4 * hw..(n + 1) * 4 * hw];
             if done != 0 {
                 let frgb = self.bytes(s, "final_rgb");
@@ -542,7 +560,7 @@ impl DatasetReader {
                     &fdep[k * 2 * hw..(k + 1) * 2 * hw],
                 );
             } else {
-                let j = li + 1;
+                let j = li + nstep;
                 put(
                     dst,
                     &rgb[j * 3 * hw..(j + 1) * 3 * hw],
@@ -555,9 +573,20 @@ impl DatasetReader {
 
     /// A uniform minibatch of `b` transitions drawn with `rng`.
     pub fn sample(&self, b: usize, rng: &mut impl rand::Rng) -> Batch {
+        self.sample_nstep(b, 1, 1.0, rng)
+    }
+
+    /// [`DatasetReader::sample`] of n-step transitions ([`DatasetReader::gather_nstep`]).
+    pub fn sample_nstep(
+        &self,
+        b: usize,
+        nstep: usize,
+        gamma: f32,
+        rng: &mut impl rand::Rng,
+    ) -> Batch {
         let n = self.len();
         let idx: Vec<u64> = (0..b).map(|_| rng.random_range(0..n)).collect();
-        self.gather(&idx)
+        self.gather_nstep(&idx, nstep, gamma)
     }
 
     /// Every trajectory of shard `s` whole, packed as stored: (id, RGB frames

@@ -514,6 +514,59 @@ fn batches_carry_the_episode_return_and_the_monte_carlo_backups_regress_on_it() 
 }
 
 #[test]
+fn nstep_batches_bootstrap_from_n_steps_ahead_or_end_with_the_discounted_outcome() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let n = data.len();
+    let idx: Vec<u64> = (0..n).collect();
+    let one = data.gather(&idx);
+    let (g, k) = (0.9f32, 3usize);
+    let three = data.gather_nstep(&idx, k, g);
+    let hw4 = 4 * 16 * 16;
+    let frame = |v: &[f32], i: usize| v[i * hw4..(i + 1) * hw4].to_vec();
+    let (mut ended, mut boot) = (0, 0);
+    for i in 0..n as usize {
+        assert_eq!(frame(&three.obs, i), frame(&one.obs, i));
+        assert_eq!(three.timestep[i], one.timestep[i]);
+        let left = one.steps_left[i] as usize;
+        if left < k {
+            // ends within 3 steps: the discounted final reward, the episode's final frame
+            ended += 1;
+            assert_eq!(three.done[i], 1.0, "transition {i}");
+            let want = g.powi(left as i32) * one.outcome[i];
+            assert!((three.reward[i] - want).abs() < 1e-6, "transition {i}");
+            assert_eq!(frame(&three.next_obs, i), frame(&one.next_obs, i + left));
+        } else {
+            boot += 1;
+            assert_eq!(three.done[i], 0.0, "transition {i}");
+            assert_eq!(three.reward[i], 0.0);
+            assert_eq!(frame(&three.next_obs, i), frame(&one.obs, i + k));
+        }
+    }
+    assert!(
+        ended > 0 && boot > 0,
+        "{ended} ending, {boot} bootstrapping"
+    );
+    // n = 1 is the one-step batch, bit for bit
+    let same = data.gather_nstep(&idx, 1, g);
+    assert_eq!(same.reward, one.reward);
+    assert_eq!(same.done, one.done);
+    assert_eq!(same.next_obs, one.next_obs);
+    // the learner trains on them, and the key's range is named
+    let mut f = small_file(MaximizerKind::Cem, 0.0, 16);
+    f.train.cql_candidates = 2;
+    f.cem.population = 8;
+    f.cem.elites = 2;
+    f.train.nstep = 3;
+    let mut q = QtOpt::new(f.clone(), 16, 15, &dev()).unwrap();
+    let b = q.sample(&data);
+    assert!(q.step(&b).loss.is_finite());
+    f.train.nstep = 16;
+    let e = f.validate().unwrap_err().to_string();
+    assert!(e.contains("train.nstep") && e.contains("1..=15"), "{e}");
+}
+
+#[test]
 fn cql_on_terminal_false_averages_the_term_over_non_final_transitions_only() {
     let d = dev();
     let tmp = tempfile::tempdir().unwrap();

@@ -147,8 +147,8 @@ fn measure(
     let mut totals = Vec::new();
     let mut last_loss = f32::NAN;
     // as `train` does: the next minibatch is gathered on a second thread during the step
-    let (seed, bs) = (q.file.train.seed, q.file.train.batch_size);
-    with_prefetch(data, seed, bs, q.iteration, |pre| -> Result<()> {
+    let cfg = q.file.train.clone();
+    with_prefetch(data, &cfg, q.iteration, |pre| -> Result<()> {
         for _ in 0..steps {
             let t = Instant::now();
             let b = pre.get(q.iteration).into_tensors(dev);

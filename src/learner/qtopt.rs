@@ -129,6 +129,10 @@ pub struct TrainConfig {
     pub lr: f64,
     /// Discount, [0, 1). Default 0.9 (QT-Opt, dql_grasping).
     pub gamma: f32,
+    /// n of n-step Bellman targets, 1..=15: y = sum_{k<n} gamma^k r_{t+k} + gamma^n
+    /// (1 - done_n) max_a' Q_target(s_{t+n}, a'), where done_n says the episode ends within
+    /// the n steps. Default 1 (QT-Opt).
+    pub nstep: usize,
     /// Polyak rate of the target network per step, (0, 1]. Default 0.005.
     pub tau: f32,
     /// Gradient norm clip, > 0 (0 disables). Default 10.
@@ -225,6 +229,7 @@ impl Default for TrainConfig {
             batch_size: 256,
             lr: 3e-4,
             gamma: 0.9,
+            nstep: 1,
             tau: 0.005,
             grad_clip: 10.0,
             loss: Loss::Bce,
@@ -303,6 +308,12 @@ impl TrainFile {
             (0.0..1.0).contains(&t.gamma),
             t.gamma,
             "[0, 1)",
+        )?;
+        Error::check(
+            "train.nstep",
+            (1..=15).contains(&t.nstep),
+            t.nstep,
+            "1..=15",
         )?;
         Error::check("train.tau", t.tau > 0.0 && t.tau <= 1.0, t.tau, "(0, 1]")?;
         Error::check(
@@ -797,7 +808,12 @@ impl QtOpt {
         let it = self.iteration;
         let ids: Vec<u32> = (0..bs as u32).collect();
         let t_now = b.timestep.clone().div_scalar(self.t_max); // [B]
-        let t_next = b.timestep.clone().add_scalar(1.0).div_scalar(self.t_max); // [B]
+        // the bootstrap state is s_{t+n} ([`DatasetReader::gather_nstep`])
+        let t_next = b
+            .timestep
+            .clone()
+            .add_scalar(cfg.nstep as f32)
+            .div_scalar(self.t_max); // [B]
 
         // 1. Bellman target on the target network (eval mode, no autodiff).
         let (tgt_batch, tgt2_batch);
@@ -829,7 +845,8 @@ impl QtOpt {
                 None => best.value,
             }; // [B]
             let q_next = sigmoid(l_next); // [B]
-            b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * cfg.gamma // [B]
+            let discount = cfg.gamma.powi(cfg.nstep as i32);
+            b.reward.clone() + (b.done.clone().neg().add_scalar(1.0)) * q_next * discount // [B]
         };
         // the data's discounted return gamma^(steps left) * outcome
         let mc_return = || {
@@ -1021,13 +1038,7 @@ impl QtOpt {
 
     /// The minibatch of the current iteration, on the device ([`minibatch`]).
     pub fn sample(&self, data: &DatasetReader) -> BatchTensors {
-        minibatch(
-            data,
-            self.file.train.seed,
-            self.iteration,
-            self.file.train.batch_size,
-        )
-        .into_tensors(&self.dev)
+        minibatch(data, &self.file.train, self.iteration).into_tensors(&self.dev)
     }
 
     /// Save networks, optimizer state and iteration into `dir`.
@@ -1154,10 +1165,11 @@ impl QtOpt {
 
 /// The host minibatch of iteration `it`: `batch` uniform transitions from a stream keyed by
 /// (seed, it), so any iteration's batch can be drawn ahead of time, on any thread.
-pub fn minibatch(data: &DatasetReader, seed: u64, it: u64, batch: usize) -> Batch {
+pub fn minibatch(data: &DatasetReader, cfg: &TrainConfig, it: u64) -> Batch {
     use rand::SeedableRng;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ it.wrapping_mul(0x9e37_79b9_7f4a_7c15));
-    data.sample(batch, &mut rng)
+    let key = cfg.seed ^ it.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(key);
+    data.sample_nstep(cfg.batch_size, cfg.nstep, cfg.gamma, &mut rng)
 }
 
 /// Minibatches of consecutive iterations, gathered one step ahead on a background thread
@@ -1167,8 +1179,7 @@ pub struct Prefetcher<'a> {
     rx: std::sync::mpsc::Receiver<(u64, Batch)>,
     next: u64,
     data: &'a DatasetReader,
-    seed: u64,
-    batch: usize,
+    cfg: TrainConfig,
 }
 
 impl Prefetcher<'_> {
@@ -1182,24 +1193,24 @@ impl Prefetcher<'_> {
             return b;
         }
         // out of sequence (or the thread stopped): draw it here
-        minibatch(self.data, self.seed, it, self.batch)
+        minibatch(self.data, &self.cfg, it)
     }
 }
 
-/// Run `f` with a [`Prefetcher`] that starts at iteration `start`.
+/// Run `f` with a [`Prefetcher`] of `cfg`'s minibatches that starts at iteration `start`.
 pub fn with_prefetch<R>(
     data: &DatasetReader,
-    seed: u64,
-    batch: usize,
+    cfg: &TrainConfig,
     start: u64,
     f: impl FnOnce(&mut Prefetcher) -> R,
 ) -> R {
     std::thread::scope(|s| {
         let (tx, rx) = std::sync::mpsc::sync_channel::<(u64, Batch)>(1);
+        let c = cfg.clone();
         s.spawn(move || {
             let mut it = start;
             // stops when the receiver is dropped
-            while tx.send((it, minibatch(data, seed, it, batch))).is_ok() {
+            while tx.send((it, minibatch(data, &c, it))).is_ok() {
                 it += 1;
             }
         });
@@ -1207,8 +1218,7 @@ pub fn with_prefetch<R>(
             rx,
             next: start,
             data,
-            seed,
-            batch,
+            cfg: cfg.clone(),
         };
         f(&mut p)
     })

@@ -651,9 +651,9 @@ pub fn train(
         eval_secs += t.elapsed().as_secs_f64();
     }
     let mut last_gsr = f64::NAN;
-    let (seed, bs) = (q.file.train.seed, q.file.train.batch_size);
     // the next minibatch is gathered on a second thread while this one trains
-    with_prefetch(&data, seed, bs, q.iteration, |pre| -> Result<()> {
+    let cfg = q.file.train.clone();
+    with_prefetch(&data, &cfg, q.iteration, |pre| -> Result<()> {
         while q.iteration < total {
             let t = std::time::Instant::now();
             let batch = pre.get(q.iteration).into_tensors(&q.dev);
