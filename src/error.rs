@@ -66,6 +66,11 @@ pub enum Error {
         holds: String,
         hint: &'static str,
     },
+    /// A run directory that another process is training into: its `.lock` file is held.
+    #[error(
+        "{path}: another process is writing this run (it holds {path}/.lock); wait for it to finish or stop it, then resume"
+    )]
+    Busy { path: PathBuf },
     /// Training produced a non-finite loss (the experiment runner records the cell as
     /// diverged).
     #[error("training diverged at iteration {iteration}: loss {loss} (see {log})")]

@@ -331,6 +331,9 @@ pub struct RunReport {
     /// Run (or resumed) to the end by this run.
     pub completed: usize,
     pub failed: Vec<FailedCell>,
+    /// Cells another process was training (their run directory's lock was held): left to
+    /// it, neither run nor recorded as failed.
+    pub busy: Vec<String>,
     pub wall_seconds: f64,
 }
 
@@ -350,6 +353,9 @@ impl fmt::Display for RunReport {
         )?;
         for c in &self.failed {
             write!(f, "\n  failed {}: {}", c.cell, c.error)?;
+        }
+        for c in &self.busy {
+            write!(f, "\n  busy {c}: another process is training it")?;
         }
         Ok(())
     }
@@ -390,6 +396,7 @@ pub fn run(
         skipped: 0,
         completed: 0,
         failed: Vec::new(),
+        busy: Vec::new(),
         wall_seconds: 0.0,
     };
     // ETA from the step times measured in this process
@@ -421,7 +428,6 @@ pub fn run(
                 rep.failed.len()
             );
         }
-        let _ = std::fs::remove_file(RunDir::new(&dir).failed());
         let opts = TrainOpts {
             dataset: c.dataset_dir.clone(),
             out: dir.clone(),
@@ -456,7 +462,15 @@ pub fn run(
             }
         };
         match result {
+            Err(Error::Busy { .. }) => {
+                if progress {
+                    eprintln!("  busy: another process is training this cell; left to it");
+                }
+                rep.busy.push(c.name());
+            }
             Ok(done) => {
+                // a failure recorded by an earlier attempt no longer holds
+                let _ = std::fs::remove_file(RunDir::new(&dir).failed());
                 rep.completed += 1;
                 secs += t.elapsed().as_secs_f64();
                 iters += done.min(plan.iterations);

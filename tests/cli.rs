@@ -869,6 +869,18 @@ fn experiment_runs_shards_resumes_and_reports() {
     );
     // a cell stopped before its summary resumes from its checkpoint
     std::fs::remove_file(out.join("pso_cql/single/seed0/summary.json")).unwrap();
+    // while another process trains it (its run lock held), the cell is left to that process:
+    // neither run twice nor recorded as failed
+    let held = grasplab::learner::run::RunLock::acquire(&out.join("pso_cql/single/seed0")).unwrap();
+    let r = run(&[]);
+    assert_eq!(
+        (r["skipped"].as_u64(), r["completed"].as_u64()),
+        (Some(3), Some(0))
+    );
+    assert_eq!(r["busy"][0], "pso_cql/single/seed0", "{r}");
+    assert_eq!(r["failed"].as_array().map(Vec::len), Some(0), "{r}");
+    assert!(!out.join("pso_cql/single/seed0/failed.json").exists());
+    drop(held);
     let r = run(&[]);
     assert_eq!(
         (r["skipped"].as_u64(), r["completed"].as_u64()),

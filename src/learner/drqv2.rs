@@ -1293,7 +1293,7 @@ pub fn train_online(
     let res = sim_cfg.resolution as usize;
     let hw = res * res;
     let n = cfg.envs as usize;
-    let (rd, resuming) = open_run(&opts.out, opts.resume, opts.force)?;
+    let (rd, resuming, _lock) = open_run(&opts.out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
     let mut replay = Replay::new(cfg.replay_capacity, res)?;
     let dev = burn_device(&ctx)?;
@@ -1698,7 +1698,7 @@ pub fn train_offline(
     let data = DatasetReader::open(&opts.dataset)?;
     let sim = data.sim.clone();
     let res = sim.resolution as usize;
-    let (rd, resuming) = open_run(&opts.out, opts.resume, opts.force)?;
+    let (rd, resuming, _lock) = open_run(&opts.out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
     let dev = burn_device(&ctx)?;
     let mut agent = DrqV2::new(cfg.clone(), res, &dev)?;

@@ -565,7 +565,7 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
     let data = DatasetReader::open(&opts.dataset)?;
     let sim = data.sim.clone();
     let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
-    let (rd, resuming) = open_run(&opts.out, opts.resume, opts.force)?;
+    let (rd, resuming, _lock) = open_run(&opts.out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
     let dev = burn_device(&ctx)?;
     let mut dt = Dt::new(cfg.clone(), res, t_max, &dev)?;

@@ -306,15 +306,67 @@ pub(crate) fn truncate_log(path: &Path, upto: u64, keep: impl Fn(&str, u64) -> b
     write_atomic(path, out.as_bytes())
 }
 
-/// Open a run directory for training: finish a checkpoint swap a kill interrupted, refuse a
-/// directory that holds a run unless `resume` or `force`, and say whether a checkpoint is
-/// there to resume from.
-pub fn open_run(out: &Path, resume: bool, force: bool) -> Result<(RunDir, bool)> {
-    let rd = RunDir::new(out);
-    if resume {
-        rd.recover_checkpoint()?;
+/// An exclusive advisory lock on a run directory's `.lock` file, held for as long as a
+/// process trains into the directory. The OS releases it when the process ends, however it
+/// ends, so a killed run leaves no stale lock. A second process that opens the same run
+/// (a `--resume` started while the first is still finishing, or two `experiment run`
+/// workers without `--shard`) gets [`Error::Busy`] instead of interleaving checkpoints.
+#[derive(Debug)]
+pub struct RunLock {
+    file: Option<std::fs::File>,
+    path: PathBuf,
+    /// The directory did not exist before the lock: dropped empty, it is removed again.
+    created_dir: bool,
+}
+
+impl RunLock {
+    /// Take the lock of run directory `out`, creating the directory if needed.
+    pub fn acquire(out: &Path) -> Result<RunLock> {
+        let created_dir = !out.exists();
+        ensure_dir(out)?;
+        let path = out.join(".lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| Error::io(&path, e))?;
+        match file.try_lock() {
+            Ok(()) => Ok(RunLock {
+                file: Some(file),
+                path,
+                created_dir,
+            }),
+            Err(std::fs::TryLockError::WouldBlock) => Err(Error::Busy {
+                path: out.to_path_buf(),
+            }),
+            Err(std::fs::TryLockError::Error(e)) => Err(Error::io(&path, e)),
+        }
     }
-    let resuming = resume && rd.checkpoint().join("state.json").exists();
+}
+
+impl Drop for RunLock {
+    fn drop(&mut self) {
+        drop(self.file.take());
+        // A run that failed before writing anything leaves no directory behind.
+        if self.created_dir
+            && let Some(dir) = self.path.parent()
+            && std::fs::read_dir(dir).is_ok_and(|d| {
+                d.filter_map(|e| e.ok())
+                    .all(|e| e.file_name() == std::ffi::OsStr::new(".lock"))
+            })
+        {
+            let _ = std::fs::remove_file(&self.path);
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+}
+
+/// Open a run directory for training: take its [`RunLock`] (held until the returned lock is
+/// dropped), finish a checkpoint swap a kill interrupted, refuse a directory that holds a
+/// run unless `resume` or `force`, and say whether a checkpoint is there to resume from.
+pub fn open_run(out: &Path, resume: bool, force: bool) -> Result<(RunDir, bool, RunLock)> {
+    let rd = RunDir::new(out);
     if rd.config().exists() && !resume && !force {
         return Err(Error::Occupied {
             path: out.to_path_buf(),
@@ -322,7 +374,12 @@ pub fn open_run(out: &Path, resume: bool, force: bool) -> Result<(RunDir, bool)>
             hint: "use --resume to continue it or --force to start over",
         });
     }
-    Ok((rd, resuming))
+    let lock = RunLock::acquire(out)?;
+    if resume {
+        rd.recover_checkpoint()?;
+    }
+    let resuming = resume && rd.checkpoint().join("state.json").exists();
+    Ok((rd, resuming, lock))
 }
 
 /// A CSV log line to keep for `header`: the header, or a complete numeric row of an
@@ -580,7 +637,7 @@ pub fn train(
     let sim = data.sim.clone();
     let dev = burn_device(&ctx)?;
     let out = &opts.out;
-    let (rd, resuming) = open_run(out, opts.resume, opts.force)?;
+    let (rd, resuming, _lock) = open_run(out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
     ensure_dir(out)?;
     let mut q = if resuming {
@@ -780,4 +837,35 @@ pub fn eval_checkpoint(
         })?;
     }
     eval_point(&q, sim, objects, episodes, seed, &ctx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_lock_refuses_a_second_writer_and_leaves_no_empty_directory() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("run");
+        let first = RunLock::acquire(&out).unwrap();
+        assert!(out.join(".lock").exists());
+        // a second holder (another open file, as another process would have) is refused
+        let err = RunLock::acquire(&out).unwrap_err();
+        assert!(matches!(err, Error::Busy { .. }), "{err}");
+        assert!(err.to_string().contains("another process"), "{err}");
+        assert!(open_run(&out, true, false).is_err_and(|e| matches!(e, Error::Busy { .. })));
+        drop(first);
+        // nothing was written: the directory the lock created is gone again
+        assert!(!out.exists());
+        // a directory that holds output keeps it, and its lock can be taken again
+        let l = RunLock::acquire(&out).unwrap();
+        std::fs::write(out.join("config.toml"), "x").unwrap();
+        drop(l);
+        assert!(out.join("config.toml").exists());
+        let (_, resuming, _l) = open_run(&out, true, false).unwrap();
+        assert!(!resuming, "no checkpoint to resume from");
+        // without --resume the occupied directory is still refused, lock or not
+        let e = open_run(&out, false, false).unwrap_err();
+        assert!(matches!(e, Error::Occupied { .. }), "{e}");
+    }
 }
