@@ -299,6 +299,11 @@ pub enum DrqCmd {
         /// Trajectories per shard file.
         #[arg(long, default_value_t = 500)]
         shard_trajectories: u32,
+        /// Only the first N trajectories the buffer ever received (the paper's replay
+        /// datasets are its first 20,000); refused if the buffer has dropped any of them.
+        /// Without it: every trajectory the buffer holds.
+        #[arg(long)]
+        first: Option<u64>,
         /// Replace a dataset already in OUT.
         #[arg(long)]
         force: bool,
@@ -809,10 +814,14 @@ pub fn run(cli: Cli) -> Result<()> {
                     run,
                     out,
                     shard_trajectories,
+                    first,
                     force,
                 },
         } => {
             check_range_u("shard-trajectories", shard_trajectories, 1, 1_000_000)?;
+            if let Some(n) = first {
+                crate::error::Error::check("first", n >= 1, n, ">= 1")?;
+            }
             let opts = CollectOpts {
                 out: out.clone(),
                 envs: 1,
@@ -821,7 +830,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 force,
                 progress: false,
             };
-            let m = crate::learner::drqv2::export_replay(&run, &opts, shard_trajectories)?;
+            let m = crate::learner::drqv2::export_replay(&run, &opts, shard_trajectories, first)?;
             let successes: u64 = m.shards.iter().map(|s| s.successes).sum();
             let human = format!(
                 "wrote {} trajectories ({} transitions, {} successes) of {} as a dataset in {}",

@@ -1065,7 +1065,8 @@ pub fn do_make_all(
                 seconds: secs,
             }
         };
-        // the replay buffer (written once; a finished one is reused)
+        // the first `trajectories` the run's replay buffer received, as the paper saves its
+        // replay datasets (written once; a finished one is reused)
         let dir = out.join(name("replay"));
         let t0 = std::time::Instant::now();
         let m = match crate::dataset::Manifest::load(&dir) {
@@ -1079,7 +1080,12 @@ pub fn do_make_all(
                     force: true,
                     progress: false,
                 };
-                crate::learner::drqv2::export_replay(run, &opts, base.shard_trajectories)?
+                crate::learner::drqv2::export_replay(
+                    run,
+                    &opts,
+                    base.shard_trajectories,
+                    Some(base.trajectories),
+                )?
             }
         };
         r.datasets

@@ -1156,6 +1156,28 @@ fn drqv2_online_export_collect_and_offline_smoke() {
         names.contains(&"single_replay") && names.contains(&"single_drqv2"),
         "{names:?}"
     );
+    // the replay dataset is the first --trajectories the buffer received, as the paper's
+    let rep = &m["datasets"].as_array().unwrap()
+        [names.iter().position(|n| *n == "single_replay").unwrap()];
+    assert_eq!(rep["trajectories"], 4, "{rep}");
+    // more than the buffer ever held is refused, and nothing is written
+    let held = r["trajectories"].as_u64().unwrap();
+    let too_many = (held + 1).to_string();
+    let none = dir.join("none");
+    fails_with(
+        &[
+            "drqv2",
+            "export-replay",
+            "--run",
+            run_s,
+            "--first",
+            &too_many,
+            "--out",
+            none.to_str().unwrap(),
+        ],
+        &["holds only"],
+    );
+    assert!(!none.exists());
     // offline on the replay dataset, 2 SGD steps per iteration
     let off = dir.join("offline");
     let o = ok_json(&[

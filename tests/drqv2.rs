@@ -377,3 +377,31 @@ fn online_training_beats_the_uniform_policy_on_an_easy_scene() {
     assert!(tmp.join("online_curve.png").exists());
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+#[test]
+fn the_first_trajectories_of_a_replay_buffer_are_refused_once_dropped() {
+    use grasplab::learner::drqv2::first_trajectories;
+    let run = std::path::Path::new("runs/x");
+    // nothing dropped: the first n in insertion order
+    assert_eq!(
+        first_trajectories(vec![1, 2, 3, 4], 4, 2, run).unwrap(),
+        vec![1, 2]
+    );
+    assert_eq!(
+        first_trajectories(vec![1, 2, 3], 3, 3, run).unwrap(),
+        vec![1, 2, 3]
+    );
+    // the buffer dropped its oldest: its first n are gone, and the message says what to do
+    let e = first_trajectories(vec![3, 4], 4, 2, run)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("dropped its first 2 of 4") && e.contains("drqv2.replay_capacity"),
+        "{e}"
+    );
+    // fewer held than asked for
+    let e = first_trajectories(vec![1, 2], 2, 5, run)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("holds only 2"), "{e}");
+}

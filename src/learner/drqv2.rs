@@ -1884,7 +1884,44 @@ pub fn load_agent(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(DrqV2, 
 /// `grasplab drqv2 export-replay`: the finished trajectories of an online run's replay
 /// buffer (its latest checkpoint) as an ordinary dataset, `policy = "drqv2-replay"`, the
 /// run named in `learned_checkpoint` (the paper's "replay" datasets).
-pub fn export_replay(run: &Path, opts: &CollectOpts, shard_trajectories: u32) -> Result<Manifest> {
+/// The first `n` trajectories a buffer ever received (the paper saves "the first 20,000
+/// trajectories from the experience replay buffer"), from `held`, the trajectories it still
+/// holds in insertion order, and `added`, how many it ever received. Refused when the buffer
+/// has dropped some of them or holds fewer than `n`.
+pub fn first_trajectories<T>(mut held: Vec<T>, added: u64, n: u64, run: &Path) -> Result<Vec<T>> {
+    let dropped = added.saturating_sub(held.len() as u64);
+    if dropped > 0 {
+        return Err(Error::Other(format!(
+            "{}: the replay buffer dropped its first {dropped} of {added} trajectories \
+             (drqv2.replay_capacity), so its first {n} are gone; train with a larger \
+             drqv2.replay_capacity (about {} transitions for {n} trajectories of up to 6 steps), \
+             or export the {} it holds without --first",
+            run.display(),
+            n * 6,
+            held.len()
+        )));
+    }
+    if (held.len() as u64) < n {
+        return Err(Error::Other(format!(
+            "{}: the replay buffer holds only {} finished trajectories, fewer than the first \
+             {n} asked for; train longer, or ask for fewer",
+            run.display(),
+            held.len()
+        )));
+    }
+    held.truncate(n as usize);
+    Ok(held)
+}
+
+/// Write an online run's replay buffer (its latest checkpoint) as a dataset with policy
+/// "drqv2-replay": every trajectory it holds, or with `first` the first that many it ever
+/// received (the paper's replay datasets; see [`first_trajectories`]).
+pub fn export_replay(
+    run: &Path,
+    opts: &CollectOpts,
+    shard_trajectories: u32,
+    first: Option<u64>,
+) -> Result<Manifest> {
     let dir = checkpoint_dir(run);
     let sp = dir.join("state.json");
     let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
@@ -1893,7 +1930,11 @@ pub fn export_replay(run: &Path, opts: &CollectOpts, shard_trajectories: u32) ->
         message: format!("not an online DrQ-v2 checkpoint: {e}"),
     })?;
     let hw = st.resolution * st.resolution;
-    let (_, fin, _) = load_replay(&dir, hw)?;
+    let (added, fin, _) = load_replay(&dir, hw)?;
+    let fin = match first {
+        Some(n) => first_trajectories(fin, added, n, run)?,
+        None => fin,
+    };
     let trajs = fin
         .into_iter()
         .map(|t| OwnedTrajectory {
