@@ -1117,9 +1117,10 @@ pub struct OnlineSummary {
     pub final_gsr_last100: f64,
     /// The greedy actor's last evaluation (train objects), if any.
     pub final_eval_gsr: Option<f64>,
-    /// Rates of this invocation (after a resume: of the resumed part).
-    pub env_steps_per_s: f64,
-    pub sgd_steps_per_s: f64,
+    /// Rates of this invocation (after a resume: of the resumed part); none when it ran no
+    /// iteration (a resume of a finished run).
+    pub env_steps_per_s: Option<f64>,
+    pub sgd_steps_per_s: Option<f64>,
     pub replay_transitions: u64,
     pub replay_bytes_per_transition: u64,
 }
@@ -1139,11 +1140,13 @@ impl std::fmt::Display for OnlineSummary {
         if let Some(g) = self.final_eval_gsr {
             write!(f, ", greedy actor {g:.2}")?;
         }
+        match (self.env_steps_per_s, self.sgd_steps_per_s) {
+            (Some(e), Some(g)) => write!(f, "; {e:.0} env steps/s, {g:.1} SGD steps/s")?,
+            _ => write!(f, "; no iteration ran in this invocation")?,
+        }
         write!(
             f,
-            "; {:.0} env steps/s, {:.1} SGD steps/s; replay {} transitions ({} bytes each); results in {}",
-            self.env_steps_per_s,
-            self.sgd_steps_per_s,
+            "; replay {} transitions ({} bytes each); results in {}",
             self.replay_transitions,
             self.replay_bytes_per_transition,
             self.out.display()
@@ -1515,8 +1518,11 @@ pub fn train_online(
         episodes: state.episodes,
         final_gsr_last100: state.recent.iter().filter(|r| r.0).count() as f64 / m,
         final_eval_gsr: last_eval,
-        env_steps_per_s: (state.env_steps - start_steps) as f64 / secs,
-        sgd_steps_per_s: (state.iteration - start_it) as f64 * cfg.sgd_per_iteration as f64 / secs,
+        env_steps_per_s: (state.iteration > start_it)
+            .then(|| (state.env_steps - start_steps) as f64 / secs),
+        sgd_steps_per_s: (state.iteration > start_it).then(|| {
+            (state.iteration - start_it) as f64 * cfg.sgd_per_iteration as f64 / secs
+        }),
         replay_transitions: replay.transitions,
         replay_bytes_per_transition: bytes_per_transition(res),
     };
