@@ -1520,9 +1520,8 @@ pub fn train_online(
         final_eval_gsr: last_eval,
         env_steps_per_s: (state.iteration > start_it)
             .then(|| (state.env_steps - start_steps) as f64 / secs),
-        sgd_steps_per_s: (state.iteration > start_it).then(|| {
-            (state.iteration - start_it) as f64 * cfg.sgd_per_iteration as f64 / secs
-        }),
+        sgd_steps_per_s: (state.iteration > start_it)
+            .then(|| (state.iteration - start_it) as f64 * cfg.sgd_per_iteration as f64 / secs),
         replay_transitions: replay.transitions,
         replay_bytes_per_transition: bytes_per_transition(res),
     };
