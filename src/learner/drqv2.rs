@@ -1508,6 +1508,8 @@ pub fn train_online(
     let secs = t_start.elapsed().as_secs_f64().max(1e-9);
     plot_online(&rd, &csv_path, &eval_path)?;
     let m = state.recent.len().max(1) as f64;
+    // a resume of a finished run ran no iteration: it has no rates
+    let ran = state.iteration > start_it;
     let summary = OnlineSummary {
         out: opts.out.clone(),
         device: device_name(&ctx),
@@ -1518,9 +1520,8 @@ pub fn train_online(
         episodes: state.episodes,
         final_gsr_last100: state.recent.iter().filter(|r| r.0).count() as f64 / m,
         final_eval_gsr: last_eval,
-        env_steps_per_s: (state.iteration > start_it)
-            .then(|| (state.env_steps - start_steps) as f64 / secs),
-        sgd_steps_per_s: (state.iteration > start_it)
+        env_steps_per_s: ran.then(|| (state.env_steps - start_steps) as f64 / secs),
+        sgd_steps_per_s: ran
             .then(|| (state.iteration - start_it) as f64 * cfg.sgd_per_iteration as f64 / secs),
         replay_transitions: replay.transitions,
         replay_bytes_per_transition: bytes_per_transition(res),
@@ -1886,9 +1887,6 @@ pub fn load_agent(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(DrqV2, 
     Ok((agent, dir))
 }
 
-/// `grasplab drqv2 export-replay`: the finished trajectories of an online run's replay
-/// buffer (its latest checkpoint) as an ordinary dataset, `policy = "drqv2-replay"`, the
-/// run named in `learned_checkpoint` (the paper's "replay" datasets).
 /// The first `n` trajectories a buffer ever received (the paper saves "the first 20,000
 /// trajectories from the experience replay buffer"), from `held`, the trajectories it still
 /// holds in insertion order, and `added`, how many it ever received. Refused when the buffer
@@ -1918,9 +1916,10 @@ pub fn first_trajectories<T>(mut held: Vec<T>, added: u64, n: u64, run: &Path) -
     Ok(held)
 }
 
-/// Write an online run's replay buffer (its latest checkpoint) as a dataset with policy
-/// "drqv2-replay": every trajectory it holds, or with `first` the first that many it ever
-/// received (the paper's replay datasets; see [`first_trajectories`]).
+/// `grasplab drqv2 export-replay`: the finished trajectories of an online run's replay
+/// buffer (its latest checkpoint) as an ordinary dataset, `policy = "drqv2-replay"`, the
+/// run named in `learned_checkpoint` (the paper's "replay" datasets): every trajectory it
+/// holds, or with `first` the first that many it ever received (see [`first_trajectories`]).
 pub fn export_replay(
     run: &Path,
     opts: &CollectOpts,
