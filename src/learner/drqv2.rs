@@ -31,7 +31,7 @@ use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::{DatasetReader, DatasetSpec, FORMAT_VERSION, Manifest};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
-use crate::io::{ensure_dir, write_atomic};
+use crate::io::write_atomic;
 use crate::sim::pack::{Packer, pack_cpu};
 use crate::sim::rollout::ActionSource;
 use crate::sim::{AnySim, EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup};
@@ -1352,7 +1352,6 @@ pub fn train_online(
         state = st;
         state.config.iterations = cfg.iterations;
     }
-    ensure_dir(&opts.out)?;
     write_atomic(
         &rd.config(),
         toml::to_string_pretty(&DrqFile {
@@ -1727,7 +1726,6 @@ pub fn train_offline(
         it = st.iteration;
     }
     let mut replay = replay_from_dataset(&data)?;
-    ensure_dir(&opts.out)?;
     write_atomic(
         &rd.config(),
         toml::to_string_pretty(&DrqFile {

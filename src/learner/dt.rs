@@ -586,7 +586,6 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
         dt.iteration = st.iteration;
     }
     let trajs: Vec<Trajectory> = replay_from_dataset(&data)?.trajs.into_iter().collect();
-    ensure_dir(&opts.out)?;
     write_atomic(
         &rd.config(),
         toml::to_string_pretty(&DtFile {

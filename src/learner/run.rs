@@ -639,7 +639,6 @@ pub fn train(
     let out = &opts.out;
     let (rd, resuming, _lock) = open_run(out, opts.resume, opts.force)?;
     let ckpt = rd.checkpoint();
-    ensure_dir(out)?;
     let mut q = if resuming {
         let q = QtOpt::load(&ckpt, sim.resolution as usize, sim.t_max, &dev)?;
         q.check_frame(sim.action_frame, &ckpt)?;
