@@ -202,13 +202,15 @@ fn bounded_cql_forms_have_known_values_and_bounded_data_gradients() {
         t2(vec![1.0, 2.0], [1, 2]),
         t1(vec![3.0]),
         1.0,
+        0.0,
     )
     .into_scalar();
     let r = (3f64.exp() + 1f64.exp() + 2f64.exp()).ln() - 3f64.ln() - 3.0;
     assert!((g as f64 - r).abs() < 1e-5, "{g} vs {r}");
     // all equal -> 0 for every form
     for form in [CqlForm::Logits, CqlForm::WithData, CqlForm::Probability] {
-        let g: f32 = cql_penalty(form, t2(vec![0.5; 3], [1, 3]), t1(vec![0.5]), 1.0).into_scalar();
+        let g: f32 =
+            cql_penalty(form, t2(vec![0.5; 3], [1, 3]), t1(vec![0.5]), 1.0, 0.0).into_scalar();
         assert!(g.abs() < 1e-6, "{form:?}: {g}");
     }
     // probability: the same gap on sigmoid values
@@ -217,20 +219,38 @@ fn bounded_cql_forms_have_known_values_and_bounded_data_gradients() {
         t2(vec![0.0, 0.0], [1, 2]),
         t1(vec![0.0]),
         1.0,
+        0.0,
     )
     .into_scalar();
     assert!(g.abs() < 1e-6);
+    // hinge: relu(ln(e^1 + e^2) - ln 2 - 0.5 + m); m = 1 -> the gap plus 1, m = -3 -> 0
+    let raw = (1f64.exp() + 2f64.exp()).ln() - 2f64.ln() - 0.5;
+    for (m, want) in [(1.0f32, raw + 1.0), (-3.0, 0.0), (0.0, raw)] {
+        let g: f32 = cql_penalty(
+            CqlForm::Hinge,
+            t2(vec![1.0, 2.0], [1, 2]),
+            t1(vec![0.5]),
+            1.0,
+            m,
+        )
+        .into_scalar();
+        assert!((g as f64 - want).abs() < 1e-5, "m {m}: {g} vs {want}");
+    }
     // d penalty / d data logit at a dominant data logit (8, four sampled logits at 0):
     // exactly -1 for "logits" (no restoring force), nearly 0 for the bounded forms
     let ad = d.clone().autodiff();
-    for (form, lo, hi) in [
-        (CqlForm::Logits, -1.0001f32, -0.9999f32),
-        (CqlForm::WithData, -0.01, 0.0),
-        (CqlForm::Probability, -0.01, 0.0),
+    // The hinge with margin 2: exactly 0 (8 leads by more than 2); with margin 9 it is
+    // violated and acts as the logits form (-1 on the data logit).
+    for (form, m, lo, hi) in [
+        (CqlForm::Logits, 0.0, -1.0001f32, -0.9999f32),
+        (CqlForm::WithData, 0.0, -0.01, 0.0),
+        (CqlForm::Probability, 0.0, -0.01, 0.0),
+        (CqlForm::Hinge, 2.0, 0.0, 0.0),
+        (CqlForm::Hinge, 9.0, -1.0001, -0.9999),
     ] {
         let data = Tensor::<1>::from_data(TensorData::new(vec![8.0f32], [1]), &ad).require_grad();
         let sampled = Tensor::<2>::zeros([1, 4], &ad);
-        let p = cql_penalty(form, sampled, data.clone(), 1.0);
+        let p = cql_penalty(form, sampled, data.clone(), 1.0, m);
         let grads = p.backward();
         let gd: f32 = data.grad(&grads).unwrap().into_scalar();
         assert!((lo..=hi).contains(&gd), "{form:?}: d/d l_data = {gd}");
@@ -303,6 +323,50 @@ fn lagrange_cql_moves_alpha_toward_its_target_and_resumes_it() {
     f.train.cql_alpha_lr = 0.0;
     let e = f.validate().unwrap_err().to_string();
     assert!(e.contains("train.cql_alpha_lr"), "{e}");
+}
+
+#[test]
+fn hinge_cql_logs_the_raw_gap_switches_off_past_its_margin_and_checks_its_keys() {
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    // a margin far below any reachable gap: the term and its loss are exactly 0, the raw
+    // gap is still logged; a margin far above: the term is the gap plus the margin
+    for (m, active) in [(-10.0f32, false), (10.0, true)] {
+        let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+        f.train.cql_form = CqlForm::Hinge;
+        f.train.cql_margin = m;
+        let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+        let b = q.sample(&data);
+        let s = q.step(&b);
+        assert!(
+            s.cql_gap.is_finite() && s.cql_gap.abs() < 5.0,
+            "{}",
+            s.cql_gap
+        );
+        if active {
+            let want = 0.5 * (s.cql_gap + m);
+            assert!((s.cql_loss - want).abs() < 1e-3, "{} vs {want}", s.cql_loss);
+        } else {
+            assert_eq!(s.cql_loss, 0.0);
+            assert!((s.loss - s.bellman_loss).abs() < 1e-6);
+        }
+    }
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_margin = 11.0;
+    let e = f.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("train.cql_margin") && e.contains("[-10, 10]"),
+        "{e}"
+    );
+    let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_form = CqlForm::Hinge;
+    f.train.cql_target_gap = Some(0.0);
+    let e = f.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("train.cql_target_gap") && e.contains("hinge"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -605,9 +669,14 @@ fn cql_on_terminal_false_averages_the_term_over_non_final_transitions_only() {
     // the refactor: the batch mean of the per-state term is the term
     let s = Tensor::<2>::random([5, 3], Distribution::Default, &d);
     let l = Tensor::<1>::random([5], Distribution::Default, &d);
-    for form in [CqlForm::Logits, CqlForm::WithData, CqlForm::Probability] {
-        let whole = vec1(cql_penalty(form, s.clone(), l.clone(), 1.0))[0];
-        let mean = vec1(cql_penalty_per_state(form, s.clone(), l.clone(), 1.0).mean())[0];
+    for form in [
+        CqlForm::Logits,
+        CqlForm::WithData,
+        CqlForm::Probability,
+        CqlForm::Hinge,
+    ] {
+        let whole = vec1(cql_penalty(form, s.clone(), l.clone(), 1.0, 0.3))[0];
+        let mean = vec1(cql_penalty_per_state(form, s.clone(), l.clone(), 1.0, 0.3).mean())[0];
         assert!((whole - mean).abs() < 1e-6, "{form:?}");
     }
 }

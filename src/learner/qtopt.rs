@@ -13,7 +13,8 @@
 //!    through a sigmoid makes a logsumexp over sampled Q values almost their mean, so the
 //!    penalty would barely push down out-of-distribution actions. Subtracting T log N makes
 //!    the gap read as "soft maximum of sampled minus data logit" (it does not change the
-//!    gradient). alpha = 0 is plain QT-Opt.
+//!    gradient). alpha = 0 is plain QT-Opt. `cql_form` picks bounded variants; "hinge"
+//!    clips the gap plus a margin at 0 per state, so the term has a fixed point.
 //! 4. Adam step on the online network; Polyak update of the target with tau, BatchNorm
 //!    running statistics included.
 //!
@@ -49,6 +50,9 @@ pub enum CqlForm {
     Logits,
     WithData,
     Probability,
+    /// relu(logits gap + `cql_margin`) per state: zero once the data logit leads the
+    /// sampled soft maximum by the margin (issue 8).
+    Hinge,
 }
 
 /// The encoding the CQL candidate search at s uses (`train.cql_search_features`).
@@ -164,9 +168,15 @@ pub struct TrainConfig {
     /// "train".
     pub cql_search_budget: CqlSearchBudget,
     /// The CQL term's form: "logits" (the founding sessions' form, unbounded), "with_data"
-    /// (the data action inside the logsumexp) or "probability" (on Q instead of logits);
-    /// see [`cql_penalty`]. Default "logits" until issue 8's runs choose.
+    /// (the data action inside the logsumexp), "probability" (on Q instead of logits) or
+    /// "hinge" (the logits gap plus `cql_margin`, clipped at 0 per state); see
+    /// [`cql_penalty`]. Default "logits" until issue 8's runs choose.
     pub cql_form: CqlForm,
+    /// The hinge form's margin m in logit units, [-10, 10]: per state the term is
+    /// relu(soft max of the sampled logits - data logit + m), so its gradient stops once the
+    /// data action leads the sampled actions by m (m < 0 lets them lead the data action by
+    /// up to |m|). Used only by `cql_form = "hinge"`. Default 0.
+    pub cql_margin: f32,
     /// CQL's Lagrange form: when set, alpha is adapted so that the logged CQL term (before
     /// alpha) tends to this target, [-10, 10]: log alpha += `cql_alpha_lr` (term - target)
     /// after each step, alpha kept in [1e-4, 100], starting at `cql_alpha`. Unset (default):
@@ -242,6 +252,7 @@ impl Default for TrainConfig {
             cql_search_features: SearchFeatures::Eval,
             cql_search_budget: CqlSearchBudget::Train,
             cql_form: CqlForm::Logits,
+            cql_margin: 0.0,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
             cql_alpha_min: 1e-4,
@@ -346,7 +357,19 @@ impl TrainFile {
             t.cql_uniform + t.cql_candidates,
             ">= 1 when cql_alpha > 0",
         )?;
+        Error::check(
+            "train.cql_margin",
+            (-10.0..=10.0).contains(&t.cql_margin),
+            t.cql_margin,
+            "[-10, 10]",
+        )?;
         if let Some(g) = t.cql_target_gap {
+            Error::check(
+                "train.cql_target_gap",
+                t.cql_form != CqlForm::Hinge,
+                g,
+                "unset with cql_form = \"hinge\" (the hinge's margin replaces the Lagrange target)",
+            )?;
             Error::check(
                 "train.cql_target_gap",
                 (-10.0..=10.0).contains(&g),
@@ -541,7 +564,8 @@ pub struct StepStats {
     /// Mean Q over the CQL sample actions.
     pub q_sampled: f32,
     /// The CQL term of `train.cql_form` before alpha, batch mean (for "logits": soft-max
-    /// sampled logit - data logit, the CQL gap).
+    /// sampled logit - data logit, the CQL gap; for "hinge": that raw logits gap, whose
+    /// clipped term is in `cql_loss`).
     pub cql_gap: f32,
     /// Mean Bellman target y.
     pub target: f32,
@@ -699,8 +723,20 @@ pub fn cql_gap_per_state(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) 
 ///   action) / B, vanishes once the data logit dominates: bounded.
 /// - `Probability`: [`cql_gap`] on Q = sigmoid(logit) instead of the logits; each term's
 ///   gradient carries a factor Q (1 - Q): bounded.
-pub fn cql_penalty(form: CqlForm, sampled: Tensor<2>, data: Tensor<1>, t: f32) -> Tensor<1> {
-    cql_penalty_per_state(form, sampled, data, t).mean()
+/// - `Hinge`: relu([`cql_gap`] + `margin`) per state, on the logits. Where the data logit
+///   leads the sampled soft maximum by more than the margin, the state adds nothing and no
+///   gradient, so the term has a fixed point at any alpha (the "logits" form pushes the
+///   sampled logits down for ever: -61 nats by 15,000 iterations, docs/results.md).
+///
+/// `margin` is used by `Hinge` only.
+pub fn cql_penalty(
+    form: CqlForm,
+    sampled: Tensor<2>,
+    data: Tensor<1>,
+    t: f32,
+    margin: f32,
+) -> Tensor<1> {
+    cql_penalty_per_state(form, sampled, data, t, margin).mean()
 }
 
 /// [`cql_penalty`] before the mean over the batch: [B].
@@ -709,8 +745,12 @@ pub fn cql_penalty_per_state(
     sampled: Tensor<2>,
     data: Tensor<1>,
     t: f32,
+    margin: f32,
 ) -> Tensor<1> {
     match form {
+        CqlForm::Hinge => {
+            burn::tensor::activation::relu(cql_gap_per_state(sampled, data, t).add_scalar(margin))
+        }
         CqlForm::Logits => cql_gap_per_state(sampled, data, t),
         CqlForm::WithData => {
             let [b, _] = sampled.dims();
@@ -951,16 +991,30 @@ impl QtOpt {
                 sampled.clone(),
                 l_data.clone(),
                 cfg.cql_temperature,
+                cfg.cql_margin,
             ); // [B]
-            let gap = if cfg.cql_on_terminal {
-                per_state.mean()
-            } else {
-                // only states whose target bootstraps: a final step's target is its reward
-                let w = b.done.clone().neg().add_scalar(1.0); // [B]
-                (per_state * w.clone()).sum() / w.sum().clamp_min(1.0)
-            }; // [1]
+            // the batch mean, or only over states whose target bootstraps (a final step's
+            // target is its reward)
+            let over_states = |v: Tensor<1>| -> Tensor<1> {
+                if cfg.cql_on_terminal {
+                    v.mean()
+                } else {
+                    let w = b.done.clone().neg().add_scalar(1.0); // [B]
+                    (v * w.clone()).sum() / w.sum().clamp_min(1.0)
+                }
+            };
+            let term = over_states(per_state); // [1]
+            // logged gap: the hinge logs the raw logits gap (its term is in cql_loss)
+            let gap = match cfg.cql_form {
+                CqlForm::Hinge => over_states(cql_gap_per_state(
+                    sampled.clone().detach(),
+                    l_data.clone().detach(),
+                    cfg.cql_temperature,
+                )),
+                _ => term.clone(),
+            };
             let q_s = sigmoid(sampled).mean();
-            let cql = gap.clone().mul_scalar(self.alpha());
+            let cql = term.mul_scalar(self.alpha());
             (bellman.clone() + cql.clone(), cql, gap, q_s)
         } else {
             let z = Tensor::<1>::zeros([1], &self.dev);
