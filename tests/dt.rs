@@ -166,7 +166,7 @@ fn dt_train_resumes_exactly_and_rejects_bad_values() {
         ..cfg.clone()
     };
     train_dt(half, &opts("b", false), None).unwrap();
-    train_dt(cfg, &opts("b", true), None).unwrap();
+    let resumed = train_dt(cfg.clone(), &opts("b", true), None).unwrap();
     // losses and learning rates identical (the ms column is wall time)
     let log = |d: &str| -> Vec<String> {
         std::fs::read_to_string(tmp.join(d).join("train_log.csv"))
@@ -176,6 +176,10 @@ fn dt_train_resumes_exactly_and_rejects_bad_values() {
             .collect()
     };
     assert_eq!(log("a"), log("b"));
+    // a resume with nothing left to train keeps the step time of the summary it replaces
+    let again = train_dt(cfg, &opts("b", true), None).unwrap();
+    assert!(resumed.ms_per_iteration > 0.0);
+    assert_eq!(again.ms_per_iteration, resumed.ms_per_iteration);
     let bad = DtConfig {
         d_model: 30,
         n_heads: 4,

@@ -1827,7 +1827,7 @@ pub fn train_offline(
         sgd_per_iteration: cfg.sgd_per_iteration,
         train: curve_summary(&points, ObjectSet::Train),
         test: curve_summary(&points, ObjectSet::Test),
-        ms_per_iteration: 1e3 * train_secs / (it - start_it).max(1) as f64,
+        ms_per_iteration: super::run::ms_per_iteration(&rd, train_secs, it - start_it),
         device: device_name(&ctx),
     };
     write_atomic(

@@ -688,7 +688,7 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
         target_return: cfg.target_return,
         train: curve_summary(&points, ObjectSet::Train),
         test: curve_summary(&points, ObjectSet::Test),
-        ms_per_iteration: 1e3 * train_secs / (dt.iteration - start_it).max(1) as f64,
+        ms_per_iteration: super::run::ms_per_iteration(&rd, train_secs, dt.iteration - start_it),
         device: device_name(&ctx),
     };
     write_atomic(

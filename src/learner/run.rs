@@ -586,6 +586,20 @@ impl std::fmt::Display for TrainSummary {
     }
 }
 
+/// Milliseconds per iteration of the `iterations` this process trained in `train_secs`. A
+/// resume with nothing left to train keeps the `ms_per_iteration` of the summary it
+/// replaces (0 if there is none), instead of reporting 0.
+pub fn ms_per_iteration(run: &RunDir, train_secs: f64, iterations: u64) -> f64 {
+    if iterations > 0 {
+        return 1e3 * train_secs / iterations as f64;
+    }
+    std::fs::read_to_string(run.summary())
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["ms_per_iteration"].as_f64())
+        .unwrap_or(0.0)
+}
+
 /// The evaluation points of an `eval_log.jsonl` text (incomplete lines are skipped).
 pub fn parse_eval_points(text: &str) -> Vec<EvalPoint> {
     text.lines()
@@ -783,7 +797,7 @@ pub fn train(
         wall_seconds: wall,
         train_seconds: train_secs,
         eval_seconds: eval_secs,
-        ms_per_iteration: 1e3 * train_secs / iters_done.max(1) as f64,
+        ms_per_iteration: ms_per_iteration(&rd, train_secs, iters_done),
         device: device_name(&ctx),
         curve_png: plot_err.is_none().then_some(png),
         checkpoint: ckpt,
