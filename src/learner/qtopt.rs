@@ -170,7 +170,8 @@ pub struct TrainConfig {
     /// The CQL term's form: "logits" (the founding sessions' form, unbounded), "with_data"
     /// (the data action inside the logsumexp), "probability" (on Q instead of logits) or
     /// "hinge" (the logits gap plus `cql_margin`, clipped at 0 per state); see
-    /// [`cql_penalty`]. Default "logits" until issue 8's runs choose.
+    /// [`cql_penalty`]. Default "logits" (the founding form); `configs/qtopt_pso_cql.toml`
+    /// ships "hinge" with alpha 0.1 and margin 1, the measured best (issue 8).
     pub cql_form: CqlForm,
     /// The hinge form's margin m in logit units, [-10, 10]: per state the term is
     /// relu(soft max of the sampled logits - data logit + m), so its gradient stops once the
