@@ -1361,3 +1361,42 @@ overrides = {{ dt = {{ d_model = 8, batch_size = 2, conv_widths = [4, 4, 4] }} }
     std::fs::write(&plan, bad).unwrap();
     fails_with(&args, &["ppo", "qtopt"]);
 }
+
+/// Every shipped config and plan parses and validates, so a typo or an out-of-range value in
+/// a file under configs/ fails CI, not a user's run. Plans' datasets are not checked (they
+/// are produced by commands), their variants' configs are, with the plan's length and seed.
+#[test]
+fn every_shipped_config_and_plan_loads_and_validates() {
+    use grasplab::experiment::Plan;
+    use grasplab::settings::Config;
+    let mut files: Vec<std::path::PathBuf> = Vec::new();
+    for dir in ["configs", "configs/experiments"] {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    let (mut plans, mut configs) = (0, 0);
+    for p in &files {
+        let text = std::fs::read_to_string(p).unwrap();
+        if text.contains("[[variants]]") {
+            let plan = Plan::load(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert!(!plan.variants.is_empty() && !plan.seeds.is_empty());
+            for v in &plan.variants {
+                plan.variant_config(v, plan.seeds[0])
+                    .unwrap_or_else(|e| panic!("{} variant {}: {e}", p.display(), v.name));
+            }
+            plans += 1;
+        } else {
+            Config::load(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            configs += 1;
+        }
+    }
+    assert!(
+        plans >= 10 && configs >= 15,
+        "{plans} plans, {configs} configs"
+    );
+}
