@@ -265,6 +265,7 @@ fn lagrange_cql_moves_alpha_toward_its_target_and_resumes_it() {
     // a target far below / above any reachable term: alpha must rise / fall
     for (target, up) in [(-9.0f32, true), (9.0, false)] {
         let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+        f.train.cql_form = CqlForm::Logits; // the Lagrange form adapts alpha of a fixed-form term
         f.train.cql_target_gap = Some(target);
         f.train.cql_alpha_lr = 0.1;
         let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
@@ -291,6 +292,7 @@ fn lagrange_cql_moves_alpha_toward_its_target_and_resumes_it() {
     }
     // a floor holds alpha up while the term sits below its target
     let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_form = CqlForm::Logits; // the Lagrange form adapts alpha of a fixed-form term
     f.train.cql_target_gap = Some(9.0);
     f.train.cql_alpha_lr = 1.0;
     f.train.cql_alpha_min = 0.3;
@@ -313,6 +315,7 @@ fn lagrange_cql_moves_alpha_toward_its_target_and_resumes_it() {
     );
     // bad values name the key and the range
     let mut f = small_file(MaximizerKind::Pso, 0.5, 16);
+    f.train.cql_form = CqlForm::Logits; // the Lagrange form adapts alpha of a fixed-form term
     f.train.cql_target_gap = Some(20.0);
     let e = f.validate().unwrap_err().to_string();
     assert!(

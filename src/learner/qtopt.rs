@@ -149,7 +149,9 @@ pub struct TrainConfig {
     /// return, no bootstrap) or "max_mc" (the larger of the two); see [`Backup`].
     /// Default "bellman".
     pub backup: Backup,
-    /// CQL weight alpha, [0, 100]; 0 = plain QT-Opt. Default 1.0.
+    /// CQL weight alpha, [0, 100]; 0 = plain QT-Opt. Default 0.1 (with the hinge form; issue
+    /// 8's runs, docs/results.md, eighth session). Alpha 1 of the unbounded "logits" form
+    /// was the founding default.
     pub cql_alpha: f32,
     /// Uniform actions in the CQL logsumexp, 0..=1024. Default 10 (CQL).
     pub cql_uniform: usize,
@@ -170,13 +172,14 @@ pub struct TrainConfig {
     /// The CQL term's form: "logits" (the founding sessions' form, unbounded), "with_data"
     /// (the data action inside the logsumexp), "probability" (on Q instead of logits) or
     /// "hinge" (the logits gap plus `cql_margin`, clipped at 0 per state); see
-    /// [`cql_penalty`]. Default "logits" (the founding form); `configs/qtopt_pso_cql.toml`
-    /// ships "hinge" with alpha 0.1 and margin 1, the measured best (issue 8).
+    /// [`cql_penalty`]. Default "hinge" (with alpha 0.1 and margin 1, the measured best of
+    /// issue 8: it held to 8,000 iterations where the "logits" form, the founding default,
+    /// drifted without bound). Configs written for the founding default say "logits".
     pub cql_form: CqlForm,
     /// The hinge form's margin m in logit units, [-10, 10]: per state the term is
     /// relu(soft max of the sampled logits - data logit + m), so its gradient stops once the
     /// data action leads the sampled actions by m (m < 0 lets them lead the data action by
-    /// up to |m|). Used only by `cql_form = "hinge"`. Default 0.
+    /// up to |m|). Used only by `cql_form = "hinge"`. Default 1.
     pub cql_margin: f32,
     /// CQL's Lagrange form: when set, alpha is adapted so that the logged CQL term (before
     /// alpha) tends to this target, [-10, 10]: log alpha += `cql_alpha_lr` (term - target)
@@ -246,14 +249,14 @@ impl Default for TrainConfig {
             loss: Loss::Bce,
             maximizer: MaximizerKind::Pso,
             backup: Backup::Bellman,
-            cql_alpha: 1.0,
+            cql_alpha: 0.1,
             cql_uniform: 10,
             cql_candidates: 10,
             cql_temperature: 1.0,
             cql_search_features: SearchFeatures::Eval,
             cql_search_budget: CqlSearchBudget::Train,
-            cql_form: CqlForm::Logits,
-            cql_margin: 0.0,
+            cql_form: CqlForm::Hinge,
+            cql_margin: 1.0,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
             cql_alpha_min: 1e-4,
