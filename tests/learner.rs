@@ -1044,3 +1044,56 @@ fn clipped_double_q_takes_the_minimum_and_its_lagged_net_is_copied_and_saved() {
         "{e}"
     );
 }
+
+#[test]
+fn shift_augmentation_moves_the_images_only_is_keyed_by_iteration_and_checks_its_key() {
+    use grasplab::learner::qtopt::shift_batch;
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let q = QtOpt::new(small_file(MaximizerKind::Pso, 0.1, 16), 16, 15, &d).unwrap();
+    let b = q.sample(&data);
+    let v4 = |t: &Tensor<4>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+    let v2 = |t: &Tensor<2>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+    let a = shift_batch(&b, 0, 5, 2);
+    let again = shift_batch(&b, 0, 5, 2);
+    let other = shift_batch(&b, 0, 6, 2);
+    assert_eq!(
+        v4(&a.obs),
+        v4(&again.obs),
+        "the same (seed, iteration): the same shifts"
+    );
+    assert_ne!(v4(&a.obs), v4(&b.obs), "s moved");
+    assert_ne!(v4(&a.next_obs), v4(&b.next_obs), "s' moved");
+    assert_ne!(
+        v4(&a.obs),
+        v4(&other.obs),
+        "another iteration, other shifts"
+    );
+    assert_eq!(v2(&a.action), v2(&b.action), "the action is not shifted");
+    // a crop of the padded image: every value of the shifted image is one of the original's
+    let orig = v4(&b.obs);
+    let (lo, hi) = orig
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+    assert!(v4(&a.obs).iter().all(|&x| (lo..=hi).contains(&x)));
+    // a step with the augmentation differs from one without, and is deterministic
+    let step = |pad: usize| {
+        let mut f = small_file(MaximizerKind::Pso, 0.1, 16);
+        f.train.shift_pad = pad;
+        let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+        let b = q.sample(&data);
+        q.step(&b).loss
+    };
+    assert_eq!(step(2), step(2));
+    assert_ne!(step(2), step(0));
+    // bad values name the key and the range
+    let mut f = small_file(MaximizerKind::Pso, 0.1, 16);
+    f.train.shift_pad = 9;
+    let e = f.validate().unwrap_err().to_string();
+    assert!(e.contains("train.shift_pad") && e.contains("0..=8"), "{e}");
+    let mut f = small_file(MaximizerKind::Pso, 0.1, 16);
+    f.train.shift_pad = 8;
+    let e = QtOpt::new(f, 16, 15, &d).err().unwrap().to_string();
+    assert!(e.contains("train.shift_pad") && e.contains("0..=7"), "{e}");
+}

@@ -531,7 +531,7 @@ fn normals(seed: u64, it: u64, tag: u32, n: usize) -> Vec<f32> {
 }
 
 /// Per-sample random-shift offsets in 0..=2 pad from the stream of (seed, iteration, tag).
-fn shifts(seed: u64, it: u64, tag: u32, b: usize, pad: usize) -> Vec<(usize, usize)> {
+pub(crate) fn shifts(seed: u64, it: u64, tag: u32, b: usize, pad: usize) -> Vec<(usize, usize)> {
     let key = crate::rng::stream_key(seed ^ it.rotate_left(29), tag, 0x5a1f);
     let m = (2 * pad + 1) as u32;
     (0..b as u32)

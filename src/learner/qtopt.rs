@@ -221,6 +221,14 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Root seed. Default 0.
     pub seed: u64,
+    /// Random-shift augmentation of s and s' in every SGD step (DrQ's: replicate the edge
+    /// pixels `shift_pad` wide, then crop back at a uniform offset, independently per sample
+    /// and for s and s'; streams keyed by (seed, iteration), so resume stays exact), in
+    /// pixels, 0..=8 and below half the image side. The action is not shifted, so this
+    /// teaches Q that a shift of up to `shift_pad` pixels does not change a grasp's outcome.
+    /// Acting never shifts. Default 0 (off): not measured yet; the candidate against the
+    /// protocol's late decline on test objects (docs/results.md, eighth session).
+    pub shift_pad: usize,
 }
 
 impl TrainConfig {
@@ -257,6 +265,7 @@ impl Default for TrainConfig {
             cql_search_budget: CqlSearchBudget::Train,
             cql_form: CqlForm::Hinge,
             cql_margin: 1.0,
+            shift_pad: 0,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
             cql_alpha_min: 1e-4,
@@ -393,6 +402,7 @@ impl TrainFile {
             t.double_q_lag,
             "0..=100000",
         )?;
+        Error::check("train.shift_pad", t.shift_pad <= 8, t.shift_pad, "0..=8")?;
         Error::check(
             "train.target_update_every",
             t.target_update_every <= 100_000,
@@ -765,6 +775,25 @@ pub fn cql_penalty_per_state(
     }
 }
 
+/// `b` with s and s' randomly shifted by up to `pad` pixels ([`TrainConfig::shift_pad`]),
+/// independent shifts per sample and for s and s', keyed by (seed, iteration).
+pub fn shift_batch(b: &BatchTensors, seed: u64, it: u64, pad: usize) -> BatchTensors {
+    use super::drqv2::{random_shift, shifts};
+    let [bs, _, _, _] = b.obs.dims();
+    // tags 11 / 12: streams of their own (DrQ-v2's use 1 / 2 of a different key)
+    let s = |x: &Tensor<4>, tag| random_shift(x.clone(), &shifts(seed, it, tag, bs, pad), pad);
+    BatchTensors {
+        obs: s(&b.obs, 11),           // [B, 4, H, W]
+        next_obs: s(&b.next_obs, 12), // [B, 4, H, W]
+        action: b.action.clone(),
+        reward: b.reward.clone(),
+        done: b.done.clone(),
+        timestep: b.timestep.clone(),
+        steps_left: b.steps_left.clone(),
+        outcome: b.outcome.clone(),
+    }
+}
+
 /// Uniform actions in [-1, 1]^4 from the counter-based stream of (seed, iteration, tag).
 fn uniform_actions(seed: u64, it: u64, tag: u32, b: usize, k: usize, dev: &Device) -> Tensor<3> {
     let key = crate::rng::stream_key(seed ^ it.rotate_left(17), tag, 0xc91);
@@ -778,6 +807,15 @@ impl QtOpt {
     /// A fresh learner on `dev` (plain device; the online net trains on `dev.autodiff()`).
     pub fn new(file: TrainFile, resolution: usize, t_max: u32, dev: &Device) -> Result<Self> {
         file.validate()?;
+        Error::check(
+            "train.shift_pad",
+            2 * file.train.shift_pad < resolution,
+            file.train.shift_pad,
+            &format!(
+                "0..={} for {resolution} x {resolution} images (below half the side)",
+                (resolution.max(1) - 1) / 2
+            ),
+        )?;
         crate::retain_freed_memory();
         let _init = super::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         dev.seed(file.train.seed);
@@ -851,6 +889,13 @@ impl QtOpt {
         let [bs, _] = b.action.dims();
         let it = self.iteration;
         let ids: Vec<u32> = (0..bs as u32).collect();
+        let augmented;
+        let b = if cfg.shift_pad > 0 {
+            augmented = shift_batch(b, cfg.seed, it, cfg.shift_pad);
+            &augmented
+        } else {
+            b
+        };
         let t_now = b.timestep.clone().div_scalar(self.t_max); // [B]
         // the bootstrap state is s_{t+n} ([`DatasetReader::gather_nstep`])
         let t_next = b
