@@ -1097,3 +1097,65 @@ fn shift_augmentation_moves_the_images_only_is_keyed_by_iteration_and_checks_its
     let e = QtOpt::new(f, 16, 15, &d).err().unwrap().to_string();
     assert!(e.contains("train.shift_pad") && e.contains("0..=7"), "{e}");
 }
+
+#[test]
+fn weight_decay_shrinks_every_parameter_by_lr_times_decay_and_resumes_exactly() {
+    // AdamW's decoupled decay: from the same init and batch, one step with decay w gives
+    // p_adam - lr * w * p_init in every trained parameter (the Adam part is the same, since
+    // the gradient is), and leaves the BatchNorm running statistics (not parameters) alone.
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    let (lr, w) = (0.01f32, 0.5f32);
+    let learner = |wd: f32| {
+        let mut f = small_file(MaximizerKind::Pso, 0.1, 16);
+        f.train.lr = lr as f64;
+        f.train.weight_decay = wd;
+        QtOpt::new(f, 16, 15, &d).unwrap()
+    };
+    let mut plain = learner(0.0);
+    let mut decayed = learner(w);
+    let init = float_tensors(&plain.online);
+    assert_eq!(init, float_tensors(&decayed.online), "the same init");
+    let b = plain.sample(&data);
+    plain.step(&b);
+    decayed.step(&b);
+    let (p, q) = (float_tensors(&plain.online), float_tensors(&decayed.online));
+    let (mut shrunk, mut untouched) = (0usize, 0usize);
+    for ((p, q), i) in p.iter().zip(&q).zip(&init) {
+        for ((&p, &q), &i) in p.iter().zip(q).zip(i) {
+            let expect = lr * w * i;
+            if p == q {
+                untouched += 1;
+            } else {
+                assert!(
+                    ((p - q) - expect).abs() <= 1e-6 + 1e-3 * expect.abs(),
+                    "p {p} q {q} init {i}: the difference should be lr * w * init = {expect}"
+                );
+                shrunk += 1;
+            }
+        }
+    }
+    assert!(
+        shrunk > 10 * untouched.max(1),
+        "{shrunk} shrunk, {untouched} not"
+    );
+    // AdamW's state survives a checkpoint: the resumed learner steps as the original
+    let ck = tmp.path().join("ck");
+    decayed.save(&ck).unwrap();
+    let mut back = QtOpt::load(&ck, 16, 15, &d).unwrap();
+    let x = decayed.sample(&data);
+    let y = back.sample(&data);
+    assert_eq!(decayed.step(&x).loss, back.step(&y).loss);
+    assert_eq!(float_tensors(&decayed.online), float_tensors(&back.online));
+    // bad values name the key and the range
+    let mut f = small_file(MaximizerKind::Pso, 0.1, 16);
+    f.train.weight_decay = 1.5;
+    let e = f.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("train.weight_decay") && e.contains("[0, 1]"),
+        "{e}"
+    );
+    f.train.weight_decay = -0.1;
+    assert!(f.validate().is_err());
+}

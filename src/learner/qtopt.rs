@@ -27,7 +27,7 @@ use crate::config::ActionFrame;
 use crate::dataset::{Batch, BatchTensors, DatasetReader};
 use crate::error::{Error, Result};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+use burn::optim::{AdamConfig, AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::activation::{sigmoid, softplus};
 use burn::tensor::{Device, Tensor, TensorData, Transaction};
 use serde::{Deserialize, Serialize};
@@ -229,6 +229,11 @@ pub struct TrainConfig {
     /// Acting never shifts. Default 0 (off): not measured yet; the candidate against the
     /// protocol's late decline on test objects (docs/results.md, eighth session).
     pub shift_pad: usize,
+    /// Decoupled weight decay (AdamW: every parameter shrinks by lr * `weight_decay` per
+    /// step, beside the Adam step), [0, 1]. 0 (default): Adam without decay, as the paper's
+    /// QT-Opt. The second candidate against the protocol's late decline (docs/results.md,
+    /// eighth session: the training BCE keeps falling while held-out calibration does not).
+    pub weight_decay: f32,
 }
 
 impl TrainConfig {
@@ -266,6 +271,7 @@ impl Default for TrainConfig {
             cql_form: CqlForm::Hinge,
             cql_margin: 1.0,
             shift_pad: 0,
+            weight_decay: 0.0,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
             cql_alpha_min: 1e-4,
@@ -403,6 +409,12 @@ impl TrainFile {
             "0..=100000",
         )?;
         Error::check("train.shift_pad", t.shift_pad <= 8, t.shift_pad, "0..=8")?;
+        Error::check(
+            "train.weight_decay",
+            (0.0..=1.0).contains(&t.weight_decay),
+            t.weight_decay,
+            "[0, 1]",
+        )?;
         Error::check(
             "train.target_update_every",
             t.target_update_every <= 100_000,
@@ -775,6 +787,26 @@ pub fn cql_penalty_per_state(
     }
 }
 
+/// The online network's optimizer: Adam (epsilon 1e-5), or AdamW when
+/// `train.weight_decay` > 0 (checkpoints keep the kind they were made with, since the config
+/// that picks it is saved with them); gradient-norm clipping at `train.grad_clip` when > 0.
+fn adam_optimizer(t: &TrainConfig) -> ModuleOptimizer {
+    let clip =
+        (t.grad_clip > 0.0).then(|| burn::grad_clipping::GradientClippingConfig::Norm(t.grad_clip));
+    if t.weight_decay > 0.0 {
+        AdamWConfig::new()
+            .with_epsilon(1e-5)
+            .with_weight_decay(t.weight_decay)
+            .with_grad_clipping(clip)
+            .init()
+    } else {
+        AdamConfig::new()
+            .with_epsilon(1e-5)
+            .with_grad_clipping(clip)
+            .init()
+    }
+}
+
 /// `b` with s and s' randomly shifted by up to `pad` pixels ([`TrainConfig::shift_pad`]),
 /// independent shifts per sample and for s and s', keyed by (seed, iteration).
 pub fn shift_batch(b: &BatchTensors, seed: u64, it: u64, pad: usize) -> BatchTensors {
@@ -823,12 +855,7 @@ impl QtOpt {
         let online = file.qnet.init(resolution, &ad);
         init_params(&online);
         let target = online.valid(); // same ids, own storage (running stats not shared)
-        let mut adam = AdamConfig::new().with_epsilon(1e-5);
-        if file.train.grad_clip > 0.0 {
-            adam = adam.with_grad_clipping(Some(
-                burn::grad_clipping::GradientClippingConfig::Norm(file.train.grad_clip),
-            ));
-        }
+        let optim = adam_optimizer(&file.train);
         let log_alpha = file.train.cql_alpha.max(1e-30).ln();
         let double_q = file.train.double_q_lag > 0;
         Ok(QtOpt {
@@ -838,7 +865,7 @@ impl QtOpt {
             online,
             target2: double_q.then(|| target.clone()),
             target,
-            optim: adam.init(),
+            optim,
             dev: dev.clone(),
             iteration: 0,
             log_alpha,
