@@ -690,36 +690,35 @@ impl ExperimentReport {
         s += "| variant | dataset | seeds (done/failed/planned) | AUGSRC | CV | final GSR IQM [95% CI] | test AUGSRC |\n|---|---|---|---|---|---|---|\n";
         for r in &self.rows {
             s += &format!(
-                "| {} | {} | {}/{}/{} | {:.1} +- {:.1} | {:.1} +- {:.1} | {:.2} [{:.2}, {:.2}] | {:.1} +- {:.1} |\n",
+                "| {} | {} | {}/{}/{} | {} | {} | {} | {} |\n",
                 r.variant,
                 r.dataset,
                 r.seeds_done,
                 r.seeds_failed,
                 r.seeds_planned,
-                r.augsrc_mean,
-                r.augsrc_std,
-                r.cv_mean,
-                r.cv_std,
-                r.final_gsr_iqm,
-                r.final_gsr_ci95.0,
-                r.final_gsr_ci95.1,
-                r.test_augsrc_mean,
-                r.test_augsrc_std
+                pm(r.augsrc_mean, r.augsrc_std, 1),
+                pm(r.cv_mean, r.cv_std, 1),
+                with_ci(r.final_gsr_iqm, r.final_gsr_ci95),
+                pm(r.test_augsrc_mean, r.test_augsrc_std, 1),
             );
         }
         s += "\n| variant | runs | final GSR IQM over datasets [95% stratified bootstrap CI] |\n|---|---|---|\n";
         for v in &self.variants {
             s += &format!(
-                "| {} | {} | {:.2} [{:.2}, {:.2}] |\n",
-                v.variant, v.runs, v.final_gsr_iqm, v.final_gsr_ci95.0, v.final_gsr_ci95.1
+                "| {} | {} | {} |\n",
+                v.variant,
+                v.runs,
+                with_ci(v.final_gsr_iqm, v.final_gsr_ci95)
             );
         }
         if !self.improvement.is_empty() {
             s += "\n| X | Y | P(X > Y), final GSR [95% CI] |\n|---|---|---|\n";
             for i in &self.improvement {
                 s += &format!(
-                    "| {} | {} | {:.2} [{:.2}, {:.2}] |\n",
-                    i.a, i.b, i.probability, i.ci95.0, i.ci95.1
+                    "| {} | {} | {} |\n",
+                    i.a,
+                    i.b,
+                    with_ci(i.probability, i.ci95)
                 );
             }
         }
@@ -740,6 +739,25 @@ impl ExperimentReport {
             }
         }
         s
+    }
+}
+
+/// "m +- s" in the report's tables, "-" where no seed finished (m is not finite), "m" where
+/// the spread is undefined.
+fn pm(m: f64, s: f64, digits: usize) -> String {
+    match (m.is_finite(), s.is_finite()) {
+        (false, _) => "-".into(),
+        (true, false) => format!("{m:.digits$}"),
+        (true, true) => format!("{m:.digits$} +- {s:.digits$}"),
+    }
+}
+
+/// "x [lo, hi]" to two decimals, "-" where x is not finite (no runs).
+fn with_ci(x: f64, (lo, hi): (f64, f64)) -> String {
+    if x.is_finite() {
+        format!("{x:.2} [{lo:.2}, {hi:.2}]")
+    } else {
+        "-".into()
     }
 }
 
@@ -996,6 +1014,15 @@ mod tests {
         let (lo, hi) = prob_improvement_ci(&x, &y, 3);
         assert!(lo <= 0.75 && (0.75..=1.0).contains(&hi), "{lo} {hi}");
         assert!(prob_improvement(&[vec![]], &[vec![1.0]]).is_nan());
+    }
+
+    #[test]
+    fn report_cells_without_runs_print_a_dash_not_nan() {
+        assert_eq!(pm(f64::NAN, f64::NAN, 1), "-");
+        assert_eq!(pm(48.123, f64::NAN, 1), "48.1");
+        assert_eq!(pm(48.123, 2.06, 1), "48.1 +- 2.1");
+        assert_eq!(with_ci(f64::NAN, (f64::NAN, f64::NAN)), "-");
+        assert_eq!(with_ci(0.456, (0.3, 0.61)), "0.46 [0.30, 0.61]");
     }
 
     #[test]
