@@ -791,8 +791,9 @@ pub fn cql_penalty_per_state(
 /// `train.weight_decay` > 0 (checkpoints keep the kind they were made with, since the config
 /// that picks it is saved with them); gradient-norm clipping at `train.grad_clip` when > 0.
 fn adam_optimizer(t: &TrainConfig) -> ModuleOptimizer {
-    let clip =
-        (t.grad_clip > 0.0).then(|| burn::grad_clipping::GradientClippingConfig::Norm(t.grad_clip));
+    let clip = (t.grad_clip > 0.0).then_some(burn::grad_clipping::GradientClippingConfig::Norm(
+        t.grad_clip,
+    ));
     if t.weight_decay > 0.0 {
         AdamWConfig::new()
             .with_epsilon(1e-5)
