@@ -724,9 +724,10 @@ impl ExperimentReport {
         }
         if let Some(l) = &self.latency {
             s += &format!(
-                "\nPer-action latency (`bench act`, {}):\n\n| maximizer | budget | 1 env (ms) | amortised over {} envs (ms) |\n|---|---|---|---|\n",
+                "\nPer-action latency (`bench act`, {}, {r} x {r} images):\n\n| maximizer | budget | 1 env (ms) | amortised over {} envs (ms) |\n|---|---|---|---|\n",
                 l["device"].as_str().unwrap_or("?"),
-                l["rows"][0]["envs"]
+                l["rows"][0]["envs"],
+                r = l["resolution"]
             );
             for r in l["rows"].as_array().into_iter().flatten() {
                 s += &format!(

@@ -930,6 +930,10 @@ fn experiment_runs_shards_resumes_and_reports() {
     ] {
         assert!(out.join(f).exists(), "{f}");
     }
+    // the latency table names the image size it was measured at
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let side = rep["latency"]["resolution"].as_u64().unwrap();
+    assert!(md.contains(&format!("{side} x {side} images")), "{md}");
     // bad plans are refused before any cell runs, naming the problem
     let bad = |name: &str, body: &str, needles: &[&str]| {
         let bp = dir.path().join(name);
