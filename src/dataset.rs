@@ -320,6 +320,7 @@ pub struct Batch {
 }
 
 /// A minibatch as burn tensors on `dev` (the learner's input).
+#[derive(Clone)]
 pub struct BatchTensors {
     /// [B, 4, H, W]
     pub obs: burn::tensor::Tensor<4>,

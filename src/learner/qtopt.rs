@@ -818,12 +818,7 @@ pub fn shift_batch(b: &BatchTensors, seed: u64, it: u64, pad: usize) -> BatchTen
     BatchTensors {
         obs: s(&b.obs, 11),           // [B, 4, H, W]
         next_obs: s(&b.next_obs, 12), // [B, 4, H, W]
-        action: b.action.clone(),
-        reward: b.reward.clone(),
-        done: b.done.clone(),
-        timestep: b.timestep.clone(),
-        steps_left: b.steps_left.clone(),
-        outcome: b.outcome.clone(),
+        ..b.clone()
     }
 }
 
