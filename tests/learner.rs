@@ -1159,3 +1159,129 @@ fn weight_decay_shrinks_every_parameter_by_lr_times_decay_and_resumes_exactly() 
     f.train.weight_decay = -0.1;
     assert!(f.validate().is_err());
 }
+
+#[test]
+fn mirror_augmentation_matches_its_reference_is_keyed_by_iteration_and_needs_the_gripper_frame() {
+    use grasplab::learner::qtopt::{mirror_action, mirror_batch, mirror_codes, mirror_pixel};
+    let d = dev();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(&tmp.path().join("d"), 40);
+    // 13 samples of 16 x 16: not a multiple of anything
+    let q = QtOpt::new(small_file(MaximizerKind::Pso, 0.1, 13), 16, 15, &d).unwrap();
+    let b = q.sample(&data);
+    let v4 = |t: &Tensor<4>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+    let v2 = |t: &Tensor<2>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+    let m = mirror_batch(&b, 3, 7);
+    let codes = mirror_codes(3, 7, 13);
+    assert_eq!(
+        codes,
+        mirror_codes(3, 7, 13),
+        "the same (seed, iteration), the same codes"
+    );
+    assert_ne!(
+        codes,
+        mirror_codes(3, 8, 13),
+        "another iteration, other codes"
+    );
+    assert!(
+        (0..4u8).all(|c| codes.contains(&c)),
+        "all four mirrors drawn: {codes:?}"
+    );
+    // the device gather against the host reference, for s and s', every channel
+    let (o, mo, n, mn) = (v4(&b.obs), v4(&m.obs), v4(&b.next_obs), v4(&m.next_obs));
+    let hw = 16 * 16;
+    for (k, &code) in codes.iter().enumerate() {
+        for ch in 0..4 {
+            for i in 0..16 {
+                for j in 0..16 {
+                    let (r, c) = mirror_pixel(i, j, 16, 16, code);
+                    let at = |v: &[f32], i: usize, j: usize| v[(k * 4 + ch) * hw + i * 16 + j];
+                    assert_eq!(at(&mo, i, j), at(&o, r, c), "s, sample {k} code {code}");
+                    assert_eq!(at(&mn, i, j), at(&n, r, c), "s', sample {k} code {code}");
+                }
+            }
+        }
+    }
+    // the action: known signs per code
+    assert_eq!(mirror_action([0.1, 0.2, 0.3, 0.4], 0), [0.1, 0.2, 0.3, 0.4]);
+    assert_eq!(
+        mirror_action([0.1, 0.2, 0.3, 0.4], 1),
+        [-0.1, 0.2, 0.3, -0.4]
+    );
+    assert_eq!(
+        mirror_action([0.1, 0.2, 0.3, 0.4], 2),
+        [0.1, -0.2, 0.3, -0.4]
+    );
+    assert_eq!(
+        mirror_action([0.1, 0.2, 0.3, 0.4], 3),
+        [-0.1, -0.2, 0.3, 0.4]
+    );
+    let (a, ma) = (v2(&b.action), v2(&m.action));
+    for (k, &code) in codes.iter().enumerate() {
+        let want = mirror_action([a[4 * k], a[4 * k + 1], a[4 * k + 2], a[4 * k + 3]], code);
+        assert_eq!(&ma[4 * k..4 * k + 4], &want[..], "sample {k} code {code}");
+    }
+    // a mirror is its own inverse: the same codes twice give the batch back
+    let back = mirror_batch(&m, 3, 7);
+    assert_eq!(v4(&back.obs), o);
+    assert_eq!(v2(&back.action), a);
+    assert_eq!(
+        vec1(m.reward.clone()),
+        vec1(b.reward.clone()),
+        "rewards untouched"
+    );
+    // a step with the mirror differs from one without, and is deterministic
+    let step = |mirror: bool| {
+        let mut f = small_file(MaximizerKind::Pso, 0.1, 16);
+        f.train.mirror = mirror;
+        let mut q = QtOpt::new(f, 16, 15, &d).unwrap();
+        let b = q.sample(&data);
+        q.step(&b).loss
+    };
+    assert_eq!(step(true), step(true));
+    assert_ne!(step(true), step(false));
+    // world-frame data is refused, by name, before any output is written
+    let spec = CollectSpec {
+        sim: SimConfig {
+            scene: Scene::Single,
+            resolution: 16,
+            action_frame: ActionFrame::World,
+            ..Default::default()
+        },
+        policy: PolicyKind::Random,
+        policy_cfg: PolicyConfig::default(),
+        trajectories: 10,
+        shard_trajectories: 100,
+        seed: 1,
+    };
+    let world = tmp.path().join("world");
+    let opts = CollectOpts {
+        out: world.clone(),
+        envs: 8,
+        shard: (0, 1),
+        resume: false,
+        force: false,
+        progress: false,
+    };
+    collect(&spec, &opts, None).unwrap();
+    let mut f = small_file(MaximizerKind::Pso, 0.1, 8);
+    f.train.mirror = true;
+    f.train.iterations = 1;
+    let out = tmp.path().join("run");
+    let topts = grasplab::learner::run::TrainOpts {
+        dataset: world,
+        out: out.clone(),
+        resume: false,
+        force: false,
+        progress: false,
+    };
+    let e = grasplab::learner::run::train(f, &topts, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("train.mirror") && e.contains("world-frame"),
+        "{e}"
+    );
+    assert!(!out.exists(), "no run directory on bad input");
+}

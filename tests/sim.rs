@@ -832,3 +832,102 @@ fn gpu_pack_matches_cpu_reference_on_odd_sizes() {
         assert_eq!(depth, depth_ref);
     }
 }
+
+/// The scene mirrored about the start pose's column axis (bit 0: x -> -x, the finger axis at
+/// phi = 0) and / or its row axis (bit 1: y -> -y); the bin is symmetric under both.
+fn mirror_scene(objs: &[Object], code: u8) -> Vec<Object> {
+    use std::f32::consts::PI;
+    objs.iter()
+        .map(|o| {
+            let mut m = *o;
+            if code & 1 != 0 {
+                m.x = -m.x;
+                m.yaw = PI - m.yaw;
+            }
+            if code & 2 != 0 {
+                m.y = -m.y;
+                m.yaw = -m.yaw;
+            }
+            m
+        })
+        .collect()
+}
+
+#[test]
+fn the_learners_mirror_augmentation_is_a_symmetry_of_the_simulator() {
+    use grasplab::learner::qtopt::{mirror_action, mirror_pixel};
+    // Every episode starts at x = y = phi = 0, where the wrist camera's column and row axes
+    // are the world's. Play a mixed-policy episode in a five-object scene and, beside it,
+    // the mirrored actions in the mirrored scene: every step's depth image must be the
+    // mirror of the original's, and the outcomes the same.
+    let s = gripper_setup(Scene::Multi, PolicyKind::Mixed, 3, 24);
+    let p = s.params(1);
+    let no = p.n_objects as usize;
+    let (res, hw) = (24usize, 24 * 24);
+    let (mut depth_bad, mut depth_n, mut rgb_err, mut successes, mut episodes) =
+        (0usize, 0usize, 0.0f64, 0u32, 0u32);
+    for episode in 0..12u32 {
+        let mut st = EnvState::default();
+        let mut objs = vec![Object::default(); no];
+        model::reset_env(&p, &s.catalog.templates, 0, episode, &mut st, &mut objs);
+        for code in 1..4u8 {
+            let mobjs = mirror_scene(&objs, code);
+            let (mut a, mut b) = (st, st);
+            let (mut ia, mut ib) = (vec![0.0; 4 * hw], vec![0.0; 4 * hw]);
+            loop {
+                render_env(&p, &a, &objs, &mut ia);
+                render_env(&p, &b, &mobjs, &mut ib);
+                for i in 0..res {
+                    for j in 0..res {
+                        let (r, c) = mirror_pixel(i, j, res, res, code);
+                        let d = (ib[3 * hw + i * res + j] - ia[3 * hw + r * res + c]).abs();
+                        depth_bad += (d > 1e-4) as usize;
+                        depth_n += 1;
+                        for ch in 0..3 {
+                            rgb_err += (ib[ch * hw + i * res + j] - ia[ch * hw + r * res + c]).abs()
+                                as f64;
+                        }
+                    }
+                }
+                let act = model::policy_action(&p, 0, &a, &objs);
+                let ra = model::step_env(&p, 0, &mut a, &objs, act);
+                let rb = model::step_env(&p, 0, &mut b, &mobjs, mirror_action(act, code));
+                let sx = if code & 1 != 0 { -1.0 } else { 1.0 };
+                let sy = if code & 2 != 0 { -1.0 } else { 1.0 };
+                let sphi = sx * sy;
+                assert!(
+                    (b.x - sx * a.x).abs() < 1e-5
+                        && (b.y - sy * a.y).abs() < 1e-5
+                        && (b.z - a.z).abs() < 1e-6
+                        && (b.phi - sphi * a.phi).abs() < 1e-5,
+                    "episode {episode} code {code}: {a:?} vs {b:?}"
+                );
+                assert_eq!(
+                    (ra.done, ra.success, ra.reward),
+                    (rb.done, rb.success, rb.reward),
+                    "episode {episode} code {code} step {}",
+                    a.t
+                );
+                if ra.done != 0 {
+                    successes += ra.success;
+                    episodes += 1;
+                    break;
+                }
+            }
+        }
+    }
+    // both outcomes were exercised
+    assert!(
+        successes > 0 && successes < episodes,
+        "{successes}/{episodes}"
+    );
+    // depth: equal up to rounding (a grazing ray may flip an edge pixel)
+    assert!(
+        (depth_bad as f64) < 0.002 * depth_n as f64,
+        "{depth_bad} of {depth_n} depth pixels differ"
+    );
+    // colour: only the light's horizontal part (0.36 of it) shades side faces differently
+    // (0.018 here; a wrong mirror moves whole objects)
+    let mean_rgb = rgb_err / (3 * depth_n) as f64;
+    assert!(mean_rgb < 0.03, "mean colour difference {mean_rgb}");
+}

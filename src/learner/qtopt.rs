@@ -29,7 +29,7 @@ use crate::error::{Error, Result};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::activation::{sigmoid, softplus};
-use burn::tensor::{Device, Tensor, TensorData, Transaction};
+use burn::tensor::{Device, Int, Tensor, TensorData, Transaction};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -234,6 +234,17 @@ pub struct TrainConfig {
     /// QT-Opt. The second candidate against the protocol's late decline (docs/results.md,
     /// eighth session: the training BCE keeps falling while held-out calibration does not).
     pub weight_decay: f32,
+    /// Mirror augmentation in every SGD step: each sample's s and s' are mirrored together
+    /// along the image's columns, its rows, both (a half turn) or neither, uniformly per
+    /// sample, and its action with them (a column mirror negates dx, a row mirror dy, and
+    /// either one alone negates dphi; [`mirror_action`]). Streams keyed by (seed, iteration),
+    /// so resume stays exact. In the gripper action frame the wrist camera's axes are the
+    /// gripper's and the two fingers sit symmetrically on the column axis, so a mirrored
+    /// transition is one the simulator itself produces from the mirrored scene (tested
+    /// against the simulator, up to the light's small horizontal part and the bin walls):
+    /// unlike the shift it never moves the object relative to the fingers. Requires
+    /// gripper-frame data (`sim.action_frame = "gripper"`). Default false.
+    pub mirror: bool,
 }
 
 impl TrainConfig {
@@ -272,6 +283,7 @@ impl Default for TrainConfig {
             cql_margin: 1.0,
             shift_pad: 0,
             weight_decay: 0.0,
+            mirror: false,
             cql_target_gap: None,
             cql_alpha_lr: 0.01,
             cql_alpha_min: 1e-4,
@@ -822,6 +834,70 @@ pub fn shift_batch(b: &BatchTensors, seed: u64, it: u64, pad: usize) -> BatchTen
     }
 }
 
+/// The mirror of each sample of a batch ([`TrainConfig::mirror`]): bit 0 mirrors the
+/// columns (the finger axis, dx), bit 1 the rows (dy); 0..4, uniform, from the stream of
+/// (seed, iteration).
+pub fn mirror_codes(seed: u64, it: u64, b: usize) -> Vec<u8> {
+    let key = crate::rng::stream_key(seed ^ it.rotate_left(31), 13, 0x31f7);
+    (0..b as u32)
+        .map(|i| (crate::rng::draw_u32(key, i) % 4) as u8)
+        .collect()
+}
+
+/// The action of a mirrored transition (CPU reference of [`mirror_batch`]'s): a column
+/// mirror negates dx, a row mirror dy; a single mirror turns rotations the other way
+/// (dphi negated), two mirrors are a half turn (dphi kept). dz never changes.
+pub fn mirror_action(a: [f32; 4], code: u8) -> [f32; 4] {
+    let sc = if code & 1 != 0 { -1.0 } else { 1.0 };
+    let sr = if code & 2 != 0 { -1.0 } else { 1.0 };
+    [a[0] * sc, a[1] * sr, a[2], a[3] * sc * sr]
+}
+
+/// The source pixel (row, col) of output pixel (i, j) of an `h` x `w` image under `code`
+/// (CPU reference of [`mirror_batch`]'s gather; a mirror is its own inverse).
+pub fn mirror_pixel(i: usize, j: usize, h: usize, w: usize, code: u8) -> (usize, usize) {
+    let r = if code & 2 != 0 { h - 1 - i } else { i };
+    let c = if code & 1 != 0 { w - 1 - j } else { j };
+    (r, c)
+}
+
+/// `b` with each sample mirrored by its code ([`mirror_codes`]): s and s' by the same mirror
+/// (one gather each on the device), the action by [`mirror_action`]'s signs.
+pub fn mirror_batch(b: &BatchTensors, seed: u64, it: u64) -> BatchTensors {
+    let [bs, c, h, w] = b.obs.dims();
+    let dev = b.obs.device();
+    let codes = mirror_codes(seed, it, bs);
+    let mut idx = Vec::with_capacity(bs * h * w);
+    let mut signs = Vec::with_capacity(bs * 4);
+    for &code in &codes {
+        for i in 0..h {
+            for j in 0..w {
+                let (r, c) = mirror_pixel(i, j, h, w, code);
+                idx.push((r * w + c) as i64);
+            }
+        }
+        signs.extend(mirror_action([1.0; 4], code));
+    }
+    let idx = Tensor::<3, Int>::from_data(TensorData::new(idx, [bs, 1, h * w]), &dev).expand([
+        bs,
+        c,
+        h * w,
+    ]); // [B, C, H W]
+    let m = |x: &Tensor<4>| {
+        x.clone()
+            .reshape([bs, c, h * w])
+            .gather(2, idx.clone()) // [B, C, H W]
+            .reshape([bs, c, h, w])
+    };
+    let signs = Tensor::<2>::from_data(TensorData::new(signs, [bs, 4]), &dev); // [B, 4]
+    BatchTensors {
+        obs: m(&b.obs),                   // [B, 4, H, W]
+        next_obs: m(&b.next_obs),         // [B, 4, H, W]
+        action: b.action.clone() * signs, // [B, 4]
+        ..b.clone()
+    }
+}
+
 /// Uniform actions in [-1, 1]^4 from the counter-based stream of (seed, iteration, tag).
 fn uniform_actions(seed: u64, it: u64, tag: u32, b: usize, k: usize, dev: &Device) -> Tensor<3> {
     let key = crate::rng::stream_key(seed ^ it.rotate_left(17), tag, 0xc91);
@@ -912,6 +988,13 @@ impl QtOpt {
         let [bs, _] = b.action.dims();
         let it = self.iteration;
         let ids: Vec<u32> = (0..bs as u32).collect();
+        let mirrored;
+        let b = if cfg.mirror {
+            mirrored = mirror_batch(b, cfg.seed, it);
+            &mirrored
+        } else {
+            b
+        };
         let augmented;
         let b = if cfg.shift_pad > 0 {
             augmented = shift_batch(b, cfg.seed, it, cfg.shift_pad);

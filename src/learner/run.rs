@@ -4,7 +4,7 @@
 //! AUGSRC and CV at the end, a success-rate curve PNG, and a JSON summary.
 
 use super::qtopt::{QtOpt, StepStats, TrainFile, augsrc, cv, with_prefetch};
-use crate::config::{ObjectSet, SimConfig};
+use crate::config::{ActionFrame, ObjectSet, SimConfig};
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -649,6 +649,12 @@ pub fn train(
     file.validate()?;
     let data = DatasetReader::open(&opts.dataset)?;
     let sim = data.sim.clone();
+    Error::check(
+        "train.mirror",
+        !file.train.mirror || sim.action_frame == ActionFrame::Gripper,
+        file.train.mirror,
+        "false for world-frame data (the mirror is a symmetry of the gripper frame only)",
+    )?;
     let dev = burn_device(&ctx)?;
     let out = &opts.out;
     let (rd, resuming, _lock) = open_run(out, opts.resume, opts.force)?;
