@@ -190,6 +190,10 @@ pub enum Cmd {
         /// Act with this many PSO (CEM) iterations instead of the checkpoint's.
         #[arg(long)]
         search_iterations: Option<usize>,
+        /// Score actions by the mean over the four mirrors of (s, a) (`act.mirror_average`;
+        /// gripper frame only).
+        #[arg(long)]
+        mirror_average: bool,
     },
     /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
     /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
@@ -969,17 +973,19 @@ pub fn run(cli: Cli) -> Result<()> {
             episodes,
             search_population,
             search_iterations,
+            mirror_average,
         } => {
             check_range_u("episodes", episodes, 1, 1_000_000)?;
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
-            // the checkpoint's [act] budget, where these flags override it
-            let search = (search_population.is_some() || search_iterations.is_some()).then_some(
-                crate::learner::qtopt::ActConfig {
-                    population: search_population,
-                    iterations: search_iterations,
-                },
-            );
+            // the checkpoint's [act] config, where these flags override it
+            let search =
+                (search_population.is_some() || search_iterations.is_some() || mirror_average)
+                    .then_some(crate::learner::qtopt::ActConfig {
+                        population: search_population,
+                        iterations: search_iterations,
+                        mirror_average,
+                    });
             let p = eval_checkpoint(
                 &checkpoint,
                 &sc,

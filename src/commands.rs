@@ -365,19 +365,21 @@ pub fn do_collect_with(
         Some(p) => {
             let dev = burn_device(&ctx)?;
             let (q, dir) = load_checkpoint(p, &spec.sim, &dev)?;
-            Some((q.policy_net(), q.act_maxi.clone(), dir, dev))
+            let mirror = q.file.act.mirror_average;
+            Some((q.policy_net(), q.act_maxi.clone(), dir, dev, mirror))
         }
         None => None,
     };
     let behaviour = Behaviour { policy };
     let source: &dyn ActionSource = match &loaded {
-        Some((net, maxi, dir, dev)) => &Greedy {
+        Some((net, maxi, dir, dev, mirror)) => &Greedy {
             net,
             maxi,
             dev,
             seed: spec.seed,
             id_base: None,
             checkpoint: Some(dir),
+            mirror_average: *mirror,
         },
         None => &behaviour,
     };

@@ -735,6 +735,7 @@ fn the_act_table_sets_the_greedy_search_budget_only_and_travels_with_the_checkpo
         .set_act(grasplab::learner::qtopt::ActConfig {
             population: Some(40),
             iterations: Some(65),
+            ..Default::default()
         })
         .unwrap_err()
         .to_string();
@@ -1284,4 +1285,90 @@ fn mirror_augmentation_matches_its_reference_is_keyed_by_iteration_and_needs_the
         "{e}"
     );
     assert!(!out.exists(), "no run directory on bad input");
+}
+
+#[test]
+fn mirror_average_scores_are_mirror_invariant_and_average_the_four_views() {
+    use grasplab::learner::eval::{mirror_encode, mirror_mean_logits};
+    use grasplab::learner::qtopt::{check_mirror_frame, mirror_action, mirror_pixel};
+    let d = dev();
+    d.seed(5);
+    let (n, p, r) = (5usize, 7usize, 12usize);
+    let net = QNetConfig {
+        conv_widths: [8, 8, 8],
+        hidden: [16, 16],
+        ..Default::default()
+    }
+    .init(r, &d);
+    let obs = Tensor::<4>::random([n, 4, r, r], Distribution::Default, &d);
+    let t = Tensor::<1>::from_data(TensorData::new(vec![0.0f32, 0.2, 0.4, 0.6, 0.8], [n]), &d);
+    let x = Tensor::<3>::random([n, p, 4], Distribution::Uniform(-1.0, 1.0), &d);
+    let ov = obs.clone().into_data().try_to_vec::<f32>().unwrap();
+    let xv = x.clone().into_data().try_to_vec::<f32>().unwrap();
+    let mirrored = |code: u8| {
+        let mut o = vec![0.0f32; ov.len()];
+        for k in 0..n * 4 {
+            for i in 0..r {
+                for j in 0..r {
+                    let (a, b) = mirror_pixel(i, j, r, r, code);
+                    o[k * r * r + i * r + j] = ov[k * r * r + a * r + b];
+                }
+            }
+        }
+        let xs: Vec<f32> = xv
+            .chunks(4)
+            .flat_map(|a| mirror_action([a[0], a[1], a[2], a[3]], code))
+            .collect();
+        (
+            Tensor::<4>::from_data(TensorData::new(o, [n, 4, r, r]), &d),
+            Tensor::<3>::from_data(TensorData::new(xs, [n, p, 4]), &d),
+        )
+    };
+    let score = |o: Tensor<4>, x: Tensor<3>| {
+        let enc = mirror_encode(&net, o, t.clone());
+        mirror_mean_logits(&net, &enc, x)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
+    let base = score(obs.clone(), x.clone());
+    // known answer: the mean of the four plain scores of the host-mirrored pairs
+    let plain = |o: Tensor<4>, x: Tensor<3>| {
+        let enc = net.encode(o, t.clone());
+        net.head(enc, x).into_data().try_to_vec::<f32>().unwrap()
+    };
+    let views: Vec<Vec<f32>> = (0..4u8)
+        .map(|c| {
+            let (o, x) = mirrored(c);
+            plain(o, x)
+        })
+        .collect();
+    for i in 0..n * p {
+        let mean = views.iter().map(|v| v[i]).sum::<f32>() / 4.0;
+        assert!((base[i] - mean).abs() < 1e-5, "{i}: {} vs {mean}", base[i]);
+    }
+    assert!(
+        (0..n * p).any(|i| (views[0][i] - views[1][i]).abs() > 1e-3),
+        "an untrained net is not itself mirror-invariant"
+    );
+    // invariance: a mirrored state with the mirrored candidates scores the same
+    for code in 1..4u8 {
+        let (o, x) = mirrored(code);
+        let m = score(o, x);
+        for i in 0..n * p {
+            assert!((m[i] - base[i]).abs() < 1e-5, "code {code}, {i}");
+        }
+    }
+    // the gripper frame only, by name
+    let mut f = TrainFile::default();
+    assert!(check_mirror_frame(&f, ActionFrame::World).is_ok());
+    f.act.mirror_average = true;
+    assert!(check_mirror_frame(&f, ActionFrame::Gripper).is_ok());
+    let e = check_mirror_frame(&f, ActionFrame::World)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("act.mirror_average") && e.contains("world-frame"),
+        "{e}"
+    );
 }

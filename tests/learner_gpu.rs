@@ -163,6 +163,7 @@ fn device_resident_evaluation_matches_cpu_evaluation() {
             seed: 9,
             id_base: None,
             checkpoint: None,
+            mirror_average: false,
         };
         let stats = rollout(&mut sim, &policy, None).unwrap();
         (stats, sim.states().unwrap())

@@ -71,6 +71,10 @@ pub struct DiagnoseOpts {
     pub actor: Actor,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Score by the mean over the four mirrors of (s, a) (`act.mirror_average`), whatever
+    /// the checkpoint's `[act]` says.
+    #[arg(long)]
+    pub mirror_average: bool,
 }
 
 /// One timestep row of the calibration table.
@@ -445,12 +449,23 @@ fn episodes(
     for t in 0..t_max {
         let obs = Tensor::<4>::from_data(TensorData::new(sim.obs.clone(), [nn, 4, res, res]), dev);
         let tt = Tensor::<1>::full([nn], t as f32 / t_max as f32, dev);
-        let enc = net.encode(obs, tt); // [N, H1]
+        // the checkpoint's scoring: plain, or the mean over the four mirrors (act.mirror_average)
+        let mirror = q.file.act.mirror_average;
+        let enc = if mirror {
+            super::eval::mirror_encode(&net, obs, tt) // [4 N, H1]
+        } else {
+            net.encode(obs, tt) // [N, H1]
+        };
+        let score = |x: Tensor<3>| {
+            if mirror {
+                super::eval::mirror_mean_logits(&net, &enc, x)
+            } else {
+                net.head(enc.clone(), x)
+            }
+        }; // [N, K, 4] -> [N, K]
         let greedy = q
             .act_maxi
-            .search(seed ^ ((t as u64) << 40), &ids, dev, |x| {
-                net.head(enc.clone(), x)
-            })
+            .search(seed ^ ((t as u64) << 40), &ids, dev, score)
             .action; // [N, 4]
         let g: Vec<f32> = greedy
             .clone()
@@ -481,7 +496,7 @@ fn episodes(
             ],
             1,
         ); // [N, 3, 4]
-        let qv: Vec<f32> = sigmoid(net.head(enc, three))
+        let qv: Vec<f32> = sigmoid(score(three))
             .into_data()
             .try_into_vec::<f32>()
             .map_err(|e| Error::Other(format!("{e:?}")))?; // [N, 3]
@@ -660,7 +675,13 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     let data = DatasetReader::open(&opts.dataset)?;
     let mut sim = data.sim.clone();
     let dev = burn_device(ctx)?;
-    let (q, dir) = super::run::load_checkpoint(&opts.checkpoint, &sim, &dev)?;
+    let (mut q, dir) = super::run::load_checkpoint(&opts.checkpoint, &sim, &dev)?;
+    if opts.mirror_average {
+        let mut a = q.file.act;
+        a.mirror_average = true;
+        q.set_act(a)?;
+        super::qtopt::check_mirror_frame(&q.file, sim.action_frame)?;
+    }
     let net = q.policy_net();
     let mut cal = calibration(
         &net,

@@ -28,6 +28,49 @@ pub fn act(
         .action
 }
 
+/// [`act`] with every candidate scored by [`mirror_mean_logits`] (`act.mirror_average`).
+pub fn act_mirror_average(
+    net: &QNet,
+    maxi: &Maximizer,
+    seed: u64,
+    ids: &[u32],
+    obs: Tensor<4>,
+    t: Tensor<1>,
+    dev: &Device,
+) -> Tensor<2> {
+    let enc = mirror_encode(net, obs, t); // [4 N, H1]
+    maxi.search(seed, ids, dev, |x| mirror_mean_logits(net, &enc, x))
+        .action
+}
+
+/// The encodings of the four mirrors of each state (codes 0..4 of
+/// [`super::qtopt::mirror_pixel`], code-major): obs [N, 4, H, W], t [N] -> [4 N, H1].
+pub fn mirror_encode(net: &QNet, obs: Tensor<4>, t: Tensor<1>) -> Tensor<2> {
+    let views = vec![
+        obs.clone(),
+        obs.clone().flip([3]), // code 1: columns
+        obs.clone().flip([2]), // code 2: rows
+        obs.flip([2, 3]),      // code 3: both
+    ];
+    net.encode(Tensor::cat(views, 0), Tensor::cat(vec![t; 4], 0)) // [4 N, H1]
+}
+
+/// The mean logit over the four mirrors of (s, a): `enc` [4 N, H1] from [`mirror_encode`],
+/// candidates `x` [N, P, 4] -> [N, P]. One head pass over all 4 N P pairs.
+pub fn mirror_mean_logits(net: &QNet, enc: &Tensor<2>, x: Tensor<3>) -> Tensor<2> {
+    let [n, p, _] = x.dims();
+    let dev = x.device();
+    let signs: Vec<f32> = (0..4u8)
+        .flat_map(|c| super::qtopt::mirror_action([1.0; 4], c))
+        .collect();
+    let signs = Tensor::<4>::from_data(TensorData::new(signs, [4, 1, 1, 4]), &dev);
+    let x4 = x.unsqueeze_dim::<4>(0).expand([4, n, p, 4]) * signs.expand([4, n, p, 4]); // [4, N, P, 4]
+    net.head(enc.clone(), x4.reshape([4 * n, p, 4])) // [4 N, P]
+        .reshape([4, n, p])
+        .mean_dim(0)
+        .reshape([n, p])
+}
+
 /// A Q-network's greedy policy (`net` in eval mode, on `dev`, which on the GPU path must
 /// be the burn device of the simulator's own context).
 ///
@@ -45,6 +88,8 @@ pub struct Greedy<'a> {
     pub id_base: Option<u32>,
     /// The checkpoint it was loaded from, if any (recorded by collection).
     pub checkpoint: Option<&'a std::path::Path>,
+    /// Score by the mean over the four mirrors ([`act_mirror_average`]; `act.mirror_average`).
+    pub mirror_average: bool,
 }
 
 impl ActionSource for Greedy<'_> {
@@ -63,6 +108,11 @@ impl ActionSource for Greedy<'_> {
         let ids: Vec<u32> = (0..n as u32).map(|i| base.wrapping_add(i)).collect();
         let obs = sim_obs(sim, self.dev)?;
         let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, self.dev);
+        let act = if self.mirror_average {
+            act_mirror_average
+        } else {
+            act
+        };
         let a = act(
             self.net,
             self.maxi,

@@ -315,6 +315,12 @@ pub struct ActConfig {
     pub population: Option<usize>,
     /// PSO (CEM) iterations when acting; unset: the `[pso]` / `[cem]` value.
     pub iterations: Option<usize>,
+    /// Score each candidate action by the mean logit over the four mirrors of (s, a)
+    /// (`train.mirror`'s symmetry): the greedy policy is then exactly mirror-equivariant,
+    /// and each score averages four views. The four mirrored states of every env go through
+    /// one batched forward pass ([`super::eval::mirror_mean_logits`]). Gripper frame only.
+    /// Default false.
+    pub mirror_average: bool,
 }
 
 /// A training config file: `[train]`, `[qnet]`, `[cem]`, `[pso]`, `[act]` (the simulator
@@ -832,6 +838,25 @@ pub fn shift_batch(b: &BatchTensors, seed: u64, it: u64, pad: usize) -> BatchTen
         next_obs: s(&b.next_obs, 12), // [B, 4, H, W]
         ..b.clone()
     }
+}
+
+/// Refuse the mirror (`train.mirror`, `act.mirror_average`) outside the gripper frame, where
+/// it is not a symmetry of the simulator.
+pub fn check_mirror_frame(f: &TrainFile, frame: ActionFrame) -> Result<()> {
+    let why = "false for world-frame data (the mirror is a symmetry of the gripper frame only)";
+    let world = frame != ActionFrame::Gripper;
+    Error::check(
+        "train.mirror",
+        !(f.train.mirror && world),
+        f.train.mirror,
+        why,
+    )?;
+    Error::check(
+        "act.mirror_average",
+        !(f.act.mirror_average && world),
+        f.act.mirror_average,
+        why,
+    )
 }
 
 /// The mirror of each sample of a batch ([`TrainConfig::mirror`]): bit 0 mirrors the

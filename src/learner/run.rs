@@ -4,7 +4,7 @@
 //! AUGSRC and CV at the end, a success-rate curve PNG, and a JSON summary.
 
 use super::qtopt::{QtOpt, StepStats, TrainFile, augsrc, cv, with_prefetch};
-use crate::config::{ActionFrame, ObjectSet, SimConfig};
+use crate::config::{ObjectSet, SimConfig};
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -224,6 +224,7 @@ pub fn eval_point(
     seed: u64,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
+    super::qtopt::check_mirror_frame(&q.file, sim.action_frame)?;
     let net = q.policy_net();
     let policy = super::eval::Greedy {
         net: &net,
@@ -232,6 +233,7 @@ pub fn eval_point(
         seed: seed ^ 0xe7a1,
         id_base: Some(0),
         checkpoint: None,
+        mirror_average: q.file.act.mirror_average,
     };
     eval_source(&policy, sim, objects, episodes, seed, q.iteration, ctx)
 }
@@ -649,12 +651,7 @@ pub fn train(
     file.validate()?;
     let data = DatasetReader::open(&opts.dataset)?;
     let sim = data.sim.clone();
-    Error::check(
-        "train.mirror",
-        !file.train.mirror || sim.action_frame == ActionFrame::Gripper,
-        file.train.mirror,
-        "false for world-frame data (the mirror is a symmetry of the gripper frame only)",
-    )?;
+    super::qtopt::check_mirror_frame(&file, sim.action_frame)?;
     let dev = burn_device(&ctx)?;
     let out = &opts.out;
     let (rd, resuming, _lock) = open_run(out, opts.resume, opts.force)?;
@@ -833,6 +830,7 @@ pub fn load_checkpoint(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(Qt
     let dir = checkpoint_dir(ckpt);
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, dev)?;
     q.check_frame(sim.action_frame, &dir)?;
+    super::qtopt::check_mirror_frame(&q.file, sim.action_frame)?;
     Ok((q, dir))
 }
 
@@ -853,6 +851,7 @@ pub fn eval_checkpoint(
         q.set_act(super::qtopt::ActConfig {
             population: a.population.or(old.population),
             iterations: a.iterations.or(old.iterations),
+            mirror_average: a.mirror_average || old.mirror_average,
         })?;
     }
     eval_point(&q, sim, objects, episodes, seed, &ctx)
