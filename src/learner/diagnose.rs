@@ -452,13 +452,13 @@ fn episodes(
         // the checkpoint's scoring: plain, or the mean over the four mirrors (act.mirror_average)
         let mirror = q.file.act.mirror_average;
         let enc = if mirror {
-            super::eval::mirror_encode(&net, obs, tt) // [4 N, H1]
+            super::eval::mirror_encode(net, obs, tt) // [4 N, H1]
         } else {
             net.encode(obs, tt) // [N, H1]
         };
         let score = |x: Tensor<3>| {
             if mirror {
-                super::eval::mirror_mean_logits(&net, &enc, x)
+                super::eval::mirror_mean_logits(net, &enc, x)
             } else {
                 net.head(enc.clone(), x)
             }
