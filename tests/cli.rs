@@ -544,6 +544,9 @@ fn train_eval_bench_and_pso_grid_smoke() {
         "--json",
     ]));
     assert_eq!(wide["episodes"], 5);
+    // scoring by the mean over the four mirrors of (s, a): the same scenes, another policy
+    let m = ok_json(&eval(&["--mirror-average", "--json"]));
+    assert_eq!(m["episodes"], 5);
     fails_with(
         &eval(&["--search-population", "1"]),
         &["act.population", "2..=4096"],
@@ -617,6 +620,26 @@ fn train_eval_bench_and_pso_grid_smoke() {
     assert_eq!(steps.len() as u64, ep["close"]["length"].as_u64().unwrap());
     assert_eq!(ep["objects"].as_array().unwrap().len(), 1);
     assert!(out.join("calibration.png").exists());
+    let xm = ok_json(&[
+        "diagnose",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--dataset",
+        d,
+        "--out",
+        dir.path().join("diag_m").to_str().unwrap(),
+        "--trajectories",
+        "10",
+        "--episodes",
+        "7",
+        "--mirror-average",
+        "--json",
+    ]);
+    assert_eq!(xm["behaviour"]["episodes"], 7);
+    let qm = xm["action_values"]["q_expert"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&qm));
     fails_with(
         &[
             "diagnose",
