@@ -1372,3 +1372,46 @@ fn mirror_average_scores_are_mirror_invariant_and_average_the_four_views() {
         "{e}"
     );
 }
+
+#[test]
+fn kept_checkpoints_hold_every_saved_iteration_and_load() {
+    use grasplab::learner::run::{RunDir, TrainOpts, load_checkpoint, train};
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = tmp.path().join("d");
+    let data = tiny_dataset(&data_dir, 20);
+    let mut f = small_file(MaximizerKind::Pso, 0.1, 8);
+    f.train.iterations = 5;
+    f.train.checkpoint_every = 2;
+    f.train.eval_every = 0;
+    f.train.keep_checkpoints = true;
+    f.pso.particles = 4;
+    f.pso.iterations = 2;
+    f.train.cql_candidates = 2;
+    let out = tmp.path().join("run");
+    let opts = TrainOpts {
+        dataset: data_dir.clone(),
+        out: out.clone(),
+        resume: false,
+        force: false,
+        progress: false,
+    };
+    train(f, &opts, None).unwrap();
+    let rd = RunDir::new(&out);
+    let mut kept: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    kept.sort();
+    // every 2 iterations and the last one, beside latest; no temporary left
+    assert_eq!(kept, ["it0000002", "it0000004", "it0000005", "latest"]);
+    for it in [2u64, 4, 5] {
+        let st = QtOpt::read_state(&rd.kept_checkpoint(it)).unwrap();
+        assert_eq!(st.iteration, it);
+    }
+    let read = |p: std::path::PathBuf| std::fs::read(p.join("online.bpk")).unwrap();
+    assert_eq!(read(rd.kept_checkpoint(5)), read(rd.checkpoint()));
+    assert_ne!(read(rd.kept_checkpoint(2)), read(rd.checkpoint()));
+    // a kept checkpoint loads to act like any other
+    let (q, _) = load_checkpoint(&rd.kept_checkpoint(2), &data.sim, &dev()).unwrap();
+    assert_eq!(q.iteration, 2);
+}

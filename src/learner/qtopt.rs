@@ -219,6 +219,10 @@ pub struct TrainConfig {
     pub eval_test_objects: bool,
     /// Save a checkpoint every this many iterations (0: only at the end). Default 1000.
     pub checkpoint_every: u64,
+    /// Also keep every checkpoint as `checkpoints/it<iteration, 7 digits>` beside `latest`
+    /// (about 1 MB each at 32 x 32), so that a run's curve can be evaluated again later with
+    /// another acting search (`eval --checkpoint RUN/checkpoints/it0012000`). Default false.
+    pub keep_checkpoints: bool,
     /// Root seed. Default 0.
     pub seed: u64,
     /// Random-shift augmentation of s and s' in every SGD step (DrQ's: replicate the edge
@@ -296,6 +300,7 @@ impl Default for TrainConfig {
             eval_episodes: 100,
             eval_test_objects: true,
             checkpoint_every: 1000,
+            keep_checkpoints: false,
             seed: 0,
         }
     }

@@ -89,6 +89,25 @@ impl RunDir {
     pub fn checkpoint(&self) -> PathBuf {
         self.0.join("checkpoints").join("latest")
     }
+    /// Where `train.keep_checkpoints` keeps the checkpoint of iteration `it`.
+    pub fn kept_checkpoint(&self, it: u64) -> PathBuf {
+        self.0.join("checkpoints").join(format!("it{it:07}"))
+    }
+    /// Copy `latest` to [`RunDir::kept_checkpoint`] (through a temporary directory, so a
+    /// kept checkpoint is complete or absent).
+    pub fn keep_checkpoint(&self, it: u64) -> Result<()> {
+        let (src, dst) = (self.checkpoint(), self.kept_checkpoint(it));
+        let tmp = dst.with_extension("tmp");
+        let _ = std::fs::remove_dir_all(&tmp);
+        crate::io::ensure_dir(&tmp)?;
+        for e in std::fs::read_dir(&src).map_err(|e| Error::io(&src, e))? {
+            let e = e.map_err(|e| Error::io(&src, e))?;
+            let to = tmp.join(e.file_name());
+            std::fs::copy(e.path(), &to).map_err(|err| Error::io(&to, err))?;
+        }
+        let _ = std::fs::remove_dir_all(&dst);
+        std::fs::rename(&tmp, &dst).map_err(|e| Error::io(&dst, e))
+    }
     /// Where the next checkpoint is written before it is swapped in.
     pub fn checkpoint_tmp(&self) -> PathBuf {
         self.0.join("checkpoints").join("latest.tmp")
@@ -752,6 +771,9 @@ pub fn train(
                 csv.flush().map_err(|e| Error::io(&csv_path, e))?;
                 evl.flush().map_err(|e| Error::io(&eval_path, e))?;
                 rd.save_checkpoint(&q)?;
+                if cfg.keep_checkpoints {
+                    rd.keep_checkpoint(q.iteration)?;
+                }
             }
             pb.set_position(q.iteration);
             pb.set_message(format!(
