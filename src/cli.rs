@@ -194,6 +194,9 @@ pub enum Cmd {
         /// gripper frame only).
         #[arg(long)]
         mirror_average: bool,
+        /// PSO: start this fraction of the acting particles at dz = -1 (`act.dz_down_fraction`).
+        #[arg(long)]
+        search_dz_down: Option<f32>,
     },
     /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
     /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
@@ -974,18 +977,22 @@ pub fn run(cli: Cli) -> Result<()> {
             search_population,
             search_iterations,
             mirror_average,
+            search_dz_down,
         } => {
             check_range_u("episodes", episodes, 1, 1_000_000)?;
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
             // the checkpoint's [act] config, where these flags override it
-            let search =
-                (search_population.is_some() || search_iterations.is_some() || mirror_average)
-                    .then_some(crate::learner::qtopt::ActConfig {
-                        population: search_population,
-                        iterations: search_iterations,
-                        mirror_average,
-                    });
+            let search = (search_population.is_some()
+                || search_iterations.is_some()
+                || mirror_average
+                || search_dz_down.is_some())
+            .then_some(crate::learner::qtopt::ActConfig {
+                population: search_population,
+                iterations: search_iterations,
+                mirror_average,
+                dz_down_fraction: search_dz_down,
+            });
             let p = eval_checkpoint(
                 &checkpoint,
                 &sc,

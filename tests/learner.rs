@@ -744,6 +744,26 @@ fn the_act_table_sets_the_greedy_search_budget_only_and_travels_with_the_checkpo
         back.act_maxi.pso.iterations, 3,
         "a refused override changes nothing"
     );
+    // the acting dz prior: PSO only, in [0, 1], the training searches keep theirs
+    let a = |f: f32| grasplab::learner::qtopt::ActConfig {
+        dz_down_fraction: Some(f),
+        ..back.file.act
+    };
+    back.set_act(a(0.25)).unwrap();
+    assert_eq!(back.act_maxi.pso.dz_down_fraction, 0.25);
+    assert_eq!(back.maxi.pso.dz_down_fraction, 0.0);
+    let e = back.set_act(a(1.5)).unwrap_err().to_string();
+    assert!(
+        e.contains("act.dz_down_fraction") && e.contains("[0, 1]"),
+        "{e}"
+    );
+    let mut c = small_file(MaximizerKind::Cem, 0.0, 16);
+    c.act.dz_down_fraction = Some(0.5);
+    let e = QtOpt::new(c, 16, 15, &d).err().unwrap().to_string();
+    assert!(
+        e.contains("act.dz_down_fraction") && e.contains("CEM"),
+        "{e}"
+    );
 }
 
 #[test]

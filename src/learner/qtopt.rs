@@ -313,7 +313,7 @@ impl Default for TrainConfig {
 /// `train.cql_search_budget = "act"`. Acting costs one search per env
 /// step, training one per minibatch state per SGD step, so a larger acting search is cheap
 /// (docs/results.md, sixth session: it finds actions the training budget misses).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActConfig {
     /// PSO particles (CEM: population) when acting; unset: the `[pso]` / `[cem]` value.
@@ -326,6 +326,10 @@ pub struct ActConfig {
     /// one batched forward pass ([`super::eval::mirror_mean_logits`]). Gripper frame only.
     /// Default false.
     pub mirror_average: bool,
+    /// PSO only: the fraction of the acting search's particles that start at dz = -1 (full
+    /// descent), [0, 1]; unset: `pso.dz_down_fraction`. The acting-only counterpart of the
+    /// dz prior, against grasps that close just below the trigger height.
+    pub dz_down_fraction: Option<f32>,
 }
 
 /// A training config file: `[train]`, `[qnet]`, `[cem]`, `[pso]`, `[act]` (the simulator
@@ -522,6 +526,21 @@ impl TrainFile {
             } else {
                 m.pso.iterations = i;
             }
+        }
+        if let Some(f) = self.act.dz_down_fraction {
+            Error::check(
+                "act.dz_down_fraction",
+                !cem,
+                f,
+                "unset with CEM (its dz prior is cem.dz_down_mean)",
+            )?;
+            Error::check(
+                "act.dz_down_fraction",
+                (0.0..=1.0).contains(&f),
+                f,
+                "[0, 1]",
+            )?;
+            m.pso.dz_down_fraction = f;
         }
         Ok(m)
     }

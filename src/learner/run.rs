@@ -874,6 +874,7 @@ pub fn eval_checkpoint(
             population: a.population.or(old.population),
             iterations: a.iterations.or(old.iterations),
             mirror_average: a.mirror_average || old.mirror_average,
+            dz_down_fraction: a.dz_down_fraction.or(old.dz_down_fraction),
         })?;
     }
     eval_point(&q, sim, objects, episodes, seed, &ctx)
