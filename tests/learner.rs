@@ -745,9 +745,10 @@ fn the_act_table_sets_the_greedy_search_budget_only_and_travels_with_the_checkpo
         "a refused override changes nothing"
     );
     // the acting dz prior: PSO only, in [0, 1], the training searches keep theirs
+    let base = back.file.act;
     let a = |f: f32| grasplab::learner::qtopt::ActConfig {
         dz_down_fraction: Some(f),
-        ..back.file.act
+        ..base
     };
     back.set_act(a(0.25)).unwrap();
     assert_eq!(back.act_maxi.pso.dz_down_fraction, 0.25);
