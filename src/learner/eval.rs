@@ -28,21 +28,6 @@ pub fn act(
         .action
 }
 
-/// [`act`] with every candidate scored by [`mirror_mean_logits`] (`act.mirror_average`).
-pub fn act_mirror_average(
-    net: &QNet,
-    maxi: &Maximizer,
-    seed: u64,
-    ids: &[u32],
-    obs: Tensor<4>,
-    t: Tensor<1>,
-    dev: &Device,
-) -> Tensor<2> {
-    let enc = mirror_encode(net, obs, t); // [4 N, H1]
-    maxi.search(seed, ids, dev, |x| mirror_mean_logits(net, &enc, x))
-        .action
-}
-
 /// The encodings of the four mirrors of each state (codes 0..4 of
 /// [`super::qtopt::mirror_pixel`], code-major): obs [N, 4, H, W], t [N] -> [4 N, H1].
 pub fn mirror_encode(net: &QNet, obs: Tensor<4>, t: Tensor<1>) -> Tensor<2> {
@@ -88,7 +73,7 @@ pub struct Greedy<'a> {
     pub id_base: Option<u32>,
     /// The checkpoint it was loaded from, if any (recorded by collection).
     pub checkpoint: Option<&'a std::path::Path>,
-    /// Score by the mean over the four mirrors ([`act_mirror_average`]; `act.mirror_average`).
+    /// Score by the mean over the four mirrors ([`mirror_mean_logits`]; `act.mirror_average`).
     pub mirror_average: bool,
 }
 
@@ -108,20 +93,18 @@ impl ActionSource for Greedy<'_> {
         let ids: Vec<u32> = (0..n as u32).map(|i| base.wrapping_add(i)).collect();
         let obs = sim_obs(sim, self.dev)?;
         let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, self.dev);
-        let act = if self.mirror_average {
-            act_mirror_average
+        let seed = self.seed ^ ((t as u64) << 40);
+        let a = if self.mirror_average {
+            // every candidate scored by the mean over the four mirrors (act.mirror_average)
+            let enc = mirror_encode(self.net, obs, tt); // [4 N, H1]
+            self.maxi
+                .search(seed, &ids, self.dev, |x| {
+                    mirror_mean_logits(self.net, &enc, x)
+                })
+                .action
         } else {
-            act
-        };
-        let a = act(
-            self.net,
-            self.maxi,
-            self.seed ^ ((t as u64) << 40),
-            &ids,
-            obs,
-            tt,
-            self.dev,
-        ); // [N, 4]
+            act(self.net, self.maxi, seed, &ids, obs, tt, self.dev)
+        }; // [N, 4]
         step_with(sim, a, self.dev, keep)
     }
 }
