@@ -582,22 +582,27 @@ fn train_eval_bench_and_pso_grid_smoke() {
     // diagnostics: calibration on the training data (flagged), three actions scored per state
     let out = dir.path().join("diag");
     let o = out.to_str().unwrap();
-    let x = ok_json(&[
-        "diagnose",
-        "--device",
-        "cpu",
-        "--checkpoint",
-        r,
-        "--dataset",
-        d,
-        "--out",
-        o,
-        "--trajectories",
-        "10",
-        "--episodes",
-        "7",
-        "--json",
-    ]);
+    let diagnose = |out: &str, more: &[&str]| {
+        let mut a = vec![
+            "diagnose",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--dataset",
+            d,
+            "--out",
+            out,
+            "--trajectories",
+            "10",
+            "--episodes",
+            "7",
+            "--json",
+        ];
+        a.extend_from_slice(more);
+        ok_json(&a)
+    };
+    let x = diagnose(o, &[]);
     assert_eq!(x["calibration"]["trajectories"], 10);
     assert_eq!(x["calibration"]["held_out"], false, "the run's own dataset");
     let rows = x["calibration"]["by_timestep"].as_array().unwrap();
@@ -620,23 +625,10 @@ fn train_eval_bench_and_pso_grid_smoke() {
     assert_eq!(steps.len() as u64, ep["close"]["length"].as_u64().unwrap());
     assert_eq!(ep["objects"].as_array().unwrap().len(), 1);
     assert!(out.join("calibration.png").exists());
-    let xm = ok_json(&[
-        "diagnose",
-        "--device",
-        "cpu",
-        "--checkpoint",
-        r,
-        "--dataset",
-        d,
-        "--out",
+    let xm = diagnose(
         dir.path().join("diag_m").to_str().unwrap(),
-        "--trajectories",
-        "10",
-        "--episodes",
-        "7",
-        "--mirror-average",
-        "--json",
-    ]);
+        &["--mirror-average"],
+    );
     assert_eq!(xm["behaviour"]["episodes"], 7);
     let qm = xm["action_values"]["q_expert"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&qm));
