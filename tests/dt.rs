@@ -179,7 +179,15 @@ fn dt_train_resumes_exactly_and_rejects_bad_values() {
     // a resume with nothing left to train keeps the step time of the summary it replaces
     let again = train_dt(cfg, &opts("b", true), None).unwrap();
     assert!(resumed.ms_per_iteration > 0.0);
-    assert_eq!(again.ms_per_iteration, resumed.ms_per_iteration);
+    // read back from summary.json: serde_json's default float parsing may round the last
+    // bit (no `float_roundtrip` feature), so equal up to one part in 1e12
+    let rel = (again.ms_per_iteration - resumed.ms_per_iteration).abs() / resumed.ms_per_iteration;
+    assert!(
+        rel < 1e-12,
+        "{} vs {}",
+        again.ms_per_iteration,
+        resumed.ms_per_iteration
+    );
     let bad = DtConfig {
         d_model: 30,
         n_heads: 4,
