@@ -191,7 +191,7 @@ pub enum Cmd {
         #[arg(long)]
         search_iterations: Option<usize>,
         /// Score actions by the mean over the four mirrors of (s, a) (`act.mirror_average`;
-        /// gripper frame only).
+        /// gripper frame only). A checkpoint whose `[act]` has it on keeps it on.
         #[arg(long)]
         mirror_average: bool,
         /// PSO: start this fraction of the acting particles at dz = -1 (`act.dz_down_fraction`).
@@ -983,16 +983,13 @@ pub fn run(cli: Cli) -> Result<()> {
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
             // the checkpoint's [act] config, where these flags override it
-            let search = (search_population.is_some()
-                || search_iterations.is_some()
-                || mirror_average
-                || search_dz_down.is_some())
-            .then_some(crate::learner::qtopt::ActConfig {
+            let flags = crate::learner::qtopt::ActConfig {
                 population: search_population,
                 iterations: search_iterations,
                 mirror_average,
                 dz_down_fraction: search_dz_down,
-            });
+            };
+            let search = (flags != Default::default()).then_some(flags);
             let p = eval_checkpoint(
                 &checkpoint,
                 &sc,

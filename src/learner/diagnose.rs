@@ -449,23 +449,11 @@ fn episodes(
     for t in 0..t_max {
         let obs = Tensor::<4>::from_data(TensorData::new(sim.obs.clone(), [nn, 4, res, res]), dev);
         let tt = Tensor::<1>::full([nn], t as f32 / t_max as f32, dev);
-        // the checkpoint's scoring: plain, or the mean over the four mirrors (act.mirror_average)
-        let mirror = q.file.act.mirror_average;
-        let enc = if mirror {
-            super::eval::mirror_encode(net, obs, tt) // [4 N, H1]
-        } else {
-            net.encode(obs, tt) // [N, H1]
-        };
-        let score = |x: Tensor<3>| {
-            if mirror {
-                super::eval::mirror_mean_logits(net, &enc, x)
-            } else {
-                net.head(enc.clone(), x)
-            }
-        }; // [N, K, 4] -> [N, K]
+        // the policy's own scoring (plain, or act.mirror_average)
+        let s = super::eval::Scorer::new(net, obs, tt, q.file.act.mirror_average);
         let greedy = q
             .act_maxi
-            .search(seed ^ ((t as u64) << 40), &ids, dev, score)
+            .search(seed ^ ((t as u64) << 40), &ids, dev, |x| s.score(x))
             .action; // [N, 4]
         let g: Vec<f32> = greedy
             .clone()
@@ -496,7 +484,7 @@ fn episodes(
             ],
             1,
         ); // [N, 3, 4]
-        let qv: Vec<f32> = sigmoid(score(three))
+        let qv: Vec<f32> = sigmoid(s.score(three))
             .into_data()
             .try_into_vec::<f32>()
             .map_err(|e| Error::Other(format!("{e:?}")))?; // [N, 3]
@@ -680,7 +668,6 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
         let mut a = q.file.act;
         a.mirror_average = true;
         q.set_act(a)?;
-        super::qtopt::check_mirror_frame(&q.file, sim.action_frame)?;
     }
     let net = q.policy_net();
     let mut cal = calibration(

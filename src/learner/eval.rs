@@ -23,9 +23,43 @@ pub fn act(
     t: Tensor<1>,
     dev: &Device,
 ) -> Tensor<2> {
-    let enc = net.encode(obs, t); // [N, H1], once per state
-    maxi.search(seed, ids, dev, |x| net.head(enc.clone(), x))
-        .action
+    let s = Scorer::new(net, obs, t, false);
+    maxi.search(seed, ids, dev, |x| s.score(x)).action
+}
+
+/// The greedy policy's score of candidate actions at a batch of states: the Q-net's logit,
+/// or, with `mirror_average` (`act.mirror_average`), the mean logit over the four mirrors
+/// of (s, a). The states are encoded once, when it is made.
+pub struct Scorer<'a> {
+    net: &'a QNet,
+    /// [N, H1], or [4 N, H1] with the mirror average ([`mirror_encode`])
+    enc: Tensor<2>,
+    mirror_average: bool,
+}
+
+impl<'a> Scorer<'a> {
+    /// obs [N, 4, H, W], t [N] (normalised timestep).
+    pub fn new(net: &'a QNet, obs: Tensor<4>, t: Tensor<1>, mirror_average: bool) -> Self {
+        let enc = if mirror_average {
+            mirror_encode(net, obs, t)
+        } else {
+            net.encode(obs, t)
+        };
+        Scorer {
+            net,
+            enc,
+            mirror_average,
+        }
+    }
+
+    /// Candidates [N, K, 4] -> logits [N, K].
+    pub fn score(&self, x: Tensor<3>) -> Tensor<2> {
+        if self.mirror_average {
+            mirror_mean_logits(self.net, &self.enc, x)
+        } else {
+            self.net.head(self.enc.clone(), x)
+        }
+    }
 }
 
 /// The encodings of the four mirrors of each state (codes 0..4 of
@@ -73,7 +107,7 @@ pub struct Greedy<'a> {
     pub id_base: Option<u32>,
     /// The checkpoint it was loaded from, if any (recorded by collection).
     pub checkpoint: Option<&'a std::path::Path>,
-    /// Score by the mean over the four mirrors ([`mirror_mean_logits`]; `act.mirror_average`).
+    /// Score by the mean over the four mirrors ([`Scorer`]; `act.mirror_average`).
     pub mirror_average: bool,
 }
 
@@ -93,18 +127,13 @@ impl ActionSource for Greedy<'_> {
         let ids: Vec<u32> = (0..n as u32).map(|i| base.wrapping_add(i)).collect();
         let obs = sim_obs(sim, self.dev)?;
         let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, self.dev);
-        let seed = self.seed ^ ((t as u64) << 40);
-        let a = if self.mirror_average {
-            // every candidate scored by the mean over the four mirrors (act.mirror_average)
-            let enc = mirror_encode(self.net, obs, tt); // [4 N, H1]
-            self.maxi
-                .search(seed, &ids, self.dev, |x| {
-                    mirror_mean_logits(self.net, &enc, x)
-                })
-                .action
-        } else {
-            act(self.net, self.maxi, seed, &ids, obs, tt, self.dev)
-        }; // [N, 4]
+        let s = Scorer::new(self.net, obs, tt, self.mirror_average);
+        let a = self
+            .maxi
+            .search(self.seed ^ ((t as u64) << 40), &ids, self.dev, |x| {
+                s.score(x)
+            })
+            .action; // [N, 4]
         step_with(sim, a, self.dev, keep)
     }
 }

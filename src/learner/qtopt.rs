@@ -1008,6 +1008,7 @@ impl QtOpt {
     pub fn set_act(&mut self, act: ActConfig) -> Result<()> {
         let mut f = self.file.clone();
         f.act = act;
+        check_mirror_frame(&f, self.action_frame)?;
         self.act_maxi = f.acting_maximizer()?;
         self.file = f;
         Ok(())
@@ -1407,9 +1408,10 @@ impl QtOpt {
     }
 
     /// Refuse to act in a simulator whose action frame differs from the training data's.
+    /// Its mirror settings must suit the frame too ([`check_mirror_frame`]).
     pub fn check_frame(&self, frame: ActionFrame, ckpt: &Path) -> Result<()> {
         if self.action_frame == frame {
-            return Ok(());
+            return check_mirror_frame(&self.file, frame);
         }
         Err(Error::Mismatch {
             path: ckpt.to_path_buf(),

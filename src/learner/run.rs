@@ -243,7 +243,6 @@ pub fn eval_point(
     seed: u64,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
-    super::qtopt::check_mirror_frame(&q.file, sim.action_frame)?;
     let net = q.policy_net();
     let policy = super::eval::Greedy {
         net: &net,
@@ -852,7 +851,6 @@ pub fn load_checkpoint(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(Qt
     let dir = checkpoint_dir(ckpt);
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, dev)?;
     q.check_frame(sim.action_frame, &dir)?;
-    super::qtopt::check_mirror_frame(&q.file, sim.action_frame)?;
     Ok((q, dir))
 }
 
