@@ -33,6 +33,34 @@ fn fails_with(args: &[&str], needles: &[&str]) {
 }
 
 /// A tiny mixed-policy dataset at 16x16 (CPU path), `trajectories` long, into `out`.
+/// `diagnose` of checkpoint `r` on dataset `d` into `out`: 10 calibration trajectories and
+/// `episodes` evaluation episodes, then `more`.
+fn diagnose_args<'a>(
+    r: &'a str,
+    d: &'a str,
+    out: &'a str,
+    episodes: &'a str,
+    more: &[&'a str],
+) -> Vec<&'a str> {
+    let mut a = vec![
+        "diagnose",
+        "--device",
+        "cpu",
+        "--checkpoint",
+        r,
+        "--dataset",
+        d,
+        "--out",
+        out,
+        "--trajectories",
+        "10",
+        "--episodes",
+        episodes,
+    ];
+    a.extend_from_slice(more);
+    a
+}
+
 fn collect_tiny(out: &str, trajectories: u32) {
     let t = trajectories.to_string();
     ok_json(&[
@@ -582,27 +610,7 @@ fn train_eval_bench_and_pso_grid_smoke() {
     // diagnostics: calibration on the training data (flagged), three actions scored per state
     let out = dir.path().join("diag");
     let o = out.to_str().unwrap();
-    let diagnose = |out: &str, more: &[&str]| {
-        let mut a = vec![
-            "diagnose",
-            "--device",
-            "cpu",
-            "--checkpoint",
-            r,
-            "--dataset",
-            d,
-            "--out",
-            out,
-            "--trajectories",
-            "10",
-            "--episodes",
-            "7",
-            "--json",
-        ];
-        a.extend_from_slice(more);
-        ok_json(&a)
-    };
-    let x = diagnose(o, &[]);
+    let x = ok_json(&diagnose_args(r, d, o, "7", &["--json"]));
     assert_eq!(x["calibration"]["trajectories"], 10);
     assert_eq!(x["calibration"]["held_out"], false, "the run's own dataset");
     let rows = x["calibration"]["by_timestep"].as_array().unwrap();
@@ -625,27 +633,19 @@ fn train_eval_bench_and_pso_grid_smoke() {
     assert_eq!(steps.len() as u64, ep["close"]["length"].as_u64().unwrap());
     assert_eq!(ep["objects"].as_array().unwrap().len(), 1);
     assert!(out.join("calibration.png").exists());
-    let xm = diagnose(
-        dir.path().join("diag_m").to_str().unwrap(),
-        &["--mirror-average"],
-    );
+    let om = dir.path().join("diag_m");
+    let xm = ok_json(&diagnose_args(
+        r,
+        d,
+        om.to_str().unwrap(),
+        "7",
+        &["--mirror-average", "--json"],
+    ));
     assert_eq!(xm["behaviour"]["episodes"], 7);
     let qm = xm["action_values"]["q_expert"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&qm));
     fails_with(
-        &[
-            "diagnose",
-            "--device",
-            "cpu",
-            "--checkpoint",
-            r,
-            "--dataset",
-            d,
-            "--out",
-            o,
-            "--episodes",
-            "0",
-        ],
+        &diagnose_args(r, d, o, "0", &[]),
         &["episodes", "1..=65536"],
     );
     let a = ok_json(&[

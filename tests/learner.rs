@@ -395,10 +395,15 @@ fn checkpoint_records_the_action_frame_and_loaders_check_it() {
 }
 
 fn tiny_dataset(dir: &Path, trajectories: u64) -> DatasetReader {
+    tiny_dataset_in(dir, trajectories, ActionFrame::Gripper)
+}
+
+fn tiny_dataset_in(dir: &Path, trajectories: u64, action_frame: ActionFrame) -> DatasetReader {
     let spec = CollectSpec {
         sim: SimConfig {
             scene: Scene::Single,
             resolution: 16,
+            action_frame,
             ..Default::default()
         },
         policy: PolicyKind::Mixed,
@@ -417,6 +422,16 @@ fn tiny_dataset(dir: &Path, trajectories: u64) -> DatasetReader {
     };
     collect(&spec, &opts, None).unwrap();
     DatasetReader::open(dir).unwrap()
+}
+
+fn train_opts(dataset: &Path, out: &Path) -> grasplab::learner::run::TrainOpts {
+    grasplab::learner::run::TrainOpts {
+        dataset: dataset.to_path_buf(),
+        out: out.to_path_buf(),
+        resume: false,
+        force: false,
+        progress: false,
+    }
 }
 
 fn small_file(kind: MaximizerKind, alpha: f32, batch: usize) -> TrainFile {
@@ -757,6 +772,21 @@ fn the_act_table_sets_the_greedy_search_budget_only_and_travels_with_the_checkpo
     assert!(
         e.contains("act.dz_down_fraction") && e.contains("[0, 1]"),
         "{e}"
+    );
+    // the mirror average is refused for a network trained on world-frame data
+    assert_eq!(back.action_frame, ActionFrame::World);
+    let m = grasplab::learner::qtopt::ActConfig {
+        mirror_average: true,
+        ..base
+    };
+    let e = back.set_act(m).unwrap_err().to_string();
+    assert!(
+        e.contains("act.mirror_average") && e.contains("world-frame"),
+        "{e}"
+    );
+    assert!(
+        !back.file.act.mirror_average,
+        "a refused override changes nothing"
     );
     let mut c = small_file(MaximizerKind::Cem, 0.0, 16);
     c.act.dz_down_fraction = Some(0.5);
@@ -1263,40 +1293,13 @@ fn mirror_augmentation_matches_its_reference_is_keyed_by_iteration_and_needs_the
     assert_eq!(step(true), step(true));
     assert_ne!(step(true), step(false));
     // world-frame data is refused, by name, before any output is written
-    let spec = CollectSpec {
-        sim: SimConfig {
-            scene: Scene::Single,
-            resolution: 16,
-            action_frame: ActionFrame::World,
-            ..Default::default()
-        },
-        policy: PolicyKind::Random,
-        policy_cfg: PolicyConfig::default(),
-        trajectories: 10,
-        shard_trajectories: 100,
-        seed: 1,
-    };
     let world = tmp.path().join("world");
-    let opts = CollectOpts {
-        out: world.clone(),
-        envs: 8,
-        shard: (0, 1),
-        resume: false,
-        force: false,
-        progress: false,
-    };
-    collect(&spec, &opts, None).unwrap();
+    tiny_dataset_in(&world, 10, ActionFrame::World);
     let mut f = small_file(MaximizerKind::Pso, 0.1, 8);
     f.train.mirror = true;
     f.train.iterations = 1;
     let out = tmp.path().join("run");
-    let topts = grasplab::learner::run::TrainOpts {
-        dataset: world,
-        out: out.clone(),
-        resume: false,
-        force: false,
-        progress: false,
-    };
+    let topts = train_opts(&world, &out);
     let e = grasplab::learner::run::train(f, &topts, None)
         .err()
         .unwrap()
@@ -1396,7 +1399,7 @@ fn mirror_average_scores_are_mirror_invariant_and_average_the_four_views() {
 
 #[test]
 fn kept_checkpoints_hold_every_saved_iteration_and_load() {
-    use grasplab::learner::run::{RunDir, TrainOpts, load_checkpoint, train};
+    use grasplab::learner::run::{RunDir, load_checkpoint, train};
     let tmp = tempfile::tempdir().unwrap();
     let data_dir = tmp.path().join("d");
     let data = tiny_dataset(&data_dir, 20);
@@ -1409,14 +1412,7 @@ fn kept_checkpoints_hold_every_saved_iteration_and_load() {
     f.pso.iterations = 2;
     f.train.cql_candidates = 2;
     let out = tmp.path().join("run");
-    let opts = TrainOpts {
-        dataset: data_dir.clone(),
-        out: out.clone(),
-        resume: false,
-        force: false,
-        progress: false,
-    };
-    train(f, &opts, None).unwrap();
+    train(f, &train_opts(&data_dir, &out), None).unwrap();
     let rd = RunDir::new(&out);
     let mut kept: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
         .unwrap()
