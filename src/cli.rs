@@ -183,20 +183,8 @@ pub enum Cmd {
         sim: SimFlags,
         #[arg(long, default_value_t = 1000)]
         episodes: u32,
-        /// Act with this many PSO particles (CEM: population) instead of the checkpoint's
-        /// `[act]` / `[pso]` budget.
-        #[arg(long)]
-        search_population: Option<usize>,
-        /// Act with this many PSO (CEM) iterations instead of the checkpoint's.
-        #[arg(long)]
-        search_iterations: Option<usize>,
-        /// Score actions by the mean over the four mirrors of (s, a) (`act.mirror_average`;
-        /// gripper frame only). A checkpoint whose `[act]` has it on keeps it on.
-        #[arg(long)]
-        mirror_average: bool,
-        /// PSO: start this fraction of the acting particles at dz = -1 (`act.dz_down_fraction`).
-        #[arg(long)]
-        search_dz_down: Option<f32>,
+        #[command(flatten)]
+        search: SearchFlags,
     },
     /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
     /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
@@ -418,7 +406,55 @@ pub enum ExperimentCmd {
         latency: bool,
         #[arg(long, default_value_t = 256)]
         latency_envs: u32,
+        /// Report the curves of `experiment reeval --tag TAG` instead of the training
+        /// curves (report-TAG.md/.csv/.json, curves-TAG_<dataset>.png).
+        #[arg(long)]
+        reeval: Option<String>,
     },
+    /// Evaluate every finished QT-Opt cell's kept checkpoints (train.keep_checkpoints) again
+    /// with another acting search, on train and test objects and the cells' own scenes
+    /// (DIR/<cell>/reeval-TAG.jsonl); resumable. `report --reeval TAG` reports them.
+    Reeval {
+        dir: PathBuf,
+        /// Names this acting; a tag cannot be reused with other settings.
+        #[arg(long)]
+        tag: String,
+        /// Episodes per point and object set (default: the plan's eval_episodes).
+        #[arg(long)]
+        episodes: Option<u32>,
+        #[command(flatten)]
+        search: SearchFlags,
+    },
+}
+
+/// `eval`'s and `experiment reeval`'s overrides of a checkpoint's `[act]` table.
+#[derive(Args, Clone, Debug)]
+pub struct SearchFlags {
+    /// Act with this many PSO particles (CEM: population) instead of the checkpoint's
+    /// `[act]` / `[pso]` budget.
+    #[arg(long)]
+    pub search_population: Option<usize>,
+    /// Act with this many PSO (CEM) iterations instead of the checkpoint's.
+    #[arg(long)]
+    pub search_iterations: Option<usize>,
+    /// Score actions by the mean over the four mirrors of (s, a) (`act.mirror_average`;
+    /// gripper frame only). A checkpoint whose `[act]` has it on keeps it on.
+    #[arg(long)]
+    pub mirror_average: bool,
+    /// PSO: start this fraction of the acting particles at dz = -1 (`act.dz_down_fraction`).
+    #[arg(long)]
+    pub search_dz_down: Option<f32>,
+}
+
+impl SearchFlags {
+    pub fn act(&self) -> crate::learner::qtopt::ActConfig {
+        crate::learner::qtopt::ActConfig {
+            population: self.search_population,
+            iterations: self.search_iterations,
+            mirror_average: self.mirror_average,
+            dz_down_fraction: self.search_dz_down,
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -696,10 +732,30 @@ pub fn run(cli: Cli) -> Result<()> {
                     Err(Error::Other(format!("{} cell(s) failed", r.failed.len())))
                 }
             }
+            ExperimentCmd::Reeval {
+                dir,
+                tag,
+                episodes,
+                search,
+            } => {
+                let spec = crate::experiment::ReevalSpec {
+                    tag,
+                    episodes: match episodes {
+                        Some(e) => e,
+                        None => crate::experiment::resolved_plan(&dir)?.eval_episodes,
+                    },
+                    act: search.act(),
+                };
+                let ctx = context(g)?;
+                let r = crate::experiment::reeval(&dir, &spec, ctx, !g.json)?;
+                emit(g, &r);
+                Ok(())
+            }
             ExperimentCmd::Report {
                 dir,
                 latency,
                 latency_envs,
+                reeval,
             } => {
                 let lat = if latency {
                     let ctx = context(g)?;
@@ -709,7 +765,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 } else {
                     None
                 };
-                let r = crate::experiment::report(&dir, lat)?;
+                let r = crate::experiment::report(&dir, lat, reeval.as_deref())?;
                 emit(g, &r);
                 Ok(())
             }
@@ -974,21 +1030,13 @@ pub fn run(cli: Cli) -> Result<()> {
             checkpoint,
             sim,
             episodes,
-            search_population,
-            search_iterations,
-            mirror_average,
-            search_dz_down,
+            search,
         } => {
             check_range_u("episodes", episodes, 1, 1_000_000)?;
             let sc = run_sim(&checkpoint, &sim)?;
             let ctx = context(g)?;
             // the checkpoint's [act] config, where these flags override it
-            let flags = crate::learner::qtopt::ActConfig {
-                population: search_population,
-                iterations: search_iterations,
-                mirror_average,
-                dz_down_fraction: search_dz_down,
-            };
+            let flags = search.act();
             let search = (flags != Default::default()).then_some(flags);
             let p = eval_checkpoint(
                 &checkpoint,

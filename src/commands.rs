@@ -10,7 +10,7 @@ use crate::dataset::{DatasetReader, Stats, stats};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, obs_grid, write_atomic, write_png};
-use crate::learner::eval::{Greedy, act};
+use crate::learner::eval::{Greedy, Scorer, act};
 use crate::learner::maximizer::{Maximizer, MaximizerKind};
 use crate::learner::qtopt::TrainFile;
 use crate::learner::run::{
@@ -595,13 +595,30 @@ pub struct ActRow {
     pub batched_speedup_over_loop: f64,
 }
 
-/// `bench act`: per-action latency of CEM and PSO at equal budget.
+/// `bench act`'s row for the greedy policy as the config sets it up (`[act]`).
+#[derive(Clone, Debug, Serialize)]
+pub struct ActingRow {
+    pub maximizer: MaximizerKind,
+    /// Q evaluations per state of the `[act]` search (before the mirror average's 4 views).
+    pub budget: usize,
+    pub mirror_average: bool,
+    pub latency_ms_1_env: f64,
+    pub envs: u32,
+    pub amortised_ms_per_action: f64,
+    /// Its batched time over the training-budget search's of the same kind (the row above,
+    /// measured in the same process).
+    pub cost_over_training_search: f64,
+}
+
+/// `bench act`: per-action latency of CEM and PSO at equal budget (the training search),
+/// and of the greedy policy's own search (`[act]`, mirror average included).
 #[derive(Clone, Debug, Serialize)]
 pub struct ActBench {
     pub command: &'static str,
     pub resolution: usize,
     pub device: String,
     pub rows: Vec<ActRow>,
+    pub acting: ActingRow,
 }
 
 impl std::fmt::Display for ActBench {
@@ -620,6 +637,18 @@ impl std::fmt::Display for ActBench {
                 r.batched_speedup_over_loop
             )?;
         }
+        let a = &self.acting;
+        write!(
+            f,
+            "\nacting ([act]: {:?}, budget {}, mirror average {}): {:.2} ms/action for 1 env; {:.3} ms/action amortised over {} envs; {:.1}x the training search's cost",
+            a.maximizer,
+            a.budget,
+            a.mirror_average,
+            a.latency_ms_1_env,
+            a.amortised_ms_per_action,
+            a.envs,
+            a.cost_over_training_search
+        )?;
         Ok(())
     }
 }
@@ -637,24 +666,31 @@ pub fn do_bench_act(
     let dev = burn_device(ctx)?;
     let res = sim.resolution as usize;
     let net = file.qnet.init(res, &dev);
+    // seconds per batched search of n states, the policy's scorer (plain or mirror-averaged)
+    let time = |maxi: &Maximizer, mirror: bool, n: usize, reps: u32| -> Result<f64> {
+        let obs = Tensor::<4>::random([n, 4, res, res], Distribution::Default, &dev);
+        let t = Tensor::<1>::zeros([n], &dev);
+        let ids: Vec<u32> = (0..n as u32).collect();
+        let run = |seed: u64| {
+            let s = Scorer::new(&net, obs.clone(), t.clone(), mirror);
+            maxi.search(seed, &ids, &dev, |x| s.score(x))
+                .action
+                .into_data()
+        };
+        let _ = run(0); // warm-up (compile, autotune)
+        sync(&dev)?;
+        let t0 = std::time::Instant::now();
+        for r in 0..reps {
+            let _ = run(r as u64);
+        }
+        Ok(t0.elapsed().as_secs_f64() / reps as f64)
+    };
     let mut rows = Vec::new();
     for kind in [MaximizerKind::Cem, MaximizerKind::Pso] {
         let mut maxi = file.maximizer();
         maxi.kind = kind;
-        let time = |n: usize, reps: u32| -> Result<f64> {
-            let obs = Tensor::<4>::random([n, 4, res, res], Distribution::Default, &dev);
-            let t = Tensor::<1>::zeros([n], &dev);
-            let ids: Vec<u32> = (0..n as u32).collect();
-            let _ = act(&net, &maxi, 0, &ids, obs.clone(), t.clone(), &dev).into_data(); // warm-up (compile, autotune)
-            sync(&dev)?;
-            let t0 = std::time::Instant::now();
-            for r in 0..reps {
-                let _ = act(&net, &maxi, r as u64, &ids, obs.clone(), t.clone(), &dev).into_data();
-            }
-            Ok(t0.elapsed().as_secs_f64() / reps as f64)
-        };
-        let one = time(1, repeats)?;
-        let batched = time(envs as usize, repeats.div_ceil(4))?;
+        let one = time(&maxi, false, 1, repeats)?;
+        let batched = time(&maxi, false, envs as usize, repeats.div_ceil(4))?;
         // the per-env loop: N single-state searches, one host read at the end
         let obs1 = Tensor::<4>::random([1, 4, res, res], Distribution::Default, &dev);
         let t1 = Tensor::<1>::zeros([1], &dev);
@@ -685,11 +721,30 @@ pub fn do_bench_act(
             batched_speedup_over_loop: looped / batched,
         });
     }
+    // the greedy policy as configured: the [act] search, mirror-averaged where set
+    let am = file.acting_maximizer()?;
+    let mirror = file.act.mirror_average;
+    let one = time(&am, mirror, 1, repeats)?;
+    let batched = time(&am, mirror, envs as usize, repeats.div_ceil(4))?;
+    let base = rows
+        .iter()
+        .find(|r| r.maximizer == am.kind)
+        .map_or(f64::NAN, |r| r.batched_ms);
+    let acting = ActingRow {
+        maximizer: am.kind,
+        budget: am.budget(),
+        mirror_average: mirror,
+        latency_ms_1_env: 1e3 * one,
+        envs,
+        amortised_ms_per_action: 1e3 * batched / envs as f64,
+        cost_over_training_search: 1e3 * batched / base,
+    };
     Ok(ActBench {
         command: "bench act",
         resolution: res,
         device: device_name(ctx),
         rows,
+        acting,
     })
 }
 

@@ -1,4 +1,4 @@
-//! `grasplab experiment run | report`: a grid of (variant, dataset, seed) cells, each an
+//! `grasplab experiment run | report | reeval`: a grid of (variant, dataset, seed) cells, each an
 //! ordinary `train` run (or, with a variant's `algorithm`, a `drqv2 train --dataset` or
 //! `dt train` run) under `OUT/<variant>/<dataset>/seed<k>/`.
 //!
@@ -12,6 +12,10 @@
 //!   the final GSR with a 95% percentile bootstrap CI, seeds done and failed; per variant the
 //!   IQM over all datasets with a stratified bootstrap, rliable's method) and one curve PNG per
 //!   dataset (mean GSR over seeds with a +-1 std band).
+//! - **reeval** evaluates every finished QT-Opt cell's kept checkpoints
+//!   (`train.keep_checkpoints`) again with another acting search, on the cells' own scenes,
+//!   into `reeval-<tag>.jsonl` beside each cell's `eval_log.jsonl`; `report --reeval <tag>`
+//!   then reports those curves (`report-<tag>.*`).
 //!
 //! A plan (`configs/experiments/*.toml`), every key required unless a default is given:
 //! ```toml
@@ -670,6 +674,9 @@ pub struct ExperimentReport {
     pub latency: Option<serde_json::Value>,
     /// How the CIs were computed.
     pub method: String,
+    /// The re-evaluation whose curves these are (`report --reeval`); none: the training
+    /// curves.
+    pub reeval: Option<ReevalSpec>,
     pub figures: Vec<PathBuf>,
 }
 
@@ -687,6 +694,16 @@ impl ExperimentReport {
              final GSR as IQM with {}.\n\n",
             self.iterations, self.method
         );
+        if let Some(r) = &self.reeval {
+            s += &format!(
+                "Curves of `experiment reeval --tag {}`: the kept checkpoints evaluated again on \
+                 {} episodes per point on the cells' own scenes, acting with {} over each \
+                 checkpoint's `[act]`.\n\n",
+                r.tag,
+                r.episodes,
+                serde_json::to_string(&r.act).expect("json")
+            );
+        }
         s += "| variant | dataset | seeds (done/failed/planned) | AUGSRC | CV | final GSR IQM [95% CI] | test AUGSRC |\n|---|---|---|---|---|---|---|\n";
         for r in &self.rows {
             s += &format!(
@@ -738,6 +755,17 @@ impl ExperimentReport {
                     r["amortised_ms_per_action"].as_f64().unwrap_or(f64::NAN)
                 );
             }
+            let a = &l["acting"];
+            if a.is_object() {
+                s += &format!(
+                    "| {} as the policy acts (`[act]`, mirror average {}) | {} | {:.2} | {:.3} |\n",
+                    a["maximizer"].as_str().unwrap_or("?"),
+                    a["mirror_average"],
+                    a["budget"],
+                    a["latency_ms_1_env"].as_f64().unwrap_or(f64::NAN),
+                    a["amortised_ms_per_action"].as_f64().unwrap_or(f64::NAN)
+                );
+            }
         }
         s
     }
@@ -762,9 +790,10 @@ fn with_ci(x: f64, (lo, hi): (f64, f64)) -> String {
     }
 }
 
-/// (iteration, GSR) on one object set from a cell's eval_log.jsonl.
-fn curve(dir: &Path, objects: &str) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(RunDir::new(dir).eval_log())
+/// (iteration, GSR) on one object set from a cell's evaluation log (`eval_log.jsonl`, or
+/// a `reeval-<tag>.jsonl`).
+fn curve(log: &Path, objects: &str) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(log)
         .unwrap_or_default()
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
@@ -824,13 +853,31 @@ fn plot_dataset(path: &Path, dataset: &str, series: &[Series]) -> Result<()> {
 
 /// `experiment report DIR`: reads whatever cells exist under DIR (its `plan.json`).
 /// `latency`: a `bench act` report to include (the caller runs it on its device).
-pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<ExperimentReport> {
-    let pp = dir.join("plan.json");
-    let text = std::fs::read_to_string(&pp).map_err(|e| Error::io(&pp, e))?;
-    let plan: Plan = serde_json::from_str(&text).map_err(|e| Error::Config {
-        path: pp.clone(),
-        message: e.to_string(),
-    })?;
+/// `reeval`: the tag of an `experiment reeval` whose curves to report instead of the
+/// training curves (outputs `report-<tag>.*`, `curves-<tag>_<dataset>.png`).
+pub fn report(
+    dir: &Path,
+    latency: Option<serde_json::Value>,
+    reeval: Option<&str>,
+) -> Result<ExperimentReport> {
+    let plan = resolved_plan(dir)?;
+    let spec: Option<ReevalSpec> = match reeval {
+        Some(tag) => {
+            let sp = dir.join(format!("reeval-{tag}.json"));
+            if !sp.exists() {
+                return Err(Error::Other(format!(
+                    "{}: no re-evaluation tagged `{tag}` (run `experiment reeval {} --tag {tag}` first)",
+                    dir.display(),
+                    dir.display()
+                )));
+            }
+            Some(crate::learner::run::read_json(&sp)?)
+        }
+        None => None,
+    };
+    let suffix = spec
+        .as_ref()
+        .map_or(String::new(), |s| format!("-{}", s.tag));
     let mut rows = Vec::new();
     let mut variants = Vec::new();
     let mut figures = Vec::new();
@@ -851,7 +898,22 @@ pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<Experime
                     }
                     _ => continue,
                 }
-                let s = CellSummary::load(&cd)?; // Done: it parsed
+                let (s, log) = match &spec {
+                    None => (CellSummary::load(&cd)?, RunDir::new(&cd).eval_log()), // Done: it parsed
+                    Some(sp) => {
+                        let f = sp.summary_file(&cd);
+                        if !f.exists() {
+                            continue; // not re-evaluated (yet)
+                        }
+                        let c: ReevalCell = crate::learner::run::read_json(&f)?;
+                        let s = CellSummary {
+                            iterations: plan.iterations,
+                            train: c.train,
+                            test: c.test,
+                        };
+                        (s, sp.points_file(&cd))
+                    }
+                };
                 if let Some(g) = s.train.final_gsr {
                     aug.push(s.train.augsrc);
                     cvs.push(s.train.cv);
@@ -860,7 +922,7 @@ pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<Experime
                 if s.test.points > 0 {
                     taug.push(s.test.augsrc);
                 }
-                curves.push(curve(&cd, "train"));
+                curves.push(curve(&log, "train"));
             }
             let (am, asd) = mean_std(&aug);
             let (cm, csd) = mean_std(&cvs);
@@ -918,7 +980,7 @@ pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<Experime
         }
     }
     for (d, series) in &by_dataset {
-        let p = dir.join(format!("curves_{d}.png"));
+        let p = dir.join(format!("curves{suffix}_{d}.png"));
         plot_dataset(&p, d, series)?;
         figures.push(p);
     }
@@ -933,9 +995,13 @@ pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<Experime
         method: format!(
             "a 95% percentile bootstrap CI ({BOOTSTRAP_RESAMPLES} resamples of the seeds, stratified by dataset for the per-variant rows, seed 17)"
         ),
+        reeval: spec,
         figures,
     };
-    write_atomic(&dir.join("report.md"), rep.markdown().as_bytes())?;
+    write_atomic(
+        &dir.join(format!("report{suffix}.md")),
+        rep.markdown().as_bytes(),
+    )?;
     let mut csv = String::from(
         "variant,dataset,seeds_done,seeds_failed,seeds_planned,augsrc_mean,augsrc_std,cv_mean,cv_std,final_gsr_iqm,ci_lo,ci_hi,test_augsrc_mean,test_augsrc_std\n",
     );
@@ -958,11 +1024,244 @@ pub fn report(dir: &Path, latency: Option<serde_json::Value>) -> Result<Experime
             r.test_augsrc_std
         );
     }
-    write_atomic(&dir.join("report.csv"), csv.as_bytes())?;
+    write_atomic(&dir.join(format!("report{suffix}.csv")), csv.as_bytes())?;
     write_atomic(
-        &dir.join("report.json"),
+        &dir.join(format!("report{suffix}.json")),
         serde_json::to_string_pretty(&rep).expect("json").as_bytes(),
     )?;
+    Ok(rep)
+}
+
+// ------------------------------------------------------------------ re-evaluation
+
+/// `experiment reeval`'s settings, kept in `DIR/reeval-<tag>.json`: a tag names one acting,
+/// so a rerun with the same tag resumes and a rerun with other settings is refused.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReevalSpec {
+    /// Letters, digits, '_', '-', '.'.
+    pub tag: String,
+    /// Episodes per point, per object set.
+    pub episodes: u32,
+    /// Overrides of each checkpoint's `[act]` table (`eval`'s search flags): unset fields
+    /// keep the checkpoint's, and `mirror_average` can only turn the average on.
+    pub act: crate::learner::qtopt::ActConfig,
+}
+
+impl ReevalSpec {
+    /// `DIR/<cell>/reeval-<tag>.jsonl`: the cell's points, one JSON object per line.
+    pub fn points_file(&self, cell: &Path) -> PathBuf {
+        cell.join(format!("reeval-{}.jsonl", self.tag))
+    }
+    /// `DIR/<cell>/reeval-<tag>.json`: the cell's curve summaries, written when every kept
+    /// checkpoint of the cell has its points.
+    pub fn summary_file(&self, cell: &Path) -> PathBuf {
+        cell.join(format!("reeval-{}.json", self.tag))
+    }
+}
+
+/// One cell's re-evaluated curve (`reeval-<tag>.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ReevalCell {
+    pub spec: ReevalSpec,
+    /// The kept checkpoints' iterations.
+    pub iterations: Vec<u64>,
+    pub train: crate::learner::run::CurveSummary,
+    pub test: crate::learner::run::CurveSummary,
+}
+
+/// What `experiment reeval` did.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReevalReport {
+    pub command: &'static str,
+    pub dir: PathBuf,
+    pub spec: ReevalSpec,
+    /// Cells with a re-evaluated curve now.
+    pub cells: usize,
+    /// Points evaluated by this run (one per kept checkpoint and object set).
+    pub evaluated: usize,
+    /// Points that were there already (a resumed run).
+    pub reused: usize,
+    /// Finished QT-Opt cells that kept no checkpoints (`train.keep_checkpoints`).
+    pub no_kept_checkpoints: Vec<String>,
+    /// Cells not re-evaluated: unfinished, or not a QT-Opt learner.
+    pub skipped: Vec<String>,
+    pub wall_seconds: f64,
+}
+
+impl fmt::Display for ReevalReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "reeval {}: {} cells, {} points evaluated, {} reused, in {:.0} s",
+            self.spec.tag, self.cells, self.evaluated, self.reused, self.wall_seconds
+        )?;
+        if !self.no_kept_checkpoints.is_empty() {
+            write!(f, "\nno kept checkpoints: {:?}", self.no_kept_checkpoints)?;
+        }
+        if !self.skipped.is_empty() {
+            write!(f, "\nskipped: {:?}", self.skipped)?;
+        }
+        Ok(())
+    }
+}
+
+/// The resolved plan that `experiment run` wrote into DIR (`plan.json`).
+pub fn resolved_plan(dir: &Path) -> Result<Plan> {
+    let pp = dir.join("plan.json");
+    let text = std::fs::read_to_string(&pp).map_err(|e| Error::io(&pp, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Config {
+        path: pp.clone(),
+        message: e.to_string(),
+    })
+}
+
+/// `experiment reeval DIR`: every finished QT-Opt cell's kept checkpoints
+/// (`train.keep_checkpoints`) evaluated again with `spec`'s acting, on train and test objects,
+/// on the cell's own evaluation scenes (the cell's seed, as during training), so each point
+/// is paired with the training curve's point at that iteration. Resumable: points already in
+/// a cell's `reeval-<tag>.jsonl` are kept.
+pub fn reeval(
+    dir: &Path,
+    spec: &ReevalSpec,
+    ctx: Option<Arc<GpuContext>>,
+    progress: bool,
+) -> Result<ReevalReport> {
+    use crate::config::ObjectSet;
+    use crate::learner::run::{RunInfo, curve_summary, eval_checkpoint, parse_eval_points};
+    use std::io::Write;
+    let t0 = std::time::Instant::now();
+    Error::check(
+        "--tag",
+        safe_name(&spec.tag),
+        &spec.tag,
+        "letters, digits, '_', '-', '.'",
+    )?;
+    crate::config::check_range_u("episodes", spec.episodes, 1, 1_000_000)?;
+    let plan = resolved_plan(dir)?;
+    let mut rep = ReevalReport {
+        command: "experiment reeval",
+        dir: dir.to_path_buf(),
+        spec: spec.clone(),
+        cells: 0,
+        evaluated: 0,
+        reused: 0,
+        no_kept_checkpoints: Vec::new(),
+        skipped: Vec::new(),
+        wall_seconds: 0.0,
+    };
+    // (cell name, cell dir, seed, kept checkpoints) of every cell to evaluate
+    let mut todo = Vec::new();
+    for v in &plan.variants {
+        for d in plan.datasets.keys() {
+            for &seed in &plan.seeds {
+                let name = format!("{}/{d}/seed{seed}", v.name);
+                let cd = dir.join(&v.name).join(d).join(format!("seed{seed}"));
+                if v.algorithm != Algorithm::Qtopt
+                    || cell_state(&cd, plan.iterations) != CellState::Done
+                {
+                    rep.skipped.push(name);
+                    continue;
+                }
+                let kept = RunDir::new(&cd).kept_checkpoints();
+                if kept.is_empty() {
+                    rep.no_kept_checkpoints.push(name);
+                    continue;
+                }
+                // the overrides must fit this cell's learner (CEM takes no dz fraction)
+                let cp = RunDir::new(&cd).config();
+                let text = std::fs::read_to_string(&cp).map_err(|e| Error::io(&cp, e))?;
+                let mut file: TrainFile = toml::from_str(&text).map_err(|e| Error::Config {
+                    path: cp.clone(),
+                    message: e.to_string(),
+                })?;
+                file.act = file.act.overridden_by(spec.act);
+                file.acting_maximizer()?;
+                todo.push((name, cd, seed, kept));
+            }
+        }
+    }
+    // a tag is one acting: refuse other settings under a tag already used
+    let sp = dir.join(format!("reeval-{}.json", spec.tag));
+    let resolved = serde_json::to_string_pretty(spec).expect("json");
+    match std::fs::read_to_string(&sp) {
+        Ok(old) if old != resolved => {
+            return Err(Error::Occupied {
+                path: sp,
+                holds: "a re-evaluation with other settings under this tag".into(),
+                hint: "use another --tag",
+            });
+        }
+        Ok(_) => {}
+        Err(_) => write_atomic(&sp, resolved.as_bytes())?,
+    }
+    let total: u64 = todo.iter().map(|t| 2 * t.3.len() as u64).sum();
+    let pb = crate::io::progress_bar(total, "points", progress);
+    for (name, cd, seed, kept) in &todo {
+        pb.set_message(name.clone());
+        let info = RunInfo::find(cd)?.ok_or_else(|| {
+            Error::Other(format!(
+                "{}: no run.json (the simulator settings of its data)",
+                cd.display()
+            ))
+        })?;
+        let sim = info.dataset_spec.sim;
+        let pf = spec.points_file(cd);
+        let text = std::fs::read_to_string(&pf).unwrap_or_default();
+        let mut points = parse_eval_points(&text);
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&pf)
+            .map_err(|e| Error::io(&pf, e))?;
+        if !text.is_empty() && !text.ends_with('\n') {
+            // a line cut off by a stop: end it, so it stays one unreadable line
+            writeln!(file).map_err(|e| Error::io(&pf, e))?;
+        }
+        for (it, ck) in kept {
+            for set in [ObjectSet::Train, ObjectSet::Test] {
+                if points
+                    .iter()
+                    .any(|p| p.iteration == *it && p.objects == set)
+                {
+                    rep.reused += 1;
+                    pb.inc(1);
+                    continue;
+                }
+                let p = eval_checkpoint(
+                    ck,
+                    &sim,
+                    set,
+                    spec.episodes,
+                    *seed,
+                    Some(spec.act),
+                    ctx.clone(),
+                )?;
+                writeln!(file, "{}", serde_json::to_string(&p).expect("json"))
+                    .map_err(|e| Error::io(&pf, e))?;
+                file.flush().map_err(|e| Error::io(&pf, e))?;
+                points.push(p);
+                rep.evaluated += 1;
+                pb.inc(1);
+            }
+        }
+        points.sort_by_key(|p| p.iteration);
+        let cell = ReevalCell {
+            spec: spec.clone(),
+            iterations: kept.iter().map(|k| k.0).collect(),
+            train: curve_summary(&points, ObjectSet::Train),
+            test: curve_summary(&points, ObjectSet::Test),
+        };
+        write_atomic(
+            &spec.summary_file(cd),
+            serde_json::to_string_pretty(&cell)
+                .expect("json")
+                .as_bytes(),
+        )?;
+        rep.cells += 1;
+    }
+    pb.finish_and_clear();
+    rep.wall_seconds = t0.elapsed().as_secs_f64();
     Ok(rep)
 }
 

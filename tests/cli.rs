@@ -925,6 +925,13 @@ fn experiment_runs_shards_resumes_and_reports() {
     assert_eq!(rep["improvement"].as_array().unwrap().len(), 1);
     assert_eq!(rep["improvement"][0]["a"], "pso_cql");
     assert_eq!(rep["latency"]["rows"].as_array().unwrap().len(), 2);
+    // and the policy's own search: the default config acts with its training budget, plain
+    let acting = &rep["latency"]["acting"];
+    assert_eq!(acting["mirror_average"], false, "{acting}");
+    assert_eq!(
+        acting["budget"], rep["latency"]["rows"][1]["budget"],
+        "{acting}"
+    );
     let rows = rep["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 2);
     assert!(
@@ -997,6 +1004,174 @@ fn experiment_runs_shards_resumes_and_reports() {
             "cpu",
         ],
         &["different plan"],
+    );
+}
+
+#[test]
+fn experiment_reeval_evaluates_the_kept_checkpoints_again_and_reports_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    let d = ds.to_str().unwrap();
+    collect_tiny(d, 30);
+    // one PSO+CQL cell that keeps its checkpoints at 2 and 4, with a CEM cell beside it
+    let plan = dir.path().join("plan.toml");
+    std::fs::write(
+        &plan,
+        format!(
+            "iterations = 4\neval_every = 2\neval_episodes = 3\nseeds = [0]\n\
+             [datasets]\nsingle = \"{d}\"\n\
+             [[variants]]\nname = \"pso\"\nconfig = \"configs/experiments/smoke-net.toml\"\n\
+             overrides = {{ train = {{ keep_checkpoints = true, checkpoint_every = 2 }} }}\n\
+             [[variants]]\nname = \"cem\"\nconfig = \"configs/experiments/smoke-net.toml\"\n\
+             overrides = {{ train = {{ maximizer = \"cem\", cql_alpha = 0.0 }} }}\n"
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("exp");
+    let o = out.to_str().unwrap();
+    let p = plan.to_str().unwrap();
+    ok_json(&[
+        "experiment",
+        "run",
+        p,
+        "--out",
+        o,
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    let reeval = |extra: &[&str]| {
+        let mut a = vec!["experiment", "reeval", o, "--device", "cpu", "--json"];
+        a.extend_from_slice(extra);
+        a.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    let call = |a: &[String]| ok_json(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    // with no override the points are the training curve's own (same scenes, same acting)
+    let r = call(&reeval(&["--tag", "same"]));
+    assert_eq!(
+        (r["cells"].as_u64(), r["evaluated"].as_u64()),
+        (Some(1), Some(4)),
+        "{r}"
+    );
+    assert_eq!(r["no_kept_checkpoints"][0], "cem/single/seed0", "{r}");
+    let cell = out.join("pso/single/seed0");
+    let key = |v: &serde_json::Value| {
+        (
+            v["iteration"].as_u64().unwrap(),
+            v["objects"].as_str().unwrap().to_string(),
+            v["successes"].as_u64().unwrap(),
+            v["mean_length"].as_f64().unwrap(),
+        )
+    };
+    let lines = |f: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(cell.join(f))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let mut again: Vec<_> = lines("reeval-same.jsonl").iter().map(key).collect();
+    let mut trained: Vec<_> = lines("eval_log.jsonl")
+        .iter()
+        .filter(|v| v["iteration"] != 0)
+        .map(key)
+        .collect();
+    again.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    trained.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    assert_eq!(again, trained);
+    // a rerun resumes: nothing evaluated twice
+    let r = call(&reeval(&["--tag", "same"]));
+    assert_eq!(
+        (r["evaluated"].as_u64(), r["reused"].as_u64()),
+        (Some(0), Some(4)),
+        "{r}"
+    );
+    // a tag is one acting
+    let other = reeval(&["--tag", "same", "--search-population", "16"]);
+    fails_with(
+        &other.iter().map(String::as_str).collect::<Vec<_>>(),
+        &["other settings", "--tag"],
+    );
+    // another acting under its own tag, and its report
+    let r = call(&reeval(&[
+        "--tag",
+        "big",
+        "--search-population",
+        "16",
+        "--mirror-average",
+        "--episodes",
+        "5",
+    ]));
+    assert_eq!(r["evaluated"], 4, "{r}");
+    let big = lines("reeval-big.jsonl");
+    assert!(big.iter().all(|v| v["episodes"] == 5), "{big:?}");
+    let rep = ok_json(&[
+        "experiment",
+        "report",
+        o,
+        "--reeval",
+        "big",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert_eq!(rep["reeval"]["act"]["population"], 16, "{rep}");
+    let row = rep["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["variant"] == "pso")
+        .unwrap();
+    let train: Vec<f64> = big
+        .iter()
+        .filter(|v| v["objects"] == "train")
+        .map(|v| v["gsr"].as_f64().unwrap())
+        .collect();
+    let want = 100.0 * train.iter().sum::<f64>() / train.len() as f64;
+    assert!(
+        (row["augsrc_mean"].as_f64().unwrap() - want).abs() < 1e-9,
+        "{row} vs {want}"
+    );
+    for f in [
+        "report-big.md",
+        "report-big.csv",
+        "report-big.json",
+        "curves-big_single.png",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let md = std::fs::read_to_string(out.join("report-big.md")).unwrap();
+    assert!(md.contains("reeval --tag big"), "{md}");
+    // bad input: a tag that is not a name, an acting the cell's learner refuses, an unknown tag
+    fails_with(
+        &reeval(&["--tag", "a/b"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        &["--tag", "a/b"],
+    );
+    fails_with(
+        &reeval(&["--tag", "neg", "--search-dz-down", "1.5"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        &["act.dz_down_fraction", "[0, 1]"],
+    );
+    assert!(
+        !out.join("reeval-neg.json").exists(),
+        "nothing written on bad input"
+    );
+    fails_with(
+        &[
+            "experiment",
+            "report",
+            o,
+            "--reeval",
+            "nope",
+            "--device",
+            "cpu",
+        ],
+        &["nope", "experiment reeval"],
     );
 }
 

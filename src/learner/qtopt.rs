@@ -332,6 +332,19 @@ pub struct ActConfig {
     pub dz_down_fraction: Option<f32>,
 }
 
+impl ActConfig {
+    /// This table with `flags` (`eval`'s search flags) over it: a set flag wins, an unset
+    /// one keeps this table's value, and the mirror average can only be turned on.
+    pub fn overridden_by(self, flags: ActConfig) -> ActConfig {
+        ActConfig {
+            population: flags.population.or(self.population),
+            iterations: flags.iterations.or(self.iterations),
+            mirror_average: flags.mirror_average || self.mirror_average,
+            dz_down_fraction: flags.dz_down_fraction.or(self.dz_down_fraction),
+        }
+    }
+}
+
 /// A training config file: `[train]`, `[qnet]`, `[cem]`, `[pso]`, `[act]` (the simulator
 /// settings come from the dataset's manifest).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

@@ -93,6 +93,25 @@ impl RunDir {
     pub fn kept_checkpoint(&self, it: u64) -> PathBuf {
         self.0.join("checkpoints").join(format!("it{it:07}"))
     }
+    /// The checkpoints `train.keep_checkpoints` kept, as (iteration, directory), by
+    /// iteration (none where the run kept none).
+    pub fn kept_checkpoints(&self) -> Vec<(u64, PathBuf)> {
+        let mut v: Vec<(u64, PathBuf)> = std::fs::read_dir(self.0.join("checkpoints"))
+            .into_iter()
+            .flatten()
+            .filter_map(|e| {
+                let e = e.ok()?;
+                let name = e.file_name().into_string().ok()?;
+                let digits = name.strip_prefix("it")?;
+                if digits.len() != 7 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+                    return None; // `latest`, or a copy in progress (`it0001000.tmp`)
+                }
+                Some((digits.parse().ok()?, e.path()))
+            })
+            .collect();
+        v.sort();
+        v
+    }
     /// Copy `latest` to [`RunDir::kept_checkpoint`] (through a temporary directory, so a
     /// kept checkpoint is complete or absent).
     pub fn keep_checkpoint(&self, it: u64) -> Result<()> {
@@ -867,13 +886,7 @@ pub fn eval_checkpoint(
     let dev = burn_device(&ctx)?;
     let (mut q, _) = load_checkpoint(ckpt, sim, &dev)?;
     if let Some(a) = act {
-        let old = q.file.act;
-        q.set_act(super::qtopt::ActConfig {
-            population: a.population.or(old.population),
-            iterations: a.iterations.or(old.iterations),
-            mirror_average: a.mirror_average || old.mirror_average,
-            dz_down_fraction: a.dz_down_fraction.or(old.dz_down_fraction),
-        })?;
+        q.set_act(q.file.act.overridden_by(a))?;
     }
     eval_point(&q, sim, objects, episodes, seed, &ctx)
 }
