@@ -11,6 +11,7 @@ use crate::dataset::{DatasetReader, stats};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::learner::diagnose::{DiagnoseOpts, diagnose};
+use crate::learner::eval::SearchFlags;
 use crate::learner::qtopt::TrainFile;
 use crate::learner::run::{TrainOpts, burn_device, device_name, eval_checkpoint, train};
 use crate::settings::Config;
@@ -425,36 +426,6 @@ pub enum ExperimentCmd {
         #[command(flatten)]
         search: SearchFlags,
     },
-}
-
-/// `eval`'s and `experiment reeval`'s overrides of a checkpoint's `[act]` table.
-#[derive(Args, Clone, Debug)]
-pub struct SearchFlags {
-    /// Act with this many PSO particles (CEM: population) instead of the checkpoint's
-    /// `[act]` / `[pso]` budget.
-    #[arg(long)]
-    pub search_population: Option<usize>,
-    /// Act with this many PSO (CEM) iterations instead of the checkpoint's.
-    #[arg(long)]
-    pub search_iterations: Option<usize>,
-    /// Score actions by the mean over the four mirrors of (s, a) (`act.mirror_average`;
-    /// gripper frame only). A checkpoint whose `[act]` has it on keeps it on.
-    #[arg(long)]
-    pub mirror_average: bool,
-    /// PSO: start this fraction of the acting particles at dz = -1 (`act.dz_down_fraction`).
-    #[arg(long)]
-    pub search_dz_down: Option<f32>,
-}
-
-impl SearchFlags {
-    pub fn act(&self) -> crate::learner::qtopt::ActConfig {
-        crate::learner::qtopt::ActConfig {
-            population: self.search_population,
-            iterations: self.search_iterations,
-            mirror_average: self.mirror_average,
-            dz_down_fraction: self.search_dz_down,
-        }
-    }
 }
 
 #[derive(Subcommand)]

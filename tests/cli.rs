@@ -32,7 +32,6 @@ fn fails_with(args: &[&str], needles: &[&str]) {
     }
 }
 
-/// A tiny mixed-policy dataset at 16x16 (CPU path), `trajectories` long, into `out`.
 /// `diagnose` of checkpoint `r` on dataset `d` into `out`: 10 calibration trajectories and
 /// `episodes` evaluation episodes, then `more`.
 fn diagnose_args<'a>(
@@ -61,6 +60,7 @@ fn diagnose_args<'a>(
     a
 }
 
+/// A tiny mixed-policy dataset at 16x16 (CPU path), `trajectories` long, into `out`.
 fn collect_tiny(out: &str, trajectories: u32) {
     let t = trajectories.to_string();
     ok_json(&[
@@ -639,9 +639,29 @@ fn train_eval_bench_and_pso_grid_smoke() {
         d,
         om.to_str().unwrap(),
         "7",
-        &["--mirror-average", "--json"],
+        &[
+            "--mirror-average",
+            "--search-population",
+            "12",
+            "--search-dz-down",
+            "0.5",
+            "--json",
+        ],
     ));
     assert_eq!(xm["behaviour"]["episodes"], 7);
+    // the acting it used, the checkpoint's [act] with the flags over it
+    assert_eq!(x["act"]["mirror_average"], false, "{}", x["act"]);
+    assert_eq!(
+        (&xm["act"]["mirror_average"], &xm["act"]["population"]),
+        (&serde_json::json!(true), &serde_json::json!(12)),
+        "{}",
+        xm["act"]
+    );
+    assert!((xm["act"]["dz_down_fraction"].as_f64().unwrap() - 0.5).abs() < 1e-6);
+    fails_with(
+        &diagnose_args(r, d, o, "7", &["--search-dz-down", "2"]),
+        &["act.dz_down_fraction", "[0, 1]"],
+    );
     let qm = xm["action_values"]["q_expert"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&qm));
     fails_with(

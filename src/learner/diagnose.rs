@@ -71,10 +71,9 @@ pub struct DiagnoseOpts {
     pub actor: Actor,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Score by the mean over the four mirrors of (s, a) (`act.mirror_average`), whatever
-    /// the checkpoint's `[act]` says.
-    #[arg(long)]
-    pub mirror_average: bool,
+    /// Overrides of the checkpoint's `[act]` (the greedy policy's search and scoring).
+    #[command(flatten)]
+    pub search: super::eval::SearchFlags,
 }
 
 /// One timestep row of the calibration table.
@@ -161,6 +160,8 @@ pub struct DiagnoseReport {
     pub dataset: String,
     pub iteration: u64,
     pub objects: ObjectSet,
+    /// The greedy policy's `[act]` as it acted here (the checkpoint's, with the flags).
+    pub act: super::qtopt::ActConfig,
     pub calibration: Calibration,
     pub action_values: ActionValues,
     pub behaviour: Behaviour,
@@ -664,10 +665,9 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     let mut sim = data.sim.clone();
     let dev = burn_device(ctx)?;
     let (mut q, dir) = super::run::load_checkpoint(&opts.checkpoint, &sim, &dev)?;
-    if opts.mirror_average {
-        let mut a = q.file.act;
-        a.mirror_average = true;
-        q.set_act(a)?;
+    let flags = opts.search.act();
+    if flags != Default::default() {
+        q.set_act(q.file.act.overridden_by(flags))?;
     }
     let net = q.policy_net();
     let mut cal = calibration(
@@ -715,6 +715,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
         dataset: opts.dataset.display().to_string(),
         iteration: q.iteration,
         objects: opts.objects,
+        act: q.file.act,
         calibration: cal,
         action_values: av,
         behaviour: beh,

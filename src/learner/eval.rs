@@ -12,6 +12,36 @@ use crate::sim::AnySim;
 use crate::sim::rollout::ActionSource;
 use burn::tensor::{Device, Tensor, TensorData};
 
+/// `eval`'s, `diagnose`'s and `experiment reeval`'s overrides of a checkpoint's `[act]` table.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct SearchFlags {
+    /// Act with this many PSO particles (CEM: population) instead of the checkpoint's
+    /// `[act]` / `[pso]` budget.
+    #[arg(long)]
+    pub search_population: Option<usize>,
+    /// Act with this many PSO (CEM) iterations instead of the checkpoint's.
+    #[arg(long)]
+    pub search_iterations: Option<usize>,
+    /// Score actions by the mean over the four mirrors of (s, a) (`act.mirror_average`;
+    /// gripper frame only). A checkpoint whose `[act]` has it on keeps it on.
+    #[arg(long)]
+    pub mirror_average: bool,
+    /// PSO: start this fraction of the acting particles at dz = -1 (`act.dz_down_fraction`).
+    #[arg(long)]
+    pub search_dz_down: Option<f32>,
+}
+
+impl SearchFlags {
+    pub fn act(&self) -> super::qtopt::ActConfig {
+        super::qtopt::ActConfig {
+            population: self.search_population,
+            iterations: self.search_iterations,
+            mirror_average: self.mirror_average,
+            dz_down_fraction: self.search_dz_down,
+        }
+    }
+}
+
 /// The greedy action of `net` (maximiser over its Q) for a batch: obs [N, 4, H, W],
 /// t [N] (normalised timestep) -> [N, 4]. `ids` [N] key each search's random stream.
 pub fn act(
