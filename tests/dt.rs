@@ -117,6 +117,29 @@ fn conditioned_on_return_1_it_picks_the_deciding_action_and_on_0_the_other() {
 }
 
 #[test]
+fn the_fast_and_burn_convs_train_the_same_network() {
+    // dt.conv = "fast" (learner::conv's forward and backward) and "burn" (burn's Conv2d and
+    // its generic backward) are one function: the same initial net takes the same SGD steps
+    use grasplab::learner::qnet::ConvImpl;
+    let res = 16;
+    let trajs = one_action_dataset(64, res);
+    let losses = |conv: ConvImpl| -> Vec<f32> {
+        let mut dt = Dt::new(DtConfig { conv, ..small() }, res, 2, &dev()).unwrap();
+        (0..5)
+            .map(|it| dt.step(&dt_batch(&trajs, res, 2, 16, 0, it, &dev())))
+            .collect()
+    };
+    let (fast, burn) = (losses(ConvImpl::Fast), losses(ConvImpl::Burn));
+    for (i, (a, b)) in fast.iter().zip(&burn).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs().max(1e-3),
+            "step {i}: fast {a} burn {b} ({fast:?} vs {burn:?})"
+        );
+    }
+    assert!(fast[4] < fast[0], "it learns: {fast:?}");
+}
+
+#[test]
 fn dt_train_resumes_exactly_and_rejects_bad_values() {
     use grasplab::collect::{CollectOpts, CollectSpec, collect};
     use grasplab::config::SimConfig;

@@ -29,7 +29,7 @@ use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
-use crate::learner::qnet::Channels;
+use crate::learner::qnet::{Channels, ConvImpl};
 use crate::sim::AnySim;
 use crate::sim::rollout::ActionSource;
 use burn::module::Module;
@@ -69,6 +69,10 @@ pub struct DtConfig {
     pub conv_widths: [usize; 3],
     /// Image channels: "rgb" or "rgbd". Default "rgb".
     pub channels: Channels,
+    /// The state encoder's conv2d: "fast" (`learner::conv`, the Q-network's: im2col + gemm
+    /// forward and backward on flex) or "burn" (burn's `Conv2d` forward and its generic
+    /// backward, the founding implementation). The same function; default "fast".
+    pub conv: ConvImpl,
     /// AdamW learning rate, (0, 1]. Default 1e-4 (DT).
     pub lr: f64,
     /// AdamW weight decay, [0, 1]. Default 1e-4 (DT).
@@ -101,6 +105,7 @@ impl Default for DtConfig {
             dropout: 0.0,
             conv_widths: [32, 32, 32],
             channels: Channels::Rgb,
+            conv: ConvImpl::Fast,
             lr: 1e-4,
             weight_decay: 1e-4,
             warmup_steps: 1000,
@@ -186,6 +191,8 @@ pub struct DtNet {
     ln: LayerNorm,
     transformer: TransformerEncoder,
     head: Linear,
+    /// burn's `Conv2d` forward instead of [`super::conv::conv2d_relu`] (`dt.conv = "burn"`).
+    burn_conv: bool,
 }
 
 impl DtConfig {
@@ -216,6 +223,7 @@ impl DtConfig {
                 .with_norm_first(true)
                 .init(dev),
             head: LinearConfig::new(d, 4).init(dev),
+            burn_conv: self.conv == ConvImpl::Burn,
         }
     }
 }
@@ -235,7 +243,10 @@ impl DtNet {
             x = x.narrow(1, 0, ci);
         }
         for conv in &self.convs {
-            x = relu(conv.forward(x));
+            x = match (&conv.bias, self.burn_conv) {
+                (Some(b), false) => super::conv::conv2d_relu(x, conv.weight.val(), b.val(), 2, 1),
+                _ => relu(conv.forward(x)),
+            };
         }
         let [n, f, s1, s2] = x.dims();
         let x = self.state_fc.forward(x.reshape([n, f * s1 * s2])); // [B T, d]
