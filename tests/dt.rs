@@ -140,6 +140,54 @@ fn the_fast_and_burn_convs_train_the_same_network() {
 }
 
 #[test]
+fn padding_to_the_longest_trajectory_in_the_batch_is_padding_to_t_max() {
+    // dt_batch pads to the batch's longest trajectory; the same batch padded to t_max with
+    // more zero steps takes the same SGD step (causal mask, padded steps out of the loss)
+    use burn::tensor::Tensor;
+    let res = 16;
+    let trajs = one_action_dataset(32, res); // every trajectory 2 steps long
+    let b = dt_batch(&trajs, res, 6, 8, 0, 3, &dev());
+    assert_eq!(
+        b.obs.dims()[1],
+        2,
+        "padded to the longest (2), not to t_max (6)"
+    );
+    let pad = |x: Tensor<3>| {
+        let [n, _, c] = x.dims();
+        Tensor::cat(vec![x, Tensor::zeros([n, 4, c], &dev())], 1)
+    };
+    let [n, _, c, h, w] = b.obs.dims();
+    let long = grasplab::learner::dt::DtBatch {
+        rtg: pad(b.rtg.clone().unsqueeze_dim(2)).squeeze_dim(2),
+        obs: Tensor::cat(
+            vec![b.obs.clone(), Tensor::zeros([n, 4, c, h, w], &dev())],
+            1,
+        ),
+        actions: pad(b.actions.clone()),
+        mask: pad(b.mask.clone().unsqueeze_dim(2)).squeeze_dim(2),
+    };
+    assert_eq!(long.obs.dims()[1], 6);
+    let run = |batch: &grasplab::learner::dt::DtBatch| {
+        let mut dt = Dt::new(small(), res, 6, &dev()).unwrap();
+        let loss = dt.step(batch);
+        let after = vals(burn::module::Module::valid(&dt.net).forward(
+            b.rtg.clone(),
+            b.obs.clone(),
+            b.actions.clone(),
+        ));
+        (loss, after)
+    };
+    let ((l1, p1), (l2, p2)) = (run(&b), run(&long));
+    assert!((l1 - l2).abs() < 1e-5, "loss {l1} vs {l2}");
+    let worst = p1
+        .iter()
+        .zip(&p2)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 1e-4, "after one step the nets differ by {worst}");
+}
+
+#[test]
 fn dt_train_resumes_exactly_and_rejects_bad_values() {
     use grasplab::collect::{CollectOpts, CollectSpec, collect};
     use grasplab::config::SimConfig;

@@ -282,7 +282,7 @@ impl DtNet {
 
 // ------------------------------------------------------------ minibatches
 
-/// One minibatch of whole trajectories, padded to `t` steps, on the device.
+/// One minibatch of whole trajectories, padded to the longest one's steps, on the device.
 pub struct DtBatch {
     pub rtg: Tensor<2>,
     pub obs: Tensor<5>,
@@ -292,7 +292,10 @@ pub struct DtBatch {
 }
 
 /// `b` trajectories of `trajs` drawn uniformly from the stream of (seed, iteration),
-/// padded with zeros to `t_max` steps.
+/// cut to `t_max` steps and padded with zeros to the longest of them. (Padding to the
+/// batch's longest rather than to `t_max` gives the same loss and gradients, since the mask
+/// is causal and padded steps are masked out of the loss, at a fraction of the cost: random
+/// data's episodes average 5.5 of 15 steps.)
 pub fn dt_batch(
     trajs: &[Trajectory],
     res: usize,
@@ -319,6 +322,12 @@ fn batch_of(
     hw: usize,
 ) -> DtBatch {
     let b = picks.len();
+    let t_max = picks
+        .iter()
+        .map(|&k| trajs[k].len().min(t_max))
+        .max()
+        .unwrap_or(1)
+        .max(1);
     let mut obs = vec![0f32; b * t_max * 4 * hw];
     let mut act = vec![0f32; b * t_max * 4];
     let mut rtg = vec![0f32; b * t_max];
