@@ -624,6 +624,19 @@ fn train_eval_bench_and_pso_grid_smoke() {
         .map(|v| v.as_u64().unwrap())
         .sum();
     assert_eq!(hist, 7, "every episode closes once");
+    // the outcomes partition the episodes, and the two success keys are the successes
+    let oc = b["outcomes"].as_object().unwrap();
+    let count = |k: &str| oc.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
+    assert_eq!(
+        oc.values().map(|v| v.as_u64().unwrap()).sum::<u64>(),
+        7,
+        "{oc:?}"
+    );
+    assert_eq!(
+        count("success") + count("timeout_success"),
+        b["successes"].as_u64().unwrap(),
+        "{oc:?}"
+    );
     let q = x["action_values"]["q_expert"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&q));
     let dump = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();

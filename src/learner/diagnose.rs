@@ -134,9 +134,10 @@ pub struct Behaviour {
     pub mean_abs_phi_at_close: f64,
     /// |phi| at closing in 8 bins of pi/8 over [0, pi].
     pub abs_phi_at_close_hist: Vec<u64>,
-    /// Episodes by outcome: success, timeout, or the grasp condition that failed
-    /// (`sim::model::GraspFailure`: finger_on_object, not_between_fingers, off_centre,
-    /// too_shallow, too_narrow, slipped).
+    /// Episodes by outcome, one key each (the counts sum to the episodes): "success",
+    /// "timeout_success" (the forced close at t_max held the object), "timeout" (a failed
+    /// forced close), or the grasp condition that failed (`sim::model::GraspFailure`:
+    /// finger_on_object, not_between_fingers, off_centre, too_shallow, too_narrow, slipped).
     pub outcomes: std::collections::BTreeMap<String, u64>,
     /// (successes, episodes) by the kind of the scene's first object.
     pub by_kind: std::collections::BTreeMap<String, (u64, u64)>,
@@ -530,7 +531,7 @@ fn episodes(
                 crate::rng::DRAW_GRASP,
             );
             let why = if timeout {
-                "timeout".to_string()
+                if ok { "timeout_success" } else { "timeout" }.to_string()
             } else {
                 match model::grasp_failure(&p, st, objs, slip) {
                     None => "success".to_string(),
