@@ -366,6 +366,28 @@ impl fmt::Display for RunReport {
 }
 
 /// `experiment run`: every cell of this shard, in order.
+/// Write `what` (pretty JSON) to `file` unless it is there already; a `file` holding
+/// something else is refused (`Error::Occupied` on `owner`), so one directory or tag keeps
+/// one set of settings.
+fn claim<T: Serialize>(
+    file: &Path,
+    what: &T,
+    owner: &Path,
+    holds: String,
+    hint: &'static str,
+) -> Result<()> {
+    let resolved = serde_json::to_string_pretty(what).expect("json");
+    match std::fs::read_to_string(file) {
+        Ok(old) if old != resolved => Err(Error::Occupied {
+            path: owner.to_path_buf(),
+            holds,
+            hint,
+        }),
+        Ok(_) => Ok(()),
+        Err(_) => write_atomic(file, resolved.as_bytes()),
+    }
+}
+
 pub fn run(
     plan: &Plan,
     out: &Path,
@@ -377,19 +399,14 @@ pub fn run(
     let cells = plan.cells()?;
     ensure_dir(out)?;
     // the resolved plan beside the outputs; a different plan may not reuse the directory
-    let resolved = serde_json::to_string_pretty(plan).expect("json");
     let pp = out.join("plan.json");
-    match std::fs::read_to_string(&pp) {
-        Ok(old) if old != resolved => {
-            return Err(Error::Occupied {
-                path: out.to_path_buf(),
-                holds: format!("the cells of a different plan ({})", pp.display()),
-                hint: "use another --out",
-            });
-        }
-        Ok(_) => {}
-        Err(_) => write_atomic(&pp, resolved.as_bytes())?,
-    }
+    claim(
+        &pp,
+        plan,
+        out,
+        format!("the cells of a different plan ({})", pp.display()),
+        "use another --out",
+    )?;
     let mine = shard_cells(&cells, shard);
     let mut rep = RunReport {
         command: "experiment run",
@@ -1183,18 +1200,13 @@ pub fn reeval(
     }
     // a tag is one acting: refuse other settings under a tag already used
     let sp = dir.join(format!("reeval-{}.json", spec.tag));
-    let resolved = serde_json::to_string_pretty(spec).expect("json");
-    match std::fs::read_to_string(&sp) {
-        Ok(old) if old != resolved => {
-            return Err(Error::Occupied {
-                path: sp,
-                holds: "a re-evaluation with other settings under this tag".into(),
-                hint: "use another --tag",
-            });
-        }
-        Ok(_) => {}
-        Err(_) => write_atomic(&sp, resolved.as_bytes())?,
-    }
+    claim(
+        &sp,
+        spec,
+        &sp,
+        "a re-evaluation with other settings under this tag".into(),
+        "use another --tag",
+    )?;
     let total: u64 = todo.iter().map(|t| 2 * t.3.len() as u64).sum();
     let pb = crate::io::progress_bar(total, "points", progress);
     for (name, cd, seed, kept) in &todo {

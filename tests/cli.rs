@@ -81,6 +81,14 @@ fn collect_tiny(out: &str, trajectories: u32) {
     ]);
 }
 
+/// A temporary directory holding [`collect_tiny`]'s dataset in `ds`.
+fn tiny_dataset(trajectories: u32) -> (tempfile::TempDir, std::path::PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    collect_tiny(ds.to_str().unwrap(), trajectories);
+    (dir, ds)
+}
+
 fn gpu_skipped() -> bool {
     std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1")
 }
@@ -410,10 +418,8 @@ fn collect_stats_show_merge_and_bench_dataset() {
 
 #[test]
 fn train_eval_bench_and_pso_grid_smoke() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("ds");
+    let (dir, ds) = tiny_dataset(40);
     let d = ds.to_str().unwrap();
-    collect_tiny(d, 40);
     let cfg = dir.path().join("tiny.toml");
     std::fs::write(
         &cfg,
@@ -870,10 +876,8 @@ fn train_eval_bench_and_pso_grid_smoke() {
 
 #[test]
 fn experiment_runs_shards_resumes_and_reports() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("ds");
+    let (dir, ds) = tiny_dataset(30);
     let d = ds.to_str().unwrap();
-    collect_tiny(d, 30);
     // the shipped smoke plan, pointed at this dataset
     let text = std::fs::read_to_string("configs/experiments/smoke.toml")
         .unwrap()
@@ -1042,10 +1046,8 @@ fn experiment_runs_shards_resumes_and_reports() {
 
 #[test]
 fn experiment_reeval_evaluates_the_kept_checkpoints_again_and_reports_them() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("ds");
+    let (dir, ds) = tiny_dataset(30);
     let d = ds.to_str().unwrap();
-    collect_tiny(d, 30);
     // one PSO+CQL cell that keeps its checkpoints at 2 and 4, with a CEM cell beside it
     let plan = dir.path().join("plan.toml");
     std::fs::write(
