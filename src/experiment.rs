@@ -880,7 +880,7 @@ pub fn report(
     let plan = resolved_plan(dir)?;
     let spec: Option<ReevalSpec> = match reeval {
         Some(tag) => {
-            let sp = dir.join(format!("reeval-{tag}.json"));
+            let sp = ReevalSpec::settings_file(dir, tag);
             if !sp.exists() {
                 return Err(Error::Other(format!(
                     "{}: no re-evaluation tagged `{tag}` (run `experiment reeval {} --tag {tag}` first)",
@@ -1066,6 +1066,10 @@ pub struct ReevalSpec {
 }
 
 impl ReevalSpec {
+    /// `DIR/reeval-<tag>.json`: the settings of the re-evaluation tagged `tag`.
+    pub fn settings_file(dir: &Path, tag: &str) -> PathBuf {
+        dir.join(format!("reeval-{tag}.json"))
+    }
     /// `DIR/<cell>/reeval-<tag>.jsonl`: the cell's points, one JSON object per line.
     pub fn points_file(&self, cell: &Path) -> PathBuf {
         cell.join(format!("reeval-{}.jsonl", self.tag))
@@ -1125,12 +1129,7 @@ impl fmt::Display for ReevalReport {
 
 /// The resolved plan that `experiment run` wrote into DIR (`plan.json`).
 pub fn resolved_plan(dir: &Path) -> Result<Plan> {
-    let pp = dir.join("plan.json");
-    let text = std::fs::read_to_string(&pp).map_err(|e| Error::io(&pp, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::Config {
-        path: pp.clone(),
-        message: e.to_string(),
-    })
+    crate::learner::run::read_json(&dir.join("plan.json"))
 }
 
 /// `experiment reeval DIR`: every finished QT-Opt cell's kept checkpoints
@@ -1145,7 +1144,9 @@ pub fn reeval(
     progress: bool,
 ) -> Result<ReevalReport> {
     use crate::config::ObjectSet;
-    use crate::learner::run::{RunInfo, curve_summary, eval_checkpoint, parse_eval_points};
+    use crate::learner::run::{
+        RunInfo, burn_device, curve_summary, eval_point, load_acting, parse_eval_points,
+    };
     use std::io::Write;
     let t0 = std::time::Instant::now();
     Error::check(
@@ -1185,13 +1186,9 @@ pub fn reeval(
                     rep.no_kept_checkpoints.push(name);
                     continue;
                 }
-                // the overrides must fit this cell's learner (CEM takes no dz fraction)
-                let cp = RunDir::new(&cd).config();
-                let text = std::fs::read_to_string(&cp).map_err(|e| Error::io(&cp, e))?;
-                let mut file: TrainFile = toml::from_str(&text).map_err(|e| Error::Config {
-                    path: cp.clone(),
-                    message: e.to_string(),
-                })?;
+                // the overrides must fit the learner the checkpoints hold (CEM takes no dz
+                // fraction)
+                let mut file = crate::learner::qtopt::QtOpt::read_state(&kept[0].1)?.config;
                 file.act = file.act.overridden_by(spec.act);
                 file.acting_maximizer()?;
                 todo.push((name, cd, seed, kept));
@@ -1199,7 +1196,7 @@ pub fn reeval(
         }
     }
     // a tag is one acting: refuse other settings under a tag already used
-    let sp = dir.join(format!("reeval-{}.json", spec.tag));
+    let sp = ReevalSpec::settings_file(dir, &spec.tag);
     claim(
         &sp,
         spec,
@@ -1207,6 +1204,7 @@ pub fn reeval(
         "a re-evaluation with other settings under this tag".into(),
         "use another --tag",
     )?;
+    let dev = burn_device(&ctx)?;
     let total: u64 = todo.iter().map(|t| 2 * t.3.len() as u64).sum();
     let pb = crate::io::progress_bar(total, "points", progress);
     for (name, cd, seed, kept) in &todo {
@@ -1231,24 +1229,23 @@ pub fn reeval(
             writeln!(file).map_err(|e| Error::io(&pf, e))?;
         }
         for (it, ck) in kept {
-            for set in [ObjectSet::Train, ObjectSet::Test] {
-                if points
-                    .iter()
-                    .any(|p| p.iteration == *it && p.objects == set)
-                {
-                    rep.reused += 1;
-                    pb.inc(1);
-                    continue;
-                }
-                let p = eval_checkpoint(
-                    ck,
-                    &sim,
-                    set,
-                    spec.episodes,
-                    *seed,
-                    Some(spec.act),
-                    ctx.clone(),
-                )?;
+            let missing: Vec<ObjectSet> = [ObjectSet::Train, ObjectSet::Test]
+                .into_iter()
+                .filter(|&set| {
+                    !points
+                        .iter()
+                        .any(|p| p.iteration == *it && p.objects == set)
+                })
+                .collect();
+            rep.reused += 2 - missing.len();
+            pb.inc(2 - missing.len() as u64);
+            if missing.is_empty() {
+                continue;
+            }
+            // loaded once for both object sets
+            let q = load_acting(ck, &sim, Some(spec.act), &dev)?;
+            for set in missing {
+                let p = eval_point(&q, &sim, set, spec.episodes, *seed, &ctx)?;
                 writeln!(file, "{}", serde_json::to_string(&p).expect("json"))
                     .map_err(|e| Error::io(&pf, e))?;
                 file.flush().map_err(|e| Error::io(&pf, e))?;

@@ -873,6 +873,20 @@ pub fn load_checkpoint(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(Qt
     Ok((q, dir))
 }
 
+/// [`load_checkpoint`] acting with `act` (eval's search flags) over the checkpoint's `[act]`.
+pub fn load_acting(
+    ckpt: &Path,
+    sim: &SimConfig,
+    act: Option<super::qtopt::ActConfig>,
+    dev: &Device,
+) -> Result<QtOpt> {
+    let (mut q, _) = load_checkpoint(ckpt, sim, dev)?;
+    if let Some(a) = act {
+        q.set_act(q.file.act.overridden_by(a))?;
+    }
+    Ok(q)
+}
+
 /// `grasplab eval`: a checkpoint in the simulator.
 pub fn eval_checkpoint(
     ckpt: &Path,
@@ -883,11 +897,7 @@ pub fn eval_checkpoint(
     act: Option<super::qtopt::ActConfig>,
     ctx: Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
-    let dev = burn_device(&ctx)?;
-    let (mut q, _) = load_checkpoint(ckpt, sim, &dev)?;
-    if let Some(a) = act {
-        q.set_act(q.file.act.overridden_by(a))?;
-    }
+    let q = load_acting(ckpt, sim, act, &burn_device(&ctx)?)?;
     eval_point(&q, sim, objects, episodes, seed, &ctx)
 }
 
