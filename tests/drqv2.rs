@@ -154,6 +154,62 @@ fn networks_have_drqv2_shapes_and_the_critic_loss_reaches_the_encoder() {
     assert_eq!(nonzero, 8, "4 conv weights + 4 biases");
 }
 
+#[test]
+fn the_fast_and_burn_convs_train_the_same_agent() {
+    // drqv2.conv = "fast" (learner::conv's forward and backward: a stride-2 and three
+    // stride-1 unpadded convs) and "burn" (burn's Conv2d and its generic backward) are one
+    // function: the same initial agent takes the same SGD steps on the same minibatches
+    use burn::tensor::Distribution;
+    use grasplab::learner::drqv2::{DrqBatch, DrqV2};
+    use grasplab::learner::qnet::ConvImpl;
+    let res = 21; // odd side: (21 - 3) / 2 + 1 - 6 = 4
+    let b = 6;
+    let d = dev();
+    let batch = |k: u64| {
+        d.seed(100 + k);
+        DrqBatch {
+            obs: Tensor::<4>::random([b, 4, res, res], Distribution::Default, &d),
+            action: Tensor::<2>::random([b, 4], Distribution::Uniform(-1.0, 1.0), &d),
+            ret: Tensor::<1>::random([b], Distribution::Default, &d),
+            disc: Tensor::<1>::full([b], 0.9, &d),
+            terminal: Tensor::<1>::zeros([b], &d),
+            next_obs: Tensor::<4>::random([b, 4, res, res], Distribution::Default, &d),
+        }
+    };
+    let batches: Vec<DrqBatch> = (0..4).map(batch).collect();
+    let run = |conv: ConvImpl| -> Vec<(f32, f32)> {
+        let cfg = DrqV2Config {
+            conv,
+            hidden: 32,
+            feature_dim: 16,
+            conv_channels: 8,
+            shift_pad: 2,
+            lr: 1e-3,
+            ..Default::default()
+        };
+        let mut agent = DrqV2::new(cfg, res, &d).unwrap();
+        batches
+            .iter()
+            .enumerate()
+            .map(|(i, bt)| {
+                let s = agent.update(bt, i as u64);
+                (s.critic_loss, s.actor_loss)
+            })
+            .collect()
+    };
+    let (fast, burn) = (run(ConvImpl::Fast), run(ConvImpl::Burn));
+    for (i, (a, b)) in fast.iter().zip(&burn).enumerate() {
+        for (x, y) in [(a.0, b.0), (a.1, b.1)] {
+            assert!(
+                (x - y).abs() <= 1e-4 * y.abs().max(1e-2),
+                "step {i}: fast {a:?} burn {b:?} ({fast:?} vs {burn:?})"
+            );
+        }
+    }
+    // the steps move the networks: the later losses differ from the first
+    assert_ne!(fast[0], fast[3]);
+}
+
 // ------------------------------------------------------------ replay and online training
 
 use grasplab::config::SimConfig;

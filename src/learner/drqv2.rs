@@ -19,7 +19,7 @@
 //! RGB-D from it), actions [B, 4].
 
 use super::eval::{sim_obs, step_with};
-use super::qnet::Channels;
+use super::qnet::{Channels, ConvImpl};
 use super::qtopt::{init_params, polyak};
 use super::run::{
     CurveSummary, EvalPoint, RunDir, burn_device, curve_summary, device_name, open_logs, open_run,
@@ -112,6 +112,10 @@ pub struct DrqV2Config {
     pub hidden: usize,
     /// Image channels the encoder reads: "rgb" or "rgbd". Default "rgb" (as QT-Opt's default).
     pub channels: Channels,
+    /// The encoder's conv2d: "fast" (`learner::conv`, the Q-network's: im2col + gemm forward
+    /// and backward on flex) or "burn" (burn's `Conv2d` forward and its generic backward, the
+    /// founding implementation). The same function (tested); default "fast".
+    pub conv: ConvImpl,
     /// Iterations (SGD steps) of a run, 1..=10^9. Default 150,000 (the paper's Figure 5).
     pub iterations: u64,
     /// SGD steps per iteration, 1..=64. Default 1 online; the paper's offline runs use 5.
@@ -157,6 +161,7 @@ impl Default for DrqV2Config {
             feature_dim: 50,
             hidden: 1024,
             channels: Channels::Rgb,
+            conv: ConvImpl::Fast,
             iterations: 150_000,
             sgd_per_iteration: 1,
             envs: 16,
@@ -356,6 +361,8 @@ pub fn encoder_side(res: usize) -> usize {
 #[derive(Module, Debug)]
 pub struct Encoder {
     convs: Vec<Conv2d>,
+    /// burn's `Conv2d` forward instead of [`super::conv::conv2d_relu`] (`drqv2.conv = "burn"`).
+    burn_conv: bool,
 }
 
 /// The actor: trunk (Linear, LayerNorm, tanh) -> 2 x (Linear, ReLU) -> Linear -> tanh mean.
@@ -388,6 +395,7 @@ impl DrqV2Config {
         };
         Encoder {
             convs: vec![conv(in_channels, 2), conv(c, 1), conv(c, 1), conv(c, 1)],
+            burn_conv: self.conv == ConvImpl::Burn,
         }
     }
 
@@ -426,8 +434,12 @@ impl Encoder {
     /// obs [B, C, H, W] in [0, 1] -> features [B, repr].
     pub fn forward(&self, obs: Tensor<4>) -> Tensor<2> {
         let mut x = obs.sub_scalar(0.5);
-        for c in &self.convs {
-            x = relu(c.forward(x));
+        for (i, c) in self.convs.iter().enumerate() {
+            let stride = if i == 0 { 2 } else { 1 };
+            x = match (&c.bias, self.burn_conv) {
+                (Some(b), false) => super::conv::conv2d_relu(x, c.weight.val(), b.val(), stride, 0),
+                _ => relu(c.forward(x)),
+            };
         }
         let [b, c, h, w] = x.dims();
         x.reshape([b, c * h * w])
