@@ -677,6 +677,19 @@ fn train_eval_bench_and_pso_grid_smoke() {
         xm["act"]
     );
     assert!((xm["act"]["dz_down_fraction"].as_f64().unwrap() - 0.5).abs() < 1e-6);
+    // the calibration scores Q as the policy does: the mirror mean with --mirror-average, on
+    // the same trajectories (same seed), so the values move and the counts do not
+    let (cal, calm) = (&x["calibration"], &xm["calibration"]);
+    assert_eq!(
+        (&cal["mirror_average"], &calm["mirror_average"]),
+        (&serde_json::json!(false), &serde_json::json!(true))
+    );
+    assert_eq!(cal["transitions"], calm["transitions"]);
+    assert_ne!(
+        cal["mean_q"], calm["mean_q"],
+        "mirror-averaged Q is another function"
+    );
+    assert_eq!(cal["mean_return"], calm["mean_return"]);
     fails_with(
         &diagnose_args(r, d, o, "7", &["--search-dz-down", "2"]),
         &["act.dz_down_fraction", "[0, 1]"],

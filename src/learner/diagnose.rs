@@ -95,6 +95,9 @@ pub struct Calibration {
     pub transitions: u64,
     /// True when the dataset is not the one the checkpoint trained on (run.json's).
     pub held_out: bool,
+    /// Q scored as the policy scores it: the mean logit over the four mirrors of (s, a) when
+    /// the acting's `act.mirror_average` is on, the plain network's otherwise.
+    pub mirror_average: bool,
     pub gamma: f32,
     pub by_timestep: Vec<CalibrationRow>,
     pub mean_q: f64,
@@ -186,8 +189,17 @@ impl fmt::Display for DiagnoseReport {
         )?;
         writeln!(
             f,
-            "Q calibration on {} trajectories ({} transitions): mean Q {:.3} vs MC return {:.3}, MSE {:.4}",
-            c.trajectories, c.transitions, c.mean_q, c.mean_return, c.mse
+            "Q calibration on {} trajectories ({} transitions{}): mean Q {:.3} vs MC return {:.3}, MSE {:.4}",
+            c.trajectories,
+            c.transitions,
+            if c.mirror_average {
+                ", mirror-averaged Q"
+            } else {
+                ""
+            },
+            c.mean_q,
+            c.mean_return,
+            c.mse
         )?;
         writeln!(f, "   t      n   mean Q   return")?;
         for r in &c.by_timestep {
@@ -290,9 +302,12 @@ fn to_vec(t: Tensor<1>) -> Result<Vec<f32>> {
         .map_err(|e| Error::Other(format!("{e:?}")))
 }
 
-/// Q calibration on `k` whole trajectories drawn (seeded) from `data`.
+/// Q calibration on `k` whole trajectories drawn (seeded) from `data`, Q scored as the
+/// policy scores it (`mirror_average`: [`super::eval::Scorer`]'s mirror mean).
+#[allow(clippy::too_many_arguments)]
 fn calibration(
     net: &QNet,
+    mirror_average: bool,
     data: &DatasetReader,
     k: usize,
     gamma: f32,
@@ -337,7 +352,10 @@ fn calibration(
         }
         let bt = b.into_tensors(dev);
         let tt = bt.timestep.clone().div_scalar(t_max as f32);
-        q.extend(to_vec(sigmoid(net.forward(bt.obs, tt, bt.action)))?);
+        let n = idx.len();
+        let scorer = super::eval::Scorer::new(net, bt.obs, tt, mirror_average);
+        let logits = scorer.score(bt.action.unsqueeze_dim(1)); // [n, 1]
+        q.extend(to_vec(sigmoid(logits.reshape([n])))?);
     }
     let mut by = vec![(0u64, 0f64, 0f64, 0f64); t_max as usize];
     let (mut pos, mut neg) = (Vec::new(), Vec::new());
@@ -366,6 +384,7 @@ fn calibration(
         trajectories: order.len() as u64,
         transitions: rows.len() as u64,
         held_out: true,
+        mirror_average,
         gamma,
         by_timestep: by
             .iter()
@@ -673,6 +692,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     let net = q.policy_net();
     let mut cal = calibration(
         &net,
+        q.file.act.mirror_average,
         &data,
         opts.trajectories,
         q.file.train.gamma,
