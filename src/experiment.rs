@@ -715,7 +715,8 @@ impl ExperimentReport {
             s += &format!(
                 "Curves of `experiment reeval --tag {}`: the kept checkpoints evaluated again on \
                  {} episodes per point on the cells' own scenes, acting with {} over each \
-                 checkpoint's `[act]`.\n\n",
+                 checkpoint's `[act]`. Variants with no action search (DT, DrQ-v2) act as \
+                 in training: their rows are their own evaluations at the same iterations.\n\n",
                 r.tag,
                 r.episodes,
                 serde_json::to_string(&r.act).expect("json")
@@ -871,12 +872,16 @@ fn plot_dataset(path: &Path, dataset: &str, series: &[Series]) -> Result<()> {
 /// `experiment report DIR`: reads whatever cells exist under DIR (its `plan.json`).
 /// `latency`: a `bench act` report to include (the caller runs it on its device).
 /// `reeval`: the tag of an `experiment reeval` whose curves to report instead of the
-/// training curves (outputs `report-<tag>.*`, `curves-<tag>_<dataset>.png`).
+/// training curves (outputs `report-<tag>.*`, `curves-<tag>_<dataset>.png`); cells of
+/// variants with no action search (DT, DrQ-v2) enter with their training curves at the
+/// iterations the dataset's re-evaluated cells have.
 pub fn report(
     dir: &Path,
     latency: Option<serde_json::Value>,
     reeval: Option<&str>,
 ) -> Result<ExperimentReport> {
+    use crate::config::ObjectSet;
+    use crate::learner::run::curve_summary;
     let plan = resolved_plan(dir)?;
     let spec: Option<ReevalSpec> = match reeval {
         Some(tag) => {
@@ -900,6 +905,30 @@ pub fn report(
     let mut figures = Vec::new();
     let mut by_dataset: BTreeMap<String, Vec<Series>> = BTreeMap::new();
     let mut per_variant: Vec<Vec<Vec<f64>>> = Vec::new(); // [variant][dataset][seed]
+    // A re-evaluation changes the QT-Opt cells' action search; a learner with no search (DT,
+    // DrQ-v2's actor) acts as it did in training, so its cells enter with their own curves,
+    // at the iterations the dataset's re-evaluated cells have (no checkpoint is kept at
+    // iteration 0): AUGSRC over the same points.
+    let mut reeval_iters: BTreeMap<String, std::collections::BTreeSet<u64>> = BTreeMap::new();
+    if let Some(sp) = &spec {
+        for v in plan
+            .variants
+            .iter()
+            .filter(|v| v.algorithm == Algorithm::Qtopt)
+        {
+            for d in plan.datasets.keys() {
+                for &seed in &plan.seeds {
+                    let cd = dir.join(&v.name).join(d).join(format!("seed{seed}"));
+                    if sp.summary_file(&cd).exists() {
+                        let its = curve(&sp.points_file(&cd), "train")
+                            .into_iter()
+                            .map(|p| p.0);
+                        reeval_iters.entry(d.clone()).or_default().extend(its);
+                    }
+                }
+            }
+        }
+    }
     for v in &plan.variants {
         let mut tasks = Vec::new();
         for d in plan.datasets.keys() {
@@ -915,8 +944,30 @@ pub fn report(
                     }
                     _ => continue,
                 }
-                let (s, log) = match &spec {
-                    None => (CellSummary::load(&cd)?, RunDir::new(&cd).eval_log()), // Done: it parsed
+                let (s, train_curve) = match &spec {
+                    // Done: it parsed
+                    None => (
+                        CellSummary::load(&cd)?,
+                        curve(&RunDir::new(&cd).eval_log(), "train"),
+                    ),
+                    Some(_) if v.algorithm != Algorithm::Qtopt => {
+                        let Some(its) = reeval_iters.get(d) else {
+                            continue; // nothing re-evaluated on this dataset
+                        };
+                        let log = RunDir::new(&cd).eval_log();
+                        let text = std::fs::read_to_string(&log).map_err(|e| Error::io(&log, e))?;
+                        let pts: Vec<_> = crate::learner::run::parse_eval_points(&text)
+                            .into_iter()
+                            .filter(|p| its.contains(&p.iteration))
+                            .collect();
+                        let s = CellSummary {
+                            iterations: plan.iterations,
+                            train: curve_summary(&pts, ObjectSet::Train),
+                            test: curve_summary(&pts, ObjectSet::Test),
+                        };
+                        let c = pts.iter().filter(|p| p.objects == ObjectSet::Train);
+                        (s, c.map(|p| (p.iteration, p.gsr)).collect())
+                    }
                     Some(sp) => {
                         let f = sp.summary_file(&cd);
                         if !f.exists() {
@@ -928,7 +979,7 @@ pub fn report(
                             train: c.train,
                             test: c.test,
                         };
-                        (s, sp.points_file(&cd))
+                        (s, curve(&sp.points_file(&cd), "train"))
                     }
                 };
                 if let Some(g) = s.train.final_gsr {
@@ -939,7 +990,7 @@ pub fn report(
                 if s.test.points > 0 {
                     taug.push(s.test.augsrc);
                 }
-                curves.push(curve(&log, "train"));
+                curves.push(train_curve);
             }
             let (am, asd) = mean_std(&aug);
             let (cm, csd) = mean_std(&cvs);

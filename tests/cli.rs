@@ -1061,7 +1061,8 @@ fn experiment_runs_shards_resumes_and_reports() {
 fn experiment_reeval_evaluates_the_kept_checkpoints_again_and_reports_them() {
     let (dir, ds) = tiny_dataset(30);
     let d = ds.to_str().unwrap();
-    // one PSO+CQL cell that keeps its checkpoints at 2 and 4, with a CEM cell beside it
+    // one PSO+CQL cell that keeps its checkpoints at 2 and 4, with a CEM cell and a DT cell
+    // beside it (DT has no action search: reports of a reeval show its own curve)
     let plan = dir.path().join("plan.toml");
     std::fs::write(
         &plan,
@@ -1071,7 +1072,10 @@ fn experiment_reeval_evaluates_the_kept_checkpoints_again_and_reports_them() {
              [[variants]]\nname = \"pso\"\nconfig = \"configs/experiments/smoke-net.toml\"\n\
              overrides = {{ train = {{ keep_checkpoints = true, checkpoint_every = 2 }} }}\n\
              [[variants]]\nname = \"cem\"\nconfig = \"configs/experiments/smoke-net.toml\"\n\
-             overrides = {{ train = {{ maximizer = \"cem\", cql_alpha = 0.0 }} }}\n"
+             overrides = {{ train = {{ maximizer = \"cem\", cql_alpha = 0.0 }} }}\n\
+             [[variants]]\nname = \"dt\"\nalgorithm = \"dt\"\n\
+             config = \"configs/experiments/smoke-net.toml\"\n\
+             overrides = {{ dt = {{ d_model = 8, batch_size = 2, conv_widths = [4, 4, 4] }} }}\n"
         ),
     )
     .unwrap();
@@ -1190,6 +1194,26 @@ fn experiment_reeval_evaluates_the_kept_checkpoints_again_and_reports_them() {
     }
     let md = std::fs::read_to_string(out.join("report-big.md")).unwrap();
     assert!(md.contains("reeval --tag big"), "{md}");
+    // the DT cell enters with its own evaluations at the re-evaluated iterations (2 and 4,
+    // not the untrained network's 0); the CEM cell, with no kept checkpoints, does not
+    let rows = rep["rows"].as_array().unwrap();
+    let dt = rows.iter().find(|r| r["variant"] == "dt").unwrap();
+    let dt_train: Vec<f64> = std::fs::read_to_string(out.join("dt/single/seed0/eval_log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["objects"] == "train" && v["iteration"] != 0)
+        .map(|v| v["gsr"].as_f64().unwrap())
+        .collect();
+    assert_eq!(dt_train.len(), 2);
+    let want = 100.0 * dt_train.iter().sum::<f64>() / 2.0;
+    assert_eq!(dt["seeds_done"], 1, "{dt}");
+    assert!(
+        (dt["augsrc_mean"].as_f64().unwrap() - want).abs() < 1e-9,
+        "{dt} vs {want}"
+    );
+    let cem = rows.iter().find(|r| r["variant"] == "cem").unwrap();
+    assert_eq!(cem["seeds_done"], 0, "{cem}");
     // bad input: a tag that is not a name, an acting the cell's learner refuses, an unknown tag
     fails_with(
         &reeval(&["--tag", "a/b"])
