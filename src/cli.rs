@@ -439,15 +439,21 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 10)]
         repeats: u32,
     },
-    /// SGD steps/s at a batch size and the share of each phase.
+    /// SGD steps/s at a batch size and the share of each phase (QT-Opt), or the update rate
+    /// of DrQ-v2 or the Decision Transformer (`--algorithm`, its `[drqv2]` / `[dt]` table).
     Train {
         #[arg(long)]
         dataset: PathBuf,
-        #[arg(long, default_value_t = 256)]
-        batch: usize,
+        /// The learner whose update is measured.
+        #[arg(long, value_enum, default_value_t = crate::learner::bench::BenchAlgorithm::Qtopt)]
+        algorithm: crate::learner::bench::BenchAlgorithm,
+        /// Minibatch size (default: the config's; QT-Opt's default config: 256).
+        #[arg(long)]
+        batch: Option<usize>,
         #[arg(long, default_value_t = 10)]
         steps: u32,
-        /// Also measure burn's own conv2d (qnet.conv = "burn") in the same process.
+        /// Also measure burn's own conv2d (qnet.conv, drqv2.conv or dt.conv = "burn") in
+        /// the same process.
         #[arg(long)]
         baseline: bool,
     },
@@ -1075,14 +1081,38 @@ pub fn run(cli: Cli) -> Result<()> {
             what:
                 BenchCmd::Train {
                     dataset,
+                    algorithm,
                     batch,
                     steps,
                     baseline,
                 },
         } => {
+            use crate::learner::bench::BenchAlgorithm;
             let ctx = context(g)?;
+            if algorithm != BenchAlgorithm::Qtopt {
+                let mut cfg = base_config(g)?;
+                if let Some(b) = batch {
+                    cfg.drqv2.batch_size = b;
+                    cfg.dt.batch_size = b;
+                }
+                let data = DatasetReader::open(&dataset)?;
+                let dev = burn_device(&ctx)?;
+                let r = crate::learner::bench::bench_updates(
+                    &data,
+                    &cfg,
+                    algorithm,
+                    &dev,
+                    device_name(&ctx),
+                    steps,
+                    baseline,
+                )?;
+                emit(g, &r);
+                return Ok(());
+            }
             let mut file = train_file(g)?;
-            file.train.batch_size = batch;
+            if let Some(b) = batch {
+                file.train.batch_size = b;
+            }
             let data = DatasetReader::open(&dataset)?;
             let dev = burn_device(&ctx)?;
             let r = crate::learner::bench::bench_train(

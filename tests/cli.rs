@@ -1620,6 +1620,53 @@ overrides = {{ dt = {{ d_model = 8, batch_size = 2, conv_widths = [4, 4, 4] }} }
         "--json",
     ]);
     assert_eq!(rep["rows"].as_array().map(|a| a.len()), Some(2), "{rep}");
+    // bench train measures the baselines' updates too: the fast conv against burn's on the
+    // same minibatches, equal losses to rounding
+    let cfg = dir.path().join("small.toml");
+    std::fs::write(
+        &cfg,
+        "[drqv2]\nhidden = 8\nfeature_dim = 8\nconv_channels = 4\n[dt]\nd_model = 8\nconv_widths = [4, 4, 4]\n",
+    )
+    .unwrap();
+    for alg in ["drqv2", "dt"] {
+        let t = ok_json(&[
+            "bench",
+            "train",
+            "--algorithm",
+            alg,
+            "--device",
+            "cpu",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--dataset",
+            ds.to_str().unwrap(),
+            "--batch",
+            "3",
+            "--steps",
+            "2",
+            "--baseline",
+            "--json",
+        ]);
+        assert_eq!(
+            (&t["algorithm"], &t["batch"]),
+            (&serde_json::json!(alg), &serde_json::json!(3)),
+            "{t}"
+        );
+        assert_eq!(
+            (&t["main"]["conv"], &t["baseline"]["conv"]),
+            (&serde_json::json!("fast"), &serde_json::json!("burn")),
+            "{t}"
+        );
+        let (l1, l0) = (
+            t["main"]["last_loss"].as_f64().unwrap(),
+            t["baseline"]["last_loss"].as_f64().unwrap(),
+        );
+        assert!(
+            l1.is_finite() && (l1 - l0).abs() <= 1e-4 * l0.abs().max(1e-2),
+            "{alg}: fast {l1} vs burn {l0}"
+        );
+        assert!(t["speedup_vs_baseline"].as_f64().unwrap() > 0.0);
+    }
     // an unknown algorithm is named before anything runs
     let bad = std::fs::read_to_string(&plan)
         .unwrap()

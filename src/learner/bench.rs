@@ -216,3 +216,217 @@ pub fn bench_train(
         device_bytes_reserved: dev.memory_pool_usage().map(|u| u.bytes_reserved),
     })
 }
+
+/// Which learner `bench train --algorithm` measures.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum BenchAlgorithm {
+    /// QT-Opt's SGD step, by phase ([`bench_train`]).
+    #[default]
+    Qtopt,
+    /// One DrQ-v2 update (critic with the encoder, actor, Polyak target) on n-step
+    /// minibatches of the dataset, as `drqv2 train --dataset` takes them.
+    Drqv2,
+    /// One Decision Transformer SGD step on whole trajectories of the dataset.
+    Dt,
+}
+
+/// One configuration's measurement of [`bench_updates`].
+#[derive(Clone, Debug, Serialize)]
+pub struct UpdateRate {
+    /// "fast" or "burn" (`drqv2.conv` / `dt.conv`).
+    pub conv: ConvImpl,
+    /// Wall time of the first update, ms.
+    pub first_step_ms: f64,
+    /// Mean over the measured updates, minibatch assembly included, ms.
+    pub ms_per_step: f64,
+    /// Median, ms.
+    pub median_ms_per_step: f64,
+    pub sgd_steps_per_s: f64,
+    /// Assembling and uploading the minibatch, ms per update (mean).
+    pub sampling_ms: f64,
+    /// The last update's loss (critic loss for DrQ-v2): both convs agree to rounding.
+    pub last_loss: f32,
+}
+
+/// What `bench train --algorithm drqv2 | dt` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct UpdateBench {
+    pub command: &'static str,
+    pub algorithm: BenchAlgorithm,
+    pub device: String,
+    /// rayon threads (the flex backend's and the conv kernels' pool).
+    pub threads: usize,
+    /// Minibatch: transitions (DrQ-v2) or whole trajectories (DT).
+    pub batch: usize,
+    pub steps: u32,
+    pub resolution: usize,
+    /// The configuration asked for.
+    pub main: UpdateRate,
+    /// burn's own conv2d in the same process, when `--baseline` was given.
+    pub baseline: Option<UpdateRate>,
+    /// baseline ms per step / main ms per step.
+    pub speedup_vs_baseline: Option<f64>,
+    /// Peak resident memory of the process (VmHWM), bytes.
+    pub peak_rss_bytes: u64,
+}
+
+impl std::fmt::Display for UpdateBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "bench train --algorithm {} on {} ({} threads): batch {}, {} steps, {}x{}",
+            match self.algorithm {
+                BenchAlgorithm::Qtopt => "qtopt",
+                BenchAlgorithm::Drqv2 => "drqv2",
+                BenchAlgorithm::Dt => "dt",
+            },
+            self.device,
+            self.threads,
+            self.batch,
+            self.steps,
+            self.resolution,
+            self.resolution
+        )?;
+        for r in std::iter::once(&self.main).chain(&self.baseline) {
+            writeln!(
+                f,
+                "conv {:?}: {:.1} ms/step (median {:.1}, {:.2} steps/s; first step {:.0} ms), \
+                 sampling {:.1} ms; last loss {:.5}",
+                r.conv,
+                r.ms_per_step,
+                r.median_ms_per_step,
+                r.sgd_steps_per_s,
+                r.first_step_ms,
+                r.sampling_ms,
+                r.last_loss
+            )?;
+        }
+        if let Some(s) = self.speedup_vs_baseline {
+            writeln!(f, "speed-up over burn's conv2d: {s:.2}x")?;
+        }
+        write!(
+            f,
+            "peak RSS {:.0} MiB",
+            self.peak_rss_bytes as f64 / 1048576.0
+        )
+    }
+}
+
+/// Time `steps` calls of `update(k)` (after one warm-up call, k = 0): each returns the
+/// minibatch assembly time (ms) and the loss.
+fn time_updates(
+    conv: ConvImpl,
+    steps: u32,
+    dev: &Device,
+    mut update: impl FnMut(u64) -> (f64, f32),
+) -> Result<UpdateRate> {
+    let sync = |d: &Device| d.sync().map_err(|e| Error::Gpu(format!("{e:?}")));
+    let t0 = Instant::now();
+    update(0);
+    sync(dev)?;
+    let first_step_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let (mut totals, mut sampling, mut last_loss) = (Vec::new(), 0.0, f32::NAN);
+    for k in 1..=steps as u64 {
+        let t = Instant::now();
+        let (s, l) = update(k);
+        sync(dev)?;
+        totals.push(t.elapsed().as_secs_f64() * 1e3);
+        sampling += s;
+        last_loss = l;
+    }
+    let n = steps as f64;
+    let mean = totals.iter().sum::<f64>() / n;
+    totals.sort_by(f64::total_cmp);
+    Ok(UpdateRate {
+        conv,
+        first_step_ms,
+        ms_per_step: mean,
+        median_ms_per_step: totals[totals.len() / 2],
+        sgd_steps_per_s: 1e3 / mean,
+        sampling_ms: sampling / n,
+        last_loss,
+    })
+}
+
+/// Measure `steps` updates of DrQ-v2 (`drqv2`, its `batch_size` and conv) or the Decision
+/// Transformer (`dt`) on `data`; with `baseline`, also the same learner with burn's own
+/// conv2d, in this process, on the same minibatches.
+pub fn bench_updates(
+    data: &DatasetReader,
+    cfg: &crate::settings::Config,
+    algorithm: BenchAlgorithm,
+    dev: &Device,
+    device_name: String,
+    steps: u32,
+    baseline: bool,
+) -> Result<UpdateBench> {
+    use super::drqv2::{DrqV2, replay_from_dataset};
+    use super::dt::{Dt, dt_batch};
+    Error::check("steps", (1..=100_000).contains(&steps), steps, "1..=100000")?;
+    let sim = data.sim.clone();
+    let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
+    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+    let mut convs = vec![match algorithm {
+        BenchAlgorithm::Drqv2 => cfg.drqv2.conv,
+        _ => cfg.dt.conv,
+    }];
+    if baseline {
+        convs.push(ConvImpl::Burn);
+    }
+    let mut rates = Vec::new();
+    let batch = match algorithm {
+        BenchAlgorithm::Drqv2 => {
+            let c0 = &cfg.drqv2;
+            c0.validate()?;
+            let mut replay = replay_from_dataset(data)?;
+            for &conv in &convs {
+                let c = super::drqv2::DrqV2Config { conv, ..c0.clone() };
+                let mut agent = DrqV2::new(c.clone(), res, dev)?;
+                rates.push(time_updates(conv, steps, dev, |k| {
+                    let t = Instant::now();
+                    let b = replay.sample(c.batch_size, c.nstep, c.gamma, c.seed, k, dev);
+                    let s = ms(t);
+                    (s, agent.update(&b, k).critic_loss)
+                })?);
+            }
+            c0.batch_size
+        }
+        BenchAlgorithm::Dt => {
+            let c0 = &cfg.dt;
+            c0.validate()?;
+            let trajs: Vec<_> = replay_from_dataset(data)?.trajs.into_iter().collect();
+            for &conv in &convs {
+                let c = super::dt::DtConfig { conv, ..c0.clone() };
+                let mut dt = Dt::new(c.clone(), res, t_max, dev)?;
+                rates.push(time_updates(conv, steps, dev, |k| {
+                    let t = Instant::now();
+                    let b = dt_batch(&trajs, res, t_max, c.batch_size, c.seed, k, dev);
+                    let s = ms(t);
+                    (s, dt.step(&b))
+                })?);
+            }
+            c0.batch_size
+        }
+        BenchAlgorithm::Qtopt => {
+            return Err(Error::Other(
+                "bench_updates measures drqv2 or dt; QT-Opt's step is bench_train's".into(),
+            ));
+        }
+    };
+    let main = rates.remove(0);
+    let baseline = rates.pop();
+    Ok(UpdateBench {
+        command: "bench train",
+        algorithm,
+        device: device_name,
+        threads: rayon::current_num_threads(),
+        batch,
+        steps,
+        resolution: res,
+        speedup_vs_baseline: baseline.as_ref().map(|b| b.ms_per_step / main.ms_per_step),
+        main,
+        baseline,
+        peak_rss_bytes: peak_rss_bytes(),
+    })
+}
