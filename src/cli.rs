@@ -1089,14 +1089,14 @@ pub fn run(cli: Cli) -> Result<()> {
         } => {
             use crate::learner::bench::BenchAlgorithm;
             let ctx = context(g)?;
+            let data = DatasetReader::open(&dataset)?;
+            let dev = burn_device(&ctx)?;
             if algorithm != BenchAlgorithm::Qtopt {
                 let mut cfg = base_config(g)?;
                 if let Some(b) = batch {
                     cfg.drqv2.batch_size = b;
                     cfg.dt.batch_size = b;
                 }
-                let data = DatasetReader::open(&dataset)?;
-                let dev = burn_device(&ctx)?;
                 let r = crate::learner::bench::bench_updates(
                     &data,
                     &cfg,
@@ -1113,8 +1113,6 @@ pub fn run(cli: Cli) -> Result<()> {
             if let Some(b) = batch {
                 file.train.batch_size = b;
             }
-            let data = DatasetReader::open(&dataset)?;
-            let dev = burn_device(&ctx)?;
             let r = crate::learner::bench::bench_train(
                 &data,
                 &file,

@@ -11,27 +11,16 @@ use burn::tensor::Device;
 use serde::Serialize;
 use std::time::Instant;
 
-/// One configuration's measurement.
+/// One configuration's measurement of QT-Opt's step: the [`UpdateRate`] fields (sampling:
+/// waiting for the minibatch, gathered ahead on a second thread, and its upload) and more.
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainRate {
-    /// "fast" or "burn" ([`ConvImpl`]).
-    pub conv: ConvImpl,
-    /// Wall time of the first step (kernel compilation and autotune on a GPU), ms.
-    pub first_step_ms: f64,
-    /// Mean over the measured steps, sampling included, ms.
-    pub ms_per_step: f64,
-    /// Median over the measured steps, sampling included, ms.
-    pub median_ms_per_step: f64,
-    pub sgd_steps_per_s: f64,
-    /// Waiting for the minibatch (gathered ahead on a second thread) and its upload, ms per
-    /// step.
-    pub sampling_ms: f64,
+    #[serde(flatten)]
+    pub rate: UpdateRate,
     /// The step's phases, ms per step (mean).
     pub phases: StepPhases,
     /// Minor page faults per measured step.
     pub minor_faults_per_step: f64,
-    /// Loss of the last step (the configurations must agree to rounding on the same data).
-    pub last_loss: f32,
 }
 
 /// What `bench train` reports.
@@ -67,12 +56,12 @@ impl std::fmt::Display for TrainRate {
              sampling {:.1} | target search {:.1} | CQL search {:.1} | forward {:.1} | \
              backward {:.1} | Adam {:.1} | soft update {:.1} | stats {:.1} ms; \
              {:.0} minor faults/step; last loss {:.5}",
-            self.conv,
-            self.ms_per_step,
-            self.median_ms_per_step,
-            self.sgd_steps_per_s,
-            self.first_step_ms,
-            self.sampling_ms,
+            self.rate.conv,
+            self.rate.ms_per_step,
+            self.rate.median_ms_per_step,
+            self.rate.sgd_steps_per_s,
+            self.rate.first_step_ms,
+            self.rate.sampling_ms,
             p.target_search_ms,
             p.cql_search_ms,
             p.forward_ms,
@@ -81,7 +70,7 @@ impl std::fmt::Display for TrainRate {
             p.target_update_ms,
             p.read_stats_ms,
             self.minor_faults_per_step,
-            self.last_loss
+            self.rate.last_loss
         )
     }
 }
@@ -166,15 +155,17 @@ fn measure(
     let mean = totals.iter().sum::<f64>() / n;
     totals.sort_by(f64::total_cmp);
     Ok(TrainRate {
-        conv: file.qnet.conv,
-        first_step_ms,
-        ms_per_step: mean,
-        median_ms_per_step: totals[totals.len() / 2],
-        sgd_steps_per_s: 1e3 / mean,
-        sampling_ms: sampling / n,
+        rate: UpdateRate {
+            conv: file.qnet.conv,
+            first_step_ms,
+            ms_per_step: mean,
+            median_ms_per_step: totals[totals.len() / 2],
+            sgd_steps_per_s: 1e3 / mean,
+            sampling_ms: sampling / n,
+            last_loss,
+        },
         phases: phases.scaled(1.0 / n),
         minor_faults_per_step: (page_faults().0 - faults0) as f64 / n,
-        last_loss,
     })
 }
 
@@ -209,7 +200,9 @@ pub fn bench_train(
         maximizer: format!("{:?}", file.train.maximizer).to_lowercase(),
         cql_alpha: file.train.cql_alpha,
         resolution: res,
-        speedup_vs_baseline: baseline.as_ref().map(|b| b.ms_per_step / main.ms_per_step),
+        speedup_vs_baseline: baseline
+            .as_ref()
+            .map(|b| b.rate.ms_per_step / main.rate.ms_per_step),
         main,
         baseline,
         peak_rss_bytes: peak_rss_bytes(),
@@ -231,7 +224,7 @@ pub enum BenchAlgorithm {
     Dt,
 }
 
-/// One configuration's measurement of [`bench_updates`].
+/// One configuration's update rate ([`bench_updates`]; QT-Opt's [`TrainRate`] holds one).
 #[derive(Clone, Debug, Serialize)]
 pub struct UpdateRate {
     /// "fast" or "burn" (`drqv2.conv` / `dt.conv`).
