@@ -17,7 +17,7 @@
 //! Outputs in `--out`: `diagnose.json` (the report), `calibration.png`, `episodes.jsonl`.
 
 use super::qnet::QNet;
-use super::qtopt::QtOpt;
+use super::qtopt::{QtOpt, TrainFile};
 use super::run::{EVAL_ENV_BASE, burn_device};
 use crate::config::ObjectSet;
 use crate::dataset::DatasetReader;
@@ -302,21 +302,21 @@ fn to_vec(t: Tensor<1>) -> Result<Vec<f32>> {
         .map_err(|e| Error::Other(format!("{e:?}")))
 }
 
-/// Q calibration on `k` whole trajectories drawn (seeded) from `data`, Q scored as the
-/// policy scores it (`mirror_average`: [`super::eval::Scorer`]'s mirror mean).
-#[allow(clippy::too_many_arguments)]
+/// Q calibration on `k` whole trajectories drawn (seeded) from `data`, against returns
+/// discounted by `file`'s gamma, Q scored as the policy scores it (`file`'s
+/// `act.mirror_average`: [`super::eval::Scorer`]'s mirror mean).
 fn calibration(
     net: &QNet,
-    mirror_average: bool,
+    file: &TrainFile,
     data: &DatasetReader,
     k: usize,
-    gamma: f32,
     t_max: u32,
     seed: u64,
     dev: &Device,
 ) -> Result<Calibration> {
     use rand::SeedableRng;
     use rand::seq::SliceRandom;
+    let (gamma, mirror_average) = (file.train.gamma, file.act.mirror_average);
     let trajs = data.trajectories(); // (id, len, success), in transition order
     let mut starts = Vec::with_capacity(trajs.len());
     let mut acc = 0u64;
@@ -692,10 +692,9 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     let net = q.policy_net();
     let mut cal = calibration(
         &net,
-        q.file.act.mirror_average,
+        &q.file,
         &data,
         opts.trajectories,
-        q.file.train.gamma,
         sim.t_max,
         opts.seed,
         &dev,

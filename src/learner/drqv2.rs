@@ -434,10 +434,12 @@ impl Encoder {
     /// obs [B, C, H, W] in [0, 1] -> features [B, repr].
     pub fn forward(&self, obs: Tensor<4>) -> Tensor<2> {
         let mut x = obs.sub_scalar(0.5);
-        for (i, c) in self.convs.iter().enumerate() {
-            let stride = if i == 0 { 2 } else { 1 };
+        for c in &self.convs {
+            // the layer's own stride; DrQ-v2's convs are unpadded
             x = match (&c.bias, self.burn_conv) {
-                (Some(b), false) => super::conv::conv2d_relu(x, c.weight.val(), b.val(), stride, 0),
+                (Some(b), false) => {
+                    super::conv::conv2d_relu(x, c.weight.val(), b.val(), c.stride[0], 0)
+                }
                 _ => relu(c.forward(x)),
             };
         }
