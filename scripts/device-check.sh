@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One prepared device check for a machine with a real GPU (issue 7, part 4).
+# One prepared device check for a machine with a real GPU.
 #
 #   scripts/device-check.sh            # full size: H100-class GPU, 16 cores, < 8 minutes
 #   scripts/device-check.sh --small    # dry run sized for lavapipe / a 2-core CPU machine

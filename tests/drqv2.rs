@@ -1,4 +1,4 @@
-//! Known answers for DrQ-v2's building blocks (issue 11): the random shift, n-step returns,
+//! Known answers for DrQ-v2's building blocks: the random shift, n-step returns,
 //! the clipped double-Q target, and the config's checks.
 
 use burn::tensor::{Tensor, TensorData};

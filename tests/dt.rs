@@ -1,4 +1,4 @@
-//! The Decision Transformer baseline (issue 12): the causal mask, return conditioning on a
+//! The Decision Transformer baseline: the causal mask, return conditioning on a
 //! dataset where only one action decides the outcome, exact resume, and bad values.
 
 use burn::tensor::{Distribution, Tensor, TensorData};

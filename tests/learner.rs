@@ -924,7 +924,7 @@ fn short_training_ranks_successful_actions_above_failed_ones() {
     let d = dev();
     let tmp = tempfile::tempdir().unwrap();
     let data = tiny_dataset(&tmp.path().join("d"), 120);
-    // alpha 0.1, not 1: with alpha 1 this CQL form has no fixed point (issue 8), and after
+    // alpha 0.1, not 1: with alpha 1 this CQL form has no fixed point, and after
     // 150 steps the margin below sits at the threshold, moved by any change of rounding
     // (0.100 with burn's conv, 0.076 with the fast one); with 0.1 it is about 0.5.
     let mut q = QtOpt::new(small_file(MaximizerKind::Pso, 0.1, 64), 16, 15, &d).unwrap();

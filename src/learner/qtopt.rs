@@ -51,7 +51,7 @@ pub enum CqlForm {
     WithData,
     Probability,
     /// relu(logits gap + `cql_margin`) per state: zero once the data logit leads the
-    /// sampled soft maximum by the margin (issue 8).
+    /// sampled soft maximum by the margin (bounded: it has a fixed point at any alpha).
     Hinge,
 }
 
@@ -81,7 +81,7 @@ pub enum CqlSearchBudget {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ActWith {
-    /// The online network, the one SGD updates (the founding sessions' choice).
+    /// The online network, the one SGD updates.
     #[default]
     Online,
     /// The target network: the Polyak average of the online network over about 1 / tau
@@ -93,8 +93,8 @@ pub enum ActWith {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TargetBn {
-    /// Its running statistics: the Polyak average of the online network's (the founding
-    /// sessions' choice). They are not the statistics of the averaged weights' activations.
+    /// Its running statistics: the Polyak average of the online network's. They are not
+    /// the statistics of the averaged weights' activations.
     #[default]
     Running,
     /// The statistics of the minibatch's s' under the target's own weights, recomputed every
@@ -113,7 +113,7 @@ pub enum Backup {
     Bellman,
     /// y = G: no bootstrap, no target search. Q then estimates the behaviour policy's value
     /// Q^beta, and acting greedily on it is one step of policy improvement; a diagnostic of
-    /// the backup (issue 8) and a baseline.
+    /// the backup and a baseline.
     MonteCarlo,
     /// y = max(Bellman target, G). In a deterministic simulator a return the data achieved
     /// is a lower bound on Q*(s, a), so this only lifts targets that the bootstrap
@@ -149,9 +149,9 @@ pub struct TrainConfig {
     /// return, no bootstrap) or "max_mc" (the larger of the two); see [`Backup`].
     /// Default "bellman".
     pub backup: Backup,
-    /// CQL weight alpha, [0, 100]; 0 = plain QT-Opt. Default 0.1 (with the hinge form; issue
-    /// 8's runs, docs/results.md, eighth session). Alpha 1 of the unbounded "logits" form
-    /// was the founding default.
+    /// CQL weight alpha, [0, 100]; 0 = plain QT-Opt. Default 0.1 (with the hinge form; the
+    /// CQL-form sweep in docs/results.md). With the unbounded "logits" form, alpha 1 is
+    /// CQL's usual weight.
     pub cql_alpha: f32,
     /// Uniform actions in the CQL logsumexp, 0..=1024. Default 10 (CQL).
     pub cql_uniform: usize,
@@ -169,12 +169,12 @@ pub struct TrainConfig {
     /// term pushes down the actions the policy's own, larger search would pick. Default
     /// "train".
     pub cql_search_budget: CqlSearchBudget,
-    /// The CQL term's form: "logits" (the founding sessions' form, unbounded), "with_data"
+    /// The CQL term's form: "logits" (the standard CQL(H) gap, unbounded), "with_data"
     /// (the data action inside the logsumexp), "probability" (on Q instead of logits) or
     /// "hinge" (the logits gap plus `cql_margin`, clipped at 0 per state); see
     /// [`cql_penalty`]. Default "hinge" (with alpha 0.1 and margin 1, the measured best of
-    /// issue 8: it held to 8,000 iterations where the "logits" form, the founding default,
-    /// drifted without bound). Configs written for the founding default say "logits".
+    /// the CQL-form sweep: it held to 8,000 iterations where the "logits" form drifted
+    /// without bound). Configs written for the unbounded form say "logits".
     pub cql_form: CqlForm,
     /// The hinge form's margin m in logit units, [-10, 10]: per state the term is
     /// relu(soft max of the sampled logits - data logit + m), so its gradient stops once the
@@ -231,12 +231,12 @@ pub struct TrainConfig {
     /// pixels, 0..=8 and below half the image side. The action is not shifted, so this
     /// teaches Q that a shift of up to `shift_pad` pixels does not change a grasp's outcome.
     /// Acting never shifts. Default 0 (off): not measured yet; the candidate against the
-    /// protocol's late decline on test objects (docs/results.md, eighth session).
+    /// protocol's late decline on test objects (docs/results.md).
     pub shift_pad: usize,
     /// Decoupled weight decay (AdamW: every parameter shrinks by lr * `weight_decay` per
     /// step, beside the Adam step), [0, 1]. 0 (default): Adam without decay, as the paper's
-    /// QT-Opt. The second candidate against the protocol's late decline (docs/results.md,
-    /// eighth session: the training BCE keeps falling while held-out calibration does not).
+    /// QT-Opt. The second candidate against the protocol's late decline (docs/results.md:
+    /// the training BCE keeps falling while held-out calibration does not).
     pub weight_decay: f32,
     /// Mirror augmentation in every SGD step: each sample's s and s' are mirrored together
     /// along the image's columns, its rows, both (a half turn) or neither, uniformly per
@@ -312,7 +312,7 @@ impl Default for TrainConfig {
 /// `[pso]` / `[cem]` budget, and so do the CQL candidates' unless
 /// `train.cql_search_budget = "act"`. Acting costs one search per env
 /// step, training one per minibatch state per SGD step, so a larger acting search is cheap
-/// (docs/results.md, sixth session: it finds actions the training budget misses).
+/// (docs/results.md: it finds actions the training budget misses).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActConfig {
@@ -798,7 +798,7 @@ pub fn cql_gap_per_state(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) 
 /// The CQL(H) term of `train.cql_form` (before the factor alpha), mean over the batch.
 /// `sampled` [B, N] and `data` [B] are logits.
 /// - `Logits`: [`cql_gap`] on the logits (unbounded: its gradient on the data logit is the
-///   constant -1/B, so with the BCE loss it has no fixed point for alpha >= 1; issue 8).
+///   constant -1/B, so with the BCE loss it has no fixed point for alpha >= 1).
 /// - `WithData`: the data action joins the logsumexp set, T lse({l_data} u {l_j} / T) -
 ///   T ln(N + 1) - l_data. Its gradient on the data logit, -(1 - softmax weight of the data
 ///   action) / B, vanishes once the data logit dominates: bounded.
