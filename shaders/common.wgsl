@@ -4,14 +4,15 @@
 // All fields are 4-byte scalars: WGSL offsets equal the #[repr(C)] Rust offsets.
 
 // The shared constants (MAX_OBJECTS, FLAG_*, KIND_*, DRAW_*, POLICY_*, MOVE_SUBSTEPS,
-// PLACE_TRIES, PALM_SAMPLES, PI and the render colours) are written from their Rust values
-// by src/sim/gpu.rs shared_constants_wgsl and prepended to this file.
+// PLACE_TRIES, PLACE_GRID, PLACE_GAP, PARK_XY, PALM_SAMPLES, PI and the render colours) are
+// written from their Rust values by src/sim/gpu.rs shared_constants_wgsl and prepended to
+// this file.
 
 struct EnvState {      // 48 bytes
     x: f32, y: f32, z: f32, phi: f32,              // 0..16
     t: u32, episode: u32, flags: u32, policy: u32, // 16..32
     ep_count: u32, succ_count: u32, len_sum: u32,  // 32..44
-    _pad0: u32,                                    // 44: padding to 48
+    objects: u32,                                  // 44: objects placed (48 bytes in all)
 }
 
 struct StepInfo {      // 32 bytes
@@ -45,7 +46,8 @@ struct SimParams {     // 160 bytes
     expert_frac: f32, auto_reset: u32, chunk_envs: u32,
     env_base: u32,     // 140: global id of env 0 (keys the random streams)
     action_frame: u32, // 144: 0 world, 1 gripper (frame of dx, dy)
-    _pad0: u32, _pad1: u32, _pad2: u32, // 148..160 padding
+    close_on_palm: u32, // 148: 1 closes the gripper on palm contact
+    _pad1: u32, _pad2: u32, // 152..160 padding
 }
 
 // ---------------------------------------------------------------- action frame (src/sim/model.rs)
@@ -182,16 +184,25 @@ fn support(env: u32, px: f32, py: f32, r: f32) -> f32 {
     return h;
 }
 
+fn palm_floor(env: u32, x: f32, y: f32, phi: f32) -> f32 {
+    let ux = cos(phi);
+    let uy = sin(phi);
+    let fo = finger_offset(P);
+    var h = -P.finger_len;
+    let half = f32(PALM_SAMPLES / 2);
+    for (var k = -(PALM_SAMPLES / 2); k <= PALM_SAMPLES / 2; k = k + 1) {
+        let f = fo * f32(k) / half;
+        h = max(h, support(env, x + f * ux, y + f * uy, P.palm_hd) - P.finger_len);
+    }
+    return h;
+}
+
 fn min_tip_z(env: u32, x: f32, y: f32, phi: f32) -> f32 {
     let ux = cos(phi);
     let uy = sin(phi);
     let fo = finger_offset(P);
     var h = support(env, x + fo * ux, y + fo * uy, P.finger_r);
     h = max(h, support(env, x - fo * ux, y - fo * uy, P.finger_r));
-    let half = f32(PALM_SAMPLES / 2);
-    for (var k = -(PALM_SAMPLES / 2); k <= PALM_SAMPLES / 2; k = k + 1) {
-        let f = fo * f32(k) / half;
-        h = max(h, support(env, x + f * ux, y + f * uy, P.palm_hd) - P.finger_len);
-    }
+    h = max(h, palm_floor(env, x, y, phi));
     return max(h, 0.0);
 }

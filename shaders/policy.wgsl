@@ -68,7 +68,7 @@ fn policy_action(env: u32, st: EnvState) -> vec4<f32> {
                          draw_range(key, idx + 2u, -1.0, 1.0), draw_range(key, idx + 3u, -1.0, 1.0));
     }
     if (kind == POLICY_HEURISTIC) {
-        let n = P.n_objects;
+        let n = max(st.objects, 1u);
         let j = min(u32(draw_unit(key, DRAW_POLICY) * f32(n)), n - 1u);
         let o = objs[env * MAX_OBJECTS + j];
         let nx = draw_normal(key, idx) * P.heur_noise;

@@ -8,6 +8,151 @@
 // 0: keep, 1: next episode, 2: episode 0 with counters cleared. Cleared when consumed.
 @group(0) @binding(6) var<storage, read_write> reset_mask: array<u32>;
 
+// ---------------------------------------------------------------- placement (model.rs)
+
+fn place_draw(j: u32, k: u32, c: u32) -> u32 {
+    if (k < 8u) {
+        return j * 32u + 8u + 2u * k + c;
+    }
+    return 256u + 64u * j + 2u * (k - 8u) + c;
+}
+
+fn place_grid_draw(j: u32) -> u32 {
+    return 256u + 64u * j + 62u;
+}
+
+fn park(o_in: Object) -> Object {
+    var o = o_in;
+    o.kind = KIND_SPHERE;
+    o.x = PARK_XY;
+    o.y = PARK_XY;
+    o.sa = 0.0;
+    o.sb = 0.0;
+    o.sc = 0.0;
+    o.top = 0.0;
+    o.bound = 0.0;
+    return o;
+}
+
+fn core_edges(o: Object) -> u32 {
+    if (o.kind == KIND_BOX) {
+        return 4u;
+    }
+    return 1u;
+}
+
+fn core_edge(o: Object, i: u32) -> vec4<f32> {
+    let c = cos(o.yaw);
+    let s = sin(o.yaw);
+    if (o.kind == KIND_BOX) {
+        var sx = array<f32, 4>(1.0, -1.0, -1.0, 1.0);
+        var sy = array<f32, 4>(1.0, 1.0, -1.0, -1.0);
+        let i1 = (i + 1u) % 4u;
+        let lx0 = sx[i] * o.sa;
+        let ly0 = sy[i] * o.sb;
+        let lx1 = sx[i1] * o.sa;
+        let ly1 = sy[i1] * o.sb;
+        return vec4<f32>(o.x + c * lx0 - s * ly0, o.y + s * lx0 + c * ly0,
+                         o.x + c * lx1 - s * ly1, o.y + s * lx1 + c * ly1);
+    }
+    if (o.kind == KIND_CAPSULE) {
+        return vec4<f32>(o.x - o.sb * c, o.y - o.sb * s, o.x + o.sb * c, o.y + o.sb * s);
+    }
+    return vec4<f32>(o.x, o.y, o.x, o.y);
+}
+
+fn core_radius(o: Object) -> f32 {
+    if (o.kind == KIND_BOX) {
+        return 0.0;
+    }
+    return o.sa;
+}
+
+fn point_box_dist2(o: Object, px: f32, py: f32) -> f32 {
+    let c = cos(o.yaw);
+    let s = sin(o.yaw);
+    let dx = px - o.x;
+    let dy = py - o.y;
+    let lx = c * dx + s * dy;
+    let ly = -s * dx + c * dy;
+    let qx = max(abs(lx) - o.sa, 0.0);
+    let qy = max(abs(ly) - o.sb, 0.0);
+    return qx * qx + qy * qy;
+}
+
+fn seg_seg_dist2(e: vec4<f32>, f: vec4<f32>) -> f32 {
+    let d1x = e.z - e.x;
+    let d1y = e.w - e.y;
+    let d2x = f.z - f.x;
+    let d2y = f.w - f.y;
+    let rx = e.x - f.x;
+    let ry = e.y - f.y;
+    let a = d1x * d1x + d1y * d1y;
+    let ee = d2x * d2x + d2y * d2y;
+    let ff = d2x * rx + d2y * ry;
+    let eps = 1e-12;
+    var s = 0.0;
+    var t = 0.0;
+    if (a <= eps && ee <= eps) {
+        // both points
+    } else if (a <= eps) {
+        t = clamp(ff / ee, 0.0, 1.0);
+    } else {
+        let c = d1x * rx + d1y * ry;
+        if (ee <= eps) {
+            s = clamp(-c / a, 0.0, 1.0);
+        } else {
+            let b = d1x * d2x + d1y * d2y;
+            let denom = a * ee - b * b;
+            if (denom > eps) {
+                s = clamp((b * ff - c * ee) / denom, 0.0, 1.0);
+            }
+            t = (b * s + ff) / ee;
+            if (t < 0.0) {
+                t = 0.0;
+                s = clamp(-c / a, 0.0, 1.0);
+            } else if (t > 1.0) {
+                t = 1.0;
+                s = clamp((b - c) / a, 0.0, 1.0);
+            }
+        }
+    }
+    let dx = e.x + d1x * s - (f.x + d2x * t);
+    let dy = e.y + d1y * s - (f.y + d2y * t);
+    return dx * dx + dy * dy;
+}
+
+fn core_dist2(a: Object, b: Object) -> f32 {
+    var d = 1e30;
+    for (var i = 0u; i < core_edges(a); i = i + 1u) {
+        let e = core_edge(a, i);
+        for (var k = 0u; k < core_edges(b); k = k + 1u) {
+            d = min(d, seg_seg_dist2(e, core_edge(b, k)));
+        }
+    }
+    if (a.kind == KIND_BOX) {
+        let v = core_edge(b, 0u);
+        d = min(d, point_box_dist2(a, v.x, v.y));
+    }
+    if (b.kind == KIND_BOX) {
+        let v = core_edge(a, 0u);
+        d = min(d, point_box_dist2(b, v.x, v.y));
+    }
+    return d;
+}
+
+// Whether o keeps PLACE_GAP from the footprints of the env's objects 0..j.
+fn place_clear(env: u32, o: Object, j: u32) -> bool {
+    for (var q = 0u; q < j; q = q + 1u) {
+        let other = objs[env * MAX_OBJECTS + q];
+        let rr = core_radius(o) + core_radius(other) + PLACE_GAP;
+        if (core_dist2(o, other) < rr * rr) {
+            return false;
+        }
+    }
+    return true;
+}
+
 fn reset_env(env: u32, episode: u32) {
     let key = key_of(P, env, episode);
     var st = states[env];
@@ -26,7 +171,9 @@ fn reset_env(env: u32, episode: u32) {
             st.policy = POLICY_HEURISTIC;
         }
     }
-    states[env] = st;
+    // Once one object finds no free position, it and every later one are parked.
+    var alive = true;
+    var n_placed = 0u;
     for (var j = 0u; j < P.n_objects; j = j + 1u) {
         let base = j * 32u;
         let ti = min(u32(draw_unit(key, base) * f32(P.tmpl_count)), P.tmpl_count - 1u);
@@ -53,25 +200,39 @@ fn reset_env(env: u32, episode: u32) {
             o.top = 2.0 * o.sa;
             o.bound = o.sa + o.sb;
         }
+        var placed = false;
         for (var k = 0u; k < PLACE_TRIES; k = k + 1u) {
-            o.x = draw_range(key, base + 8u + 2u * k, -P.spawn_half, P.spawn_half);
-            o.y = draw_range(key, base + 9u + 2u * k, -P.spawn_half, P.spawn_half);
-            var free = true;
-            for (var q = 0u; q < j; q = q + 1u) {
-                let other = objs[env * MAX_OBJECTS + q];
-                let dx = o.x - other.x;
-                let dy = o.y - other.y;
-                let rr = o.bound + other.bound + 0.005;
-                if (dx * dx + dy * dy < rr * rr) {
-                    free = false;
-                }
-            }
-            if (free) {
+            o.x = draw_range(key, place_draw(j, k, 0u), -P.spawn_half, P.spawn_half);
+            o.y = draw_range(key, place_draw(j, k, 1u), -P.spawn_half, P.spawn_half);
+            if (place_clear(env, o, j)) {
+                placed = true;
                 break;
             }
         }
+        if (!placed) {
+            let cells = PLACE_GRID * PLACE_GRID;
+            let first = min(u32(draw_unit(key, place_grid_draw(j)) * f32(cells)), cells - 1u);
+            let step = 2.0 * P.spawn_half / f32(PLACE_GRID);
+            for (var c = 0u; c < cells; c = c + 1u) {
+                let cell = (first + c) % cells;
+                o.x = -P.spawn_half + (f32(cell % PLACE_GRID) + 0.5) * step;
+                o.y = -P.spawn_half + (f32(cell / PLACE_GRID) + 0.5) * step;
+                if (place_clear(env, o, j)) {
+                    placed = true;
+                    break;
+                }
+            }
+        }
+        if (!placed || !alive) {
+            o = park(o);
+            alive = false;
+        } else {
+            n_placed = n_placed + 1u;
+        }
         objs[env * MAX_OBJECTS + j] = o;
     }
+    st.objects = n_placed;
+    states[env] = st;
 }
 
 fn grasp_success(env: u32, st: EnvState, slip_u: f32) -> bool {
@@ -174,7 +335,9 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>) {
     st.t = st.t + 1u;
     inf.length = st.t;
     inf.flags = flags;
-    if (st.z <= P.grasp_z + 1e-6 || st.t >= P.t_max) {
+    // A palm resting on an object trips the contact switch (sim.close_on_palm).
+    let palm_contact = P.close_on_palm != 0u && st.z <= palm_floor(env, st.x, st.y, st.phi) + 1e-6;
+    if (st.z <= P.grasp_z + 1e-6 || palm_contact || st.t >= P.t_max) {
         let key = key_of(P, env, st.episode);
         let ok = grasp_success(env, st, draw_unit(key, DRAW_GRASP));
         inf.done = 1u;

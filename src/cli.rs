@@ -56,6 +56,10 @@ pub struct Global {
     /// Print the figures as one JSON object on stdout.
     #[arg(long, global = true)]
     json: bool,
+    /// Override one config key, `table.key=value` (repeatable; after --config, before the
+    /// other flags), validated like the file: e.g. `--set sim.close_on_palm=false`.
+    #[arg(long = "set", global = true, value_name = "TABLE.KEY=VALUE")]
+    sets: Vec<String>,
 }
 
 #[derive(Args, Clone)]
@@ -486,10 +490,7 @@ pub enum BenchCmd {
 
 /// The one config: `--config`, else the defaults.
 fn base_config(g: &Global) -> Result<Config> {
-    match &g.config {
-        Some(p) => Config::load(p),
-        None => Ok(Config::default()),
-    }
+    Config::load_with(g.config.as_deref(), &g.sets)
 }
 
 /// The one config with the simulator flags on top.
@@ -576,7 +577,11 @@ fn train_file(g: &Global) -> Result<TrainFile> {
 /// The simulator settings of a run (from its dataset), with flags on top.
 fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
     let mut sim = match crate::learner::run::RunInfo::find(ckpt)? {
-        Some(r) => r.dataset_spec.sim,
+        Some(r) => {
+            // A policy learned on data of other simulator semantics is not evaluated here.
+            r.dataset_spec.check_semantics(&r.dataset)?;
+            r.dataset_spec.sim
+        }
         None => {
             eprintln!(
                 "note: {} has no run.json; using the default simulator settings with the flags",

@@ -337,6 +337,7 @@ pub fn collect_with(
         seed: spec.seed,
         part: part_name(opts.shard),
         learned_checkpoint: if learned { source.origin() } else { None },
+        sim_semantics: crate::sim::model::SIM_SEMANTICS,
     };
     prepare_out(&spec_json, opts)?;
     let out = &opts.out;
@@ -454,6 +455,15 @@ pub fn merge(out: &Path, parts: &[PathBuf], force: bool) -> Result<Manifest> {
     };
     let spec = strip(&ms[0].spec);
     for (p, m) in parts.iter().zip(&ms) {
+        if m.spec.sim_semantics != spec.sim_semantics {
+            return Err(Error::Merge(format!(
+                "{}: collected under simulator semantics v{}, {} under v{}; data of two versions cannot be merged",
+                p.display(),
+                m.spec.sim_semantics,
+                parts[0].display(),
+                spec.sim_semantics
+            )));
+        }
         if strip(&m.spec) != spec {
             return Err(Error::Merge(format!(
                 "{}: a part of a different dataset",

@@ -1,7 +1,6 @@
 //! The work of the simulator, dataset and benchmark commands, as library functions that the
 //! binary (`src/main.rs`) only dispatches to. Each returns the figures it reports as one JSON
 //! object (the `--json` output); `*_human` functions render them for people.
-//! (Issue 9 moves these to typed reports; this is the first step: out of the binary.)
 
 use crate::bench::{SimBench, bench_cpu, bench_gpu, peak_rss_bytes};
 use crate::collect::{CollectOpts, CollectSpec, collect_with};
@@ -211,6 +210,8 @@ pub struct PolicyRow {
     pub success_rate: f64,
     pub ci95: (f64, f64),
     pub mean_length: f64,
+    /// Fraction of episodes that ran all `t_max` steps (closed by the step limit, or at it).
+    pub full_length_rate: f64,
 }
 
 /// `policy-table`: success of the behaviour policies in both scenes.
@@ -226,19 +227,20 @@ impl std::fmt::Display for PolicyTable {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "scene   policy   episodes  success  95% CI          mean steps"
+            "scene   policy   episodes  success  95% CI          mean steps  t_max reached"
         )?;
         for r in &self.rows {
             writeln!(
                 f,
-                "{:<7} {:<8} {:>8}  {:>6.1}%  [{:>5.1}, {:>5.1}]%  {:>5.2}",
+                "{:<7} {:<8} {:>8}  {:>6.1}%  [{:>5.1}, {:>5.1}]%  {:>5.2}       {:>5.1}%",
                 format!("{:?}", r.scene).to_lowercase(),
                 r.policy,
                 r.episodes,
                 100.0 * r.success_rate,
                 100.0 * r.ci95.0,
                 100.0 * r.ci95.1,
-                r.mean_length
+                r.mean_length,
+                100.0 * r.full_length_rate
             )?;
         }
         Ok(())
@@ -273,6 +275,7 @@ pub fn do_policy_table(
                 success_rate: st.success_rate(),
                 ci95: (lo, hi),
                 mean_length: st.mean_length(),
+                full_length_rate: st.full_length as f64 / st.episodes.max(1) as f64,
             });
             pb.inc(1);
         }

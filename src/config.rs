@@ -100,6 +100,11 @@ pub struct SimConfig {
     /// "gripper" (docs/results.md: AUGSRC 39.4 vs 33.1 in world, same data budget and seed).
     /// A dataset's manifest records it; one written before the key existed is "world".
     pub action_frame: ActionFrame,
+    /// The gripper also closes when its palm comes to rest on an object (a contact switch),
+    /// so an object taller than grasp_height + finger_length is grasped when the palm
+    /// touches it instead of at t_max. Default true (docs/sim-model.md: the measured effect).
+    /// A dataset spec written before the key existed reads as false.
+    pub close_on_palm: bool,
 }
 
 impl Default for SimConfig {
@@ -129,6 +134,7 @@ impl Default for SimConfig {
             resolution: 64,
             depth_max: 1.0,
             action_frame: ActionFrame::Gripper,
+            close_on_palm: true,
         }
     }
 }
@@ -141,6 +147,8 @@ pub fn sim_from_spec(v: &serde_json::Value) -> std::result::Result<SimConfig, St
     if let Some(m) = v.as_object_mut() {
         m.entry("action_frame")
             .or_insert_with(|| serde_json::Value::from("world"));
+        m.entry("close_on_palm")
+            .or_insert_with(|| serde_json::Value::from(false));
     }
     serde_json::from_value(v).map_err(|e| e.to_string())
 }

@@ -142,6 +142,15 @@ pub struct DatasetSpec {
     /// The checkpoint a learned policy was loaded from.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learned_checkpoint: Option<String>,
+    /// The simulator semantics it was collected under (`sim::SIM_SEMANTICS`); a spec
+    /// written before the field existed is version 1. Data of two versions never mix:
+    /// merge, train and eval refuse a dataset of another version.
+    #[serde(default = "semantics_v1")]
+    pub sim_semantics: u32,
+}
+
+fn semantics_v1() -> u32 {
+    1
 }
 
 fn sim_compat<'de, D: serde::Deserializer<'de>>(
@@ -159,6 +168,21 @@ fn sorted<S: serde::Serializer>(spec: &DatasetSpec, s: S) -> std::result::Result
 }
 
 impl DatasetSpec {
+    /// Refuse data collected under other simulator semantics than this build's.
+    pub fn check_semantics(&self, dir: &Path) -> Result<()> {
+        let now = crate::sim::model::SIM_SEMANTICS;
+        if self.sim_semantics != now {
+            return Err(Error::Mismatch {
+                path: dir.to_path_buf(),
+                what: "the simulator semantics version",
+                found: format!("v{}", self.sim_semantics),
+                expected: format!("v{now}"),
+                hint: "its episodes follow other rules (docs/sim-model.md, Versions); collect it again with this build",
+            });
+        }
+        Ok(())
+    }
+
     /// The behaviour policy, where the data came from one.
     pub fn behaviour_policy(&self) -> Option<crate::sim::PolicyKind> {
         serde_json::from_value(serde_json::Value::from(self.policy.clone())).ok()
@@ -205,12 +229,12 @@ impl Manifest {
             });
         }
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::Config {
+        let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::Dataset {
             path: path.clone(),
             message: format!("not a grasplab manifest: {e}"),
         })?;
         if m.format != "grasplab" || m.format_version != FORMAT_VERSION {
-            return Err(Error::Config {
+            return Err(Error::Dataset {
                 path,
                 message: format!(
                     "format {} v{} (this build reads grasplab v{FORMAT_VERSION})",
@@ -220,7 +244,7 @@ impl Manifest {
         }
         let t: u64 = m.shards.iter().map(|s| s.transitions).sum();
         if t != m.transitions {
-            return Err(Error::Config {
+            return Err(Error::Dataset {
                 path,
                 message: format!(
                     "shards hold {t} transitions but the manifest says {}",
@@ -260,7 +284,7 @@ impl Manifest {
 /// Parse and check one shard file; returns (transitions, trajectories, successes).
 pub fn check_shard_file(path: &Path, resolution: u32) -> Result<(u64, u64, u64)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Config {
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Dataset {
         path: path.to_path_buf(),
         message: format!("not a readable safetensors shard: {e}"),
     })?;
@@ -276,7 +300,7 @@ struct ShardView {
 
 impl ShardView {
     fn from_tensors(st: &SafeTensors, path: &Path, res: u32) -> Result<Self> {
-        let bad = |m: String| Error::Config {
+        let bad = |m: String| Error::Dataset {
             path: path.to_path_buf(),
             message: m,
         };
@@ -294,6 +318,36 @@ impl ShardView {
                     v.dtype(),
                     v.shape()
                 )));
+            }
+        }
+        // values a learner would silently train on: non-finite actions, rewards and flags
+        // other than 0 or 1
+        let f32s = |n: &str| -> Result<Vec<f32>> {
+            Ok(get(n)?
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        };
+        if let Some(i) = f32s("action")?.iter().position(|v| !v.is_finite()) {
+            return Err(bad(format!(
+                "tensor `action` holds a non-finite value at transition {}, component {}",
+                i / 4,
+                i % 4
+            )));
+        }
+        if let Some((i, v)) = f32s("reward")?
+            .iter()
+            .enumerate()
+            .find(|(_, v)| **v != 0.0 && **v != 1.0)
+        {
+            return Err(bad(format!(
+                "tensor `reward` is {v} at transition {i} (rewards are 0 or 1)"
+            )));
+        }
+        for n in ["done", "success"] {
+            if let Some(i) = get(n)?.data().iter().position(|&b| b > 1) {
+                return Err(bad(format!("tensor `{n}` is not 0 or 1 at index {i}")));
             }
         }
         let successes = get("success")?.data().iter().map(|&b| b as u64).sum();
@@ -400,6 +454,7 @@ impl DatasetReader {
     /// Open a dataset: manifest, checksums, shard headers. Nothing is loaded into memory.
     pub fn open(dir: &Path) -> Result<Self> {
         let manifest = Manifest::load(dir)?;
+        manifest.spec.check_semantics(dir)?;
         manifest.verify(dir)?;
         let sim = manifest.spec.sim.clone();
         sim.validate()?;
@@ -412,13 +467,13 @@ impl DatasetReader {
             let f = std::fs::File::open(&p).map_err(|e| Error::io(&p, e))?;
             // SAFETY: shards are immutable once renamed into place; the map is read-only.
             let m = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| Error::io(&p, e))?;
-            let st = SafeTensors::deserialize(&m).map_err(|e| Error::Config {
+            let st = SafeTensors::deserialize(&m).map_err(|e| Error::Dataset {
                 path: p.clone(),
                 message: format!("not a readable safetensors shard: {e}"),
             })?;
             let v = ShardView::from_tensors(&st, &p, resolution)?;
             if v.t as u64 != s.transitions {
-                return Err(Error::Config {
+                return Err(Error::Dataset {
                     path: p,
                     message: format!(
                         "shard holds {} transitions, manifest says {}",

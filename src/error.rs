@@ -39,6 +39,9 @@ pub enum Error {
     OutputExists { path: PathBuf },
     #[error("image encoding failed for {path}: {message}")]
     Image { path: PathBuf, message: String },
+    /// A dataset whose manifest or shards cannot be read as one.
+    #[error("dataset {path}: {message}")]
+    Dataset { path: PathBuf, message: String },
     /// A shard whose bytes do not match its manifest entry.
     #[error("{path}: checksum mismatch: {message}")]
     Checksum { path: PathBuf, message: String },

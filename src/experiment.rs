@@ -1266,6 +1266,7 @@ pub fn reeval(
                 cd.display()
             ))
         })?;
+        info.dataset_spec.check_semantics(&info.dataset)?;
         let sim = info.dataset_spec.sim;
         let pf = spec.points_file(cd);
         let text = std::fs::read_to_string(&pf).unwrap_or_default();

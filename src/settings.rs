@@ -55,6 +55,41 @@ impl Config {
         Ok(cfg)
     }
 
+    /// The config of file `path` (or the defaults) with `--set table.key=value` overrides on
+    /// top, validated like the file: an unknown table or key, or a bad value, is an error
+    /// that names the override. A value is read as TOML (`3`, `0.5`, `true`, `[4, 4]`,
+    /// `"pso"`), else as a bare string (`sim.scene=multi`).
+    pub fn load_with(path: Option<&Path>, sets: &[String]) -> Result<Self> {
+        if sets.is_empty() {
+            return match path {
+                Some(p) => Self::load(p),
+                None => Ok(Config::default()),
+            };
+        }
+        let (text, name) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?,
+                p.to_path_buf(),
+            ),
+            None => (String::new(), "(defaults)".into()),
+        };
+        let mut t: toml::Table = toml::from_str(&text).map_err(|e| Error::Config {
+            path: name.clone(),
+            message: toml_message(&text, &e),
+        })?;
+        for set in sets {
+            apply_set(&mut t, set)?;
+        }
+        let cfg: Config = toml::Value::Table(t)
+            .try_into()
+            .map_err(|e: toml::de::Error| Error::Config {
+                path: name.clone(),
+                message: format!("with --set {}: {}", sets.join(" --set "), e.message()),
+            })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
     /// Every table's checks.
     pub fn validate(&self) -> Result<()> {
         self.sim.validate()?;
@@ -178,4 +213,32 @@ mod tests {
         let back = Config::parse(&c.to_toml(), Path::new("x")).unwrap();
         assert_eq!(c, back);
     }
+}
+
+/// One `--set table.key=value` into the config's table.
+fn apply_set(t: &mut toml::Table, set: &str) -> Result<()> {
+    let bad = |why: &str| Error::Other(format!("--set {set}: {why}"));
+    let (key, value) = set
+        .split_once('=')
+        .ok_or_else(|| bad("expected table.key=value"))?;
+    let path: Vec<&str> = key.trim().split('.').collect();
+    if path.len() < 2 || path.iter().any(|p| p.is_empty()) {
+        return Err(bad("the key must name a table and a key, e.g. sim.t_max"));
+    }
+    let value = value.trim();
+    let v = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut m| m.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let mut cur = t;
+    for p in &path[..path.len() - 1] {
+        let e = cur
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = e
+            .as_table_mut()
+            .ok_or_else(|| bad(&format!("`{p}` is not a table")))?;
+    }
+    cur.insert(path[path.len() - 1].to_string(), v);
+    Ok(())
 }

@@ -1713,3 +1713,405 @@ fn every_shipped_config_and_plan_loads_and_validates() {
         "{plans} plans, {configs} configs"
     );
 }
+
+/// Every file under `dir` with its bytes: a bad command must leave this unchanged.
+fn tree(dir: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut m = std::collections::BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p.clone());
+                m.insert(p, Vec::new());
+            } else {
+                m.insert(p.clone(), std::fs::read(&p).unwrap_or_default());
+            }
+        }
+    }
+    m
+}
+
+/// `algo train` of 2 iterations on `data` into `run`, with config `cfg`.
+fn train_args<'a>(
+    cfg: &'a str,
+    algo: &'a str,
+    data: &'a str,
+    run: &'a str,
+    resume: bool,
+) -> Vec<&'a str> {
+    let mut a = vec![
+        "--device",
+        "cpu",
+        "--config",
+        cfg,
+        algo,
+        "train",
+        "--dataset",
+        data,
+        "--iterations",
+        "2",
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        "2",
+        "--out",
+        run,
+    ];
+    if resume {
+        a.push("--resume");
+    }
+    a
+}
+
+/// `args` fails with exit 2, its message holds every needle, and nothing under `dir` is
+/// created or changed.
+fn fails_cleanly(dir: &Path, args: &[&str], needles: &[&str]) {
+    let before = tree(dir);
+    fails_with(args, needles);
+    let after = tree(dir);
+    let changed: Vec<_> = after
+        .iter()
+        .filter(|(p, b)| before.get(*p) != Some(*b))
+        .map(|(p, _)| p.display().to_string())
+        .chain(
+            before
+                .keys()
+                .filter(|p| !after.contains_key(*p))
+                .map(|p| format!("removed {}", p.display())),
+        )
+        .collect();
+    assert!(changed.is_empty(), "{args:?} changed {changed:?}");
+}
+
+/// A shard's tensor `name` rewritten by `edit` (raw little-endian bytes), the manifest's
+/// size and CRC kept consistent, so only the value check can catch it.
+fn edit_shard(ds: &Path, name: &str, edit: impl Fn(&mut [u8])) {
+    let shard = ds.join("shard-00000.safetensors");
+    let bytes = std::fs::read(&shard).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let t = st.tensor(name).unwrap();
+    let start = t.data().as_ptr() as usize - bytes.as_ptr() as usize;
+    let len = t.data().len();
+    let mut out = bytes.clone();
+    edit(&mut out[start..start + len]);
+    std::fs::write(&shard, &out).unwrap();
+    let mpath = ds.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
+    m["shards"][0]["crc32"] = format!("{:08x}", crc32fast::hash(&out)).into();
+    std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
+
+#[test]
+fn bad_plans_configs_and_datasets_fail_cleanly_and_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let collect = |name: &str, res: &str, frame: &str| {
+        let out = root.join(name);
+        let cfg = root.join(format!("{name}.toml"));
+        std::fs::write(&cfg, format!("[sim]\naction_frame = \"{frame}\"\n")).unwrap();
+        ok_json(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "collect",
+            "--device",
+            "cpu",
+            "--policy",
+            "mixed",
+            "--resolution",
+            res,
+            "--trajectories",
+            "8",
+            "--envs",
+            "8",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
+        out
+    };
+    let a = collect("a", "24", "gripper");
+    let b = collect("b", "32", "gripper");
+    let c = collect("c", "24", "world");
+    let (sa, sb, sc) = (
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        c.to_str().unwrap(),
+    );
+
+    // ---- experiment plans
+    let plan = |name: &str, text: &str| {
+        let p = root.join(name);
+        std::fs::write(&p, text).unwrap();
+        p.to_str().unwrap().to_string()
+    };
+    let good_variant =
+        "[[variants]]\nname = \"v\"\nconfig = \"configs/experiments/smoke-net.toml\"\n";
+    let head = format!("iterations = 2\nseeds = [0]\n[datasets]\nsingle = \"{sa}\"\n");
+    let exp = root.join("exp");
+    let e = exp.to_str().unwrap();
+    let run = |p: &str, extra: &[&str], needles: &[&str]| {
+        let mut args = vec!["experiment", "run", p, "--out", e, "--device", "cpu"];
+        args.extend_from_slice(extra);
+        fails_cleanly(root, &args, needles);
+        assert!(!exp.exists());
+    };
+    let p = plan(
+        "unknown.toml",
+        &format!("itterations = 2\n{head}{good_variant}"),
+    );
+    run(&p, &[], &["itterations"]);
+    let p = plan(
+        "missing.toml",
+        &format!("{head}[[variants]]\nname = \"v\"\nconfig = \"/nonexistent/net.toml\"\n"),
+    );
+    run(&p, &[], &["/nonexistent/net.toml"]);
+    let p = plan("twice.toml", &format!("{head}{good_variant}{good_variant}"));
+    run(&p, &[], &["variants.name", "unique"]);
+    let p = plan(
+        "noseeds.toml",
+        &format!("iterations = 2\nseeds = []\n[datasets]\nsingle = \"{sa}\"\n{good_variant}"),
+    );
+    run(&p, &[], &["seed"]);
+    let p = plan("good.toml", &format!("{head}{good_variant}"));
+    run(&p, &["--shard", "3/2"], &["shard", "3/2", "0 <= k < n"]);
+    let file = root.join("a/manifest.json");
+    let p = plan(
+        "filedata.toml",
+        &format!(
+            "iterations = 2\nseeds = [0]\n[datasets]\nsingle = \"{}\"\n{good_variant}",
+            file.display()
+        ),
+    );
+    run(&p, &[], &["manifest.json", "no such dataset directory"]);
+
+    // ---- dt train and drqv2 train: values out of range, and a resume on other data
+    let bad_cfg = root.join("bad.toml");
+    let cf = bad_cfg.to_str().unwrap();
+    let out = root.join("run");
+    let o = out.to_str().unwrap();
+    std::fs::write(&bad_cfg, "[dt]\nd_model = 4\n").unwrap();
+    fails_cleanly(
+        root,
+        &[
+            "--device",
+            "cpu",
+            "--config",
+            cf,
+            "dt",
+            "train",
+            "--dataset",
+            sa,
+            "--out",
+            o,
+        ],
+        &["dt.d_model", "8..=1024"],
+    );
+    std::fs::write(&bad_cfg, "[drqv2]\ngamma = 1.5\n").unwrap();
+    fails_cleanly(
+        root,
+        &[
+            "--device",
+            "cpu",
+            "--config",
+            cf,
+            "drqv2",
+            "train",
+            "--dataset",
+            sa,
+            "--out",
+            o,
+        ],
+        &["drqv2.gamma", "[0, 1)"],
+    );
+    let tiny = root.join("tiny.toml");
+    std::fs::write(
+        &tiny,
+        "[dt]\nd_model = 16\nbatch_size = 4\nconv_widths = [4, 4, 4]\n\
+         [drqv2]\nbatch_size = 8\nhidden = 16\nconv_channels = 4\n",
+    )
+    .unwrap();
+    let t = tiny.to_str().unwrap();
+    for algo in ["dt", "drqv2"] {
+        let run_dir = root.join(format!("{algo}-run"));
+        let r = run_dir.to_str().unwrap();
+        let mut first = train_args(t, algo, sa, r, false);
+        first.push("--json");
+        ok_json(&first);
+        for other in [sb, sc] {
+            fails_cleanly(root, &train_args(t, algo, other, r, true), &[r, "here"]);
+        }
+    }
+
+    // ---- datasets: NaN actions, rewards that are not 0 or 1, another format version
+    let bench = |d: &str, needles: &[&str]| {
+        fails_cleanly(
+            root,
+            &[
+                "--device",
+                "cpu",
+                "dt",
+                "train",
+                "--dataset",
+                d,
+                "--config",
+                t,
+                "--out",
+                o,
+            ],
+            needles,
+        );
+    };
+    let copy = |name: &str| {
+        let d = root.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        for f in std::fs::read_dir(&a).unwrap().flatten() {
+            std::fs::copy(f.path(), d.join(f.file_name())).unwrap();
+        }
+        d
+    };
+    let nan = copy("nan");
+    edit_shard(&nan, "action", |b| {
+        b[4..8].copy_from_slice(&f32::NAN.to_le_bytes())
+    });
+    bench(
+        nan.to_str().unwrap(),
+        &["action", "non-finite", "transition 0"],
+    );
+    let rew = copy("rew");
+    edit_shard(&rew, "reward", |b| {
+        b[0..4].copy_from_slice(&0.5f32.to_le_bytes())
+    });
+    bench(rew.to_str().unwrap(), &["reward", "0.5", "0 or 1"]);
+    let ver = copy("ver");
+    let mpath = ver.join("manifest.json");
+    let text = std::fs::read_to_string(&mpath).unwrap().replacen(
+        "\"format_version\": 1",
+        "\"format_version\": 7",
+        1,
+    );
+    std::fs::write(&mpath, text).unwrap();
+    bench(ver.to_str().unwrap(), &["v7", "dataset"]);
+    // `dataset stats` on a bad manifest names the dataset, not a config file
+    std::fs::write(&mpath, "{ not json").unwrap();
+    let out = grasplab(&["dataset", "stats", ver.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        err.contains("dataset") && !err.contains("config file"),
+        "{err}"
+    );
+}
+
+#[test]
+fn data_of_another_simulator_semantics_version_is_refused() {
+    let (dir, ds) = tiny_dataset(6);
+    // the same data, marked as made by the earlier semantics (a spec without the field)
+    let old = dir.path().join("old");
+    std::fs::create_dir_all(&old).unwrap();
+    for f in std::fs::read_dir(&ds).unwrap().flatten() {
+        std::fs::copy(f.path(), old.join(f.file_name())).unwrap();
+    }
+    for name in ["manifest.json", "spec.json"] {
+        let p = old.join(name);
+        if !p.exists() {
+            continue;
+        }
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        let spec = if name == "manifest.json" {
+            &mut v["spec"]
+        } else {
+            &mut v
+        };
+        spec.as_object_mut().unwrap().remove("sim_semantics");
+        std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    }
+    let root = dir.path();
+    let out = root.join("run");
+    fails_cleanly(
+        root,
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--dataset",
+            old.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &["simulator semantics", "v1", "v2"],
+    );
+    let merged = root.join("merged");
+    fails_cleanly(
+        root,
+        &[
+            "dataset",
+            "merge",
+            merged.to_str().unwrap(),
+            ds.to_str().unwrap(),
+            old.to_str().unwrap(),
+        ],
+        &["semantics v1", "v2", "cannot be merged"],
+    );
+}
+
+#[test]
+fn set_overrides_any_config_key_and_is_validated_like_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r");
+    let o = out.to_str().unwrap();
+    let cfg = dir.path().join("c.toml");
+    std::fs::write(&cfg, "[sim]\nt_max = 9\n").unwrap();
+    let c = cfg.to_str().unwrap();
+    ok_json(&[
+        "--config",
+        c,
+        "--set",
+        "sim.close_on_palm=false",
+        "--set",
+        "sim.scene=multi",
+        "--set",
+        "train.batch_size = 32",
+        "render",
+        "--device",
+        "cpu",
+        "--envs",
+        "2",
+        "--steps",
+        "1",
+        "--resolution",
+        "16",
+        "--out",
+        o,
+        "--json",
+    ]);
+    let saved = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    for want in [
+        "t_max = 9",
+        "close_on_palm = false",
+        "scene = \"multi\"",
+        "batch_size = 32",
+    ] {
+        assert!(saved.contains(want), "{want}: {saved}");
+    }
+    let o2 = dir.path().join("r2");
+    let o2s = o2.to_str().unwrap();
+    let bad = |set: &str, needles: &[&str]| {
+        fails_with(
+            &["--set", set, "render", "--device", "cpu", "--out", o2s],
+            needles,
+        );
+        assert_absent(&o2);
+    };
+    bad("sim.t_maxx=3", &["sim.t_maxx=3", "t_maxx"]);
+    bad("sim.t_max=0", &["sim.t_max", "1..=64"]);
+    bad("sim.resolution=\"big\"", &["sim.resolution", "big"]);
+    bad("nosuchtable.key=1", &["nosuchtable"]);
+    bad("t_max", &["--set t_max", "table.key=value"]);
+    bad("sim=3", &["--set sim=3", "a table and a key"]);
+}

@@ -327,7 +327,9 @@ fn python_snippet_in_the_docs_reads_a_shard() {
 fn typed_spec_reads_old_specs_rejects_unknown_keys_and_writes_sorted_keys() {
     use grasplab::dataset::DatasetSpec;
     let mut sim = serde_json::to_value(grasplab::config::SimConfig::default()).unwrap();
-    sim.as_object_mut().unwrap().remove("action_frame"); // written before the key existed
+    // written before these keys existed
+    sim.as_object_mut().unwrap().remove("action_frame");
+    sim.as_object_mut().unwrap().remove("close_on_palm");
     let v = serde_json::json!({
         "format": "grasplab", "format_version": 1, "sim": sim, "policy": "random",
         "policy_cfg": serde_json::to_value(PolicyConfig::default()).unwrap(),
@@ -335,11 +337,18 @@ fn typed_spec_reads_old_specs_rejects_unknown_keys_and_writes_sorted_keys() {
     });
     let s: DatasetSpec = serde_json::from_value(v.clone()).unwrap();
     assert_eq!(s.sim.action_frame, grasplab::config::ActionFrame::World);
+    assert!(
+        !s.sim.close_on_palm,
+        "an old spec closed only at grasp height or t_max"
+    );
+    assert_eq!(s.sim_semantics, 1, "a spec without the field is version 1");
     assert_eq!(s.behaviour_policy(), Some(PolicyKind::Random));
     assert_eq!(s.learned_checkpoint, None);
-    // written back: the sorted-key JSON of the untyped spec (plus the key it lacked)
+    // written back: the sorted-key JSON of the untyped spec (plus the keys it lacked)
     let mut want = v.clone();
     want["sim"]["action_frame"] = "world".into();
+    want["sim"]["close_on_palm"] = false.into();
+    want["sim_semantics"] = 1.into();
     assert_eq!(s.to_json(), serde_json::to_string_pretty(&want).unwrap());
     let mut bad = v;
     bad["polcy"] = "random".into();

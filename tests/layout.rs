@@ -68,7 +68,7 @@ fn wgsl_struct_layouts_match_the_rust_structs() {
                 ep_count,
                 succ_count,
                 len_sum,
-                _pad0
+                objects
             }),
         );
         check(
@@ -162,7 +162,7 @@ fn wgsl_struct_layouts_match_the_rust_structs() {
                 chunk_envs,
                 env_base,
                 action_frame,
-                _pad0,
+                close_on_palm,
                 _pad1,
                 _pad2
             }),

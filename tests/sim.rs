@@ -480,6 +480,132 @@ fn grasp_failure_names_the_broken_condition_and_required_rotation_has_known_answ
     assert_eq!(model::required_rotation(&ball, 0.3), 0.0);
 }
 
+#[test]
+fn multi_object_slips_are_labelled_slipped() {
+    use model::GraspFailure::*;
+    let mut s = setup(Scene::Multi, PolicyKind::Random, 0, 16);
+    s.sim.slip_prob = 0.5;
+    let p = s.params(1);
+    // the held bar under the gripper, listed after two objects that fail more conditions
+    let bar = Object {
+        kind: KIND_BOX,
+        sa: 0.015,
+        sb: 0.05,
+        sc: 0.02,
+        top: 0.04,
+        bound: 0.052,
+        ..Default::default()
+    };
+    let near = Object { x: 0.12, ..bar };
+    let mut st = start_state(&p);
+    st.z = 0.0;
+    let scene = [far_object(), near, bar];
+    assert!(model::grasp_success(&p, &st, &scene, 0.9));
+    assert_eq!(model::grasp_failure(&p, &st, &scene, 0.1), Some(Slipped));
+    // without the bar the reason is the nearest object's
+    assert_eq!(
+        model::grasp_failure(&p, &st, &scene[..2], 0.1),
+        Some(NotBetweenFingers)
+    );
+
+    // every expert episode of a multi-object scene whose geometry held but failed is a slip
+    let mut s = setup(Scene::Multi, PolicyKind::Expert, 5, 16);
+    s.sim.slip_prob = 0.2;
+    s.auto_reset = false;
+    s.render = false;
+    let n = 600u32;
+    let mut sim = CpuSim::new(&s, n);
+    let p = sim.params;
+    let mut closed = vec![false; n as usize];
+    let (mut slips, mut held) = (0, 0);
+    for _ in 0..p.t_max {
+        sim.step_policy();
+        for (e, closed) in closed.iter_mut().enumerate() {
+            if *closed || sim.info[e].done == 0 {
+                continue;
+            }
+            *closed = true;
+            let st = &sim.states[e];
+            let objs = &sim.objs[e * OBJ_SLOTS..e * OBJ_SLOTS + p.n_objects as usize];
+            let u = grasplab::rng::draw_unit(model::key_of(&p, e as u32, st.episode), 1024);
+            let geometry = model::grasp_success(&p, st, objs, 1.0);
+            held += geometry as usize;
+            if geometry && sim.info[e].success == 0 {
+                slips += 1;
+                assert_eq!(
+                    model::grasp_failure(&p, st, objs, u),
+                    Some(Slipped),
+                    "env {e}"
+                );
+            }
+        }
+    }
+    assert!(held > 300 && slips > 30, "{held} held, {slips} slipped");
+}
+
+#[test]
+fn a_palm_resting_on_a_tall_object_closes_the_gripper() {
+    // a tall can (top 0.11 m) under the gripper: the palm stops the descent with the
+    // fingertips at 0.06 m, above grasp_height 0.05
+    let can = Object {
+        kind: KIND_CYLINDER,
+        sa: 0.018,
+        sb: 0.055,
+        top: 0.11,
+        bound: 0.018,
+        ..Default::default()
+    };
+    for close in [true, false] {
+        let mut s = gripper_setup(Scene::Single, PolicyKind::Random, 0, 16);
+        s.sim.close_on_palm = close;
+        s.sim.slip_prob = 0.0;
+        let p = s.params(1);
+        let mut st = start_state(&p);
+        let mut last = StepInfo::default();
+        let mut steps = 0;
+        while last.done == 0 {
+            last = model::step_env(&p, 0, &mut st, &[can], [0.0, 0.0, -1.0, 0.0]);
+            steps += 1;
+        }
+        assert!(
+            (st.z - 0.06).abs() < 1e-5,
+            "palm on the can's top: z {}",
+            st.z
+        );
+        if close {
+            // 0.30 -> 0.06 at 0.06 per step: the palm lands at step 4 and the jaw closes
+            assert_eq!(steps, 4);
+            assert_eq!(last.success, 1, "deep enough: 0.06 <= 0.7 * 0.11");
+        } else {
+            assert_eq!(steps, p.t_max, "without the switch only t_max closes it");
+        }
+    }
+    // a finger (not the palm) on an object's top does not trip the switch
+    let s = gripper_setup(Scene::Single, PolicyKind::Random, 0, 16);
+    let p = s.params(1);
+    let bx = Object {
+        x: model::finger_offset(&p),
+        kind: KIND_BOX,
+        sa: 0.006,
+        sb: 0.02,
+        sc: 0.03,
+        top: 0.06,
+        bound: 0.021,
+        ..Default::default()
+    };
+    let mut st = start_state(&p);
+    let mut last = StepInfo::default();
+    for _ in 0..6 {
+        last = model::step_env(&p, 0, &mut st, &[bx], [0.0, 0.0, -1.0, 0.0]);
+    }
+    assert!(
+        (st.z - 0.06).abs() < 1e-6 && last.done == 0,
+        "z {} done {}",
+        st.z,
+        last.done
+    );
+}
+
 // ------------------------------------------------------------ GPU: shaders, parity, determinism
 
 #[test]

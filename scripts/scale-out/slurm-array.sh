@@ -2,6 +2,7 @@
 # Slurm job array: N workers split one experiment plan with `--shard k/n`; no coordinator.
 # Submit from the repository root on a shared filesystem:
 #   sbatch --array=0-7 scripts/scale-out/slurm-array.sh configs/experiments/table2.toml /shared/exp/table2
+# Arguments after the output directory go to `experiment run` (e.g. `--device cpu`).
 # Each task runs the cells i with i mod N = SLURM_ARRAY_TASK_ID. A task that is stopped or
 # preempted resumes its cells when resubmitted (same command); finished cells are skipped.
 # Afterwards, on any node:  grasplab experiment report /shared/exp/table2
@@ -21,4 +22,4 @@ K=${SLURM_ARRAY_TASK_ID:?submit as a job array}
 BIN=${GRASPLAB_BIN:-target/release/grasplab}
 # the kernel cache is per node type; keep it on local disk
 export GRASPLAB_KERNEL_CACHE=${GRASPLAB_KERNEL_CACHE:-${TMPDIR:-/tmp}/grasplab-cubecl}
-exec "$BIN" experiment run "$PLAN" --out "$OUT" --shard "$K/$N"
+exec "$BIN" experiment run "$PLAN" --out "$OUT" --shard "$K/$N" "${@:3}"

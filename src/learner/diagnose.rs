@@ -540,11 +540,14 @@ fn episodes(
             }
             let st = &sim.states[i];
             let ok = sim.info[i].success != 0;
-            let timeout = st.t >= t_max && st.z > p.grasp_z + 1e-6;
+            let objs = &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no];
+            // closed by the step limit: neither at grasp height nor on palm contact
+            let palm = p.close_on_palm != 0
+                && st.z <= model::palm_floor(&p, objs, st.x, st.y, st.phi) + 1e-6;
+            let timeout = st.t >= t_max && st.z > p.grasp_z + 1e-6 && !palm;
             succ += ok as u64;
             len_sum += st.t as u64;
             timeouts += timeout as u64;
-            let objs = &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no];
             let slip = crate::rng::draw_unit(
                 model::key_of(&p, i as u32, st.episode),
                 crate::rng::DRAW_GRASP,

@@ -1,5 +1,5 @@
 //! DrQ-v2 (Yarats et al. 2021), the paper's online baseline and the source of its "replay"
-//! datasets (issue 11). One algorithm, one file, like `qtopt.rs`.
+//! datasets. One algorithm, one file, like `qtopt.rs`.
 //!
 //! - [`DrqV2Config`]: the hyperparameters (`[drqv2]` table), documented with their defaults.
 //! - Networks: DrQ-v2's encoder (4 conv layers, 32 channels, the first with stride 2), a
@@ -114,7 +114,7 @@ pub struct DrqV2Config {
     pub channels: Channels,
     /// The encoder's conv2d: "fast" (`learner::conv`, the Q-network's: im2col + gemm forward
     /// and backward on flex) or "burn" (burn's `Conv2d` forward and its generic backward, the
-    /// founding implementation). The same function (tested); default "fast".
+    /// reference). The same function (tested); default "fast".
     pub conv: ConvImpl,
     /// Iterations (SGD steps) of a run, 1..=10^9. Default 150,000 (the paper's Figure 5).
     pub iterations: u64,
@@ -1718,6 +1718,7 @@ pub fn train_offline(
     let sim = data.sim.clone();
     let res = sim.resolution as usize;
     let (rd, resuming, _lock) = open_run(&opts.out, opts.resume, opts.force)?;
+    super::run::RunInfo::check_resume(&rd, resuming, &data.manifest.spec)?;
     let ckpt = rd.checkpoint();
     let dev = burn_device(&ctx)?;
     let mut agent = DrqV2::new(cfg.clone(), res, &dev)?;
@@ -1749,6 +1750,7 @@ pub fn train_offline(
         .expect("toml")
         .as_bytes(),
     )?;
+    super::run::RunInfo::write(&rd, &opts.dataset, &data.manifest.spec, &ctx)?;
     let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
     let (mut csv, mut evl) = open_logs(&rd, resuming, it, OFFLINE_HEADER)?;
     let do_eval = |agent: &DrqV2, it: u64, evl: &mut std::fs::File| -> Result<()> {
@@ -1972,6 +1974,7 @@ pub fn export_replay(
         seed: st.config.seed,
         part: "all".into(),
         learned_checkpoint: Some(dir.display().to_string()),
+        sim_semantics: crate::sim::model::SIM_SEMANTICS,
     };
     write_dataset(spec, trajs, opts)
 }

@@ -1,4 +1,4 @@
-//! Decision Transformer (Chen et al. 2021), the paper's Figure 9 baseline (issue 12). One
+//! Decision Transformer (Chen et al. 2021), the paper's Figure 9 baseline. One
 //! algorithm, one file.
 //!
 //! - A causal transformer (burn's `TransformerEncoder` with an autoregressive mask) over the
@@ -71,7 +71,7 @@ pub struct DtConfig {
     pub channels: Channels,
     /// The state encoder's conv2d: "fast" (`learner::conv`, the Q-network's: im2col + gemm
     /// forward and backward on flex) or "burn" (burn's `Conv2d` forward and its generic
-    /// backward, the founding implementation). The same function; default "fast".
+    /// backward, the reference). The same function; default "fast".
     pub conv: ConvImpl,
     /// AdamW learning rate, (0, 1]. Default 1e-4 (DT).
     pub lr: f64,
@@ -586,6 +586,7 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
     let sim = data.sim.clone();
     let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
     let (rd, resuming, _lock) = open_run(&opts.out, opts.resume, opts.force)?;
+    super::run::RunInfo::check_resume(&rd, resuming, &data.manifest.spec)?;
     let ckpt = rd.checkpoint();
     let dev = burn_device(&ctx)?;
     let mut dt = Dt::new(cfg.clone(), res, t_max, &dev)?;
@@ -615,6 +616,7 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
         .expect("toml")
         .as_bytes(),
     )?;
+    super::run::RunInfo::write(&rd, &opts.dataset, &data.manifest.spec, &ctx)?;
     let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
     let (mut csv, mut evl) = open_logs(&rd, resuming, dt.iteration, LOG_HEADER)?;
     let do_eval = |dt: &Dt, evl: &mut std::fs::File| -> Result<()> {

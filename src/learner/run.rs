@@ -51,6 +51,68 @@ impl RunInfo {
     }
 }
 
+impl RunInfo {
+    /// A resumed run must go on with data of the simulator settings it started on (its
+    /// `run.json`): a dataset of another resolution, action frame, scene or semantics is
+    /// refused before anything is written.
+    pub fn check_resume(
+        rd: &RunDir,
+        resuming: bool,
+        spec: &crate::dataset::DatasetSpec,
+    ) -> Result<()> {
+        let p = rd.run_json();
+        if resuming && p.exists() {
+            let before: RunInfo = read_json(&p)?;
+            let (a, b) = (&before.dataset_spec, spec);
+            if a.sim != b.sim || a.sim_semantics != b.sim_semantics {
+                let json = |s: &crate::dataset::DatasetSpec| {
+                    let mut v = serde_json::to_value(&s.sim).expect("json");
+                    v["sim_semantics"] = s.sim_semantics.into();
+                    v
+                };
+                let (va, vb) = (json(a), json(b));
+                let diff = |x: &serde_json::Value, y: &serde_json::Value| {
+                    let keys: Vec<String> = x
+                        .as_object()
+                        .into_iter()
+                        .flatten()
+                        .filter(|(k, v)| y.get(k.as_str()) != Some(v))
+                        .map(|(k, v)| format!("{k} = {v}"))
+                        .collect();
+                    format!("{{{}}}", keys.join(", "))
+                };
+                return Err(Error::Mismatch {
+                    path: p,
+                    what: "the dataset's simulator settings",
+                    found: diff(&va, &vb),
+                    expected: diff(&vb, &va),
+                    hint: "resume on data of the settings the run started on, or use --force to start over",
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Record what a run trains on (`run.json`).
+    pub fn write(
+        rd: &RunDir,
+        dataset: &Path,
+        spec: &crate::dataset::DatasetSpec,
+        ctx: &Option<Arc<GpuContext>>,
+    ) -> Result<()> {
+        write_atomic(
+            &rd.run_json(),
+            serde_json::to_string_pretty(&RunInfo {
+                dataset: dataset.to_path_buf(),
+                dataset_spec: spec.clone(),
+                device: device_name(ctx),
+            })
+            .expect("json")
+            .as_bytes(),
+        )
+    }
+}
+
 /// The layout of a training run's directory, in one place.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RunDir(pub PathBuf);
@@ -692,6 +754,7 @@ pub fn train(
     let dev = burn_device(&ctx)?;
     let out = &opts.out;
     let (rd, resuming, _lock) = open_run(out, opts.resume, opts.force)?;
+    RunInfo::check_resume(&rd, resuming, &data.manifest.spec)?;
     let ckpt = rd.checkpoint();
     let mut q = if resuming {
         let q = QtOpt::load(&ckpt, sim.resolution as usize, sim.t_max, &dev)?;
@@ -719,16 +782,7 @@ pub fn train(
         &rd.config(),
         toml::to_string_pretty(&q.file).expect("toml").as_bytes(),
     )?;
-    write_atomic(
-        &rd.run_json(),
-        serde_json::to_string_pretty(&RunInfo {
-            dataset: opts.dataset.clone(),
-            dataset_spec: data.manifest.spec.clone(),
-            device: device_name(&ctx),
-        })
-        .expect("json")
-        .as_bytes(),
-    )?;
+    RunInfo::write(&rd, &opts.dataset, &data.manifest.spec, &ctx)?;
     let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
     let (mut csv, mut evl) = open_logs(&rd, resuming, q.iteration, CSV_HEADER)?;
     let cfg = q.file.train.clone();

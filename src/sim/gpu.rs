@@ -102,13 +102,19 @@ pub fn shared_constants_wgsl() -> String {
         ("POLICY_MIXED", POLICY_MIXED),
         ("MOVE_SUBSTEPS", MOVE_SUBSTEPS),
         ("PLACE_TRIES", PLACE_TRIES),
+        ("PLACE_GRID", PLACE_GRID),
     ] {
         u(name, v);
     }
     s.push_str(&format!("const PALM_SAMPLES: i32 = {PALM_SAMPLES};\n"));
     // {:?} prints the shortest decimal that parses back to the same f32
     s.push_str(&format!("const PI: f32 = {:?};\n", std::f32::consts::PI));
-    for (name, v) in [("TIP_BAND", TIP_BAND), ("TIP_GLOW", TIP_GLOW)] {
+    for (name, v) in [
+        ("TIP_BAND", TIP_BAND),
+        ("TIP_GLOW", TIP_GLOW),
+        ("PLACE_GAP", PLACE_GAP),
+        ("PARK_XY", PARK_XY),
+    ] {
         s.push_str(&format!("const {name}: f32 = {v:?};\n"));
     }
     for (name, c) in [

@@ -168,6 +168,7 @@ impl SimSetup {
             chunk_envs: num_envs,
             env_base: self.env_base,
             action_frame: c.action_frame.code(),
+            close_on_palm: c.close_on_palm as u32,
             ..Default::default()
         }
     }
@@ -191,15 +192,19 @@ pub struct EpisodeStats {
     pub episodes: u64,
     pub successes: u64,
     pub steps: u64,
+    /// Episodes of one rollout (episode 0 of each env) that ran all `t_max` steps.
+    pub full_length: u64,
 }
 
 impl EpisodeStats {
-    pub fn from_states(states: &[EnvState]) -> Self {
+    /// The counters of envs that ran one rollout (no auto-reset) under `t_max`.
+    pub fn from_states(states: &[EnvState], t_max: u32) -> Self {
         let mut s = EpisodeStats::default();
         for st in states {
             s.episodes += st.ep_count as u64;
             s.successes += st.succ_count as u64;
             s.steps += st.len_sum as u64;
+            s.full_length += (st.ep_count > 0 && st.t >= t_max) as u64;
         }
         s
     }
@@ -373,6 +378,7 @@ pub fn run_episodes(
         total.episodes += st.episodes;
         total.successes += st.successes;
         total.steps += st.steps;
+        total.full_length += st.full_length;
         done += n;
     }
     Ok(total)

@@ -12,8 +12,38 @@ use std::f32::consts::PI;
 pub const MOVE_SUBSTEPS: u32 = 4;
 /// Sample discs along the palm for the palm contact.
 pub const PALM_SAMPLES: i32 = 7;
-/// Retries of the object placement before an overlap is accepted.
-pub const PLACE_TRIES: u32 = 8;
+/// Random positions an object tries before the grid fallback (docs/sim-model.md, Placement).
+pub const PLACE_TRIES: u32 = 32;
+/// Cells per side of the fallback grid of positions over the spawn area.
+pub const PLACE_GRID: u32 = 8;
+/// Clearance kept between two objects' footprints at spawn (m).
+pub const PLACE_GAP: f32 = 0.005;
+/// Where an object that found no free position is parked: far outside the bin, with no
+/// size, so it is never seen, touched or held; the scene holds the objects before it.
+pub const PARK_XY: f32 = 100.0;
+/// The simulator's semantics: bumped whenever the same seed gives other episodes or
+/// outcomes. A dataset records the version it was collected under.
+/// 1: overlapping fallback placement, close only at grasp height or t_max;
+/// 2: overlap-free placement (exact footprints, grid fallback), close on palm contact.
+pub const SIM_SEMANTICS: u32 = 2;
+
+/// Draw index of coordinate `c` (0: x, 1: y) of placement try `k` of object `j`: the first
+/// 8 tries keep the draw indices of semantics 1, the rest use the placement domain
+/// 256 + 64 j (inside the scene domain 0..1024 of src/rng.rs).
+#[inline]
+pub fn place_draw(j: u32, k: u32, c: u32) -> u32 {
+    if k < 8 {
+        j * 32 + 8 + 2 * k + c
+    } else {
+        256 + 64 * j + 2 * (k - 8) + c
+    }
+}
+
+/// Draw index of the grid fallback's first cell for object `j`.
+#[inline]
+pub fn place_grid_draw(j: u32) -> u32 {
+    256 + 64 * j + 62
+}
 
 pub const POLICY_UNIFORM: u32 = 0;
 pub const POLICY_HEURISTIC: u32 = 1;
@@ -58,7 +88,10 @@ pub fn reset_env(
             POLICY_HEURISTIC
         };
     }
+    st.objects = 0;
     let n = p.n_objects as usize;
+    // Once one object finds no free position, it and every later one are parked.
+    let mut alive = true;
     for j in 0..n {
         let base = (j as u32) * 32;
         let ti = ((draw_unit(key, base) * p.tmpl_count as f32) as u32).min(p.tmpl_count - 1);
@@ -87,24 +120,182 @@ pub fn reset_env(
             o.top = 2.0 * o.sa;
             o.bound = o.sa + o.sb;
         }
+        let mut placed = false;
         for k in 0..PLACE_TRIES {
-            o.x = draw_range(key, base + 8 + 2 * k, -p.spawn_half, p.spawn_half);
-            o.y = draw_range(key, base + 9 + 2 * k, -p.spawn_half, p.spawn_half);
-            let mut free = true;
-            for q in objs.iter().take(j) {
-                let dx = o.x - q.x;
-                let dy = o.y - q.y;
-                let rr = o.bound + q.bound + 0.005;
-                if dx * dx + dy * dy < rr * rr {
-                    free = false;
-                }
-            }
-            if free {
+            o.x = draw_range(key, place_draw(j as u32, k, 0), -p.spawn_half, p.spawn_half);
+            o.y = draw_range(key, place_draw(j as u32, k, 1), -p.spawn_half, p.spawn_half);
+            if place_clear(&o, &objs[..j]) {
+                placed = true;
                 break;
             }
         }
+        if !placed {
+            let cells = PLACE_GRID * PLACE_GRID;
+            let first =
+                ((draw_unit(key, place_grid_draw(j as u32)) * cells as f32) as u32).min(cells - 1);
+            let step = 2.0 * p.spawn_half / PLACE_GRID as f32;
+            for c in 0..cells {
+                let cell = (first + c) % cells;
+                o.x = -p.spawn_half + ((cell % PLACE_GRID) as f32 + 0.5) * step;
+                o.y = -p.spawn_half + ((cell / PLACE_GRID) as f32 + 0.5) * step;
+                if place_clear(&o, &objs[..j]) {
+                    placed = true;
+                    break;
+                }
+            }
+        }
+        if !placed || !alive {
+            park(&mut o);
+            alive = false;
+        } else {
+            st.objects += 1;
+        }
         objs[j] = o;
     }
+}
+
+/// Take an object out of the scene (see [`PARK_XY`]).
+pub fn park(o: &mut Object) {
+    o.kind = KIND_SPHERE;
+    o.x = PARK_XY;
+    o.y = PARK_XY;
+    o.sa = 0.0;
+    o.sb = 0.0;
+    o.sc = 0.0;
+    o.top = 0.0;
+    o.bound = 0.0;
+}
+
+/// Edges of an object's footprint core: a box is its rectangle (4 edges), a lying capsule
+/// its axis segment, a cylinder or sphere its centre (a zero-length edge). The footprint is
+/// the core grown by [`core_radius`].
+pub fn core_edges(o: &Object) -> u32 {
+    if o.kind == KIND_BOX { 4 } else { 1 }
+}
+
+/// Edge `i` of the footprint core as (x0, y0, x1, y1).
+pub fn core_edge(o: &Object, i: u32) -> [f32; 4] {
+    let c = o.yaw.cos();
+    let s = o.yaw.sin();
+    if o.kind == KIND_BOX {
+        // Corners counter-clockwise in the box frame: (+a, +b), (-a, +b), (-a, -b), (+a, -b).
+        let sx = [1.0f32, -1.0, -1.0, 1.0];
+        let sy = [1.0f32, 1.0, -1.0, -1.0];
+        let i1 = (i + 1) % 4;
+        let lx0 = sx[i as usize] * o.sa;
+        let ly0 = sy[i as usize] * o.sb;
+        let lx1 = sx[i1 as usize] * o.sa;
+        let ly1 = sy[i1 as usize] * o.sb;
+        return [
+            o.x + c * lx0 - s * ly0,
+            o.y + s * lx0 + c * ly0,
+            o.x + c * lx1 - s * ly1,
+            o.y + s * lx1 + c * ly1,
+        ];
+    }
+    if o.kind == KIND_CAPSULE {
+        return [
+            o.x - o.sb * c,
+            o.y - o.sb * s,
+            o.x + o.sb * c,
+            o.y + o.sb * s,
+        ];
+    }
+    [o.x, o.y, o.x, o.y]
+}
+
+/// Radius by which the core grows into the footprint: 0 for a box, else the radius.
+pub fn core_radius(o: &Object) -> f32 {
+    if o.kind == KIND_BOX { 0.0 } else { o.sa }
+}
+
+/// Squared distance from point (px, py) to the solid rectangle of box `o` (0 inside).
+pub fn point_box_dist2(o: &Object, px: f32, py: f32) -> f32 {
+    let c = o.yaw.cos();
+    let s = o.yaw.sin();
+    let dx = px - o.x;
+    let dy = py - o.y;
+    let lx = c * dx + s * dy;
+    let ly = -s * dx + c * dy;
+    let qx = (lx.abs() - o.sa).max(0.0);
+    let qy = (ly.abs() - o.sb).max(0.0);
+    qx * qx + qy * qy
+}
+
+/// Squared distance between segments p0-p1 and q0-q1 (either may have zero length), by
+/// the clamped closest-point parameters (Ericson, Real-Time Collision Detection, 5.1.9).
+pub fn seg_seg_dist2(e: [f32; 4], f: [f32; 4]) -> f32 {
+    let d1x = e[2] - e[0];
+    let d1y = e[3] - e[1];
+    let d2x = f[2] - f[0];
+    let d2y = f[3] - f[1];
+    let rx = e[0] - f[0];
+    let ry = e[1] - f[1];
+    let a = d1x * d1x + d1y * d1y;
+    let ee = d2x * d2x + d2y * d2y;
+    let ff = d2x * rx + d2y * ry;
+    let eps = 1e-12f32;
+    let mut s = 0.0f32;
+    let mut t = 0.0f32;
+    if a <= eps && ee <= eps {
+        // both points
+    } else if a <= eps {
+        t = clampf(ff / ee, 0.0, 1.0);
+    } else {
+        let c = d1x * rx + d1y * ry;
+        if ee <= eps {
+            s = clampf(-c / a, 0.0, 1.0);
+        } else {
+            let b = d1x * d2x + d1y * d2y;
+            let denom = a * ee - b * b;
+            if denom > eps {
+                s = clampf((b * ff - c * ee) / denom, 0.0, 1.0);
+            }
+            t = (b * s + ff) / ee;
+            if t < 0.0 {
+                t = 0.0;
+                s = clampf(-c / a, 0.0, 1.0);
+            } else if t > 1.0 {
+                t = 1.0;
+                s = clampf((b - c) / a, 0.0, 1.0);
+            }
+        }
+    }
+    let dx = e[0] + d1x * s - (f[0] + d2x * t);
+    let dy = e[1] + d1y * s - (f[1] + d2y * t);
+    dx * dx + dy * dy
+}
+
+/// Squared distance between the footprint cores of two objects (0 where they meet or one
+/// holds the other): the nearest pair of core edges, and a vertex inside a box.
+pub fn core_dist2(a: &Object, b: &Object) -> f32 {
+    let mut d = 1e30f32;
+    for i in 0..core_edges(a) {
+        let e = core_edge(a, i);
+        for k in 0..core_edges(b) {
+            d = d.min(seg_seg_dist2(e, core_edge(b, k)));
+        }
+    }
+    if a.kind == KIND_BOX {
+        let v = core_edge(b, 0);
+        d = d.min(point_box_dist2(a, v[0], v[1]));
+    }
+    if b.kind == KIND_BOX {
+        let v = core_edge(a, 0);
+        d = d.min(point_box_dist2(b, v[0], v[1]));
+    }
+    d
+}
+
+/// Whether object `o` keeps [`PLACE_GAP`] from every footprint in `earlier`.
+pub fn place_clear(o: &Object, earlier: &[Object]) -> bool {
+    for q in earlier {
+        let rr = core_radius(o) + core_radius(q) + PLACE_GAP;
+        if core_dist2(o, q) < rr * rr {
+            return false;
+        }
+    }
+    true
 }
 
 /// Height of an object's surface under a disc of radius `r` centred at (px, py);
@@ -161,6 +352,21 @@ pub fn finger_offset(p: &SimParams) -> f32 {
     0.5 * p.opening + p.finger_r
 }
 
+/// The lowest fingertip height the palm allows at pose (x, y, phi): the highest surface
+/// under the palm less the finger length (negative where the palm is over nothing).
+pub fn palm_floor(p: &SimParams, objs: &[Object], x: f32, y: f32, phi: f32) -> f32 {
+    let ux = phi.cos();
+    let uy = phi.sin();
+    let fo = finger_offset(p);
+    let mut h = -p.finger_len;
+    let half = (PALM_SAMPLES / 2) as f32;
+    for k in -(PALM_SAMPLES / 2)..=(PALM_SAMPLES / 2) {
+        let f = fo * (k as f32) / half;
+        h = h.max(support(objs, x + f * ux, y + f * uy, p.palm_hd) - p.finger_len);
+    }
+    h
+}
+
 /// The lowest fingertip height allowed at pose (x, y, phi): fingers and palm rest on
 /// the floor or on the highest object surface under them.
 pub fn min_tip_z(p: &SimParams, objs: &[Object], x: f32, y: f32, phi: f32) -> f32 {
@@ -169,11 +375,7 @@ pub fn min_tip_z(p: &SimParams, objs: &[Object], x: f32, y: f32, phi: f32) -> f3
     let fo = finger_offset(p);
     let mut h = support(objs, x + fo * ux, y + fo * uy, p.finger_r);
     h = h.max(support(objs, x - fo * ux, y - fo * uy, p.finger_r));
-    let half = (PALM_SAMPLES / 2) as f32;
-    for k in -(PALM_SAMPLES / 2)..=(PALM_SAMPLES / 2) {
-        let f = fo * (k as f32) / half;
-        h = h.max(support(objs, x + f * ux, y + f * uy, p.palm_hd) - p.finger_len);
-    }
+    h = h.max(palm_floor(p, objs, x, y, phi));
     h.max(0.0)
 }
 
@@ -229,8 +431,9 @@ pub fn grasp_success(p: &SimParams, st: &EnvState, objs: &[Object], slip_u: f32)
     held && slip_u >= p.slip_prob
 }
 
-/// Why a grasp at the current pose fails, for diagnostics: the first condition of
-/// [`grasp_success`] that the best-placed object breaks (the object breaking the fewest).
+/// Why a grasp at the current pose fails, for diagnostics: `Slipped` where some object meets
+/// every condition of [`grasp_success`] (the grasp was decided on it, by the slip draw);
+/// else the first condition that the best-placed object breaks (the one breaking the fewest).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GraspFailure {
@@ -283,6 +486,10 @@ pub fn grasp_failure(
             (2.0 * ea < p.min_width, GraspFailure::TooNarrow),
         ];
         let n = fails.iter().filter(|f| f.0).count();
+        if n == 0 {
+            // The geometry holds for this object: the grasp was decided on it, by the slip.
+            return Some(GraspFailure::Slipped);
+        }
         if let Some(first) = fails.iter().find(|f| f.0)
             && best.is_none_or(|(m, _)| n < m)
         {
@@ -387,7 +594,10 @@ pub fn step_env(
     st.t += 1;
     info.length = st.t;
     info.flags = flags;
-    if st.z <= p.grasp_z + 1e-6 || st.t >= p.t_max {
+    // A palm resting on an object trips the contact switch (sim.close_on_palm).
+    let palm_contact =
+        p.close_on_palm != 0 && st.z <= palm_floor(p, objs, st.x, st.y, st.phi) + 1e-6;
+    if st.z <= p.grasp_z + 1e-6 || palm_contact || st.t >= p.t_max {
         let key = key_of(p, env, st.episode);
         let ok = grasp_success(p, st, objs, draw_unit(key, DRAW_GRASP));
         info.done = 1;
@@ -765,7 +975,8 @@ pub fn policy_action(p: &SimParams, env: u32, st: &EnvState, objs: &[Object]) ->
         ];
     }
     if kind == POLICY_HEURISTIC {
-        let n = p.n_objects;
+        // Aims at one of the placed objects (never a parked one).
+        let n = st.objects.max(1);
         let j = ((draw_unit(key, DRAW_POLICY) * n as f32) as u32).min(n - 1) as usize;
         let o = &objs[j];
         let nx = draw_normal(key, idx) * p.heur_noise;

@@ -102,5 +102,5 @@ pub fn rollout(
             r.after(sim, t, &a)?;
         }
     }
-    Ok(EpisodeStats::from_states(&sim.states()?))
+    Ok(EpisodeStats::from_states(&sim.states()?, t_max))
 }

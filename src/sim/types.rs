@@ -42,8 +42,9 @@ pub struct EnvState {
     pub ep_count: u32,
     pub succ_count: u32,
     pub len_sum: u32,
-    /// Padding to 48 bytes (16-byte multiple). Offset 44.
-    pub _pad0: u32,
+    /// Objects placed in this episode's scene (the first `objects` of the env's slots; the
+    /// rest are parked, see `model::PARK_XY`). Offset 44.
+    pub objects: u32,
 }
 
 /// What one step did in one env. 32 bytes.
@@ -176,8 +177,9 @@ pub struct SimParams {
     // row 9
     /// Frame of dx, dy: 0 world, 1 gripper (`ActionFrame::code`). Offset 144.
     pub action_frame: u32,
-    /// Padding to 160 bytes (16-byte multiple). Offsets 148..160.
-    pub _pad0: u32,
+    /// 1: the gripper closes when the palm rests on an object (`sim.close_on_palm`). Offset 148.
+    pub close_on_palm: u32,
+    /// Padding to 160 bytes (16-byte multiple). Offsets 152..160.
     pub _pad1: u32,
     pub _pad2: u32,
 }
