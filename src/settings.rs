@@ -116,6 +116,34 @@ impl Config {
     }
 }
 
+/// One `--set table.key=value` into the config's table.
+fn apply_set(t: &mut toml::Table, set: &str) -> Result<()> {
+    let bad = |why: &str| Error::Other(format!("--set {set}: {why}"));
+    let (key, value) = set
+        .split_once('=')
+        .ok_or_else(|| bad("expected table.key=value"))?;
+    let path: Vec<&str> = key.trim().split('.').collect();
+    if path.len() < 2 || path.iter().any(|p| p.is_empty()) {
+        return Err(bad("the key must name a table and a key, e.g. sim.t_max"));
+    }
+    let value = value.trim();
+    let v = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut m| m.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let mut cur = t;
+    for p in &path[..path.len() - 1] {
+        let e = cur
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = e
+            .as_table_mut()
+            .ok_or_else(|| bad(&format!("`{p}` is not a table")))?;
+    }
+    cur.insert(path[path.len() - 1].to_string(), v);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -213,32 +241,4 @@ mod tests {
         let back = Config::parse(&c.to_toml(), Path::new("x")).unwrap();
         assert_eq!(c, back);
     }
-}
-
-/// One `--set table.key=value` into the config's table.
-fn apply_set(t: &mut toml::Table, set: &str) -> Result<()> {
-    let bad = |why: &str| Error::Other(format!("--set {set}: {why}"));
-    let (key, value) = set
-        .split_once('=')
-        .ok_or_else(|| bad("expected table.key=value"))?;
-    let path: Vec<&str> = key.trim().split('.').collect();
-    if path.len() < 2 || path.iter().any(|p| p.is_empty()) {
-        return Err(bad("the key must name a table and a key, e.g. sim.t_max"));
-    }
-    let value = value.trim();
-    let v = toml::from_str::<toml::Table>(&format!("v = {value}"))
-        .ok()
-        .and_then(|mut m| m.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(value.to_string()));
-    let mut cur = t;
-    for p in &path[..path.len() - 1] {
-        let e = cur
-            .entry(p.to_string())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        cur = e
-            .as_table_mut()
-            .ok_or_else(|| bad(&format!("`{p}` is not a table")))?;
-    }
-    cur.insert(path[path.len() - 1].to_string(), v);
-    Ok(())
 }

@@ -1,0 +1,251 @@
+//! An experiment plan: its schema, its validation, and its cells in a fixed order.
+
+#[allow(unused_imports)]
+use super::*;
+
+pub(crate) fn default_eval_every() -> u64 {
+    200
+}
+pub(crate) fn default_eval_episodes() -> u32 {
+    100
+}
+
+/// One variant: a training config plus optional overrides.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VariantSpec {
+    /// Directory name of the variant: letters, digits, '_', '-', '.'.
+    pub name: String,
+    /// The learner: "qtopt" (`train`, the default), "drqv2" (`drqv2 train --dataset`,
+    /// its `[drqv2]` table) or "dt" (`dt train`, its `[dt]` table). The plan's iterations,
+    /// evaluation settings and seed override the table's. Left out of `plan.json` when it
+    /// is the default, so directories of plans written before the key resume.
+    #[serde(default, skip_serializing_if = "Algorithm::is_default")]
+    pub algorithm: Algorithm,
+    /// A `train --config` file.
+    pub config: PathBuf,
+    /// Tables merged into the config (deep merge, these win).
+    #[serde(default)]
+    pub overrides: toml::Table,
+}
+
+/// Which learner a variant trains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    #[default]
+    Qtopt,
+    Drqv2,
+    Dt,
+}
+
+impl Algorithm {
+    fn is_default(&self) -> bool {
+        *self == Algorithm::Qtopt
+    }
+}
+
+/// What the runner and the report read from any learner's `summary.json`.
+#[derive(Clone, Debug, Deserialize)]
+pub struct CellSummary {
+    pub iterations: u64,
+    pub train: crate::learner::run::CurveSummary,
+    pub test: crate::learner::run::CurveSummary,
+}
+
+impl CellSummary {
+    pub fn load(run: &Path) -> Result<Self> {
+        crate::learner::run::read_json(&RunDir::new(run).summary())
+    }
+}
+
+/// An experiment plan (see the module documentation).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    pub iterations: u64,
+    #[serde(default = "default_eval_every")]
+    pub eval_every: u64,
+    #[serde(default = "default_eval_episodes")]
+    pub eval_episodes: u32,
+    pub seeds: Vec<u64>,
+    pub datasets: BTreeMap<String, PathBuf>,
+    pub variants: Vec<VariantSpec>,
+}
+
+/// One (variant, dataset, seed) run of a plan, with its resolved training config.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    pub variant: String,
+    pub dataset: String,
+    pub seed: u64,
+    pub dataset_dir: PathBuf,
+    pub algorithm: Algorithm,
+    /// The QT-Opt learner tables (for "qtopt").
+    pub file: TrainFile,
+    /// The whole resolved config (the baselines read their tables from it).
+    pub config: crate::settings::Config,
+}
+
+impl Cell {
+    /// `OUT/<variant>/<dataset>/seed<k>`.
+    pub fn dir(&self, out: &Path) -> PathBuf {
+        out.join(&self.variant)
+            .join(&self.dataset)
+            .join(format!("seed{}", self.seed))
+    }
+    pub fn name(&self) -> String {
+        format!("{}/{}/seed{}", self.variant, self.dataset, self.seed)
+    }
+}
+
+pub(crate) fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+pub(crate) fn safe_name(s: &str) -> bool {
+    !s.is_empty()
+        && s != "."
+        && s != ".."
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+}
+
+impl Plan {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let plan: Plan = toml::from_str(&text).map_err(|e| Error::Config {
+            path: path.to_path_buf(),
+            message: crate::config::toml_message(&text, &e),
+        })?;
+        Ok(plan)
+    }
+
+    /// The training config of one variant for one seed, validated.
+    pub fn train_file(&self, v: &VariantSpec, seed: u64) -> Result<TrainFile> {
+        Ok(self.variant_config(v, seed)?.0)
+    }
+
+    /// The variant's learner tables and whole config for one seed, the plan's length,
+    /// evaluation and seed written into the table of its algorithm, validated.
+    pub fn variant_config(
+        &self,
+        v: &VariantSpec,
+        seed: u64,
+    ) -> Result<(TrainFile, crate::settings::Config)> {
+        let text = std::fs::read_to_string(&v.config).map_err(|e| Error::io(&v.config, e))?;
+        let bad = |m: String| Error::Config {
+            path: v.config.clone(),
+            message: format!("variant {}: {m}", v.name),
+        };
+        let mut t: toml::Table =
+            toml::from_str(&text).map_err(|e| bad(crate::config::toml_message(&text, &e)))?;
+        merge(&mut t, &v.overrides);
+        // any config file: its learner tables are the variant
+        let c: crate::settings::Config = toml::Value::Table(t)
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        let mut c = c;
+        let mut f = c.learner();
+        f.train.iterations = self.iterations;
+        f.train.eval_every = self.eval_every;
+        f.train.eval_episodes = self.eval_episodes;
+        f.train.seed = seed;
+        f.validate().map_err(|e| bad(e.to_string()))?;
+        match v.algorithm {
+            Algorithm::Qtopt => {}
+            Algorithm::Drqv2 => {
+                let d = &mut c.drqv2;
+                (d.iterations, d.eval_every, d.eval_episodes, d.seed) =
+                    (self.iterations, self.eval_every, self.eval_episodes, seed);
+                d.checkpoint_every = d.checkpoint_every.min(self.iterations);
+                d.validate().map_err(|e| bad(e.to_string()))?;
+            }
+            Algorithm::Dt => {
+                let d = &mut c.dt;
+                (d.iterations, d.eval_every, d.eval_episodes, d.seed) =
+                    (self.iterations, self.eval_every, self.eval_episodes, seed);
+                d.validate().map_err(|e| bad(e.to_string()))?;
+            }
+        }
+        Ok((f, c))
+    }
+
+    /// Every cell in the plan's order (variants, then datasets by name, then seeds), after
+    /// checking the whole plan: nothing runs if any part is wrong.
+    pub fn cells(&self) -> Result<Vec<Cell>> {
+        crate::config::check_range_u(
+            "iterations",
+            self.iterations.min(u32::MAX as u64) as u32,
+            1,
+            10_000_000,
+        )?;
+        crate::config::check_range_u("eval_episodes", self.eval_episodes, 1, 100_000)?;
+        if self.seeds.is_empty() || self.datasets.is_empty() || self.variants.is_empty() {
+            return Err(Error::Plan(
+                "needs at least one seed, one dataset and one variant".into(),
+            ));
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for s in &self.seeds {
+            if !seen.insert(*s) {
+                return Err(Error::Plan(format!("seed {s} is listed twice")));
+            }
+        }
+        let mut names = std::collections::BTreeSet::new();
+        for v in &self.variants {
+            if !safe_name(&v.name) || !names.insert(v.name.clone()) {
+                return Err(Error::invalid(
+                    "variants.name",
+                    &v.name,
+                    "unique names of letters, digits, '_', '-', '.'",
+                ));
+            }
+        }
+        for (name, dir) in &self.datasets {
+            if !safe_name(name) {
+                return Err(Error::invalid(
+                    "datasets",
+                    name,
+                    "names of letters, digits, '_', '-', '.'",
+                ));
+            }
+            DatasetReader::open(dir)
+                .map_err(|e| Error::Plan(format!("dataset {name} ({}): {e}", dir.display())))?;
+        }
+        let mut cells = Vec::new();
+        for v in &self.variants {
+            for (d, dir) in &self.datasets {
+                for &seed in &self.seeds {
+                    cells.push(Cell {
+                        variant: v.name.clone(),
+                        dataset: d.clone(),
+                        seed,
+                        dataset_dir: dir.clone(),
+                        algorithm: v.algorithm,
+                        file: self.variant_config(v, seed)?.0,
+                        config: self.variant_config(v, seed)?.1,
+                    });
+                }
+            }
+        }
+        Ok(cells)
+    }
+}
+
+/// The cells of shard k of n: indices i with i mod n = k.
+pub fn shard_cells<T: Clone>(cells: &[T], shard: (u32, u32)) -> Vec<T> {
+    cells
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| (*i as u32) % shard.1 == shard.0)
+        .map(|(_, c)| c.clone())
+        .collect()
+}
