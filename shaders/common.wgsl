@@ -18,7 +18,8 @@ struct EnvState {      // 48 bytes
 struct StepInfo {      // 32 bytes
     reward: f32, done: u32, success: u32, length: u32, // 0..16
     flags: u32, episode: u32,                          // 16..24
-    _pad0: u32, _pad1: u32,                            // 24..32 padding
+    truncated: u32,                                    // 24: ended by t_max alone
+    _pad1: u32,                                        // 28..32 padding
 }
 
 struct Object {        // 48 bytes

@@ -337,10 +337,12 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>) {
     inf.flags = flags;
     // A palm resting on an object trips the contact switch (sim.close_on_palm).
     let palm_contact = P.close_on_palm != 0u && st.z <= palm_floor(env, st.x, st.y, st.phi) + 1e-6;
-    if (st.z <= P.grasp_z + 1e-6 || palm_contact || st.t >= P.t_max) {
+    let triggered = st.z <= P.grasp_z + 1e-6 || palm_contact;
+    if (triggered || st.t >= P.t_max) {
         let key = key_of(P, env, st.episode);
         let ok = grasp_success(env, st, draw_unit(key, DRAW_GRASP));
         inf.done = 1u;
+        inf.truncated = select(1u, 0u, triggered);
         inf.success = select(0u, 1u, ok);
         inf.reward = select(0.0, 1.0, ok);
         st.flags = st.flags | FLAG_DONE;

@@ -152,6 +152,11 @@ pub enum Cmd {
         #[command(subcommand)]
         what: ExperimentCmd,
     },
+    /// The documentation's generated blocks, from the records under results/.
+    Docs {
+        #[command(subcommand)]
+        what: DocsCmd,
+    },
     /// Train offline QT-Opt (CEM or PSO, optional CQL) on a dataset, evaluating in the simulator.
     Train {
         /// Dataset directory (from `collect`).
@@ -391,6 +396,19 @@ pub enum DatasetCmd {
 }
 
 #[derive(Subcommand)]
+pub enum DocsCmd {
+    /// Rewrite every `<!-- generated:NAME -->` block of README.md and docs/*.md from results/.
+    Generate {
+        /// Write nothing; fail where a block differs from what the records give.
+        #[arg(long)]
+        check: bool,
+        /// The repository root.
+        #[arg(long, default_value = ".")]
+        root: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 pub enum ExperimentCmd {
     /// Run every cell of a plan (configs/experiments/*.toml) under OUT/<variant>/<dataset>/seed<k>;
     /// finished cells are skipped, unfinished ones resume.
@@ -401,6 +419,14 @@ pub enum ExperimentCmd {
         /// Run only cells i with i mod n = k (0-based), e.g. --shard 3/8.
         #[arg(long)]
         shard: Option<String>,
+        /// Write each finished cell's record (summary, every evaluation point, a decimated
+        /// training log, provenance) under DIR, e.g. results/<plan>; `experiment report DIR`
+        /// reads it like OUT.
+        #[arg(long, value_name = "DIR")]
+        records: Option<PathBuf>,
+        /// With --records: git-commit each record as its cell finishes.
+        #[arg(long, requires = "records")]
+        commit_records: bool,
     },
     /// Tables (report.md/.csv/.json) and per-dataset curves from the cells under DIR.
     Report {
@@ -449,8 +475,8 @@ pub enum BenchCmd {
         #[arg(long)]
         dataset: PathBuf,
         /// The learner whose update is measured.
-        #[arg(long, value_enum, default_value_t = crate::learner::bench::BenchAlgorithm::Qtopt)]
-        algorithm: crate::learner::bench::BenchAlgorithm,
+        #[arg(long, value_enum, default_value_t = crate::learner::Algorithm::Qtopt)]
+        algorithm: crate::learner::Algorithm,
         /// Minibatch size (default: the config's; QT-Opt's default config: 256).
         #[arg(long)]
         batch: Option<usize>,
@@ -698,15 +724,35 @@ pub fn run(cli: Cli) -> Result<()> {
             emit(g, &v);
             Ok(())
         }
+        Cmd::Docs {
+            what: DocsCmd::Generate { check, root },
+        } => {
+            let r = crate::docgen::generate(&root, check)?;
+            emit(g, &r);
+            Ok(())
+        }
         Cmd::Experiment { what } => match what {
-            ExperimentCmd::Run { plan, out, shard } => {
+            ExperimentCmd::Run {
+                plan,
+                out,
+                shard,
+                records,
+                commit_records,
+            } => {
                 let shard = match shard {
                     Some(s) => parse_shard(&s)?,
                     None => (0, 1),
                 };
                 let p = crate::experiment::Plan::load(&plan)?;
+                let rec = records.map(|dir| crate::experiment::RecordOpts {
+                    dir,
+                    git_commit: commit_records,
+                });
+                if let Some(r) = rec.as_ref().filter(|r| r.dir.is_dir()) {
+                    crate::experiment::check_records(&r.dir)?;
+                }
                 let ctx = context(g)?;
-                let r = crate::experiment::run(&p, &out, shard, ctx, !g.json)?;
+                let r = crate::experiment::run(&p, &out, shard, rec.as_ref(), ctx, !g.json)?;
                 emit(g, &r);
                 if r.failed.is_empty() {
                     Ok(())
@@ -1092,11 +1138,11 @@ pub fn run(cli: Cli) -> Result<()> {
                     baseline,
                 },
         } => {
-            use crate::learner::bench::BenchAlgorithm;
+            use crate::learner::Algorithm;
             let ctx = context(g)?;
             let data = DatasetReader::open(&dataset)?;
             let dev = burn_device(&ctx)?;
-            if algorithm != BenchAlgorithm::Qtopt {
+            if algorithm != Algorithm::Qtopt {
                 let mut cfg = base_config(g)?;
                 if let Some(b) = batch {
                     cfg.drqv2.batch_size = b;

@@ -55,6 +55,7 @@ struct Traj {
     action: Vec<f32>,
     reward: Vec<f32>,
     done: Vec<u8>,
+    truncated: Vec<u8>,
     final_rgb: Vec<u8>,
     final_depth: Vec<u16>,
     success: u8,
@@ -225,6 +226,7 @@ impl Recorder for TrajRecorder<'_> {
             tr.action.extend_from_slice(&actions[e]);
             tr.reward.push(info[e].reward);
             tr.done.push(info[e].done as u8);
+            tr.truncated.push(info[e].truncated as u8);
             if info[e].done != 0 {
                 self.active[e] = false;
                 tr.success = info[e].success as u8;
@@ -289,6 +291,9 @@ fn build_shard(resolution: u32, first: u64, trajs: Vec<Traj>) -> ShardData {
         d.obs_depth.extend(tr.depth);
         d.action.extend(tr.action);
         d.reward.extend(tr.reward);
+        d.terminated
+            .extend(tr.done.iter().zip(&tr.truncated).map(|(&d, &t)| d & !t));
+        d.truncated.extend(tr.truncated);
         d.done.extend(tr.done);
         d.final_rgb.extend(tr.final_rgb);
         d.final_depth.extend(tr.final_depth);
@@ -345,7 +350,9 @@ pub fn collect_with(
     let mut pending = Vec::new();
     for &s in &mine {
         let p = out.join(shard_file(s));
-        let ok = p.exists() && opts.resume && check_shard_file(&p, spec.sim.resolution).is_ok();
+        let ok = p.exists()
+            && opts.resume
+            && check_shard_file(&p, spec.sim.resolution, FORMAT_VERSION).is_ok();
         if !ok {
             pending.push(s);
         }
@@ -408,7 +415,7 @@ pub fn collect_with(
     let mut shards = Vec::new();
     for &s in &mine {
         let p = out.join(shard_file(s));
-        let (t, kk, succ) = check_shard_file(&p, spec.sim.resolution)?;
+        let (t, kk, succ) = check_shard_file(&p, spec.sim.resolution, FORMAT_VERSION)?;
         let (crc, bytes) = crc32_file(&p)?;
         let (a, _) = spec.shard_range(s);
         shards.push(ShardEntry {
@@ -624,6 +631,40 @@ pub struct OwnedTrajectory {
     pub actions: Vec<[f32; 4]>,
     pub rewards: Vec<f32>,
     pub success: bool,
+    /// The step limit ended it (see `StepInfo::truncated`).
+    pub truncated: bool,
+}
+
+/// What the simulator's last step reports for episode `episode` of global env `env` under
+/// `sim` and `seed`, replayed from its actions on the CPU reference (the simulator is
+/// deterministic): how a trajectory recorded without its step infos (a replay buffer) gets
+/// its `truncated` flag, and a check that it replays to the outcome recorded.
+pub fn replay_outcome(
+    sim: &crate::config::SimConfig,
+    seed: u64,
+    env: u32,
+    episode: u32,
+    actions: &[[f32; 4]],
+) -> crate::sim::StepInfo {
+    use crate::sim::{EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup, model};
+    let setup = SimSetup::new(sim.clone(), PolicyKind::Random, seed);
+    let p = setup.params(1);
+    let mut st = EnvState::default();
+    let mut objs = vec![Object::default(); OBJ_SLOTS];
+    model::reset_env(
+        &p,
+        &setup.catalog.templates,
+        env,
+        episode,
+        &mut st,
+        &mut objs,
+    );
+    let objs = &objs[..p.n_objects as usize];
+    let mut info = crate::sim::StepInfo::default();
+    for a in actions {
+        info = model::step_env(&p, env, &mut st, objs, *a);
+    }
+    info
 }
 
 /// Write trajectories that were not collected by `collect` (a replay buffer) as an ordinary
@@ -669,12 +710,15 @@ pub fn write_dataset(
                 let n = t.actions.len();
                 let mut done = vec![0u8; n];
                 done[n - 1] = 1;
+                let mut truncated = vec![0u8; n];
+                truncated[n - 1] = t.truncated as u8;
                 Traj {
                     rgb: t.rgb[..3 * hw * n].to_vec(),
                     depth: t.depth[..hw * n].to_vec(),
                     action: t.actions.iter().flatten().copied().collect(),
                     reward: t.rewards,
                     done,
+                    truncated,
                     final_rgb: t.rgb[3 * hw * n..].to_vec(),
                     final_depth: t.depth[hw * n..].to_vec(),
                     success: t.success as u8,
@@ -688,7 +732,7 @@ pub fn write_dataset(
         let d = build_shard(res, first, chunk);
         let p = opts.out.join(shard_file(index));
         write_atomic(&p, &d.to_bytes()?)?;
-        let (t, kk, succ) = check_shard_file(&p, res)?;
+        let (t, kk, succ) = check_shard_file(&p, res, FORMAT_VERSION)?;
         let (crc, bytes) = crc32_file(&p)?;
         shards.push(ShardEntry {
             file: shard_file(index),

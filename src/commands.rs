@@ -445,10 +445,13 @@ pub fn disk_write_rate(out: &Path) -> Result<f64> {
 
 pub fn stats_human(s: &Stats) -> String {
     format!(
-        "trajectories {}  transitions {}  average trajectory steps {:.2}\nsuccess rate {:.1}% [{:.1}, {:.1}]  reward sum {}\naction mean {:?}\naction std  {:?}\n{} shards, {} bytes, {:.0} bytes/transition",
+        "trajectories {}  transitions {}  average trajectory steps {:.2}\nends: {} terminated, {} truncated (format v{})\nsuccess rate {:.1}% [{:.1}, {:.1}]  reward sum {}\naction mean {:?}\naction std  {:?}\n{} shards, {} bytes, {:.0} bytes/transition",
         s.trajectories,
         s.transitions,
         s.average_trajectory_steps,
+        s.terminated,
+        s.truncated,
+        s.format_version,
         100.0 * s.success_rate,
         100.0 * s.success_ci95.0,
         100.0 * s.success_ci95.1,

@@ -9,7 +9,11 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-pub const FORMAT_VERSION: u32 = 1;
+/// The shard format this build writes. 2: `terminated` and `truncated` beside `done`.
+/// 1 (read): `done` only, read as terminated with nothing truncated.
+pub const FORMAT_VERSION: u32 = 2;
+/// The oldest shard format this build reads.
+pub const FORMAT_VERSION_MIN: u32 = 1;
 pub const MANIFEST: &str = "manifest.json";
 
 /// Trajectories of one shard, in the order they are stored.
@@ -23,7 +27,12 @@ pub struct ShardData {
     /// [T, 4]
     pub action: Vec<f32>,
     pub reward: Vec<f32>,
+    /// 1 on the last step of a trajectory: `terminated | truncated`.
     pub done: Vec<u8>,
+    /// 1 where the gripper closed on its own trigger (grasp height, palm contact).
+    pub terminated: Vec<u8>,
+    /// 1 where the step limit ended the episode (`StepInfo::truncated`).
+    pub truncated: Vec<u8>,
     pub timestep: Vec<i32>,
     /// Global trajectory id of each transition.
     pub episode: Vec<i64>,
@@ -49,12 +58,14 @@ impl ShardData {
         let r = self.resolution as usize;
         let t = self.transitions();
         let k = self.trajectories();
-        let data: [Vec<u8>; 13] = [
+        let data: [Vec<u8>; 15] = [
             self.obs_rgb.clone(),
             bytemuck::cast_slice(&self.obs_depth).to_vec(),
             bytemuck::cast_slice(&self.action).to_vec(),
             bytemuck::cast_slice(&self.reward).to_vec(),
             self.done.clone(),
+            self.terminated.clone(),
+            self.truncated.clone(),
             bytemuck::cast_slice(&self.timestep).to_vec(),
             bytemuck::cast_slice(&self.episode).to_vec(),
             self.final_rgb.clone(),
@@ -64,7 +75,7 @@ impl ShardData {
             bytemuck::cast_slice(&self.traj_len).to_vec(),
             self.success.clone(),
         ];
-        let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = schema(t, k, r)
+        let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = schema(t, k, r, FORMAT_VERSION)
             .into_iter()
             .zip(data)
             .map(|((n, d, sh), bytes)| (n, d, sh, bytes))
@@ -85,10 +96,11 @@ impl ShardData {
     }
 }
 
-/// The tensors of a shard, in order: (name, dtype, shape) for T transitions, K
-/// trajectories and resolution r. Written by [`ShardData::to_bytes`], checked on read.
-fn schema(t: usize, k: usize, r: usize) -> [(&'static str, Dtype, Vec<usize>); 13] {
-    [
+/// The tensors of a shard of format `version`, in order: (name, dtype, shape) for T
+/// transitions, K trajectories and resolution r. Written by [`ShardData::to_bytes`], checked
+/// on read.
+fn schema(t: usize, k: usize, r: usize, version: u32) -> Vec<(&'static str, Dtype, Vec<usize>)> {
+    let mut v = vec![
         ("obs_rgb", Dtype::U8, vec![t, 3, r, r]),
         ("obs_depth", Dtype::U16, vec![t, r, r]),
         ("action", Dtype::F32, vec![t, 4]),
@@ -102,7 +114,12 @@ fn schema(t: usize, k: usize, r: usize) -> [(&'static str, Dtype, Vec<usize>); 1
         ("traj_start", Dtype::I64, vec![k]),
         ("traj_len", Dtype::I32, vec![k]),
         ("success", Dtype::U8, vec![k]),
-    ]
+    ];
+    if version >= 2 {
+        v.insert(5, ("terminated", Dtype::U8, vec![t]));
+        v.insert(6, ("truncated", Dtype::U8, vec![t]));
+    }
+    v
 }
 
 /// One shard's entry in the manifest.
@@ -233,11 +250,13 @@ impl Manifest {
             path: path.clone(),
             message: format!("not a grasplab manifest: {e}"),
         })?;
-        if m.format != "grasplab" || m.format_version != FORMAT_VERSION {
+        if m.format != "grasplab"
+            || !(FORMAT_VERSION_MIN..=FORMAT_VERSION).contains(&m.format_version)
+        {
             return Err(Error::Dataset {
                 path,
                 message: format!(
-                    "format {} v{} (this build reads grasplab v{FORMAT_VERSION})",
+                    "format {} v{} (this build reads grasplab v{FORMAT_VERSION_MIN}..=v{FORMAT_VERSION})",
                     m.format, m.format_version
                 ),
             });
@@ -282,13 +301,13 @@ impl Manifest {
 }
 
 /// Parse and check one shard file; returns (transitions, trajectories, successes).
-pub fn check_shard_file(path: &Path, resolution: u32) -> Result<(u64, u64, u64)> {
+pub fn check_shard_file(path: &Path, resolution: u32, version: u32) -> Result<(u64, u64, u64)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Dataset {
         path: path.to_path_buf(),
         message: format!("not a readable safetensors shard: {e}"),
     })?;
-    let shard = ShardView::from_tensors(&st, path, resolution)?;
+    let shard = ShardView::from_tensors(&st, path, resolution, version)?;
     Ok((shard.t as u64, shard.k as u64, shard.successes))
 }
 
@@ -299,7 +318,7 @@ struct ShardView {
 }
 
 impl ShardView {
-    fn from_tensors(st: &SafeTensors, path: &Path, res: u32) -> Result<Self> {
+    fn from_tensors(st: &SafeTensors, path: &Path, res: u32, version: u32) -> Result<Self> {
         let bad = |m: String| Error::Dataset {
             path: path.to_path_buf(),
             message: m,
@@ -310,7 +329,7 @@ impl ShardView {
         let t = reward.shape()[0];
         let traj = get("traj_id")?;
         let k = traj.shape()[0];
-        for (n, d, s) in schema(t, k, r) {
+        for (n, d, s) in schema(t, k, r, version) {
             let v = get(n)?;
             if v.dtype() != d || v.shape() != s.as_slice() {
                 return Err(bad(format!(
@@ -345,9 +364,26 @@ impl ShardView {
                 "tensor `reward` is {v} at transition {i} (rewards are 0 or 1)"
             )));
         }
-        for n in ["done", "success"] {
+        let flags: &[&str] = if version >= 2 {
+            &["done", "terminated", "truncated", "success"]
+        } else {
+            &["done", "success"]
+        };
+        for &n in flags {
             if let Some(i) = get(n)?.data().iter().position(|&b| b > 1) {
                 return Err(bad(format!("tensor `{n}` is not 0 or 1 at index {i}")));
+            }
+        }
+        if version >= 2 {
+            let (d, te, tr) = (get("done")?, get("terminated")?, get("truncated")?);
+            let bad_at = (0..t).find(|&i| {
+                let (d, te, tr) = (d.data()[i], te.data()[i], tr.data()[i]);
+                d != (te | tr) || te & tr == 1
+            });
+            if let Some(i) = bad_at {
+                return Err(bad(format!(
+                    "transition {i}: `done` must be `terminated` or `truncated`, never both"
+                )));
             }
         }
         let successes = get("success")?.data().iter().map(|&b| b as u64).sum();
@@ -455,6 +491,13 @@ impl DatasetReader {
     pub fn open(dir: &Path) -> Result<Self> {
         let manifest = Manifest::load(dir)?;
         manifest.spec.check_semantics(dir)?;
+        if manifest.format_version < 2 {
+            eprintln!(
+                "note: {}: dataset format v{}: no terminated / truncated flags; its one `done` flag is read as before (every end counts as terminated)",
+                dir.display(),
+                manifest.format_version
+            );
+        }
         manifest.verify(dir)?;
         let sim = manifest.spec.sim.clone();
         sim.validate()?;
@@ -471,7 +514,7 @@ impl DatasetReader {
                 path: p.clone(),
                 message: format!("not a readable safetensors shard: {e}"),
             })?;
-            let v = ShardView::from_tensors(&st, &p, resolution)?;
+            let v = ShardView::from_tensors(&st, &p, resolution, manifest.format_version)?;
             if v.t as u64 != s.transitions {
                 return Err(Error::Dataset {
                     path: p,
@@ -767,6 +810,11 @@ pub struct Stats {
     pub scene: crate::config::Scene,
     pub action_frame: crate::config::ActionFrame,
     pub length_histogram: BTreeMap<i32, u64>,
+    /// Trajectories that ended with the gripper's own trigger, and by the step limit
+    /// (format v1: every end counts as terminated).
+    pub terminated: u64,
+    pub truncated: u64,
+    pub format_version: u32,
 }
 
 pub fn stats(r: &DatasetReader) -> Stats {
@@ -792,6 +840,18 @@ pub fn stats(r: &DatasetReader) -> Stats {
         *hist.entry(x.1).or_insert(0u64) += 1;
     }
     let bytes: u64 = r.manifest.shards.iter().map(|s| s.bytes).sum();
+    let truncated: u64 = if r.manifest.format_version >= 2 {
+        (0..r.shard_count())
+            .map(|s| {
+                r.bytes(s, "truncated")
+                    .iter()
+                    .map(|&b| b as u64)
+                    .sum::<u64>()
+            })
+            .sum()
+    } else {
+        0
+    };
     Stats {
         trajectories: trajs.len() as u64,
         transitions: rew.len() as u64,
@@ -808,5 +868,8 @@ pub fn stats(r: &DatasetReader) -> Stats {
         scene: r.sim.scene,
         action_frame: r.sim.action_frame,
         length_histogram: hist,
+        terminated: trajs.len() as u64 - truncated,
+        truncated,
+        format_version: r.manifest.format_version,
     }
 }

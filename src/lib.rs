@@ -17,6 +17,7 @@ pub mod collect;
 pub mod commands;
 pub mod config;
 pub mod dataset;
+pub mod docgen;
 pub mod error;
 pub mod experiment;
 pub mod gpu;

@@ -1990,10 +1990,11 @@ fn bad_plans_configs_and_datasets_fail_cleanly_and_write_nothing() {
     let ver = copy("ver");
     let mpath = ver.join("manifest.json");
     let text = std::fs::read_to_string(&mpath).unwrap().replacen(
-        "\"format_version\": 1",
+        "\"format_version\": 2",
         "\"format_version\": 7",
         1,
     );
+    assert!(text.contains("\"format_version\": 7"), "{text}");
     std::fs::write(&mpath, text).unwrap();
     bench(ver.to_str().unwrap(), &["v7", "dataset"]);
     // `dataset stats` on a bad manifest names the dataset, not a config file
@@ -2114,4 +2115,146 @@ fn set_overrides_any_config_key_and_is_validated_like_the_file() {
     bad("nosuchtable.key=1", &["nosuchtable"]);
     bad("t_max", &["--set t_max", "table.key=value"]);
     bad("sim=3", &["--set sim=3", "a table and a key"]);
+}
+
+#[test]
+fn the_docs_generated_blocks_match_the_committed_records() {
+    // the drift test: every generated block of README.md and docs/ is what results/ gives
+    let v = ok_json(&["docs", "generate", "--check", "--json"]);
+    let blocks = v["blocks"].as_array().unwrap();
+    assert!(blocks.iter().any(|b| b["block"] == "policy-table"), "{v}");
+    // a number typed into a block fails the check, naming it; generate restores it
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    std::fs::create_dir_all(root.join("docs")).unwrap();
+    std::fs::create_dir_all(root.join("results")).unwrap();
+    let copy_dir = |from: &Path, to: &Path| {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap().flatten() {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    };
+    copy_dir(
+        Path::new("results/policy-table"),
+        &root.join("results/policy-table"),
+    );
+    let good = std::fs::read_to_string("docs/sim-model.md").unwrap();
+    let typed = good.replacen("| 98.0% |", "| 99.0% |", 1);
+    assert_ne!(typed, good);
+    std::fs::write(root.join("docs/sim-model.md"), &typed).unwrap();
+    let r = root.to_str().unwrap();
+    fails_with(
+        &["docs", "generate", "--check", "--root", r],
+        &["docs/sim-model.md: policy-table", "docs generate"],
+    );
+    assert_eq!(
+        std::fs::read_to_string(root.join("docs/sim-model.md")).unwrap(),
+        typed
+    );
+    ok_json(&["docs", "generate", "--root", r, "--json"]);
+    assert_eq!(
+        std::fs::read_to_string(root.join("docs/sim-model.md")).unwrap(),
+        good
+    );
+}
+
+#[test]
+fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
+    let (dir, ds) = tiny_dataset(30);
+    let d = ds.to_str().unwrap();
+    let text = std::fs::read_to_string("configs/experiments/smoke.toml")
+        .unwrap()
+        .replace("out/smoke-data/single", d);
+    let plan = dir.path().join("plan.toml");
+    std::fs::write(&plan, &text).unwrap();
+    let root = dir.path().join("repo");
+    let out = dir.path().join("exp");
+    let recs = root.join("results/smoke");
+    let (p, o, rs) = (
+        plan.to_str().unwrap(),
+        out.to_str().unwrap(),
+        recs.to_str().unwrap(),
+    );
+    let run = ok_json(&[
+        "experiment",
+        "run",
+        p,
+        "--out",
+        o,
+        "--records",
+        rs,
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert_eq!(run["completed"], 4);
+    let manifest_crc = format!(
+        "{:08x}",
+        crc32fast::hash(&std::fs::read(ds.join("manifest.json")).unwrap())
+    );
+    for cell in ["cem/single/seed0", "pso_cql/single/seed1"] {
+        let c = recs.join(cell);
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(c.join("record.json")).unwrap()).unwrap();
+        assert_eq!(r["cell"], cell);
+        assert_eq!(r["dataset_manifest_crc32"], manifest_crc.as_str());
+        assert_eq!(r["dataset_sim_semantics"], 2);
+        assert!(r["commit"].as_str().is_some_and(|c| !c.is_empty()), "{r}");
+        assert!(r["machine"]["threads"].as_u64().unwrap() >= 1);
+        assert_eq!(r["train_log_rows"], 4);
+        // every evaluation point, and a small folder
+        assert_eq!(
+            std::fs::read_to_string(c.join("eval_log.jsonl")).unwrap(),
+            std::fs::read_to_string(out.join(cell).join("eval_log.jsonl")).unwrap()
+        );
+        let bytes: u64 = std::fs::read_dir(&c)
+            .unwrap()
+            .flatten()
+            .map(|e| e.metadata().unwrap().len())
+            .sum();
+        assert!(bytes < 20_000, "{bytes} bytes");
+    }
+    // the records report as the experiment folder does
+    let strip = |v: serde_json::Value, dir: &Path| {
+        serde_json::from_str::<serde_json::Value>(
+            &v.to_string().replace(dir.to_str().unwrap(), "DIR"),
+        )
+        .unwrap()
+    };
+    let a = strip(ok_json(&["experiment", "report", o, "--json"]), &out);
+    let b = strip(ok_json(&["experiment", "report", rs, "--json"]), &recs);
+    assert_eq!(a, b);
+    // a docs block over the records folder
+    std::fs::create_dir_all(root.join("docs")).unwrap();
+    std::fs::write(
+        root.join("docs/results.md"),
+        "# Results\n<!-- generated:experiment:smoke -->\n<!-- /generated:experiment:smoke -->\n",
+    )
+    .unwrap();
+    let r = root.to_str().unwrap();
+    ok_json(&["docs", "generate", "--root", r, "--json"]);
+    let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    assert!(
+        doc.contains("| cem | single | 2/0/2 |") && doc.contains("curves_single.png"),
+        "{doc}"
+    );
+    ok_json(&["docs", "generate", "--check", "--root", r, "--json"]);
+    // a dataset made again differently no longer matches its records: refused
+    let mpath = ds.join("manifest.json");
+    let m = std::fs::read_to_string(&mpath).unwrap();
+    std::fs::write(&mpath, m.replacen("\"device\"", "\"device\" ", 1)).unwrap();
+    fails_with(
+        &[
+            "experiment",
+            "run",
+            p,
+            "--out",
+            o,
+            "--records",
+            rs,
+            "--device",
+            "cpu",
+        ],
+        &["record.json", "manifest", "CRC-32"],
+    );
 }

@@ -321,6 +321,14 @@ fn python_snippet_in_the_docs_reads_a_shard() {
         stdout.starts_with(&format!("({t}, 3, 16, 16) uint16 ({t}, 4)")),
         "{stdout}"
     );
+    // the last two numbers: terminated + truncated = the trajectories
+    let last: Vec<u64> = stdout
+        .split_whitespace()
+        .rev()
+        .take(2)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(last[0] + last[1], m.shards[0].trajectories, "{stdout}");
 }
 
 #[test]
@@ -356,4 +364,71 @@ fn typed_spec_reads_old_specs_rejects_unknown_keys_and_writes_sorted_keys() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("polcy"), "{e}");
+}
+
+#[test]
+fn format_v2_keeps_terminated_and_truncated_apart_and_v1_still_loads() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("v2");
+    // the uniform policy mostly runs to t_max: both kinds of ends occur (one shard of 9)
+    collect(&spec(9, PolicyKind::Uniform), &opts(&dir, 9), None).unwrap();
+    let m = Manifest::load(&dir).unwrap();
+    assert_eq!(m.format_version, 2);
+    let shard = dir.join(&m.shards[0].file);
+    let bytes = std::fs::read(&shard).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let flag = |n: &str| st.tensor(n).unwrap().data().to_vec();
+    let (done, term, trunc) = (flag("done"), flag("terminated"), flag("truncated"));
+    let ts: Vec<i32> = bytemuck::pod_collect_to_vec(st.tensor("timestep").unwrap().data());
+    let t_max = spec(9, PolicyKind::Uniform).sim.t_max as i32;
+    let (mut n_term, mut n_trunc) = (0, 0);
+    for i in 0..done.len() {
+        assert_eq!(done[i], term[i] | trunc[i]);
+        assert_eq!(term[i] & trunc[i], 0);
+        if trunc[i] == 1 {
+            // truncation happens at the step limit only
+            assert_eq!(ts[i] + 1, t_max);
+            n_trunc += 1;
+        }
+        n_term += term[i] as usize;
+    }
+    assert!(
+        n_trunc > 0,
+        "the uniform policy runs some episodes to t_max"
+    );
+    assert_eq!((n_term + n_trunc) as u64, m.shards[0].trajectories);
+    // the same data written as format 1: no terminated / truncated, header grasplab/1
+    let v1 = d.path().join("v1");
+    std::fs::create_dir_all(&v1).unwrap();
+    let tensors: Vec<(String, safetensors::tensor::TensorView)> = st
+        .tensors()
+        .into_iter()
+        .filter(|(n, _)| n != "terminated" && n != "truncated")
+        .collect();
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("format".to_string(), "grasplab/1".to_string());
+    let old = safetensors::serialize(tensors, Some(meta)).unwrap();
+    std::fs::write(v1.join(&m.shards[0].file), &old).unwrap();
+    for f in ["collect.json", "manifest.json"] {
+        let text = std::fs::read_to_string(dir.join(f)).unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let spec = if f == "manifest.json" {
+            v["format_version"] = 1.into();
+            v["shards"][0]["crc32"] = format!("{:08x}", crc32fast::hash(&old)).into();
+            v["shards"][0]["bytes"] = (old.len() as u64).into();
+            &mut v["spec"]
+        } else {
+            &mut v
+        };
+        spec["format_version"] = 1.into();
+        std::fs::write(v1.join(f), serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    }
+    let r = DatasetReader::open(&v1).unwrap();
+    assert_eq!(r.manifest.format_version, 1);
+    assert_eq!(r.manifest.transitions, m.transitions);
+    // a v1 and a v2 part of one dataset do not merge
+    let e = grasplab::collect::merge(&d.path().join("m"), &[dir.clone(), v1.clone()], false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("different dataset"), "{e}");
 }

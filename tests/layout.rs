@@ -81,7 +81,7 @@ fn wgsl_struct_layouts_match_the_rust_structs() {
                 length,
                 flags,
                 episode,
-                _pad0,
+                truncated,
                 _pad1
             }),
         );

@@ -45,16 +45,48 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 mod plan;
+mod records;
 mod reeval;
 mod report;
 mod runner;
 mod stats;
 
 pub use plan::*;
+pub use records::*;
 pub use reeval::*;
 pub use report::*;
 pub use runner::*;
 pub use stats::*;
+
+#[cfg(test)]
+mod permutation_tests {
+    use super::*;
+
+    #[test]
+    fn the_permutation_test_has_known_answers() {
+        let v = |a: &[f64]| vec![a.to_vec()];
+        // separated, in favour: only the identity reaches the statistic among C(6, 3) = 20
+        assert_eq!(
+            permutation_p(&v(&[4.0, 5.0, 6.0]), &v(&[1.0, 2.0, 3.0]), 0),
+            (0.05, true)
+        );
+        // against: every relabelling reaches it
+        assert_eq!(
+            permutation_p(&v(&[1.0, 2.0, 3.0]), &v(&[4.0, 5.0, 6.0]), 0),
+            (1.0, true)
+        );
+        // all tied
+        assert_eq!(permutation_p(&v(&[1.0; 3]), &v(&[1.0; 3]), 0), (1.0, true));
+        // two separated datasets: 1 / 20^2
+        let x = vec![vec![4.0, 5.0, 6.0], vec![0.9, 0.8, 0.7]];
+        let y = vec![vec![1.0, 2.0, 3.0], vec![0.1, 0.2, 0.3]];
+        let (p, exact) = permutation_p(&x, &y, 0);
+        assert!(exact && (p - 1.0 / 400.0).abs() < 1e-12, "{p}");
+        // five datasets exceed the exact budget (20^5 = 3.2e6): Monte Carlo, near 0
+        let (p, exact) = permutation_p(&vec![x[0].clone(); 5], &vec![y[0].clone(); 5], 3);
+        assert!(!exact && p < 0.001, "{p}");
+    }
+}
 
 #[cfg(test)]
 mod tests {

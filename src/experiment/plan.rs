@@ -29,21 +29,8 @@ pub struct VariantSpec {
     pub overrides: toml::Table,
 }
 
-/// Which learner a variant trains.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Algorithm {
-    #[default]
-    Qtopt,
-    Drqv2,
-    Dt,
-}
-
-impl Algorithm {
-    fn is_default(&self) -> bool {
-        *self == Algorithm::Qtopt
-    }
-}
+/// Which learner a variant trains (the one enum of the learner layer).
+pub use crate::learner::Algorithm;
 
 /// What the runner and the report read from any learner's `summary.json`.
 #[derive(Clone, Debug, Deserialize)]

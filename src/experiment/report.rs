@@ -37,6 +37,10 @@ pub struct Improvement {
     pub b: String,
     pub probability: f64,
     pub ci95: (f64, f64),
+    /// One-sided stratified permutation test of a's final GSR above b's ([`permutation_p`]).
+    pub permutation_p: f64,
+    /// Whether `permutation_p` enumerates every relabelling (else a Monte Carlo estimate).
+    pub permutation_exact: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -109,15 +113,22 @@ impl ExperimentReport {
             );
         }
         if !self.improvement.is_empty() {
-            s += "\n| X | Y | P(X > Y), final GSR [95% CI] |\n|---|---|---|\n";
+            s += "\n| X | Y | P(X > Y), final GSR [95% CI] | one-sided permutation p |\n|---|---|---|---|\n";
             for i in &self.improvement {
                 s += &format!(
-                    "| {} | {} | {} |\n",
+                    "| {} | {} | {} | {:.4}{} |\n",
                     i.a,
                     i.b,
-                    with_ci(i.probability, i.ci95)
+                    with_ci(i.probability, i.ci95),
+                    i.permutation_p,
+                    if i.permutation_exact { "" } else { " (MC)" }
                 );
             }
+            s += "\nP(X > Y)'s CI resamples each dataset's seeds; with 3 seeds it reads [1.00, 1.00] \
+                  whenever every run of X beats every run of Y, which says the runs are separated, \
+                  not that the probability is certain. The permutation p (seed labels exchanged \
+                  within each dataset; exact where at most 200,000 relabellings) is the evidence \
+                  that separation gives: at best 0.05 for 3 + 3 seeds on one dataset.\n";
         }
         if let Some(l) = &self.latency {
             s += &format!(
@@ -241,6 +252,17 @@ pub fn report(
     dir: &Path,
     latency: Option<serde_json::Value>,
     reeval: Option<&str>,
+) -> Result<ExperimentReport> {
+    report_with(dir, latency, reeval, true)
+}
+
+/// [`report`], writing its files (tables, curves) only with `write`: `docs generate --check`
+/// computes the tables of a records folder without touching it.
+pub fn report_with(
+    dir: &Path,
+    latency: Option<serde_json::Value>,
+    reeval: Option<&str>,
+    write: bool,
 ) -> Result<ExperimentReport> {
     use crate::config::ObjectSet;
     use crate::learner::run::curve_summary;
@@ -406,12 +428,16 @@ pub fn report(
                 b: plan.variants[i].name.clone(),
                 probability: prob_improvement(&per_variant[j], &per_variant[i]),
                 ci95: prob_improvement_ci(&per_variant[j], &per_variant[i], 17),
+                permutation_p: permutation_p(&per_variant[j], &per_variant[i], 17).0,
+                permutation_exact: permutation_p(&per_variant[j], &per_variant[i], 17).1,
             });
         }
     }
     for (d, series) in &by_dataset {
         let p = dir.join(format!("curves{suffix}_{d}.png"));
-        plot_dataset(&p, d, series)?;
+        if write {
+            plot_dataset(&p, d, series)?;
+        }
         figures.push(p);
     }
     let rep = ExperimentReport {
@@ -428,6 +454,9 @@ pub fn report(
         reeval: spec,
         figures,
     };
+    if !write {
+        return Ok(rep);
+    }
     write_atomic(
         &dir.join(format!("report{suffix}.md")),
         rep.markdown().as_bytes(),

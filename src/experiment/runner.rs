@@ -105,9 +105,18 @@ pub fn run(
     plan: &Plan,
     out: &Path,
     shard: (u32, u32),
+    records: Option<&RecordOpts>,
     ctx: Option<Arc<GpuContext>>,
     progress: bool,
 ) -> Result<RunReport> {
+    let device = crate::learner::run::device_name(&ctx);
+    // a cell's record, as it finishes (or was found finished without one)
+    let record = |c: &Cell| -> Result<()> {
+        if let Some(r) = records {
+            write_record(plan, c, &c.dir(out), &device, r)?;
+        }
+        Ok(())
+    };
     let t0 = std::time::Instant::now();
     let cells = plan.cells()?;
     ensure_dir(out)?;
@@ -144,6 +153,9 @@ pub fn run(
         let dir = c.dir(out);
         if done[i] {
             rep.skipped += 1;
+            if records.is_some_and(|r| !c.dir(&r.dir).join("record.json").exists()) {
+                record(c)?;
+            }
             continue;
         }
         let left = done[i..].iter().filter(|d| !**d).count() as u64 * plan.iterations;
@@ -208,6 +220,7 @@ pub fn run(
                 rep.completed += 1;
                 secs += t.elapsed().as_secs_f64();
                 iters += done.min(plan.iterations);
+                record(c)?;
             }
             Err(e) => {
                 ensure_dir(&dir)?;
@@ -229,6 +242,7 @@ pub fn run(
                     error: msg,
                     diverged,
                 });
+                record(c)?;
             }
         }
     }

@@ -117,3 +117,95 @@ pub fn prob_improvement_ci(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> (f64, f
     }
     percentile_ci95(stats)
 }
+
+/// Permutations drawn by [`permutation_p`] where the exact count would exceed
+/// [`PERMUTATION_EXACT_MAX`].
+pub const PERMUTATION_DRAWS: usize = 20_000;
+/// Largest number of stratified relabellings enumerated exactly.
+pub const PERMUTATION_EXACT_MAX: u64 = 200_000;
+
+/// The k-subsets of 0..n as bitmasks (n <= 20).
+fn subsets(n: usize, k: usize) -> Vec<u32> {
+    (0u32..(1u32 << n))
+        .filter(|m| m.count_ones() as usize == k)
+        .collect()
+}
+
+/// One-sided stratified permutation test that X's runs score above Y's: the statistic is
+/// the sum over tasks of mean(X) - mean(Y); under the null the labels of each task's pooled
+/// runs are exchangeable. Returns (p, exact): exact enumeration of every relabelling where
+/// there are at most [`PERMUTATION_EXACT_MAX`], else a Monte Carlo estimate (1 + hits) /
+/// (1 + draws) from [`PERMUTATION_DRAWS`] draws seeded by `seed`. With 3 runs each on one
+/// task the smallest exact p is 1/20 = 0.05, on six tasks 20^-6: what fully separated runs
+/// can show, where a percentile bootstrap prints [1.00, 1.00].
+pub fn permutation_p(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> (f64, bool) {
+    let tasks: Vec<(Vec<f64>, usize)> = x
+        .iter()
+        .zip(y)
+        .filter(|(a, b)| !a.is_empty() && !b.is_empty() && a.len() + b.len() <= 20)
+        .map(|(a, b)| ([a.as_slice(), b.as_slice()].concat(), a.len()))
+        .collect();
+    if tasks.is_empty() {
+        return (f64::NAN, true);
+    }
+    let stat_of = |pool: &[f64], k: usize, mask: u32| {
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for (i, v) in pool.iter().enumerate() {
+            if mask >> i & 1 == 1 {
+                sx += v;
+            } else {
+                sy += v;
+            }
+        }
+        sx / k as f64 - sy / (pool.len() - k) as f64
+    };
+    let observed: f64 = tasks
+        .iter()
+        .map(|(pool, k)| stat_of(pool, *k, (1u32 << k) - 1))
+        .sum();
+    let per_task: Vec<Vec<f64>> = tasks
+        .iter()
+        .map(|(pool, k)| {
+            subsets(pool.len(), *k)
+                .into_iter()
+                .map(|m| stat_of(pool, *k, m))
+                .collect()
+        })
+        .collect();
+    let total = per_task
+        .iter()
+        .fold(1u64, |acc, t| acc.saturating_mul(t.len() as u64));
+    let tol = 1e-12 * (1.0 + observed.abs());
+    if total <= PERMUTATION_EXACT_MAX {
+        // every combination of one relabelling per task
+        let mut hits = 0u64;
+        let mut idx = vec![0usize; per_task.len()];
+        loop {
+            let s: f64 = idx.iter().zip(&per_task).map(|(&i, t)| t[i]).sum();
+            hits += (s >= observed - tol) as u64;
+            let mut d = 0;
+            loop {
+                if d == idx.len() {
+                    return (hits as f64 / total as f64, true);
+                }
+                idx[d] += 1;
+                if idx[d] < per_task[d].len() {
+                    break;
+                }
+                idx[d] = 0;
+                d += 1;
+            }
+        }
+    }
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut hits = 0usize;
+    for _ in 0..PERMUTATION_DRAWS {
+        let s: f64 = per_task
+            .iter()
+            .map(|t| t[rng.random_range(0..t.len())])
+            .sum();
+        hits += (s >= observed - tol) as usize;
+    }
+    ((1 + hits) as f64 / (1 + PERMUTATION_DRAWS) as f64, false)
+}

@@ -210,20 +210,6 @@ pub fn bench_train(
     })
 }
 
-/// Which learner `bench train --algorithm` measures.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum BenchAlgorithm {
-    /// QT-Opt's SGD step, by phase ([`bench_train`]).
-    #[default]
-    Qtopt,
-    /// One DrQ-v2 update (critic with the encoder, actor, Polyak target) on n-step
-    /// minibatches of the dataset, as `drqv2 train --dataset` takes them.
-    Drqv2,
-    /// One Decision Transformer SGD step on whole trajectories of the dataset.
-    Dt,
-}
-
 /// One configuration's update rate ([`bench_updates`]; QT-Opt's [`TrainRate`] holds one).
 #[derive(Clone, Debug, Serialize)]
 pub struct UpdateRate {
@@ -246,7 +232,7 @@ pub struct UpdateRate {
 #[derive(Clone, Debug, Serialize)]
 pub struct UpdateBench {
     pub command: &'static str,
-    pub algorithm: BenchAlgorithm,
+    pub algorithm: super::Algorithm,
     pub device: String,
     /// rayon threads (the flex backend's and the conv kernels' pool).
     pub threads: usize,
@@ -269,11 +255,7 @@ impl std::fmt::Display for UpdateBench {
         writeln!(
             f,
             "bench train --algorithm {} on {} ({} threads): batch {}, {} steps, {}x{}",
-            match self.algorithm {
-                BenchAlgorithm::Qtopt => "qtopt",
-                BenchAlgorithm::Drqv2 => "drqv2",
-                BenchAlgorithm::Dt => "dt",
-            },
+            self.algorithm.name(),
             self.device,
             self.threads,
             self.batch,
@@ -348,7 +330,7 @@ fn time_updates(
 pub fn bench_updates(
     data: &DatasetReader,
     cfg: &crate::settings::Config,
-    algorithm: BenchAlgorithm,
+    algorithm: super::Algorithm,
     dev: &Device,
     device_name: String,
     steps: u32,
@@ -361,7 +343,7 @@ pub fn bench_updates(
     let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
     let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
     let mut convs = vec![match algorithm {
-        BenchAlgorithm::Drqv2 => cfg.drqv2.conv,
+        super::Algorithm::Drqv2 => cfg.drqv2.conv,
         _ => cfg.dt.conv,
     }];
     if baseline {
@@ -369,7 +351,7 @@ pub fn bench_updates(
     }
     let mut rates = Vec::new();
     let batch = match algorithm {
-        BenchAlgorithm::Drqv2 => {
+        super::Algorithm::Drqv2 => {
             let c0 = &cfg.drqv2;
             c0.validate()?;
             let mut replay = replay_from_dataset(data)?;
@@ -385,7 +367,7 @@ pub fn bench_updates(
             }
             c0.batch_size
         }
-        BenchAlgorithm::Dt => {
+        super::Algorithm::Dt => {
             let c0 = &cfg.dt;
             c0.validate()?;
             let trajs: Vec<_> = replay_from_dataset(data)?.trajs.into_iter().collect();
@@ -401,7 +383,7 @@ pub fn bench_updates(
             }
             c0.batch_size
         }
-        BenchAlgorithm::Qtopt => {
+        super::Algorithm::Qtopt => {
             return Err(Error::Other(
                 "bench_updates measures drqv2 or dt; QT-Opt's step is bench_train's".into(),
             ));

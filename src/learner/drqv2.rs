@@ -1953,16 +1953,39 @@ pub fn export_replay(
         Some(n) => first_trajectories(fin, added, n, run)?,
         None => fin,
     };
+    // the buffer keeps no step infos: each trajectory is replayed from its actions on the
+    // CPU reference for its `truncated` flag, and must replay to the outcome it recorded
     let trajs = fin
         .into_iter()
-        .map(|t| OwnedTrajectory {
-            rgb: t.rgb,
-            depth: t.depth,
-            actions: t.actions,
-            rewards: t.rewards,
-            success: t.success,
+        .map(|t| {
+            let info = crate::collect::replay_outcome(
+                &st.sim,
+                st.config.seed,
+                t.env,
+                t.episode,
+                &t.actions,
+            );
+            if info.done != 1 || (info.success != 0) != t.success {
+                return Err(Error::Other(format!(
+                    "{}: trajectory (env {}, episode {}) does not replay to its recorded outcome in this build's simulator (done {}, success {} against {}); its data follow other simulator rules",
+                    run.display(),
+                    t.env,
+                    t.episode,
+                    info.done,
+                    info.success,
+                    t.success
+                )));
+            }
+            Ok(OwnedTrajectory {
+                rgb: t.rgb,
+                depth: t.depth,
+                actions: t.actions,
+                rewards: t.rewards,
+                success: t.success,
+                truncated: info.truncated != 0,
+            })
         })
-        .collect();
+        .collect::<Result<Vec<_>>>()?;
     let spec = DatasetSpec {
         format: "grasplab".into(),
         format_version: FORMAT_VERSION,

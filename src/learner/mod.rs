@@ -18,3 +18,47 @@ pub mod run;
 /// one per device, so two learners built at once on different threads (tests, an in-process
 /// experiment runner) would otherwise interleave its draws and get other initial weights.
 pub static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// The learners, one enum everywhere: an experiment variant's `algorithm`, `bench train
+/// --algorithm`, and what a run directory holds.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Offline QT-Opt (CEM or PSO, optional CQL): `train`; for `bench train`, its SGD step
+    /// by phase.
+    #[default]
+    Qtopt,
+    /// DrQ-v2: `drqv2 train` (online, or offline with `--dataset`); for `bench train`, one
+    /// update (critic with the encoder, actor, Polyak target) on n-step minibatches.
+    Drqv2,
+    /// The Decision Transformer: `dt train`; for `bench train`, one SGD step on whole
+    /// trajectories.
+    Dt,
+}
+
+impl Algorithm {
+    /// The name the CLI and the configs use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algorithm::Qtopt => "qtopt",
+            Algorithm::Drqv2 => "drqv2",
+            Algorithm::Dt => "dt",
+        }
+    }
+
+    /// QT-Opt, the default (left out of a plan's `plan.json`).
+    pub fn is_default(&self) -> bool {
+        *self == Algorithm::Qtopt
+    }
+}

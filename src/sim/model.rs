@@ -597,10 +597,12 @@ pub fn step_env(
     // A palm resting on an object trips the contact switch (sim.close_on_palm).
     let palm_contact =
         p.close_on_palm != 0 && st.z <= palm_floor(p, objs, st.x, st.y, st.phi) + 1e-6;
-    if st.z <= p.grasp_z + 1e-6 || palm_contact || st.t >= p.t_max {
+    let triggered = st.z <= p.grasp_z + 1e-6 || palm_contact;
+    if triggered || st.t >= p.t_max {
         let key = key_of(p, env, st.episode);
         let ok = grasp_success(p, st, objs, draw_unit(key, DRAW_GRASP));
         info.done = 1;
+        info.truncated = (!triggered) as u32;
         info.success = ok as u32;
         info.reward = if ok { 1.0 } else { 0.0 };
         st.flags |= FLAG_DONE;

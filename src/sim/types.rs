@@ -63,8 +63,11 @@ pub struct StepInfo {
     pub flags: u32,
     /// Episode index this step belonged to. Offset 20.
     pub episode: u32,
-    /// Padding. Offsets 24, 28.
-    pub _pad0: u32,
+    /// 1 if this step ended the episode by the step limit alone (t_max, neither at grasp
+    /// height nor on palm contact): Gymnasium's `truncated`; `done` without it is
+    /// `terminated`. Offset 24.
+    pub truncated: u32,
+    /// Padding. Offset 28.
     pub _pad1: u32,
 }
 

@@ -1,0 +1,197 @@
+//! `grasplab docs generate [--check]`: the figures of the documentation come from the records
+//! under `results/`, never from typing. A generated block in a markdown file is
+//!
+//! ```text
+//! <!-- generated:NAME -->
+//! ...written by docs generate...
+//! <!-- /generated:NAME -->
+//! ```
+//!
+//! and NAME says where its content comes from:
+//! - `policy-table`: the behaviour policies' success table, from
+//!   `results/policy-table/objects-{train,test}-{close-on-palm,no-palm-switch}.json`
+//!   (`grasplab policy-table --json` records);
+//! - `experiment:FOLDER`: the report tables of the records folder `results/FOLDER`
+//!   (`experiment run --records results/FOLDER`), as `experiment report` computes them; the
+//!   curves are written beside the records (`results/FOLDER/curves_<dataset>.png`).
+//!
+//! `--check` writes nothing and fails, naming each block, where a block differs from what
+//! the records give (CI runs it: a number typed into a block, or a record changed without
+//! regenerating, fails the build).
+
+use crate::error::{Error, Result};
+use crate::io::write_atomic;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// Markdown files that may hold generated blocks, relative to the repository root.
+pub const DOC_FILES: [&str; 5] = [
+    "README.md",
+    "docs/results.md",
+    "docs/sim-model.md",
+    "docs/performance.md",
+    "docs/learner.md",
+];
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BlockState {
+    pub file: PathBuf,
+    pub block: String,
+    /// The block's text differs from what the records give (rewritten unless --check).
+    pub changed: bool,
+}
+
+/// What `docs generate` did.
+#[derive(Clone, Debug, Serialize)]
+pub struct DocsReport {
+    pub command: &'static str,
+    pub check: bool,
+    pub blocks: Vec<BlockState>,
+}
+
+impl std::fmt::Display for DocsReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for b in &self.blocks {
+            let state = match (b.changed, self.check) {
+                (false, _) => "up to date",
+                (true, true) => "DIFFERS",
+                (true, false) => "regenerated",
+            };
+            writeln!(f, "{}: {} {state}", b.file.display(), b.block)?;
+        }
+        write!(f, "{} generated blocks", self.blocks.len())
+    }
+}
+
+const OPEN: &str = "<!-- generated:";
+const CLOSE: &str = "<!-- /generated:";
+
+/// Every generated block of `root`'s docs, regenerated (or, with `check`, compared).
+pub fn generate(root: &Path, check: bool) -> Result<DocsReport> {
+    let mut blocks = Vec::new();
+    let mut differ = Vec::new();
+    for rel in DOC_FILES {
+        let path = root.join(rel);
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            continue;
+        };
+        let mut out = String::with_capacity(text.len());
+        let mut rest = text.as_str();
+        while let Some(i) = rest.find(OPEN) {
+            let after = &rest[i + OPEN.len()..];
+            let end_name = after
+                .find(" -->")
+                .ok_or_else(|| Error::Other(format!("{rel}: an unclosed `{OPEN}` marker")))?;
+            let name = after[..end_name].to_string();
+            let close = format!("{CLOSE}{name} -->");
+            let body_start = i + OPEN.len() + end_name + " -->".len();
+            let j = rest[body_start..]
+                .find(&close)
+                .ok_or_else(|| Error::Other(format!("{rel}: block `{name}` has no `{close}`")))?
+                + body_start;
+            let old = &rest[body_start..j];
+            let new = format!("\n{}", content(root, &name, check)?);
+            out.push_str(&rest[..body_start]);
+            out.push_str(&new);
+            out.push_str(&close);
+            let changed = old != new;
+            if changed {
+                differ.push(format!("{rel}: {name}"));
+            }
+            blocks.push(BlockState {
+                file: PathBuf::from(rel),
+                block: name,
+                changed,
+            });
+            rest = &rest[j + close.len()..];
+        }
+        out.push_str(rest);
+        if !check && out != text {
+            write_atomic(&path, out.as_bytes())?;
+        }
+    }
+    if check && !differ.is_empty() {
+        return Err(Error::Other(format!(
+            "generated blocks differ from what results/ gives: {} (run `grasplab docs generate` and commit)",
+            differ.join("; ")
+        )));
+    }
+    Ok(DocsReport {
+        command: "docs generate",
+        check,
+        blocks,
+    })
+}
+
+/// The text of block `name` (ending in a newline).
+fn content(root: &Path, name: &str, check: bool) -> Result<String> {
+    if name == "policy-table" {
+        return policy_table(&root.join("results/policy-table"));
+    }
+    if let Some(folder) = name.strip_prefix("experiment:") {
+        let dir = root.join("results").join(folder);
+        if !dir.join("plan.json").exists() {
+            return Ok(format!(
+                "No cell of `results/{folder}` has finished yet (its records appear as \
+                 `experiment run --records results/{folder}` finishes cells).\n"
+            ));
+        }
+        let rep = crate::experiment::report_with(&dir, None, None, !check)?;
+        let mut s = rep.markdown();
+        for f in &rep.figures {
+            let rel = f.strip_prefix(root).unwrap_or(f);
+            let d = f
+                .file_stem()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_default();
+            s += &format!("\n![{d}]({})\n", Path::new("..").join(rel).display());
+        }
+        return Ok(s);
+    }
+    Err(Error::Other(format!(
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER)"
+    )))
+}
+
+fn read(p: &Path) -> Result<serde_json::Value> {
+    crate::learner::run::read_json(p)
+}
+
+/// The behaviour-policy table with and without the palm switch.
+fn policy_table(dir: &Path) -> Result<String> {
+    let mut s = String::from(
+        "| scene | objects | policy | episodes | success | 95% CI (%) | mean steps | t_max | success, no switch | mean steps, no switch | t_max, no switch |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let pct = |v: &serde_json::Value| 100.0 * v.as_f64().unwrap_or(f64::NAN);
+    for o in ["train", "test"] {
+        let a = read(&dir.join(format!("objects-{o}-close-on-palm.json")))?;
+        let b = read(&dir.join(format!("objects-{o}-no-palm-switch.json")))?;
+        let (ra, rb) = (
+            a["rows"].as_array().cloned().unwrap_or_default(),
+            b["rows"].as_array().cloned().unwrap_or_default(),
+        );
+        if ra.len() != rb.len() {
+            return Err(Error::Other(format!(
+                "{}: the two policy tables of {o} objects have different rows",
+                dir.display()
+            )));
+        }
+        for (x, y) in ra.iter().zip(&rb) {
+            s += &format!(
+                "| {} | {o} | {} | {} | {:.1}% | [{:.1}, {:.1}] | {:.2} | {:.1}% | {:.1}% | {:.2} | {:.1}% |\n",
+                x["scene"].as_str().unwrap_or("?"),
+                x["policy"].as_str().unwrap_or("?"),
+                x["episodes"],
+                pct(&x["success_rate"]),
+                pct(&x["ci95"][0]),
+                pct(&x["ci95"][1]),
+                x["mean_length"].as_f64().unwrap_or(f64::NAN),
+                pct(&x["full_length_rate"]),
+                pct(&y["success_rate"]),
+                y["mean_length"].as_f64().unwrap_or(f64::NAN),
+                pct(&y["full_length_rate"]),
+            );
+        }
+    }
+    Ok(s)
+}

@@ -1,0 +1,297 @@
+//! Records of finished cells, small enough to commit (`experiment run --records DIR`).
+//!
+//! A records folder has the layout of an experiment folder, holding only what a report
+//! needs, so `experiment report DIR` (and `docs generate`) reads it like the original:
+//! ```text
+//! DIR/plan.json                                   the resolved plan (one plan per folder)
+//! DIR/<variant>/<dataset>/seed<k>/summary.json    the cell's summary
+//!                                 eval_log.jsonl  every evaluation point
+//!                                 train_log.csv   the training log, at most ~200 rows
+//!                                 record.json     where it came from (below)
+//!                                 failed.json     a failed cell's error instead
+//! ```
+//! `record.json` holds the plan's and the cell config's CRC-32, the git commit, the dataset
+//! manifest's CRC-32 and semantics version, the seed, and the machine. A cell of tens of
+//! thousands of iterations records in tens of KB. Workers on other machines (Slurm,
+//! Kubernetes) write the same records into their own checkout or a shared folder; a machine
+//! reset costs at most the running cell.
+
+#[allow(unused_imports)]
+use super::*;
+
+/// Rows of a training log kept in a record (about; the last row is always kept).
+pub const TRAIN_LOG_ROWS: usize = 200;
+
+/// Where a run writes its records, and whether it commits each one to git.
+#[derive(Clone, Debug)]
+pub struct RecordOpts {
+    pub dir: PathBuf,
+    /// `git add` + `git commit` each record as its cell finishes (in the records folder's
+    /// repository). A failing git is reported and the run goes on.
+    pub git_commit: bool,
+}
+
+/// The provenance of one cell's record (`record.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CellRecord {
+    pub format: String,
+    pub cell: String,
+    pub variant: String,
+    pub dataset: String,
+    pub seed: u64,
+    pub algorithm: Algorithm,
+    /// CRC-32 of the resolved plan (`plan.json`).
+    pub plan_crc32: String,
+    /// CRC-32 of the cell's resolved config (`config.toml` of its run).
+    pub config_crc32: String,
+    /// `git rev-parse HEAD` where the cell ran (`GRASPLAB_COMMIT` overrides), with
+    /// "+dirty" when tracked files had changes; "unknown" outside a checkout.
+    pub commit: String,
+    pub dataset_dir: PathBuf,
+    /// CRC-32 of the dataset's `manifest.json` (which holds every shard's CRC).
+    pub dataset_manifest_crc32: String,
+    pub dataset_sim_semantics: u32,
+    pub machine: Machine,
+    /// Training-log rows in the run, and kept here.
+    pub train_log_rows: usize,
+    pub train_log_kept: usize,
+    pub failed: bool,
+}
+
+/// The machine a cell ran on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Machine {
+    pub hostname: String,
+    pub cpu: String,
+    pub threads: usize,
+    pub device: String,
+}
+
+impl Machine {
+    pub fn here(device: String) -> Self {
+        let cpu = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|t| {
+                t.lines().find_map(|l| {
+                    l.strip_prefix("model name")
+                        .map(|r| r.trim_start_matches([' ', '\t', ':']).to_string())
+                })
+            })
+            .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+        let hostname = std::fs::read_to_string("/etc/hostname")
+            .map(|s| s.trim().to_string())
+            .unwrap_or_else(|_| "unknown".into());
+        Machine {
+            hostname,
+            cpu,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            device,
+        }
+    }
+}
+
+fn crc_of(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    Ok(format!("{:08x}", crc32fast::hash(&bytes)))
+}
+
+/// The commit this build runs from, as `CellRecord::commit` describes.
+pub fn git_commit() -> String {
+    if let Ok(c) = std::env::var("GRASPLAB_COMMIT") {
+        return c;
+    }
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match git(&["rev-parse", "HEAD"]) {
+        Some(h) => {
+            let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
+                .is_some_and(|s| !s.is_empty());
+            if dirty { format!("{h}+dirty") } else { h }
+        }
+        None => "unknown".into(),
+    }
+}
+
+/// The training log with at most about [`TRAIN_LOG_ROWS`] rows: every k-th and the last.
+fn decimate(csv: &str) -> (String, usize, usize) {
+    let mut lines = csv.lines();
+    let header = lines.next().unwrap_or("");
+    let rows: Vec<&str> = lines.collect();
+    let every = rows.len().div_ceil(TRAIN_LOG_ROWS).max(1);
+    let kept: Vec<&str> = rows
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| (i + 1) % every == 0 || i + 1 == rows.len())
+        .map(|(_, r)| *r)
+        .collect();
+    let mut s = String::from(header);
+    s.push('\n');
+    for r in &kept {
+        s.push_str(r);
+        s.push('\n');
+    }
+    (s, rows.len(), kept.len())
+}
+
+/// Write (or refresh) the record of finished or failed cell `c` of `plan`, whose run lives in
+/// `run_dir`; returns the files written, relative to nothing (absolute paths).
+pub fn write_record(
+    plan: &Plan,
+    c: &Cell,
+    run_dir: &Path,
+    device: &str,
+    opts: &RecordOpts,
+) -> Result<Vec<PathBuf>> {
+    let root = &opts.dir;
+    ensure_dir(root)?;
+    let pp = root.join("plan.json");
+    claim(
+        &pp,
+        plan,
+        root,
+        format!("the records of a different plan ({})", pp.display()),
+        "write the records of another plan to another folder",
+    )?;
+    let dir = c.dir(root);
+    ensure_dir(&dir)?;
+    let rd = RunDir::new(run_dir);
+    let failed = rd.failed().exists() && !rd.summary().exists();
+    let mut files = vec![pp.clone()];
+    let mut copy = |from: &Path, name: &str| -> Result<()> {
+        let text = std::fs::read(from).map_err(|e| Error::io(from, e))?;
+        let to = dir.join(name);
+        write_atomic(&to, &text)?;
+        files.push(to);
+        Ok(())
+    };
+    if failed {
+        copy(&rd.failed(), "failed.json")?;
+    } else {
+        copy(&rd.summary(), "summary.json")?;
+        copy(&rd.eval_log(), "eval_log.jsonl")?;
+        let _ = std::fs::remove_file(dir.join("failed.json"));
+    }
+    let log = std::fs::read_to_string(rd.train_log()).unwrap_or_default();
+    let (kept, rows, n_kept) = decimate(&log);
+    if rows > 0 {
+        write_atomic(&dir.join("train_log.csv"), kept.as_bytes())?;
+        files.push(dir.join("train_log.csv"));
+    }
+    let manifest = c.dataset_dir.join("manifest.json");
+    let semantics = crate::dataset::Manifest::load(&c.dataset_dir)
+        .map(|m| m.spec.sim_semantics)
+        .unwrap_or(0);
+    let rec = CellRecord {
+        format: "grasplab/cell-record/1".into(),
+        cell: c.name(),
+        variant: c.variant.clone(),
+        dataset: c.dataset.clone(),
+        seed: c.seed,
+        algorithm: c.algorithm,
+        plan_crc32: crc_of(&pp)?,
+        config_crc32: crc_of(&rd.config()).unwrap_or_else(|_| "none".into()),
+        commit: git_commit(),
+        dataset_dir: c.dataset_dir.clone(),
+        dataset_manifest_crc32: crc_of(&manifest)?,
+        dataset_sim_semantics: semantics,
+        machine: Machine::here(device.to_string()),
+        train_log_rows: rows,
+        train_log_kept: n_kept,
+        failed,
+    };
+    let rp = dir.join("record.json");
+    write_atomic(
+        &rp,
+        serde_json::to_string_pretty(&rec).expect("json").as_bytes(),
+    )?;
+    files.push(rp);
+    if opts.git_commit {
+        commit_files(
+            &files,
+            &format!("results: {} ({})", c.name(), plan_name(root)),
+        );
+    }
+    Ok(files)
+}
+
+fn plan_name(root: &Path) -> String {
+    root.file_name()
+        .map_or("records".into(), |n| n.to_string_lossy().to_string())
+}
+
+/// `git add` and `git commit` just these files; a failure is printed, not fatal (the record
+/// is on disk either way).
+fn commit_files(files: &[PathBuf], message: &str) {
+    let Some(dir) = files.first().and_then(|f| f.parent()) else {
+        return;
+    };
+    let run = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new("git")
+            .current_dir(dir)
+            .args(args)
+            .output()
+            .map_err(|e| e.to_string())
+            .and_then(|o| {
+                if o.status.success() {
+                    Ok(())
+                } else {
+                    Err(String::from_utf8_lossy(&o.stderr).trim().to_string())
+                }
+            })
+    };
+    let paths: Vec<&std::ffi::OsStr> = files.iter().map(|f| f.as_os_str()).collect();
+    let mut add: Vec<&std::ffi::OsStr> = vec!["add".as_ref(), "--".as_ref()];
+    add.extend(&paths);
+    let mut commit: Vec<&std::ffi::OsStr> = vec![
+        "commit".as_ref(),
+        "-q".as_ref(),
+        "-m".as_ref(),
+        message.as_ref(),
+        "--".as_ref(),
+    ];
+    commit.extend(&paths);
+    if let Err(e) = run(&add).and_then(|_| run(&commit)) {
+        eprintln!("  note: the record is written but not committed: {e}");
+    }
+}
+
+/// Check a records folder's provenance before it is reported or resumed: every record's
+/// dataset manifest must still have the CRC it was trained on (where the dataset is here).
+pub fn check_records(root: &Path) -> Result<usize> {
+    let mut n = 0;
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d)
+            .map_err(|e| Error::io(&d, e))?
+            .flatten()
+        {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().is_some_and(|n| n == "record.json") {
+                let r: CellRecord = crate::learner::run::read_json(&p)?;
+                let m = r.dataset_dir.join("manifest.json");
+                if m.exists() {
+                    let now = crc_of(&m)?;
+                    if now != r.dataset_manifest_crc32 {
+                        return Err(Error::Mismatch {
+                            path: p,
+                            what: "the dataset manifest's CRC-32",
+                            found: r.dataset_manifest_crc32.clone(),
+                            expected: now,
+                            hint: "the dataset was collected again or changed since this cell ran; remake it with the recorded settings (dataset make-all) or rerun the cell",
+                        });
+                    }
+                }
+                n += 1;
+            }
+        }
+    }
+    Ok(n)
+}
