@@ -2258,3 +2258,102 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         &["record.json", "manifest", "CRC-32"],
     );
 }
+
+#[test]
+fn test_objects_can_be_evaluated_on_a_sparser_cadence() {
+    let (dir, ds) = tiny_dataset(12);
+    let run = dir.path().join("run");
+    let (d, r) = (ds.to_str().unwrap(), run.to_str().unwrap());
+    let args = |every: &'static str| {
+        vec![
+            "--config",
+            "configs/experiments/smoke-net.toml",
+            "--set",
+            "train.eval_every=2",
+            "--set",
+            every,
+            "train",
+            "--device",
+            "cpu",
+            "--dataset",
+            d,
+            "--out",
+            r,
+            "--iterations",
+            "6",
+            "--eval-episodes",
+            "2",
+        ]
+    };
+    fails_with(
+        &args("train.eval_test_every=3"),
+        &["train.eval_test_every", "a multiple of train.eval_every"],
+    );
+    assert_absent(&run);
+    let mut a = args("train.eval_test_every=4");
+    a.push("--json");
+    ok_json(&a);
+    let log = std::fs::read_to_string(run.join("eval_log.jsonl")).unwrap();
+    let at = |set: &str| -> Vec<u64> {
+        log.lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["objects"] == set)
+            .map(|v| v["iteration"].as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(at("train"), vec![0, 2, 4, 6]);
+    assert_eq!(at("test"), vec![0, 4, 6], "every 4th iteration and the end");
+}
+
+#[test]
+fn the_pre_registered_table2_variants_differ_only_in_the_maximiser_and_the_cql_keys() {
+    use grasplab::experiment::Plan;
+    let plan = Plan::load(Path::new("configs/experiments/paper-table2.toml")).unwrap();
+    assert_eq!(plan.iterations, 20_000);
+    assert_eq!((plan.eval_every, plan.eval_episodes), (200, 100));
+    assert_eq!(plan.seeds, vec![100, 101, 102]);
+    assert_eq!(plan.datasets.len(), 6);
+    assert_eq!(
+        plan.variants.len() * plan.datasets.len() * plan.seeds.len(),
+        54,
+        "3 x 6 x 3 cells"
+    );
+    let strip = |v: &grasplab::experiment::VariantSpec| {
+        let f = plan.train_file(v, 100).unwrap();
+        let mut t: toml::Table = toml::from_str(&toml::to_string(&f).unwrap()).unwrap();
+        let train = t.get_mut("train").unwrap().as_table_mut().unwrap();
+        for k in ["maximizer", "cql_alpha", "cql_form", "cql_margin"] {
+            train.remove(k);
+        }
+        // PSO's acting dz prior, set to 0 (CEM may not set it; its own prior is off)
+        if let Some(a) = t.get_mut("act").and_then(|a| a.as_table_mut()) {
+            assert!(
+                a.remove("dz_down_fraction")
+                    .is_none_or(|v| v.as_float() == Some(0.0))
+            );
+        }
+        t
+    };
+    let base = strip(&plan.variants[0]);
+    for v in &plan.variants[1..] {
+        assert_eq!(
+            strip(v),
+            base,
+            "{} differs from {} beyond the maximiser and CQL",
+            v.name,
+            plan.variants[0].name
+        );
+    }
+    // and the acting and the shift are the ones the plan states
+    let f = plan.train_file(&plan.variants[2], 100).unwrap();
+    assert_eq!(f.train.shift_pad, 2);
+    assert_eq!(f.train.eval_test_every, 1000);
+    assert!(f.act.mirror_average);
+    assert!(
+        !plan
+            .train_file(&plan.variants[0], 100)
+            .unwrap()
+            .cem
+            .dz_down_mean
+    );
+}

@@ -217,6 +217,11 @@ pub struct TrainConfig {
     pub eval_episodes: u32,
     /// Also evaluate on the held-out test objects. Default true.
     pub eval_test_objects: bool,
+    /// Evaluate the test objects only every this many iterations (and at the end): a
+    /// multiple of `eval_every`, or 0 (default) for every evaluation. The paper has no
+    /// held-out objects, so a grid may evaluate them sparsely (e.g. every 1,000) to halve its
+    /// evaluation cost.
+    pub eval_test_every: u64,
     /// Save a checkpoint every this many iterations (0: only at the end). Default 1000.
     pub checkpoint_every: u64,
     /// Also keep every checkpoint as `checkpoints/it<iteration, 7 digits>` beside `latest`
@@ -299,6 +304,7 @@ impl Default for TrainConfig {
             eval_every: 200,
             eval_episodes: 100,
             eval_test_objects: true,
+            eval_test_every: 0,
             checkpoint_every: 1000,
             keep_checkpoints: false,
             seed: 0,
@@ -484,6 +490,13 @@ impl TrainFile {
             (1..=100_000).contains(&t.eval_episodes),
             t.eval_episodes,
             "1..=100000",
+        )?;
+        Error::check(
+            "train.eval_test_every",
+            t.eval_test_every == 0
+                || (t.eval_every > 0 && t.eval_test_every.is_multiple_of(t.eval_every)),
+            t.eval_test_every,
+            "0, or a multiple of train.eval_every",
         )?;
         self.qnet.validate()?;
         self.cem.validate()?;

@@ -801,7 +801,11 @@ pub fn train(
     let mut eval_secs = 0.0;
     let do_eval = |q: &QtOpt, evl: &mut std::fs::File| -> Result<Vec<EvalPoint>> {
         let mut pts = Vec::new();
-        for &set in &sets {
+        // test objects at every evaluation, or every eval_test_every and at the end
+        let test_now = cfg.eval_test_every == 0
+            || q.iteration.is_multiple_of(cfg.eval_test_every)
+            || q.iteration == cfg.iterations;
+        for &set in sets.iter().filter(|&&s| s == ObjectSet::Train || test_now) {
             let p = eval_point(q, &sim, set, cfg.eval_episodes, cfg.seed, &ctx)?;
             writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
                 .map_err(|e| Error::io(&eval_path, e))?;
