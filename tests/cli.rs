@@ -222,6 +222,16 @@ fn quickstart_runs_end_to_end() {
     assert!(v["policy_table"]["rows"].as_array().unwrap().len() == 6);
     assert!(out.join("render_multi").join("rgb_step06.png").exists());
     assert!(out.join("run.json").exists());
+    // the demo shows learning: the trained policy clearly above its data's success rate
+    let (data, trained) = (
+        v["data_success_rate"].as_f64().unwrap(),
+        v["trained_gsr_train_objects"].as_f64().unwrap(),
+    );
+    assert!(
+        trained > data + 0.15,
+        "trained {trained} against the data's {data}"
+    );
+    assert!(out.join("learning_curve.png").exists());
     // ... and the library function in process, on the wgpu device where there is one
     let ctx = if gpu_skipped() {
         None
@@ -230,11 +240,16 @@ fn quickstart_runs_end_to_end() {
             grasplab::gpu::GpuContext::new(None).unwrap(),
         ))
     };
+    // (with its own, tiny learner tables, which the quickstart takes over the shipped ones)
     let out2 = dir.path().join("qs2");
-    let cfg = grasplab::settings::Config::default();
+    let cfg = grasplab::settings::Config::parse(
+        "[train]\ncql_candidates = 4\n[qnet]\nconv_widths = [4, 4, 4]\nhidden = [8, 8]\n[pso]\nparticles = 8\niterations = 2\n",
+        Path::new("tiny.toml"),
+    )
+    .unwrap();
     let v = grasplab::commands::quickstart(&cfg, &out2, 0, false, ctx, false).unwrap();
     assert_eq!(v.command, "quickstart");
-    assert_eq!(v.train.iterations, 120);
+    assert_eq!(v.train.iterations, 600);
     assert_eq!(v.eval.len(), 2);
     assert_eq!(v.renders.len(), 2, "both scenes rendered");
     assert!(out2.join("run_pso_cql").join("success_curve.png").exists());
