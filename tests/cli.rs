@@ -89,6 +89,16 @@ fn tiny_dataset(trajectories: u32) -> (tempfile::TempDir, std::path::PathBuf) {
     (dir, ds)
 }
 
+/// The shipped smoke plan pointed at dataset `ds`, written as `dir/plan.toml`.
+fn smoke_plan(dir: &Path, ds: &Path) -> std::path::PathBuf {
+    let text = std::fs::read_to_string("configs/experiments/smoke.toml")
+        .unwrap()
+        .replace("out/smoke-data/single", ds.to_str().unwrap());
+    let plan = dir.join("plan.toml");
+    std::fs::write(&plan, &text).unwrap();
+    plan
+}
+
 fn gpu_skipped() -> bool {
     std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1")
 }
@@ -906,12 +916,8 @@ fn train_eval_bench_and_pso_grid_smoke() {
 fn experiment_runs_shards_resumes_and_reports() {
     let (dir, ds) = tiny_dataset(30);
     let d = ds.to_str().unwrap();
-    // the shipped smoke plan, pointed at this dataset
-    let text = std::fs::read_to_string("configs/experiments/smoke.toml")
-        .unwrap()
-        .replace("out/smoke-data/single", d);
-    let plan = dir.path().join("plan.toml");
-    std::fs::write(&plan, &text).unwrap();
+    let plan = smoke_plan(dir.path(), &ds);
+    let text = std::fs::read_to_string(&plan).unwrap();
     let p = plan.to_str().unwrap();
     let out = dir.path().join("exp");
     let o = out.to_str().unwrap();
@@ -2176,12 +2182,7 @@ fn the_docs_generated_blocks_match_the_committed_records() {
 #[test]
 fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     let (dir, ds) = tiny_dataset(30);
-    let d = ds.to_str().unwrap();
-    let text = std::fs::read_to_string("configs/experiments/smoke.toml")
-        .unwrap()
-        .replace("out/smoke-data/single", d);
-    let plan = dir.path().join("plan.toml");
-    std::fs::write(&plan, &text).unwrap();
+    let plan = smoke_plan(dir.path(), &ds);
     let root = dir.path().join("repo");
     let out = dir.path().join("exp");
     let recs = root.join("results/smoke");

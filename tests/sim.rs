@@ -52,6 +52,19 @@ fn far_object() -> Object {
     }
 }
 
+/// A 3 x 10 x 4 cm bar at the origin along y: the jaw at phi 0 closes across its narrow side.
+fn bar_at_origin() -> Object {
+    Object {
+        kind: KIND_BOX,
+        sa: 0.015,
+        sb: 0.05,
+        sc: 0.02,
+        top: 0.04,
+        bound: 0.052,
+        ..Default::default()
+    }
+}
+
 fn start_state(p: &SimParams) -> EnvState {
     EnvState {
         z: p.start_z,
@@ -384,15 +397,7 @@ fn grasp_failure_names_the_broken_condition_and_required_rotation_has_known_answ
     let mut s = setup(Scene::Single, PolicyKind::Random, 0, 16);
     s.sim.slip_prob = 0.5;
     let p = s.params(1);
-    let bar = Object {
-        kind: KIND_BOX,
-        sa: 0.015,
-        sb: 0.05,
-        sc: 0.02,
-        top: 0.04,
-        bound: 0.052,
-        ..Default::default()
-    };
+    let bar = bar_at_origin();
     let mut st = start_state(&p);
     st.z = 0.0;
     let why = |st: &EnvState, u: f32| model::grasp_failure(&p, st, &[bar], u);
@@ -487,15 +492,7 @@ fn multi_object_slips_are_labelled_slipped() {
     s.sim.slip_prob = 0.5;
     let p = s.params(1);
     // the held bar under the gripper, listed after two objects that fail more conditions
-    let bar = Object {
-        kind: KIND_BOX,
-        sa: 0.015,
-        sb: 0.05,
-        sc: 0.02,
-        top: 0.04,
-        bound: 0.052,
-        ..Default::default()
-    };
+    let bar = bar_at_origin();
     let near = Object { x: 0.12, ..bar };
     let mut st = start_state(&p);
     st.z = 0.0;
