@@ -633,567 +633,698 @@ fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
 }
 
 /// Run one parsed command line.
+/// A handler given another command than its own (a dispatch bug, never user input).
+fn misrouted() -> Error {
+    Error::Other("internal: a command reached another command's handler".into())
+}
+
+/// Dispatch one parsed command line to its handler: one function per command below.
 pub fn run(cli: Cli) -> Result<()> {
     let g = &cli.global;
     match cli.cmd {
         Cmd::Info => cmd_info(g),
-        Cmd::Render {
-            sim,
-            envs,
-            steps,
-            policy,
-            out,
-        } => {
-            let cfg = load_config(g, &sim)?;
-            check_range_u("envs", envs, 1, 1024)?;
-            check_range_u("steps", steps, 0, 64)?;
-            let ctx = context(g)?;
-            let v = do_render(&cfg, sim.seed, envs, steps, policy, &out, ctx)?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Bench {
-            what:
-                BenchCmd::Sim {
-                    sim,
-                    envs,
-                    steps,
-                    cpu_envs,
-                    cpu_steps,
-                    policy,
-                },
-        } => {
-            let cfg = load_config(g, &sim)?;
-            let ctx = context(g)?;
-            let args = SimBenchArgs {
+        c @ Cmd::Render { .. } => cmd_render(g, c),
+        c @ Cmd::Bench {
+            what: BenchCmd::Sim { .. },
+        } => cmd_bench_sim(g, c),
+        c @ Cmd::PolicyTable { .. } => cmd_policy_table(g, c),
+        c @ Cmd::Collect { .. } => cmd_collect(g, c),
+        c @ Cmd::Docs {
+            what: DocsCmd::Generate { .. },
+        } => cmd_docs_generate(g, c),
+        c @ Cmd::Experiment { .. } => cmd_experiment(g, c),
+        c @ Cmd::Dataset { .. } => cmd_dataset(g, c),
+        c @ Cmd::Bench {
+            what: BenchCmd::Dataset { .. },
+        } => cmd_bench_dataset(g, c),
+        c @ Cmd::Train { .. } => cmd_train(g, c),
+        c @ Cmd::Drqv2 {
+            what: DrqCmd::ExportReplay { .. },
+        } => cmd_drqv2_export_replay(g, c),
+        c @ Cmd::Drqv2 {
+            what: DrqCmd::Train { .. },
+        } => cmd_drqv2_train(g, c),
+        c @ Cmd::Dt {
+            what: DtCmd::Train { .. },
+        } => cmd_dt_train(g, c),
+        c @ Cmd::Eval { .. } => cmd_eval(g, c),
+        c @ Cmd::Diagnose(..) => cmd_diagnose(g, c),
+        c @ Cmd::Heatmap { .. } => cmd_heatmap(g, c),
+        c @ Cmd::PsoGrid { .. } => cmd_pso_grid(g, c),
+        c @ Cmd::Bench {
+            what: BenchCmd::Act { .. },
+        } => cmd_bench_act(g, c),
+        c @ Cmd::Bench {
+            what: BenchCmd::Train { .. },
+        } => cmd_bench_train(g, c),
+        c @ Cmd::Quickstart { .. } => cmd_quickstart(g, c),
+    }
+}
+
+fn cmd_render(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Render {
+        sim,
+        envs,
+        steps,
+        policy,
+        out,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let cfg = load_config(g, &sim)?;
+    check_range_u("envs", envs, 1, 1024)?;
+    check_range_u("steps", steps, 0, 64)?;
+    let ctx = context(g)?;
+    let v = do_render(&cfg, sim.seed, envs, steps, policy, &out, ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_bench_sim(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Bench {
+        what:
+            BenchCmd::Sim {
+                sim,
                 envs,
                 steps,
-                cpu_envs: cpu_envs.unwrap_or(envs.min(256)),
-                cpu_steps: cpu_steps.unwrap_or(steps.min(10)),
+                cpu_envs,
+                cpu_steps,
                 policy,
-            };
-            let b = do_bench_sim(&cfg, sim.seed, args, ctx)?;
-            emit(g, &b);
-            Ok(())
-        }
-        Cmd::PolicyTable {
-            sim,
-            episodes,
-            batch,
-        } => {
-            let cfg = load_config(g, &sim)?;
-            let ctx = context(g)?;
-            let v = do_policy_table(&cfg, sim.seed, episodes, batch, ctx)?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Collect {
-            sim,
-            policy,
-            trajectories,
-            envs,
-            shard_trajectories,
-            shard,
-            resume,
-            force,
+            },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let cfg = load_config(g, &sim)?;
+    let ctx = context(g)?;
+    let args = SimBenchArgs {
+        envs,
+        steps,
+        cpu_envs: cpu_envs.unwrap_or(envs.min(256)),
+        cpu_steps: cpu_steps.unwrap_or(steps.min(10)),
+        policy,
+    };
+    let b = do_bench_sim(&cfg, sim.seed, args, ctx)?;
+    emit(g, &b);
+    Ok(())
+}
+
+fn cmd_policy_table(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::PolicyTable {
+        sim,
+        episodes,
+        batch,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let cfg = load_config(g, &sim)?;
+    let ctx = context(g)?;
+    let v = do_policy_table(&cfg, sim.seed, episodes, batch, ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_collect(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Collect {
+        sim,
+        policy,
+        trajectories,
+        envs,
+        shard_trajectories,
+        shard,
+        resume,
+        force,
+        out,
+        policy_checkpoint,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let cfg = load_config(g, &sim)?;
+    let shard = match shard {
+        Some(s) => parse_shard(&s)?,
+        None => (0, 1),
+    };
+    let opts = CollectOpts {
+        out,
+        envs,
+        shard,
+        resume,
+        force,
+        progress: !g.json,
+    };
+    let ctx = context(g)?;
+    let v = do_collect_with(
+        &cfg,
+        sim.seed,
+        (policy, trajectories, shard_trajectories),
+        opts,
+        ctx,
+        policy_checkpoint.as_deref(),
+    )?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_docs_generate(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Docs {
+        what: DocsCmd::Generate { check, root },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let r = crate::docgen::generate(&root, check)?;
+    emit(g, &r);
+    Ok(())
+}
+
+fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Experiment { what } = cmd else {
+        return Err(misrouted());
+    };
+    match what {
+        ExperimentCmd::Run {
+            plan,
             out,
-            policy_checkpoint,
+            shard,
+            records,
+            commit_records,
         } => {
-            let cfg = load_config(g, &sim)?;
             let shard = match shard {
                 Some(s) => parse_shard(&s)?,
                 None => (0, 1),
             };
-            let opts = CollectOpts {
-                out,
-                envs,
-                shard,
-                resume,
-                force,
-                progress: !g.json,
-            };
-            let ctx = context(g)?;
-            let v = do_collect_with(
-                &cfg,
-                sim.seed,
-                (policy, trajectories, shard_trajectories),
-                opts,
-                ctx,
-                policy_checkpoint.as_deref(),
-            )?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Docs {
-            what: DocsCmd::Generate { check, root },
-        } => {
-            let r = crate::docgen::generate(&root, check)?;
-            emit(g, &r);
-            Ok(())
-        }
-        Cmd::Experiment { what } => match what {
-            ExperimentCmd::Run {
-                plan,
-                out,
-                shard,
-                records,
-                commit_records,
-            } => {
-                let shard = match shard {
-                    Some(s) => parse_shard(&s)?,
-                    None => (0, 1),
-                };
-                let p = crate::experiment::Plan::load(&plan)?;
-                let rec = records.map(|dir| crate::experiment::RecordOpts {
-                    dir,
-                    git_commit: commit_records,
-                });
-                if let Some(r) = rec.as_ref().filter(|r| r.dir.is_dir()) {
-                    crate::experiment::check_records(&r.dir)?;
-                }
-                let ctx = context(g)?;
-                let r = crate::experiment::run(&p, &out, shard, rec.as_ref(), ctx, !g.json)?;
-                emit(g, &r);
-                if r.failed.is_empty() {
-                    Ok(())
-                } else {
-                    Err(Error::Other(format!("{} cell(s) failed", r.failed.len())))
-                }
-            }
-            ExperimentCmd::Reeval {
+            let p = crate::experiment::Plan::load(&plan)?;
+            let rec = records.map(|dir| crate::experiment::RecordOpts {
                 dir,
-                tag,
-                episodes,
-                search,
-            } => {
-                let spec = crate::experiment::ReevalSpec {
-                    tag,
-                    episodes: match episodes {
-                        Some(e) => e,
-                        None => crate::experiment::resolved_plan(&dir)?.eval_episodes,
-                    },
-                    act: search.act(),
-                };
-                let ctx = context(g)?;
-                let r = crate::experiment::reeval(&dir, &spec, ctx, !g.json)?;
-                emit(g, &r);
-                Ok(())
-            }
-            ExperimentCmd::Report {
-                dir,
-                latency,
-                latency_envs,
-                reeval,
-            } => {
-                let lat = if latency {
-                    let ctx = context(g)?;
-                    let c = base_config(g)?;
-                    let b = do_bench_act(&c.sim, &c.learner(), latency_envs, 10, &ctx)?;
-                    Some(serde_json::to_value(&b).expect("json"))
-                } else {
-                    None
-                };
-                let r = crate::experiment::report(&dir, lat, reeval.as_deref())?;
-                emit(g, &r);
-                Ok(())
-            }
-        },
-        Cmd::Dataset { what } => match what {
-            DatasetCmd::MakeAll {
-                out,
-                sim,
-                trajectories,
-                envs,
-                shard_trajectories,
-                drqv2_single,
-                drqv2_multi,
-            } => {
-                let cfg = load_config(g, &sim)?;
-                let base = CollectSpec {
-                    sim: cfg.sim.clone(),
-                    policy: PolicyKind::Random,
-                    policy_cfg: cfg.policy.clone(),
-                    trajectories,
-                    shard_trajectories,
-                    seed: sim.seed,
-                };
-                let ctx = context(g)?;
-                let runs = [(Scene::Single, drqv2_single), (Scene::Multi, drqv2_multi)];
-                let r = do_make_all(&cfg, &base, &out, envs, ctx, !g.json, &runs)?;
-                emit(g, &r);
-                Ok(())
-            }
-            DatasetCmd::Stats { dir } => {
-                let r = DatasetReader::open(&dir)?;
-                let s = stats(&r);
-                emit(g, &s);
-                Ok(())
-            }
-            DatasetCmd::Show {
-                dir,
-                out,
-                trajectories,
-            } => {
-                let v = do_show(&dir, &out, trajectories)?;
-                emit(g, &v);
-                Ok(())
-            }
-            DatasetCmd::Merge { out, parts, force } => {
-                let m = merge(&out, &parts, force)?;
-                let human = format!(
-                    "merged {} shards ({} trajectories) into {}",
-                    m.shards.len(),
-                    m.trajectories,
-                    out.display()
-                );
-                let value = json!({"command": "dataset merge", "out": out, "shards": m.shards.len(), "trajectories": m.trajectories, "transitions": m.transitions});
-                emit(g, &Said { value, human });
-                Ok(())
-            }
-        },
-        Cmd::Bench {
-            what: BenchCmd::Dataset { dir, batch, iters },
-        } => {
-            let ctx = context(g)?;
-            let v = do_bench_dataset(&dir, batch, iters, ctx)?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Train {
-            dataset,
-            out,
-            seed,
-            iterations,
-            eval_every,
-            eval_episodes,
-            batch_size,
-            resume,
-            force,
-        } => {
-            let mut file = train_file(g)?;
-            if let Some(s) = seed {
-                file.train.seed = s;
-            }
-            if let Some(i) = iterations {
-                file.train.iterations = i;
-            }
-            if let Some(e) = eval_every {
-                file.train.eval_every = e;
-            }
-            if let Some(e) = eval_episodes {
-                file.train.eval_episodes = e;
-            }
-            if let Some(b) = batch_size {
-                file.train.batch_size = b;
-            }
-            file.validate()?;
-            let ctx = context(g)?;
-            let opts = TrainOpts {
-                dataset,
-                out,
-                resume,
-                force,
-                progress: !g.json,
-            };
-            let v = train(file, &opts, ctx)?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Drqv2 {
-            what:
-                DrqCmd::ExportReplay {
-                    run,
-                    out,
-                    shard_trajectories,
-                    first,
-                    force,
-                },
-        } => {
-            check_range_u("shard-trajectories", shard_trajectories, 1, 1_000_000)?;
-            if let Some(n) = first {
-                crate::error::Error::check("first", n >= 1, n, ">= 1")?;
-            }
-            let opts = CollectOpts {
-                out: out.clone(),
-                envs: 1,
-                shard: (0, 1),
-                resume: false,
-                force,
-                progress: false,
-            };
-            let m = crate::learner::drqv2::export_replay(&run, &opts, shard_trajectories, first)?;
-            let successes: u64 = m.shards.iter().map(|s| s.successes).sum();
-            let human = format!(
-                "wrote {} trajectories ({} transitions, {} successes) of {} as a dataset in {}",
-                m.trajectories,
-                m.transitions,
-                successes,
-                run.display(),
-                out.display()
-            );
-            let value = json!({
-                "command": "drqv2 export-replay",
-                "out": out,
-                "trajectories": m.trajectories,
-                "transitions": m.transitions,
-                "successes": successes,
-                "shards": m.shards.len(),
+                git_commit: commit_records,
             });
-            emit(g, &Said { value, human });
-            Ok(())
-        }
-        Cmd::Drqv2 {
-            what:
-                DrqCmd::Train {
-                    sim,
-                    envs,
-                    iterations,
-                    sgd_per_iteration,
-                    eval_every,
-                    eval_episodes,
-                    checkpoint_every,
-                    replay_capacity,
-                    dataset,
-                    out,
-                    resume,
-                    force,
-                },
-        } => {
-            let cfg = load_config(g, &sim)?;
-            let mut d = cfg.drqv2.clone();
-            d.seed = sim.seed;
-            if let Some(v) = envs {
-                d.envs = v;
+            if let Some(r) = rec.as_ref().filter(|r| r.dir.is_dir()) {
+                crate::experiment::check_records(&r.dir)?;
             }
-            if let Some(v) = iterations {
-                d.iterations = v;
-            }
-            if let Some(v) = sgd_per_iteration {
-                d.sgd_per_iteration = v;
-            }
-            if let Some(v) = eval_every {
-                d.eval_every = v;
-            }
-            if let Some(v) = eval_episodes {
-                d.eval_episodes = v;
-            }
-            if let Some(v) = checkpoint_every {
-                d.checkpoint_every = v;
-            }
-            if let Some(v) = replay_capacity {
-                d.replay_capacity = v;
-            }
-            d.validate()?;
             let ctx = context(g)?;
-            if let Some(dataset) = dataset {
-                let opts = crate::learner::drqv2::OfflineOpts {
-                    dataset,
-                    out,
-                    resume,
-                    force,
-                    progress: !g.json,
-                };
-                let v = crate::learner::drqv2::train_offline(d, &opts, ctx)?;
-                emit(g, &v);
-                return Ok(());
+            let r = crate::experiment::run(&p, &out, shard, rec.as_ref(), ctx, !g.json)?;
+            emit(g, &r);
+            if r.failed.is_empty() {
+                Ok(())
+            } else {
+                Err(Error::Other(format!("{} cell(s) failed", r.failed.len())))
             }
-            let opts = crate::learner::drqv2::OnlineOpts {
-                out,
-                resume,
-                force,
-                progress: !g.json,
-            };
-            let v = crate::learner::drqv2::train_online(d, cfg.sim, &opts, ctx)?;
-            emit(g, &v);
-            Ok(())
         }
-        Cmd::Dt {
-            what:
-                DtCmd::Train {
-                    dataset,
-                    out,
-                    seed,
-                    iterations,
-                    eval_every,
-                    eval_episodes,
-                    checkpoint_every,
-                    target_return,
-                    resume,
-                    force,
-                },
-        } => {
-            let mut d = base_config(g)?.dt;
-            if let Some(v) = seed {
-                d.seed = v;
-            }
-            if let Some(v) = iterations {
-                d.iterations = v;
-            }
-            if let Some(v) = eval_every {
-                d.eval_every = v;
-            }
-            if let Some(v) = eval_episodes {
-                d.eval_episodes = v;
-            }
-            if let Some(v) = checkpoint_every {
-                d.checkpoint_every = v;
-            }
-            if let Some(v) = target_return {
-                d.target_return = v;
-            }
-            d.validate()?;
-            let ctx = context(g)?;
-            let opts = crate::learner::dt::DtOpts {
-                dataset,
-                out,
-                resume,
-                force,
-                progress: !g.json,
-            };
-            let v = crate::learner::dt::train_dt(d, &opts, ctx)?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Eval {
-            checkpoint,
-            sim,
+        ExperimentCmd::Reeval {
+            dir,
+            tag,
             episodes,
             search,
         } => {
-            check_range_u("episodes", episodes, 1, 1_000_000)?;
-            let sc = run_sim(&checkpoint, &sim)?;
-            let ctx = context(g)?;
-            // the checkpoint's [act] config, where these flags override it
-            let flags = search.act();
-            let search = (flags != Default::default()).then_some(flags);
-            let p = eval_checkpoint(
-                &checkpoint,
-                &sc,
-                sc.objects,
-                episodes,
-                sim.seed,
-                search,
-                ctx,
-            )?;
-            let human = format!(
-                "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
-                sc.scene,
-                p.objects,
-                100.0 * p.gsr,
-                100.0 * p.ci95.0,
-                100.0 * p.ci95.1,
-                p.episodes,
-                p.mean_length
-            );
-            emit(g, &Said { value: p, human });
-            Ok(())
-        }
-        Cmd::Diagnose(opts) => {
-            let ctx = context(g)?;
-            let r = diagnose(&opts, &ctx)?;
-            emit(g, &r);
-            Ok(())
-        }
-        Cmd::Heatmap {
-            checkpoint,
-            dataset,
-            out,
-            steps,
-            grid,
-            dz,
-            dphi,
-        } => {
-            let ctx = context(g)?;
-            let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
-            emit(g, &r);
-            Ok(())
-        }
-        Cmd::PsoGrid {
-            checkpoint,
-            dataset,
-            states,
-            episodes,
-        } => {
-            let ctx = context(g)?;
-            let v = do_pso_grid(&checkpoint, &dataset, states, episodes, &ctx)?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Bench {
-            what: BenchCmd::Act { sim, envs, repeats },
-        } => {
-            let cfg = load_config(g, &sim)?;
-            let ctx = context(g)?;
-            let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx)?;
-            emit(g, &v);
-            Ok(())
-        }
-        Cmd::Bench {
-            what:
-                BenchCmd::Train {
-                    dataset,
-                    algorithm,
-                    batch,
-                    steps,
-                    baseline,
+            let spec = crate::experiment::ReevalSpec {
+                tag,
+                episodes: match episodes {
+                    Some(e) => e,
+                    None => crate::experiment::resolved_plan(&dir)?.eval_episodes,
                 },
-        } => {
-            use crate::learner::Algorithm;
+                act: search.act(),
+            };
             let ctx = context(g)?;
-            let data = DatasetReader::open(&dataset)?;
-            let dev = burn_device(&ctx)?;
-            if algorithm != Algorithm::Qtopt {
-                let mut cfg = base_config(g)?;
-                if let Some(b) = batch {
-                    cfg.drqv2.batch_size = b;
-                    cfg.dt.batch_size = b;
-                }
-                let r = crate::learner::bench::bench_updates(
-                    &data,
-                    &cfg,
-                    algorithm,
-                    &dev,
-                    device_name(&ctx),
-                    steps,
-                    baseline,
-                )?;
-                emit(g, &r);
-                return Ok(());
-            }
-            let mut file = train_file(g)?;
-            if let Some(b) = batch {
-                file.train.batch_size = b;
-            }
-            let r = crate::learner::bench::bench_train(
-                &data,
-                &file,
-                &dev,
-                device_name(&ctx),
-                steps,
-                baseline,
-            )?;
+            let r = crate::experiment::reeval(&dir, &spec, ctx, !g.json)?;
             emit(g, &r);
             Ok(())
         }
-        Cmd::Quickstart {
-            out,
-            seed,
-            learner_gpu,
+        ExperimentCmd::Report {
+            dir,
+            latency,
+            latency_envs,
+            reeval,
         } => {
-            let flags = SimFlags {
-                scene: None,
-                objects: None,
-                resolution: None,
-                action_frame: None,
-                seed,
+            let lat = if latency {
+                let ctx = context(g)?;
+                let c = base_config(g)?;
+                let b = do_bench_act(&c.sim, &c.learner(), latency_envs, 10, &ctx)?;
+                Some(serde_json::to_value(&b).expect("json"))
+            } else {
+                None
             };
-            let cfg = load_config(g, &flags)?;
-            let ctx = context(g)?;
-            let v = quickstart(&cfg, &out, seed, learner_gpu, ctx, !g.json)?;
-            emit(g, &v);
+            let r = crate::experiment::report(&dir, lat, reeval.as_deref())?;
+            emit(g, &r);
             Ok(())
         }
     }
+}
+
+fn cmd_dataset(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Dataset { what } = cmd else {
+        return Err(misrouted());
+    };
+    match what {
+        DatasetCmd::MakeAll {
+            out,
+            sim,
+            trajectories,
+            envs,
+            shard_trajectories,
+            drqv2_single,
+            drqv2_multi,
+        } => {
+            let cfg = load_config(g, &sim)?;
+            let base = CollectSpec {
+                sim: cfg.sim.clone(),
+                policy: PolicyKind::Random,
+                policy_cfg: cfg.policy.clone(),
+                trajectories,
+                shard_trajectories,
+                seed: sim.seed,
+            };
+            let ctx = context(g)?;
+            let runs = [(Scene::Single, drqv2_single), (Scene::Multi, drqv2_multi)];
+            let r = do_make_all(&cfg, &base, &out, envs, ctx, !g.json, &runs)?;
+            emit(g, &r);
+            Ok(())
+        }
+        DatasetCmd::Stats { dir } => {
+            let r = DatasetReader::open(&dir)?;
+            let s = stats(&r);
+            emit(g, &s);
+            Ok(())
+        }
+        DatasetCmd::Show {
+            dir,
+            out,
+            trajectories,
+        } => {
+            let v = do_show(&dir, &out, trajectories)?;
+            emit(g, &v);
+            Ok(())
+        }
+        DatasetCmd::Merge { out, parts, force } => {
+            let m = merge(&out, &parts, force)?;
+            let human = format!(
+                "merged {} shards ({} trajectories) into {}",
+                m.shards.len(),
+                m.trajectories,
+                out.display()
+            );
+            let value = json!({"command": "dataset merge", "out": out, "shards": m.shards.len(), "trajectories": m.trajectories, "transitions": m.transitions});
+            emit(g, &Said { value, human });
+            Ok(())
+        }
+    }
+}
+
+fn cmd_bench_dataset(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Bench {
+        what: BenchCmd::Dataset { dir, batch, iters },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let ctx = context(g)?;
+    let v = do_bench_dataset(&dir, batch, iters, ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_train(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Train {
+        dataset,
+        out,
+        seed,
+        iterations,
+        eval_every,
+        eval_episodes,
+        batch_size,
+        resume,
+        force,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let mut file = train_file(g)?;
+    if let Some(s) = seed {
+        file.train.seed = s;
+    }
+    if let Some(i) = iterations {
+        file.train.iterations = i;
+    }
+    if let Some(e) = eval_every {
+        file.train.eval_every = e;
+    }
+    if let Some(e) = eval_episodes {
+        file.train.eval_episodes = e;
+    }
+    if let Some(b) = batch_size {
+        file.train.batch_size = b;
+    }
+    file.validate()?;
+    let ctx = context(g)?;
+    let opts = TrainOpts {
+        dataset,
+        out,
+        resume,
+        force,
+        progress: !g.json,
+    };
+    let v = train(file, &opts, ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_drqv2_export_replay(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Drqv2 {
+        what:
+            DrqCmd::ExportReplay {
+                run,
+                out,
+                shard_trajectories,
+                first,
+                force,
+            },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    check_range_u("shard-trajectories", shard_trajectories, 1, 1_000_000)?;
+    if let Some(n) = first {
+        crate::error::Error::check("first", n >= 1, n, ">= 1")?;
+    }
+    let opts = CollectOpts {
+        out: out.clone(),
+        envs: 1,
+        shard: (0, 1),
+        resume: false,
+        force,
+        progress: false,
+    };
+    let m = crate::learner::drqv2::export_replay(&run, &opts, shard_trajectories, first)?;
+    let successes: u64 = m.shards.iter().map(|s| s.successes).sum();
+    let human = format!(
+        "wrote {} trajectories ({} transitions, {} successes) of {} as a dataset in {}",
+        m.trajectories,
+        m.transitions,
+        successes,
+        run.display(),
+        out.display()
+    );
+    let value = json!({
+        "command": "drqv2 export-replay",
+        "out": out,
+        "trajectories": m.trajectories,
+        "transitions": m.transitions,
+        "successes": successes,
+        "shards": m.shards.len(),
+    });
+    emit(g, &Said { value, human });
+    Ok(())
+}
+
+fn cmd_drqv2_train(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Drqv2 {
+        what:
+            DrqCmd::Train {
+                sim,
+                envs,
+                iterations,
+                sgd_per_iteration,
+                eval_every,
+                eval_episodes,
+                checkpoint_every,
+                replay_capacity,
+                dataset,
+                out,
+                resume,
+                force,
+            },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let cfg = load_config(g, &sim)?;
+    let mut d = cfg.drqv2.clone();
+    d.seed = sim.seed;
+    if let Some(v) = envs {
+        d.envs = v;
+    }
+    if let Some(v) = iterations {
+        d.iterations = v;
+    }
+    if let Some(v) = sgd_per_iteration {
+        d.sgd_per_iteration = v;
+    }
+    if let Some(v) = eval_every {
+        d.eval_every = v;
+    }
+    if let Some(v) = eval_episodes {
+        d.eval_episodes = v;
+    }
+    if let Some(v) = checkpoint_every {
+        d.checkpoint_every = v;
+    }
+    if let Some(v) = replay_capacity {
+        d.replay_capacity = v;
+    }
+    d.validate()?;
+    let ctx = context(g)?;
+    if let Some(dataset) = dataset {
+        let opts = crate::learner::drqv2::OfflineOpts {
+            dataset,
+            out,
+            resume,
+            force,
+            progress: !g.json,
+        };
+        let v = crate::learner::drqv2::train_offline(d, &opts, ctx)?;
+        emit(g, &v);
+        return Ok(());
+    }
+    let opts = crate::learner::drqv2::OnlineOpts {
+        out,
+        resume,
+        force,
+        progress: !g.json,
+    };
+    let v = crate::learner::drqv2::train_online(d, cfg.sim, &opts, ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_dt_train(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Dt {
+        what:
+            DtCmd::Train {
+                dataset,
+                out,
+                seed,
+                iterations,
+                eval_every,
+                eval_episodes,
+                checkpoint_every,
+                target_return,
+                resume,
+                force,
+            },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let mut d = base_config(g)?.dt;
+    if let Some(v) = seed {
+        d.seed = v;
+    }
+    if let Some(v) = iterations {
+        d.iterations = v;
+    }
+    if let Some(v) = eval_every {
+        d.eval_every = v;
+    }
+    if let Some(v) = eval_episodes {
+        d.eval_episodes = v;
+    }
+    if let Some(v) = checkpoint_every {
+        d.checkpoint_every = v;
+    }
+    if let Some(v) = target_return {
+        d.target_return = v;
+    }
+    d.validate()?;
+    let ctx = context(g)?;
+    let opts = crate::learner::dt::DtOpts {
+        dataset,
+        out,
+        resume,
+        force,
+        progress: !g.json,
+    };
+    let v = crate::learner::dt::train_dt(d, &opts, ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_eval(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Eval {
+        checkpoint,
+        sim,
+        episodes,
+        search,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    check_range_u("episodes", episodes, 1, 1_000_000)?;
+    let sc = run_sim(&checkpoint, &sim)?;
+    let ctx = context(g)?;
+    // the checkpoint's [act] config, where these flags override it
+    let flags = search.act();
+    let search = (flags != Default::default()).then_some(flags);
+    let p = eval_checkpoint(
+        &checkpoint,
+        &sc,
+        sc.objects,
+        episodes,
+        sim.seed,
+        search,
+        ctx,
+    )?;
+    let human = format!(
+        "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
+        sc.scene,
+        p.objects,
+        100.0 * p.gsr,
+        100.0 * p.ci95.0,
+        100.0 * p.ci95.1,
+        p.episodes,
+        p.mean_length
+    );
+    emit(g, &Said { value: p, human });
+    Ok(())
+}
+
+fn cmd_diagnose(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Diagnose(opts) = cmd else {
+        return Err(misrouted());
+    };
+    let ctx = context(g)?;
+    let r = diagnose(&opts, &ctx)?;
+    emit(g, &r);
+    Ok(())
+}
+
+fn cmd_heatmap(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Heatmap {
+        checkpoint,
+        dataset,
+        out,
+        steps,
+        grid,
+        dz,
+        dphi,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let ctx = context(g)?;
+    let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
+    emit(g, &r);
+    Ok(())
+}
+
+fn cmd_pso_grid(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::PsoGrid {
+        checkpoint,
+        dataset,
+        states,
+        episodes,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let ctx = context(g)?;
+    let v = do_pso_grid(&checkpoint, &dataset, states, episodes, &ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Bench {
+        what: BenchCmd::Act { sim, envs, repeats },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let cfg = load_config(g, &sim)?;
+    let ctx = context(g)?;
+    let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx)?;
+    emit(g, &v);
+    Ok(())
+}
+
+fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Bench {
+        what:
+            BenchCmd::Train {
+                dataset,
+                algorithm,
+                batch,
+                steps,
+                baseline,
+            },
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    use crate::learner::Algorithm;
+    let ctx = context(g)?;
+    let data = DatasetReader::open(&dataset)?;
+    let dev = burn_device(&ctx)?;
+    if algorithm != Algorithm::Qtopt {
+        let mut cfg = base_config(g)?;
+        if let Some(b) = batch {
+            cfg.drqv2.batch_size = b;
+            cfg.dt.batch_size = b;
+        }
+        let r = crate::learner::bench::bench_updates(
+            &data,
+            &cfg,
+            algorithm,
+            &dev,
+            device_name(&ctx),
+            steps,
+            baseline,
+        )?;
+        emit(g, &r);
+        return Ok(());
+    }
+    let mut file = train_file(g)?;
+    if let Some(b) = batch {
+        file.train.batch_size = b;
+    }
+    let r =
+        crate::learner::bench::bench_train(&data, &file, &dev, device_name(&ctx), steps, baseline)?;
+    emit(g, &r);
+    Ok(())
+}
+
+fn cmd_quickstart(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::Quickstart {
+        out,
+        seed,
+        learner_gpu,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let flags = SimFlags {
+        scene: None,
+        objects: None,
+        resolution: None,
+        action_frame: None,
+        seed,
+    };
+    let cfg = load_config(g, &flags)?;
+    let ctx = context(g)?;
+    let v = quickstart(&cfg, &out, seed, learner_gpu, ctx, !g.json)?;
+    emit(g, &v);
+    Ok(())
 }
 
 #[cfg(test)]
