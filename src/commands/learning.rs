@@ -1,0 +1,361 @@
+//! `bench act`, `pso-grid` and `heatmap`: the commands that look into a trained learner.
+
+#[allow(unused_imports)]
+use super::*;
+
+pub fn sync(dev: &burn::tensor::Device) -> Result<()> {
+    dev.sync().map_err(|e| Error::Gpu(format!("{e:?}")))
+}
+
+/// One maximiser's row of `bench act`.
+#[derive(Clone, Debug, Serialize)]
+pub struct ActRow {
+    pub maximizer: MaximizerKind,
+    pub budget: usize,
+    pub latency_ms_1_env: f64,
+    pub envs: u32,
+    pub batched_ms: f64,
+    pub amortised_ms_per_action: f64,
+    pub loop_ms: f64,
+    pub loop_ms_per_action: f64,
+    pub batched_speedup_over_loop: f64,
+}
+
+/// `bench act`'s row for the greedy policy as the config sets it up (`[act]`).
+#[derive(Clone, Debug, Serialize)]
+pub struct ActingRow {
+    pub maximizer: MaximizerKind,
+    /// Q evaluations per state of the `[act]` search (before the mirror average's 4 views).
+    pub budget: usize,
+    pub mirror_average: bool,
+    pub latency_ms_1_env: f64,
+    pub envs: u32,
+    pub amortised_ms_per_action: f64,
+    /// Its batched time over the training-budget search's of the same kind (the row above,
+    /// measured in the same process).
+    pub cost_over_training_search: f64,
+}
+
+/// `bench act`: per-action latency of CEM and PSO at equal budget (the training search),
+/// and of the greedy policy's own search (`[act]`, mirror average included).
+#[derive(Clone, Debug, Serialize)]
+pub struct ActBench {
+    pub command: &'static str,
+    pub resolution: usize,
+    pub device: String,
+    pub rows: Vec<ActRow>,
+    pub acting: ActingRow,
+}
+
+impl std::fmt::Display for ActBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "device {}", self.device)?;
+        for r in &self.rows {
+            write!(
+                f,
+                "\n{:?} (budget {}): {:.2} ms/action for 1 env; {:.3} ms/action amortised over {} envs; per-env loop {:.2} ms/action; batched speed-up {:.1}x",
+                r.maximizer,
+                r.budget,
+                r.latency_ms_1_env,
+                r.amortised_ms_per_action,
+                r.envs,
+                r.loop_ms_per_action,
+                r.batched_speedup_over_loop
+            )?;
+        }
+        let a = &self.acting;
+        write!(
+            f,
+            "\nacting ([act]: {:?}, budget {}, mirror average {}): {:.2} ms/action for 1 env; {:.3} ms/action amortised over {} envs; {:.1}x the training search's cost",
+            a.maximizer,
+            a.budget,
+            a.mirror_average,
+            a.latency_ms_1_env,
+            a.amortised_ms_per_action,
+            a.envs,
+            a.cost_over_training_search
+        )?;
+        Ok(())
+    }
+}
+
+pub fn do_bench_act(
+    sim: &SimConfig,
+    file: &TrainFile,
+    envs: u32,
+    repeats: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<ActBench> {
+    use burn::tensor::{Distribution, Tensor};
+    crate::config::check_range_u("envs", envs, 1, 65_536)?;
+    crate::config::check_range_u("repeats", repeats, 1, 10_000)?;
+    let dev = burn_device(ctx)?;
+    let res = sim.resolution as usize;
+    let net = file.qnet.init(res, &dev);
+    // seconds per batched search of n states, the policy's scorer (plain or mirror-averaged)
+    let time = |maxi: &Maximizer, mirror: bool, n: usize, reps: u32| -> Result<f64> {
+        let obs = Tensor::<4>::random([n, 4, res, res], Distribution::Default, &dev);
+        let t = Tensor::<1>::zeros([n], &dev);
+        let ids: Vec<u32> = (0..n as u32).collect();
+        let run = |seed: u64| {
+            let s = Scorer::new(&net, obs.clone(), t.clone(), mirror);
+            maxi.search(seed, &ids, &dev, |x| s.score(x))
+                .action
+                .into_data()
+        };
+        let _ = run(0); // warm-up (compile, autotune)
+        sync(&dev)?;
+        let t0 = std::time::Instant::now();
+        for r in 0..reps {
+            let _ = run(r as u64);
+        }
+        Ok(t0.elapsed().as_secs_f64() / reps as f64)
+    };
+    let mut rows = Vec::new();
+    for kind in [MaximizerKind::Cem, MaximizerKind::Pso] {
+        let mut maxi = file.maximizer();
+        maxi.kind = kind;
+        let one = time(&maxi, false, 1, repeats)?;
+        let batched = time(&maxi, false, envs as usize, repeats.div_ceil(4))?;
+        // the per-env loop: N single-state searches, one host read at the end
+        let obs1 = Tensor::<4>::random([1, 4, res, res], Distribution::Default, &dev);
+        let t1 = Tensor::<1>::zeros([1], &dev);
+        let t0 = std::time::Instant::now();
+        let mut last = None;
+        for i in 0..envs {
+            last = Some(act(
+                &net,
+                &maxi,
+                i as u64,
+                &[0],
+                obs1.clone(),
+                t1.clone(),
+                &dev,
+            ));
+        }
+        let _ = last.map(|a| a.into_data());
+        let looped = t0.elapsed().as_secs_f64();
+        rows.push(ActRow {
+            maximizer: kind,
+            budget: maxi.budget(),
+            latency_ms_1_env: 1e3 * one,
+            envs,
+            batched_ms: 1e3 * batched,
+            amortised_ms_per_action: 1e3 * batched / envs as f64,
+            loop_ms: 1e3 * looped,
+            loop_ms_per_action: 1e3 * looped / envs as f64,
+            batched_speedup_over_loop: looped / batched,
+        });
+    }
+    // the greedy policy as configured: the [act] search, mirror-averaged where set
+    let am = file.acting_maximizer()?;
+    let mirror = file.act.mirror_average;
+    let one = time(&am, mirror, 1, repeats)?;
+    let batched = time(&am, mirror, envs as usize, repeats.div_ceil(4))?;
+    let base = rows
+        .iter()
+        .find(|r| r.maximizer == am.kind)
+        .map_or(f64::NAN, |r| r.batched_ms);
+    let acting = ActingRow {
+        maximizer: am.kind,
+        budget: am.budget(),
+        mirror_average: mirror,
+        latency_ms_1_env: 1e3 * one,
+        envs,
+        amortised_ms_per_action: 1e3 * batched / envs as f64,
+        cost_over_training_search: 1e3 * batched / base,
+    };
+    Ok(ActBench {
+        command: "bench act",
+        resolution: res,
+        device: device_name(ctx),
+        rows,
+        acting,
+    })
+}
+
+/// One PSO setting of `pso-grid`.
+#[derive(Clone, Debug, Serialize)]
+pub struct PsoGridRow {
+    pub w0: f32,
+    pub c1: f32,
+    pub c2: f32,
+    pub vmax: f32,
+    pub particles: usize,
+    pub iterations: usize,
+    /// Mean Q of the search's pick over the dataset states.
+    pub mean_q: f32,
+    /// Greedy success in the simulator (with `--episodes`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gsr: Option<f64>,
+}
+
+/// `pso-grid`: PSO settings ranked by the mean Q they reach.
+#[derive(Clone, Debug, Serialize)]
+pub struct PsoGrid {
+    pub command: &'static str,
+    pub checkpoint: std::path::PathBuf,
+    pub states: usize,
+    pub rows: Vec<PsoGridRow>,
+}
+
+impl std::fmt::Display for PsoGrid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "w0   c1=c2 vmax  mean Q   GSR")?;
+        for r in &self.rows {
+            write!(
+                f,
+                "\n{:<4} {:<5} {:<5} {:.4}   {}",
+                r.w0,
+                r.c1,
+                r.vmax,
+                r.mean_q,
+                r.gsr.map_or("-".to_string(), |g| format!("{g:.2}"))
+            )?;
+        }
+        Ok(())
+    }
+}
+
+pub fn do_pso_grid(
+    ckpt: &Path,
+    dataset: &Path,
+    states: usize,
+    episodes: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<PsoGrid> {
+    use rand::SeedableRng;
+    crate::config::check_range_u("states", states as u32, 1, 65_536)?;
+    let data = DatasetReader::open(dataset)?;
+    let sim = data.sim.clone();
+    let dev = burn_device(ctx)?;
+    let (mut q, dir) = load_checkpoint(ckpt, &sim, &dev)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(99);
+    let b = data.sample(states, &mut rng).to_tensors(&dev);
+    let net = q.policy_net();
+    let enc = net.encode(
+        b.obs.clone(),
+        b.timestep.clone().div_scalar(sim.t_max as f32),
+    );
+    let ids: Vec<u32> = (0..states as u32).collect();
+    let base = q.file.pso.clone();
+    let mut rows = Vec::new();
+    for w0 in [0.6f32, 0.9] {
+        for c in [1.0f32, 1.5, 2.0] {
+            for vmax in [0.1f32, 0.25, 0.5] {
+                let mut pso = base.clone();
+                pso.w0 = w0;
+                pso.c1 = c;
+                pso.c2 = c;
+                pso.vmax = vmax;
+                let maxi = Maximizer {
+                    kind: MaximizerKind::Pso,
+                    cem: q.file.cem.clone(),
+                    pso: pso.clone(),
+                };
+                let v: f32 = burn::tensor::activation::sigmoid(
+                    maxi.search(7, &ids, &dev, |x| net.head(enc.clone(), x))
+                        .value,
+                )
+                .mean()
+                .into_scalar();
+                let mut row = PsoGridRow {
+                    w0,
+                    c1: c,
+                    c2: c,
+                    vmax,
+                    particles: pso.particles,
+                    iterations: pso.iterations,
+                    mean_q: v,
+                    gsr: None,
+                };
+                if episodes > 0 {
+                    q.act_maxi = maxi;
+                    let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx)?;
+                    row.gsr = Some(p.gsr);
+                }
+                rows.push(row);
+            }
+        }
+    }
+    rows.sort_by(|a, b| b.mean_q.total_cmp(&a.mean_q));
+    Ok(PsoGrid {
+        command: "pso-grid",
+        checkpoint: dir,
+        states,
+        rows,
+    })
+}
+
+/// What `heatmap` wrote.
+#[derive(Debug, Serialize)]
+pub struct HeatmapReport {
+    pub command: &'static str,
+    pub out: std::path::PathBuf,
+    /// The trajectory steps drawn (0-based), those of `steps` the trajectory has.
+    pub steps: Vec<usize>,
+    pub grid: usize,
+    pub q_min: f32,
+    pub q_max: f32,
+}
+
+impl std::fmt::Display for HeatmapReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "wrote {} (steps {:?}, Q in [{:.3}, {:.3}])",
+            self.out.display(),
+            self.steps,
+            self.q_min,
+            self.q_max
+        )
+    }
+}
+
+/// Q-value heatmaps over (dx, dy) at fixed (dz, dphi) for `steps` of the first dataset
+/// trajectory (paper Figs. 10-11), drawn into the PNG `out`.
+pub fn do_heatmap(
+    checkpoint: &Path,
+    dataset: &Path,
+    out: &Path,
+    steps: &[usize],
+    grid: usize,
+    (dz, dphi): (f32, f32),
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<HeatmapReport> {
+    use crate::learner::heatmap::{draw, output_png, q_grid, trajectory_states};
+    use burn::tensor::{Tensor, TensorData};
+    crate::config::check_range_u("grid", grid as u32, 3, 201)?;
+    if steps.is_empty() || steps.len() > 8 {
+        return Err(Error::invalid("steps", steps.len(), "1..=8 steps"));
+    }
+    for (k, v) in [("dz", dz), ("dphi", dphi)] {
+        if !(-1.0..=1.0).contains(&v) {
+            return Err(Error::invalid(k, v, "[-1, 1]"));
+        }
+    }
+    let data = DatasetReader::open(dataset)?;
+    let sim = data.sim.clone();
+    let dev = burn_device(ctx)?;
+    let (q, _) = load_checkpoint(checkpoint, &sim, &dev)?;
+    let (frames, ts, used) = trajectory_states(&data, steps, sim.t_max as f32)?;
+    let res = sim.resolution as usize;
+    let n = used.len();
+    let ft = Tensor::<4>::from_data(TensorData::new(frames.clone(), [n, 4, res, res]), &dev);
+    let tt = Tensor::<1>::from_data(TensorData::new(ts, [n]), &dev);
+    let qv = q_grid(&q.policy_net(), ft, tt, grid, dz, dphi, &dev)?; // [n, grid, grid]
+    let labels: Vec<String> = used
+        .iter()
+        .map(|s| format!("step {} (dz = {dz}, dphi = {dphi})", s + 1))
+        .collect();
+    let png = output_png(out)?;
+    draw(&png, &frames, res, &qv, grid, &labels, sim.action_frame)?;
+    Ok(HeatmapReport {
+        command: "heatmap",
+        out: png,
+        steps: used,
+        grid,
+        q_min: qv.iter().cloned().fold(f32::MAX, f32::min),
+        q_max: qv.iter().cloned().fold(f32::MIN, f32::max),
+    })
+}
