@@ -1,12 +1,12 @@
 // Wrist-camera ray caster (owner: src/sim/gpu.rs). One invocation per pixel;
 // gid.x = pixel (row-major), gid.y = env within the page at P.env_offset.
 // Writes [page_envs, 4, H, W] f32: RGB in [0, 1] then depth = z-depth / depth_max.
-// Transliterates render_pixel of src/sim/model.rs. Prepended with common.wgsl.
+// Transliterates render_pixel of src/sim/camera.rs. Prepended with common.wgsl.
 
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
 // FLOOR_RGB, TABLE_RGB, WALL_RGB, FINGER_RGB, TIP_RGB, TIP_BAND, TIP_GLOW: generated from
-// src/sim/model.rs (see shared_constants_wgsl).
+// src/sim/camera.rs (see shared_constants_wgsl).
 
 struct Hit {
     t: f32,

@@ -8,6 +8,7 @@
 //!   whose first observation is what `obs` then holds;
 //! - `reset(mask)`: start a new episode in the chosen envs.
 
+pub mod camera;
 pub mod catalog;
 pub mod cpu;
 pub mod gpu;
