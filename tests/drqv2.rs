@@ -2,7 +2,8 @@
 //! the clipped double-Q target, and the config's checks.
 
 use burn::tensor::{Tensor, TensorData};
-use grasplab::learner::drqv2::{DrqV2Config, clipped_target, nstep_return, random_shift};
+use grasplab::learner::augment::random_shift;
+use grasplab::learner::drqv2::{DrqV2Config, clipped_target, nstep_return};
 
 fn dev() -> burn::tensor::Device {
     burn::tensor::Device::flex()

@@ -18,9 +18,10 @@
 //! Shapes: observations [B, 4, H, W] (the simulator's tensor; the encoder reads RGB or
 //! RGB-D from it), actions [B, 4].
 
+use super::augment::{random_shift, shifts};
 use super::eval::{sim_obs, step_with};
+use super::nets::{init_params, polyak};
 use super::qnet::{Channels, ConvImpl};
-use super::qtopt::{init_params, polyak};
 use super::run::{
     CurveSummary, EvalPoint, RunDir, burn_device, curve_summary, device_name, open_logs, open_run,
     parse_eval_points, plot_curve, read_state,
@@ -41,7 +42,7 @@ use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::Transaction;
 use burn::tensor::activation::{relu, tanh};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -276,48 +277,6 @@ impl DrqV2Config {
     }
 }
 
-/// DrQ-v2's random shift: pad each image by `pad` pixels (edge replication), then crop the
-/// original size at an integer offset (dy, dx) in 0..=2 pad per sample. `obs` [B, C, H, W],
-/// `shifts` [B] of (dy, dx) -> [B, C, H, W]. One gather on the device.
-pub fn random_shift(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Tensor<4> {
-    let [b, c, h, w] = obs.dims();
-    assert_eq!(shifts.len(), b, "one shift per sample");
-    if pad == 0 {
-        return obs;
-    }
-    let dev = obs.device();
-    // edge-replicating pad: columns, then rows
-    let left = obs.clone().narrow(3, 0, 1).repeat_dim(3, pad);
-    let right = obs.clone().narrow(3, w - 1, 1).repeat_dim(3, pad);
-    let x = Tensor::cat(vec![left, obs, right], 3); // [B, C, H, W + 2p]
-    let wp = w + 2 * pad;
-    let top = x.clone().narrow(2, 0, 1).repeat_dim(2, pad);
-    let bottom = x.clone().narrow(2, h - 1, 1).repeat_dim(2, pad);
-    let x = Tensor::cat(vec![top, x, bottom], 2); // [B, C, H + 2p, W + 2p]
-    let hp = h + 2 * pad;
-    // flat source index of every output pixel, per sample
-    let mut idx = Vec::with_capacity(b * h * w);
-    for &(dy, dx) in shifts {
-        assert!(
-            dy <= 2 * pad && dx <= 2 * pad,
-            "shift ({dy}, {dx}) beyond 2 pad"
-        );
-        for i in 0..h {
-            for j in 0..w {
-                idx.push(((i + dy) * wp + (j + dx)) as i64);
-            }
-        }
-    }
-    let idx = Tensor::<3, Int>::from_data(TensorData::new(idx, [b, 1, h * w]), &dev).expand([
-        b,
-        c,
-        h * w,
-    ]); // [B, C, H W]
-    x.reshape([b, c, hp * wp])
-        .gather(2, idx) // [B, C, H W]
-        .reshape([b, c, h, w])
-}
-
 /// The n-step return from step `t` of a trajectory with `rewards` and its last step at the
 /// end of the slice: (sum_{k<m} gamma^k r_{t+k}, gamma^m, whether the bootstrap state
 /// s_{t+m} is terminal), with m = min(n, steps left). The target is then
@@ -541,20 +500,6 @@ fn normals(seed: u64, it: u64, tag: u32, n: usize) -> Vec<f32> {
     let key = crate::rng::stream_key(seed ^ it.rotate_left(23), tag, 0xd7e2);
     (0..n as u32)
         .map(|i| crate::rng::draw_normal(key, 2 * i))
-        .collect()
-}
-
-/// Per-sample random-shift offsets in 0..=2 pad from the stream of (seed, iteration, tag).
-pub(crate) fn shifts(seed: u64, it: u64, tag: u32, b: usize, pad: usize) -> Vec<(usize, usize)> {
-    let key = crate::rng::stream_key(seed ^ it.rotate_left(29), tag, 0x5a1f);
-    let m = (2 * pad + 1) as u32;
-    (0..b as u32)
-        .map(|i| {
-            (
-                (crate::rng::draw_u32(key, 2 * i) % m) as usize,
-                (crate::rng::draw_u32(key, 2 * i + 1) % m) as usize,
-            )
-        })
         .collect()
 }
 

@@ -19,7 +19,7 @@
 
 use super::drqv2::{Trajectory, replay_from_dataset};
 use super::eval::{sim_obs, step_with};
-use super::qtopt::init_params;
+use super::nets::init_params;
 use super::run::{
     CurveSummary, EvalPoint, burn_device, curve_summary, device_name, open_logs, open_run,
     parse_eval_points, plot_curve, read_state,

@@ -1,6 +1,7 @@
 //! The offline learner: the Q-network, the batched maximisers, QT-Opt with CQL, and
 //! evaluation in the simulator.
 
+pub mod augment;
 pub mod batchnorm;
 pub mod bench;
 pub mod conv;
@@ -10,6 +11,7 @@ pub mod dt;
 pub mod eval;
 pub mod heatmap;
 pub mod maximizer;
+pub mod nets;
 pub mod qnet;
 pub mod qtopt;
 pub mod run;

@@ -22,11 +22,13 @@
 //! streams keyed by (seed, iteration), so `--resume` continues exactly.
 
 use super::maximizer::{CemConfig, Maximizer, MaximizerKind, PsoConfig};
+pub use super::nets::init_params;
+use super::nets::polyak;
 use super::qnet::{QNet, QNetConfig};
 use crate::config::ActionFrame;
 use crate::dataset::{Batch, BatchTensors, DatasetReader};
 use crate::error::{Error, Result};
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::module::Module;
 use burn::optim::{AdamConfig, AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::activation::{sigmoid, softplus};
 use burn::tensor::{Device, Int, Tensor, TensorData, Transaction};
@@ -574,72 +576,14 @@ impl TrainFile {
 
 // ------------------------------------------------------------ soft target update
 
-/// Collects every float tensor of a module (parameters and BatchNorm running stats) in
-/// visit order. Online and target networks have the same structure, so the k-th tensor of
-/// one is the k-th of the other. (Matching by position, not by ParamId: a module loaded
-/// from a checkpoint gets fresh ids for its BatchNorm running statistics.)
-struct Collect(Vec<Tensor<1>>);
-
-impl ModuleVisitor for Collect {
-    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-        let t = p.val();
-        let n = t.shape().num_elements();
-        self.0.push(t.reshape([n]));
-    }
-}
-
-/// target <- (1 - tau) target + tau online, tensor by tensor in visit order.
-struct Polyak {
-    src: std::vec::IntoIter<Tensor<1>>,
-    tau: f32,
-}
-
-impl ModuleMapper for Polyak {
-    fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let s = self
-            .src
-            .next()
-            .expect("online and target have the same structure");
-        let tau = self.tau;
-        p.map(|t| {
-            let d = t.dims();
-            t.mul_scalar(1.0 - tau).add(s.reshape(d).mul_scalar(tau))
-        })
-    }
-}
-
 /// Polyak-average `online` into `target` (same architecture), running statistics included.
 pub fn soft_update(target: QNet, online: &QNet, tau: f32) -> QNet {
     polyak(target, online, tau)
 }
 
-/// [`soft_update`] for any module: `target` <- (1 - tau) `target` + tau `online`, float tensor
-/// by float tensor in visit order (the two must share one architecture).
-pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
-    let mut c = Collect(Vec::new());
-    online.valid().visit(&mut c);
-    target.map(&mut Polyak {
-        src: c.0.into_iter(),
-        tau,
-    })
-}
-
-/// Draw every parameter's initial value now. burn initialises parameters lazily, at their
-/// first use, from the device's one RNG; a learner calls this while it holds
-/// [`super::INIT_LOCK`], so its initial weights depend on its seed only, not on what other
-/// threads draw in between.
-pub fn init_params<M: Module>(m: &M) {
-    let mut c = Collect(Vec::new());
-    m.visit(&mut c);
-}
-
 /// All float tensors of a module, flattened, in visit order (for tests and checks).
 pub fn float_tensors(m: &QNet) -> Vec<Vec<f32>> {
-    let mut c = Collect(Vec::new());
-    m.valid().visit(&mut c);
-    c.0.into_iter()
-        .map(|v| v.into_data().try_into_vec::<f32>().unwrap_or_default())
-        .collect()
+    super::nets::float_tensors(m)
 }
 
 // ------------------------------------------------------------ the learner
@@ -879,7 +823,7 @@ fn adam_optimizer(t: &TrainConfig) -> ModuleOptimizer {
 /// `b` with s and s' randomly shifted by up to `pad` pixels ([`TrainConfig::shift_pad`]),
 /// independent shifts per sample and for s and s', keyed by (seed, iteration).
 pub fn shift_batch(b: &BatchTensors, seed: u64, it: u64, pad: usize) -> BatchTensors {
-    use super::drqv2::{random_shift, shifts};
+    use super::augment::{random_shift, shifts};
     let [bs, _, _, _] = b.obs.dims();
     // tags 11 / 12: streams of their own (DrQ-v2's use 1 / 2 of a different key)
     let s = |x: &Tensor<4>, tag| random_shift(x.clone(), &shifts(seed, it, tag, bs, pad), pad);

@@ -1,0 +1,69 @@
+//! Network helpers every learner shares: the Polyak (soft) target update, eager parameter
+//! initialisation, and flattening a module's float tensors. Kept apart from any one
+//! algorithm, so QT-Opt, DrQ-v2 and DT import them from here and not from each other.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::Tensor;
+
+/// Collects every float tensor of a module (parameters and BatchNorm running stats) in
+/// visit order. Online and target networks have the same structure, so the k-th tensor of
+/// one is the k-th of the other. (Matching by position, not by ParamId: a module loaded
+/// from a checkpoint gets fresh ids for its BatchNorm running statistics.)
+struct Collect(Vec<Tensor<1>>);
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+        let t = p.val();
+        let n = t.shape().num_elements();
+        self.0.push(t.reshape([n]));
+    }
+}
+
+/// target <- (1 - tau) target + tau online, tensor by tensor in visit order.
+struct Polyak {
+    src: std::vec::IntoIter<Tensor<1>>,
+    tau: f32,
+}
+
+impl ModuleMapper for Polyak {
+    fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let s = self
+            .src
+            .next()
+            .expect("online and target have the same structure");
+        let tau = self.tau;
+        p.map(|t| {
+            let d = t.dims();
+            t.mul_scalar(1.0 - tau).add(s.reshape(d).mul_scalar(tau))
+        })
+    }
+}
+
+/// [`soft_update`] for any module: `target` <- (1 - tau) `target` + tau `online`, float tensor
+/// by float tensor in visit order (the two must share one architecture).
+pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
+    let mut c = Collect(Vec::new());
+    online.valid().visit(&mut c);
+    target.map(&mut Polyak {
+        src: c.0.into_iter(),
+        tau,
+    })
+}
+
+/// Draw every parameter's initial value now. burn initialises parameters lazily, at their
+/// first use, from the device's one RNG; a learner calls this while it holds
+/// [`super::INIT_LOCK`], so its initial weights depend on its seed only, not on what other
+/// threads draw in between.
+pub fn init_params<M: Module>(m: &M) {
+    let mut c = Collect(Vec::new());
+    m.visit(&mut c);
+}
+
+/// All float tensors of any module, flattened, in visit order.
+pub fn float_tensors<M: Module>(m: &M) -> Vec<Vec<f32>> {
+    let mut c = Collect(Vec::new());
+    m.valid().visit(&mut c);
+    c.0.into_iter()
+        .map(|v| v.into_data().try_into_vec::<f32>().unwrap_or_default())
+        .collect()
+}
