@@ -1,9 +1,12 @@
 //! Network helpers every learner shares: the Polyak (soft) target update, eager parameter
-//! initialisation, and flattening a module's float tensors. Kept apart from any one
+//! initialisation, flattening a module's float tensors, and saving and loading networks,
+//! optimiser states and typed checkpoint state. Kept apart from any one
 //! algorithm, so QT-Opt, DrQ-v2 and DT import them from here and not from each other.
 
+use crate::error::{Error, Result};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::Tensor;
+use std::path::Path;
 
 /// Collects every float tensor of a module (parameters and BatchNorm running stats) in
 /// visit order. Online and target networks have the same structure, so the k-th tensor of
@@ -66,4 +69,68 @@ pub fn float_tensors<M: Module>(m: &M) -> Vec<Vec<f32>> {
     c.0.into_iter()
         .map(|v| v.into_data().try_into_vec::<f32>().unwrap_or_default())
         .collect()
+}
+
+// ------------------------------------------------------------ checkpoint I/O
+
+/// A checkpoint's `state.json` (any learner's typed state).
+pub fn read_state<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T> {
+    read_json(&dir.join("state.json"))
+}
+
+/// A typed JSON file.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Config {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// Save one network of a checkpoint as `dir/name`; `what` names it in errors.
+pub fn save_net(dir: &Path, name: &str, what: &'static str, net: impl Module) -> Result<()> {
+    net.save_file(dir.join(name))
+        .map_err(|e| record_error(dir, "save", what, e))
+}
+
+/// Load `dir/name` (written by [`save_net`]) into `net`, a network of the same shapes.
+pub fn load_net<M: Module>(dir: &Path, name: &str, what: &'static str, net: M) -> Result<M> {
+    net.try_load_file(dir.join(name))
+        .map_err(|e| record_error(dir, "load", what, e))
+}
+
+/// Save an optimiser's state as `dir/name`.
+pub fn save_optim(
+    dir: &Path,
+    name: &str,
+    what: &'static str,
+    rec: burn::optim::OptimizerRecord,
+) -> Result<()> {
+    rec.save(dir.join(name))
+        .map_err(|e| record_error(dir, "save", what, e))
+}
+
+/// Load an optimiser's state written by [`save_optim`].
+pub fn load_optim(
+    dir: &Path,
+    name: &str,
+    what: &'static str,
+) -> Result<burn::optim::OptimizerRecord> {
+    burn::optim::OptimizerRecord::load(dir.join(name))
+        .map_err(|e| record_error(dir, "load", what, e))
+}
+
+/// burn's error saving or loading part `what` of the checkpoint in `dir`, as a sentence.
+pub fn record_error(
+    dir: &Path,
+    action: &'static str,
+    what: &'static str,
+    e: burn::store::RecordError,
+) -> Error {
+    Error::Checkpoint {
+        path: dir.to_path_buf(),
+        action,
+        what,
+        message: e.to_string(),
+    }
 }

@@ -1272,7 +1272,7 @@ impl QtOpt {
 
     /// Save networks, optimizer state and iteration into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        use super::run::{save_net, save_optim};
+        use super::nets::{save_net, save_optim};
         crate::io::ensure_dir(dir)?;
         // valid() commits the BatchNorm running statistics of the last training forward
         save_net(dir, "online", "online network", self.online.valid())?;
@@ -1299,7 +1299,7 @@ impl QtOpt {
 
     /// Read a checkpoint's `state.json`.
     pub fn read_state(dir: &Path) -> Result<CheckpointState> {
-        super::run::read_state(dir)
+        super::nets::read_state(dir)
     }
 
     /// Restore a learner saved by [`QtOpt::save`], for images of side `resolution` and

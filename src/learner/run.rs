@@ -10,7 +10,6 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::sim::{PolicyKind, SimSetup, wilson95};
-use burn::module::Module;
 use burn::tensor::Device;
 use serde::Serialize;
 use std::io::Write;
@@ -520,67 +519,11 @@ pub fn open_logs(
     Ok((open(&csv)?, open(&evl)?))
 }
 
-/// A checkpoint's `state.json` (any learner's typed state).
-pub fn read_state<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T> {
-    read_json(&dir.join("state.json"))
-}
-
-/// A typed JSON file.
-pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::Config {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })
-}
-
-/// burn's error saving or loading part `what` of the checkpoint in `dir`, as a sentence.
-/// Save one network of a checkpoint as `dir/name`; `what` names it in errors.
-pub fn save_net(dir: &Path, name: &str, what: &'static str, net: impl Module) -> Result<()> {
-    net.save_file(dir.join(name))
-        .map_err(|e| record_error(dir, "save", what, e))
-}
-
-/// Load `dir/name` (written by [`save_net`]) into `net`, a network of the same shapes.
-pub fn load_net<M: Module>(dir: &Path, name: &str, what: &'static str, net: M) -> Result<M> {
-    net.try_load_file(dir.join(name))
-        .map_err(|e| record_error(dir, "load", what, e))
-}
-
-/// Save an optimiser's state as `dir/name`.
-pub fn save_optim(
-    dir: &Path,
-    name: &str,
-    what: &'static str,
-    rec: burn::optim::OptimizerRecord,
-) -> Result<()> {
-    rec.save(dir.join(name))
-        .map_err(|e| record_error(dir, "save", what, e))
-}
-
-/// Load an optimiser's state written by [`save_optim`].
-pub fn load_optim(
-    dir: &Path,
-    name: &str,
-    what: &'static str,
-) -> Result<burn::optim::OptimizerRecord> {
-    burn::optim::OptimizerRecord::load(dir.join(name))
-        .map_err(|e| record_error(dir, "load", what, e))
-}
-
-pub fn record_error(
-    dir: &Path,
-    action: &'static str,
-    what: &'static str,
-    e: burn::store::RecordError,
-) -> Error {
-    Error::Checkpoint {
-        path: dir.to_path_buf(),
-        action,
-        what,
-        message: e.to_string(),
-    }
-}
+// The checkpoint and JSON I/O every learner shares lives in `super::nets` (so an algorithm
+// needs no import from this harness to save itself); re-exported here, where callers look.
+pub use super::nets::{
+    load_net, load_optim, read_json, read_state, record_error, save_net, save_optim,
+};
 
 /// An eval-log line to keep: a complete JSON record of an iteration <= `upto`.
 pub(crate) fn keep_eval(line: &str, upto: u64) -> bool {
