@@ -794,7 +794,7 @@ fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
         }
         let r = crate::learner::bench::bench_updates(
             &data,
-            &cfg,
+            (&cfg.drqv2, &cfg.dt),
             algorithm,
             &dev,
             device_name(&ctx),

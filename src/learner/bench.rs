@@ -324,12 +324,12 @@ fn time_updates(
     })
 }
 
-/// Measure `steps` updates of DrQ-v2 (`drqv2`, its `batch_size` and conv) or the Decision
-/// Transformer (`dt`) on `data`; with `baseline`, also the same learner with burn's own
+/// Measure `steps` updates of DrQ-v2 (the `drqv2` table: its `batch_size` and conv) or the
+/// Decision Transformer (the `dt` table) on `data`; with `baseline`, also the same learner with burn's own
 /// conv2d, in this process, on the same minibatches.
 pub fn bench_updates(
     data: &DatasetReader,
-    cfg: &crate::settings::Config,
+    (drqv2, dt): (&super::drqv2::DrqV2Config, &super::dt::DtConfig),
     algorithm: super::Algorithm,
     dev: &Device,
     device_name: String,
@@ -343,8 +343,8 @@ pub fn bench_updates(
     let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
     let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
     let mut convs = vec![match algorithm {
-        super::Algorithm::Drqv2 => cfg.drqv2.conv,
-        _ => cfg.dt.conv,
+        super::Algorithm::Drqv2 => drqv2.conv,
+        _ => dt.conv,
     }];
     if baseline {
         convs.push(ConvImpl::Burn);
@@ -352,7 +352,7 @@ pub fn bench_updates(
     let mut rates = Vec::new();
     let batch = match algorithm {
         super::Algorithm::Drqv2 => {
-            let c0 = &cfg.drqv2;
+            let c0 = drqv2;
             c0.validate()?;
             let mut replay = replay_from_dataset(data)?;
             for &conv in &convs {
@@ -368,7 +368,7 @@ pub fn bench_updates(
             c0.batch_size
         }
         super::Algorithm::Dt => {
-            let c0 = &cfg.dt;
+            let c0 = dt;
             c0.validate()?;
             let trajs: Vec<_> = replay_from_dataset(data)?.trajs.into_iter().collect();
             for &conv in &convs {
