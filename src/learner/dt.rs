@@ -17,9 +17,9 @@
 //!
 //! Shapes: observations [B, T, 4, H, W] (the simulator's tensor per step), actions [B, T, 4].
 
-use super::drqv2::{Trajectory, replay_from_dataset};
 use super::eval::{sim_obs, step_with};
 use super::nets::init_params;
+use super::replay::{Trajectory, replay_from_dataset};
 use super::run::{
     CurveSummary, EvalPoint, burn_device, curve_summary, device_name, open_logs, open_run,
     parse_eval_points, plot_curve, read_state,

@@ -14,6 +14,7 @@ pub mod maximizer;
 pub mod nets;
 pub mod qnet;
 pub mod qtopt;
+pub mod replay;
 pub mod run;
 
 /// Held while a learner seeds burn's device RNG and initialises its networks: the RNG is
