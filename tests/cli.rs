@@ -1550,6 +1550,35 @@ fn dt_train_smoke_and_bad_input() {
     assert_eq!(v["target_return"], 1.0);
     assert_eq!(v["train"]["points"], 3);
     assert!(run.join("success_curve.png").exists() && run.join("summary.json").exists());
+    // the checkpoint names its learner, and a command that acts with QT-Opt's search says so
+    let state = std::fs::read_to_string(run.join("checkpoints/latest/state.json")).unwrap();
+    assert!(state.contains("\"algorithm\": \"dt\""), "{state}");
+    assert_eq!(
+        grasplab::learner::Algorithm::of_checkpoint(&run).unwrap(),
+        grasplab::learner::Algorithm::Dt
+    );
+    // a checkpoint written before the key: known by its networks
+    let sp = run.join("checkpoints/latest/state.json");
+    let mut v: serde_json::Value = serde_json::from_str(&state).unwrap();
+    v.as_object_mut().unwrap().remove("algorithm");
+    std::fs::write(&sp, v.to_string()).unwrap();
+    assert_eq!(
+        grasplab::learner::Algorithm::of_checkpoint(&run).unwrap(),
+        grasplab::learner::Algorithm::Dt
+    );
+    std::fs::write(&sp, &state).unwrap();
+    fails_with(
+        &[
+            "eval",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--episodes",
+            "2",
+        ],
+        &["the checkpoint's algorithm is dt there but qtopt here"],
+    );
     fails_with(
         &[
             "--device",

@@ -67,7 +67,10 @@ pub fn do_collect_with(
     // A learned policy: the policy network of a `train` checkpoint, greedy through its
     // maximiser, on the simulator's own device (burn's device only when there is one).
     // a DrQ-v2 run: its actor's mean action (the paper's "expert" datasets)
-    if let Some(p) = learned.filter(|p| crate::learner::drqv2::is_drqv2(p)) {
+    if let Some(p) = learned.filter(|p| {
+        crate::learner::Algorithm::of_checkpoint(p)
+            .is_ok_and(|a| a == crate::learner::Algorithm::Drqv2)
+    }) {
         let dev = burn_device(&ctx)?;
         let (agent, dir) = crate::learner::drqv2::load_agent(p, &spec.sim, &dev)?;
         let source = crate::learner::drqv2::ActorPolicy {

@@ -846,6 +846,10 @@ impl LogRow {
 /// A DrQ-v2 checkpoint's `state.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DrqState {
+    /// The learner that wrote this checkpoint (read as drqv2 where a checkpoint written
+    /// before the key lacks it).
+    #[serde(default = "drqv2_algorithm")]
+    pub algorithm: super::Algorithm,
     pub iteration: u64,
     pub updates: u64,
     pub env_steps: u64,
@@ -1062,6 +1066,7 @@ pub fn train_online(
         ctx.clone(),
     )?;
     let mut state = DrqState {
+        algorithm: super::Algorithm::Drqv2,
         iteration: 0,
         updates: 0,
         env_steps: 0,
@@ -1379,6 +1384,10 @@ pub struct OfflineOpts {
 /// A DrQ-v2 offline checkpoint's `state.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct OfflineState {
+    /// The learner that wrote this checkpoint (read as drqv2 where a checkpoint written
+    /// before the key lacks it).
+    #[serde(default = "drqv2_algorithm")]
+    pub algorithm: super::Algorithm,
     pub iteration: u64,
     pub updates: u64,
     pub resolution: usize,
@@ -1492,6 +1501,7 @@ pub fn train_offline(
         rd.save_checkpoint_with(|d| {
             agent.save_nets(d)?;
             let st = OfflineState {
+                algorithm: super::Algorithm::Drqv2,
                 iteration: it,
                 updates: agent.updates,
                 resolution: res,
@@ -1580,7 +1590,7 @@ pub fn train_offline(
 
 /// True if `dir` (a run or checkpoint directory) holds a DrQ-v2 checkpoint.
 pub fn is_drqv2(dir: &Path) -> bool {
-    checkpoint_dir(dir).join("enc_critic.bpk").exists()
+    super::Algorithm::of_checkpoint(dir).is_ok_and(|a| a == super::Algorithm::Drqv2)
 }
 
 /// The agent of a DrQ-v2 run or checkpoint (online or offline), to act in a simulator set
@@ -1721,4 +1731,8 @@ pub fn export_replay(
         sim_semantics: crate::sim::model::SIM_SEMANTICS,
     };
     write_dataset(spec, trajs, opts)
+}
+
+fn drqv2_algorithm() -> super::Algorithm {
+    super::Algorithm::Drqv2
 }

@@ -446,6 +446,10 @@ impl Dt {
 /// A DT checkpoint's `state.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DtState {
+    /// The learner that wrote this checkpoint (read as dt where a checkpoint written
+    /// before the key lacks it).
+    #[serde(default = "dt_algorithm")]
+    pub algorithm: super::Algorithm,
     pub iteration: u64,
     pub resolution: usize,
     pub t_max: usize,
@@ -674,6 +678,7 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
             csv.flush().map_err(|e| Error::io(&csv_path, e))?;
             evl.flush().map_err(|e| Error::io(&eval_path, e))?;
             let st = DtState {
+                algorithm: super::Algorithm::Dt,
                 iteration: it,
                 resolution: res,
                 t_max,
@@ -720,4 +725,8 @@ pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> R
             .as_bytes(),
     )?;
     Ok(summary)
+}
+
+fn dt_algorithm() -> super::Algorithm {
+    super::Algorithm::Dt
 }

@@ -64,4 +64,32 @@ impl Algorithm {
     pub fn is_default(&self) -> bool {
         *self == Algorithm::Qtopt
     }
+
+    /// The learner of a run or checkpoint directory: the `algorithm` its `state.json` names,
+    /// or, for a checkpoint written before the key, the one whose networks it holds. Every
+    /// command that loads a run dispatches on this.
+    pub fn of_checkpoint(path: &std::path::Path) -> crate::error::Result<Algorithm> {
+        let dir = run::checkpoint_dir(path);
+        let sp = dir.join("state.json");
+        let v: serde_json::Value = nets::read_json(&sp)?;
+        if let Some(a) = v.get("algorithm") {
+            return serde_json::from_value(a.clone()).map_err(|e| crate::error::Error::Config {
+                path: sp.clone(),
+                message: format!("`algorithm`: {e}"),
+            });
+        }
+        for (file, a) in [
+            ("enc_critic.bpk", Algorithm::Drqv2),
+            ("dt.bpk", Algorithm::Dt),
+            ("online.bpk", Algorithm::Qtopt),
+        ] {
+            if dir.join(file).exists() {
+                return Ok(a);
+            }
+        }
+        Err(crate::error::Error::Other(format!(
+            "{}: not a grasplab checkpoint (its state.json names no algorithm and no learner's networks are there)",
+            dir.display()
+        )))
+    }
 }

@@ -722,6 +722,10 @@ pub struct QtOpt {
 /// (they are read as world-frame, with no resolution or t_max check).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CheckpointState {
+    /// The learner that wrote this checkpoint (read as qtopt where a checkpoint written
+    /// before the key lacks it).
+    #[serde(default = "qtopt_algorithm")]
+    pub algorithm: super::Algorithm,
     pub iteration: u64,
     /// ln alpha of the CQL term at this iteration.
     pub log_alpha: Option<f32>,
@@ -1282,6 +1286,7 @@ impl QtOpt {
             save_net(dir, "target2", "lagged target network", t2.clone())?;
         }
         let state = CheckpointState {
+            algorithm: super::Algorithm::Qtopt,
             iteration: self.iteration,
             log_alpha: Some(self.log_alpha),
             action_frame: Some(self.action_frame),
@@ -1474,4 +1479,8 @@ pub fn cv(curve: &[f64]) -> f64 {
     }
     let var = curve.iter().map(|y| (y - m) * (y - m)).sum::<f64>() / (n as f64 - 1.0);
     100.0 * var.sqrt() / m
+}
+
+fn qtopt_algorithm() -> super::Algorithm {
+    super::Algorithm::Qtopt
 }

@@ -869,6 +869,16 @@ pub fn checkpoint_dir(path: &Path) -> PathBuf {
 /// Returns the learner and its checkpoint directory.
 pub fn load_checkpoint(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(QtOpt, PathBuf)> {
     let dir = checkpoint_dir(ckpt);
+    let algorithm = super::Algorithm::of_checkpoint(&dir)?;
+    if algorithm != super::Algorithm::Qtopt {
+        return Err(Error::Mismatch {
+            path: dir,
+            what: "the checkpoint's algorithm",
+            found: algorithm.name().into(),
+            expected: "qtopt".into(),
+            hint: "this command acts with QT-Opt's search over a Q-network; a DrQ-v2 or DT run's evaluations are in its eval_log.jsonl, and `collect --policy-checkpoint` acts with a DrQ-v2 actor",
+        });
+    }
     let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, dev)?;
     q.check_frame(sim.action_frame, &dir)?;
     Ok((q, dir))
