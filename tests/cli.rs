@@ -2220,7 +2220,7 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         out.to_str().unwrap(),
         recs.to_str().unwrap(),
     );
-    let run = ok_json(&[
+    let args = [
         "experiment",
         "run",
         p,
@@ -2230,8 +2230,8 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         rs,
         "--device",
         "cpu",
-        "--json",
-    ]);
+    ];
+    let run = ok_json(&[&args[..], &["--json"]].concat());
     assert_eq!(run["completed"], 4);
     let manifest_crc = format!(
         "{:08x}",
@@ -2288,20 +2288,7 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     let mpath = ds.join("manifest.json");
     let m = std::fs::read_to_string(&mpath).unwrap();
     std::fs::write(&mpath, m.replacen("\"device\"", "\"device\" ", 1)).unwrap();
-    fails_with(
-        &[
-            "experiment",
-            "run",
-            p,
-            "--out",
-            o,
-            "--records",
-            rs,
-            "--device",
-            "cpu",
-        ],
-        &["record.json", "manifest", "CRC-32"],
-    );
+    fails_with(&args, &["record.json", "manifest", "CRC-32"]);
 }
 
 #[test]
