@@ -198,12 +198,18 @@ fn palm_floor(env: u32, x: f32, y: f32, phi: f32) -> f32 {
     return h;
 }
 
-fn min_tip_z(env: u32, x: f32, y: f32, phi: f32) -> f32 {
+// (min_tip_z, palm_floor) at one pose (model::tip_floors).
+fn tip_floors(env: u32, x: f32, y: f32, phi: f32) -> vec2<f32> {
     let ux = cos(phi);
     let uy = sin(phi);
     let fo = finger_offset(P);
+    let palm = palm_floor(env, x, y, phi);
     var h = support(env, x + fo * ux, y + fo * uy, P.finger_r);
     h = max(h, support(env, x - fo * ux, y - fo * uy, P.finger_r));
-    h = max(h, palm_floor(env, x, y, phi));
-    return max(h, 0.0);
+    h = max(h, palm);
+    return vec2<f32>(max(h, 0.0), palm);
+}
+
+fn min_tip_z(env: u32, x: f32, y: f32, phi: f32) -> f32 {
+    return tip_floors(env, x, y, phi).x;
 }

@@ -171,8 +171,6 @@ fn reset_env(env: u32, episode: u32) {
             st.policy = POLICY_HEURISTIC;
         }
     }
-    // Once one object finds no free position, it and every later one are parked.
-    var alive = true;
     var n_placed = 0u;
     for (var j = 0u; j < P.n_objects; j = j + 1u) {
         let base = j * 32u;
@@ -200,8 +198,10 @@ fn reset_env(env: u32, episode: u32) {
             o.top = 2.0 * o.sa;
             o.bound = o.sa + o.sb;
         }
+        // Once one object finds no free position, it and every later one are parked.
         var placed = false;
-        for (var k = 0u; k < PLACE_TRIES; k = k + 1u) {
+        let alive = n_placed == j;
+        for (var k = 0u; k < select(0u, PLACE_TRIES, alive); k = k + 1u) {
             o.x = draw_range(key, place_draw(j, k, 0u), -P.spawn_half, P.spawn_half);
             o.y = draw_range(key, place_draw(j, k, 1u), -P.spawn_half, P.spawn_half);
             if (place_clear(env, o, j)) {
@@ -209,7 +209,7 @@ fn reset_env(env: u32, episode: u32) {
                 break;
             }
         }
-        if (!placed) {
+        if (!placed && alive) {
             let cells = PLACE_GRID * PLACE_GRID;
             let first = min(u32(draw_unit(key, place_grid_draw(j)) * f32(cells)), cells - 1u);
             let step = 2.0 * P.spawn_half / f32(PLACE_GRID);
@@ -223,11 +223,10 @@ fn reset_env(env: u32, episode: u32) {
                 }
             }
         }
-        if (!placed || !alive) {
-            o = park(o);
-            alive = false;
-        } else {
+        if (placed) {
             n_placed = n_placed + 1u;
+        } else {
+            o = park(o);
         }
         objs[env * MAX_OBJECTS + j] = o;
     }
@@ -330,13 +329,13 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>) {
         st.y = cy;
         st.phi = cphi;
     }
-    let floor_z = min_tip_z(env, st.x, st.y, st.phi);
-    st.z = max(min(st.z + a[2] * P.move_scale, P.start_z), floor_z);
+    let floors = tip_floors(env, st.x, st.y, st.phi);
+    st.z = max(min(st.z + a[2] * P.move_scale, P.start_z), floors.x);
     st.t = st.t + 1u;
     inf.length = st.t;
     inf.flags = flags;
     // A palm resting on an object trips the contact switch (sim.close_on_palm).
-    let palm_contact = P.close_on_palm != 0u && st.z <= palm_floor(env, st.x, st.y, st.phi) + 1e-6;
+    let palm_contact = P.close_on_palm != 0u && st.z <= floors.y + 1e-6;
     let triggered = st.z <= P.grasp_z + 1e-6 || palm_contact;
     if (triggered || st.t >= P.t_max) {
         let key = key_of(P, env, st.episode);

@@ -487,7 +487,8 @@ pub struct DatasetReader {
 }
 
 impl DatasetReader {
-    /// Open a dataset: manifest, checksums, shard headers. Nothing is loaded into memory.
+    /// Open a dataset: manifest, checksums, shard headers, and the value checks of the small
+    /// tensors (actions, rewards, flags). The images are not loaded into memory.
     pub fn open(dir: &Path) -> Result<Self> {
         let manifest = Manifest::load(dir)?;
         manifest.spec.check_semantics(dir)?;

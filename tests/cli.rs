@@ -1944,40 +1944,28 @@ fn bad_plans_configs_and_datasets_fail_cleanly_and_write_nothing() {
     let cf = bad_cfg.to_str().unwrap();
     let out = root.join("run");
     let o = out.to_str().unwrap();
-    std::fs::write(&bad_cfg, "[dt]\nd_model = 4\n").unwrap();
-    fails_cleanly(
-        root,
-        &[
-            "--device",
-            "cpu",
-            "--config",
-            cf,
-            "dt",
-            "train",
-            "--dataset",
-            sa,
-            "--out",
-            o,
-        ],
-        &["dt.d_model", "8..=1024"],
-    );
-    std::fs::write(&bad_cfg, "[drqv2]\ngamma = 1.5\n").unwrap();
-    fails_cleanly(
-        root,
-        &[
-            "--device",
-            "cpu",
-            "--config",
-            cf,
-            "drqv2",
-            "train",
-            "--dataset",
-            sa,
-            "--out",
-            o,
-        ],
-        &["drqv2.gamma", "[0, 1)"],
-    );
+    for (algo, table, needles) in [
+        ("dt", "[dt]\nd_model = 4\n", ["dt.d_model", "8..=1024"]),
+        ("drqv2", "[drqv2]\ngamma = 1.5\n", ["drqv2.gamma", "[0, 1)"]),
+    ] {
+        std::fs::write(&bad_cfg, table).unwrap();
+        fails_cleanly(
+            root,
+            &[
+                "--device",
+                "cpu",
+                "--config",
+                cf,
+                algo,
+                "train",
+                "--dataset",
+                sa,
+                "--out",
+                o,
+            ],
+            &needles,
+        );
+    }
     let tiny = root.join("tiny.toml");
     std::fs::write(
         &tiny,

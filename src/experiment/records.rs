@@ -91,8 +91,7 @@ impl Machine {
 }
 
 fn crc_of(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    Ok(format!("{:08x}", crc32fast::hash(&bytes)))
+    crate::dataset::crc32_file(path).map(|(crc, _)| crc)
 }
 
 /// The commit this build runs from, as `CellRecord::commit` describes.

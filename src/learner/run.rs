@@ -64,27 +64,28 @@ impl RunInfo {
             let before: RunInfo = read_json(&p)?;
             let (a, b) = (&before.dataset_spec, spec);
             if a.sim != b.sim || a.sim_semantics != b.sim_semantics {
-                let json = |s: &crate::dataset::DatasetSpec| {
-                    let mut v = serde_json::to_value(&s.sim).expect("json");
-                    v["sim_semantics"] = s.sim_semantics.into();
-                    v
-                };
-                let (va, vb) = (json(a), json(b));
-                let diff = |x: &serde_json::Value, y: &serde_json::Value| {
-                    let keys: Vec<String> = x
-                        .as_object()
-                        .into_iter()
-                        .flatten()
-                        .filter(|(k, v)| y.get(k.as_str()) != Some(v))
-                        .map(|(k, v)| format!("{k} = {v}"))
-                        .collect();
-                    format!("{{{}}}", keys.join(", "))
-                };
+                /// The settings compared: the simulator's, and its semantics version.
+                #[derive(Serialize)]
+                struct Settings<'a> {
+                    #[serde(flatten)]
+                    sim: &'a SimConfig,
+                    sim_semantics: u32,
+                }
+                let (sa, sb) = (
+                    Settings {
+                        sim: &a.sim,
+                        sim_semantics: a.sim_semantics,
+                    },
+                    Settings {
+                        sim: &b.sim,
+                        sim_semantics: b.sim_semantics,
+                    },
+                );
                 return Err(Error::Mismatch {
                     path: p,
                     what: "the dataset's simulator settings",
-                    found: diff(&va, &vb),
-                    expected: diff(&vb, &va),
+                    found: format!("{{{}}}", config_diff(&sa, &sb, true)),
+                    expected: format!("{{{}}}", config_diff(&sa, &sb, false)),
                     hint: "resume on data of the settings the run started on, or use --force to start over",
                 });
             }
@@ -356,9 +357,9 @@ fn csv_line(s: &StepStats) -> String {
     )
 }
 
-/// The keys (`table.key = value`) where two learner configs differ, from `a` (`left`) or
-/// `b`, joined by ", ".
-fn config_diff(a: &TrainFile, b: &TrainFile, left: bool) -> String {
+/// The keys (`table.key = value`) where two configs (learner tables, simulator settings)
+/// differ, from `a` (`left`) or `b`, joined by ", ".
+fn config_diff<T: Serialize>(a: &T, b: &T, left: bool) -> String {
     fn flat(v: &toml::Value, prefix: &str, out: &mut std::collections::BTreeMap<String, String>) {
         match v {
             toml::Value::Table(t) => {

@@ -90,8 +90,6 @@ pub fn reset_env(
     }
     st.objects = 0;
     let n = p.n_objects as usize;
-    // Once one object finds no free position, it and every later one are parked.
-    let mut alive = true;
     for j in 0..n {
         let base = (j as u32) * 32;
         let ti = ((draw_unit(key, base) * p.tmpl_count as f32) as u32).min(p.tmpl_count - 1);
@@ -120,8 +118,10 @@ pub fn reset_env(
             o.top = 2.0 * o.sa;
             o.bound = o.sa + o.sb;
         }
+        // Once one object finds no free position, it and every later one are parked.
         let mut placed = false;
-        for k in 0..PLACE_TRIES {
+        let alive = st.objects as usize == j;
+        for k in 0..PLACE_TRIES * alive as u32 {
             o.x = draw_range(key, place_draw(j as u32, k, 0), -p.spawn_half, p.spawn_half);
             o.y = draw_range(key, place_draw(j as u32, k, 1), -p.spawn_half, p.spawn_half);
             if place_clear(&o, &objs[..j]) {
@@ -129,7 +129,7 @@ pub fn reset_env(
                 break;
             }
         }
-        if !placed {
+        if !placed && alive {
             let cells = PLACE_GRID * PLACE_GRID;
             let first =
                 ((draw_unit(key, place_grid_draw(j as u32)) * cells as f32) as u32).min(cells - 1);
@@ -144,11 +144,10 @@ pub fn reset_env(
                 }
             }
         }
-        if !placed || !alive {
-            park(&mut o);
-            alive = false;
-        } else {
+        if placed {
             st.objects += 1;
+        } else {
+            park(&mut o);
         }
         objs[j] = o;
     }
@@ -370,13 +369,20 @@ pub fn palm_floor(p: &SimParams, objs: &[Object], x: f32, y: f32, phi: f32) -> f
 /// The lowest fingertip height allowed at pose (x, y, phi): fingers and palm rest on
 /// the floor or on the highest object surface under them.
 pub fn min_tip_z(p: &SimParams, objs: &[Object], x: f32, y: f32, phi: f32) -> f32 {
+    tip_floors(p, objs, x, y, phi).0
+}
+
+/// ([`min_tip_z`], [`palm_floor`]) at one pose, the palm's surfaces read once: the step
+/// needs both (where the descent stops, and whether the palm rests on an object).
+pub fn tip_floors(p: &SimParams, objs: &[Object], x: f32, y: f32, phi: f32) -> (f32, f32) {
     let ux = phi.cos();
     let uy = phi.sin();
     let fo = finger_offset(p);
+    let palm = palm_floor(p, objs, x, y, phi);
     let mut h = support(objs, x + fo * ux, y + fo * uy, p.finger_r);
     h = h.max(support(objs, x - fo * ux, y - fo * uy, p.finger_r));
-    h = h.max(palm_floor(p, objs, x, y, phi));
-    h.max(0.0)
+    h = h.max(palm);
+    (h.max(0.0), palm)
 }
 
 /// Half extents of an object along the closing axis (angle phi) and across it.
@@ -589,14 +595,13 @@ pub fn step_env(
         st.y = cy;
         st.phi = cphi;
     }
-    let floor_z = min_tip_z(p, objs, st.x, st.y, st.phi);
+    let (floor_z, palm_z) = tip_floors(p, objs, st.x, st.y, st.phi);
     st.z = (st.z + a[2] * p.move_scale).min(p.start_z).max(floor_z);
     st.t += 1;
     info.length = st.t;
     info.flags = flags;
     // A palm resting on an object trips the contact switch (sim.close_on_palm).
-    let palm_contact =
-        p.close_on_palm != 0 && st.z <= palm_floor(p, objs, st.x, st.y, st.phi) + 1e-6;
+    let palm_contact = p.close_on_palm != 0 && st.z <= palm_z + 1e-6;
     let triggered = st.z <= p.grasp_z + 1e-6 || palm_contact;
     if triggered || st.t >= p.t_max {
         let key = key_of(p, env, st.episode);
