@@ -51,7 +51,7 @@ fn main() {
             tmp.clone()
         }
     };
-    let data = DatasetReader::open(&dir).expect("open the dataset");
+    let data = std::sync::Arc::new(DatasetReader::open(&dir).expect("open the dataset"));
     let mut file = TrainFile::default();
     file.train.batch_size = batch;
     let r = bench_train(

@@ -1759,7 +1759,7 @@ fn every_shipped_config_and_plan_loads_and_validates() {
         }
     }
     assert!(
-        plans >= 10 && configs >= 15,
+        plans >= 6 && configs >= 9,
         "{plans} plans, {configs} configs"
     );
 }

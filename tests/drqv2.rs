@@ -214,7 +214,8 @@ fn the_fast_and_burn_convs_train_the_same_agent() {
 // ------------------------------------------------------------ replay and online training
 
 use grasplab::config::SimConfig;
-use grasplab::learner::drqv2::{OnlineOpts, Replay, Trajectory, WarmupPolicy, train_online};
+use grasplab::learner::drqv2::{Replay, Trajectory, WarmupPolicy, train_online};
+use grasplab::learner::harness::TrainOpts;
 
 /// A trajectory of `len` steps whose frame k has every RGB byte = k (and depth = 1000 k).
 fn traj(len: usize, hw: usize, reward_at_end: f32) -> Trajectory {
@@ -303,12 +304,11 @@ fn tiny_cfg() -> DrqV2Config {
     }
 }
 
-fn opts(out: &std::path::Path, resume: bool) -> OnlineOpts {
-    OnlineOpts {
-        out: out.to_path_buf(),
+fn opts(out: &std::path::Path, resume: bool) -> TrainOpts {
+    TrainOpts {
         resume,
         force: !resume,
-        progress: false,
+        ..TrainOpts::online(out)
     }
 }
 
@@ -334,18 +334,22 @@ fn a_behaviour_policy_warm_up_fills_the_replay_with_its_grasps_on_the_default_sc
     let expert = run(WarmupPolicy::Expert, "expert");
     let uniform = run(WarmupPolicy::Uniform, "uniform");
     // the expert grasps in a few steps; its episodes are in the replay and count in the log
-    assert!(expert.episodes >= 40, "{} episodes", expert.episodes);
     assert!(
-        expert.final_gsr_last100 > 0.6,
+        expert.number("episodes").unwrap() >= 40.0,
+        "{} episodes",
+        expert.number("episodes").unwrap()
+    );
+    assert!(
+        expert.number("final_gsr_last100").unwrap() > 0.6,
         "expert warm-up GSR {}",
-        expert.final_gsr_last100
+        expert.number("final_gsr_last100").unwrap()
     );
     assert!(
-        uniform.final_gsr_last100 < 0.1,
+        uniform.number("final_gsr_last100").unwrap() < 0.1,
         "{}",
-        uniform.final_gsr_last100
+        uniform.number("final_gsr_last100").unwrap()
     );
-    assert!(uniform.episodes < expert.episodes);
+    assert!(uniform.number("episodes").unwrap() < expert.number("episodes").unwrap());
     // an unknown warm-up policy is refused, naming the allowed ones
     let bad = toml::from_str::<DrqV2Config>("warmup_policy = \"greedy\"\n").unwrap_err();
     assert!(bad.to_string().contains("uniform"), "{bad}");
@@ -359,7 +363,7 @@ fn online_training_resumes_exactly() {
     let cfg = tiny_cfg();
     let full = train_online(cfg.clone(), easy_sim(), &opts(&a, false), None).unwrap();
     assert_eq!(full.iterations, 24);
-    assert_eq!(full.env_steps, 24 * 4);
+    assert_eq!(full.number("env_steps").unwrap(), 24.0 * 4.0);
     // the same run killed after its checkpoint at 12, then resumed
     let half = DrqV2Config {
         iterations: 12,
@@ -372,8 +376,14 @@ fn online_training_resumes_exactly() {
     text.push_str("16,64,3,0,0,2");
     std::fs::write(&log, text).unwrap();
     let resumed = train_online(cfg, easy_sim(), &opts(&b, true), None).unwrap();
-    assert_eq!(resumed.env_steps, full.env_steps);
-    assert_eq!(resumed.episodes, full.episodes);
+    assert_eq!(
+        resumed.number("env_steps").unwrap(),
+        full.number("env_steps").unwrap()
+    );
+    assert_eq!(
+        resumed.number("episodes").unwrap(),
+        full.number("episodes").unwrap()
+    );
     let read = |d: &std::path::Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
     assert_eq!(read(&a, "train_log.csv"), read(&b, "train_log.csv"));
     // evaluations agree except their wall-clock seconds
@@ -428,7 +438,7 @@ fn online_training_beats_the_uniform_policy_on_an_easy_scene() {
     };
     let tmp = std::env::temp_dir().join(format!("grasplab-drq-learn-{}", std::process::id()));
     let s = train_online(cfg, sim, &opts(&tmp, false), None).unwrap();
-    let g = s.final_eval_gsr.unwrap();
+    let g = s.train.final_gsr.unwrap();
     // measured 0.355 at 200 iterations (200 episodes, 95% CI 0.29-0.42), seed 0
     assert!(g > 0.15 && g > 4.0 * u, "greedy actor {g} vs uniform {u}");
     assert!(tmp.join("online_curve.png").exists());

@@ -10,7 +10,8 @@
 
 use grasplab::config::SimConfig;
 use grasplab::gpu::GpuContext;
-use grasplab::learner::drqv2::{DrqV2Config, OnlineOpts, train_online};
+use grasplab::learner::drqv2::{DrqV2Config, train_online};
+use grasplab::learner::harness::TrainOpts;
 use std::sync::Arc;
 
 #[test]
@@ -45,11 +46,9 @@ fn online_loop_on_the_gpu_path_matches_the_cpu_path() {
     let tmp = tempfile::tempdir().unwrap();
     let run = |name: &str, ctx: Option<Arc<GpuContext>>| {
         let out = tmp.path().join(name);
-        let o = OnlineOpts {
-            out: out.clone(),
-            resume: false,
+        let o = TrainOpts {
             force: true,
-            progress: false,
+            ..TrainOpts::online(&out)
         };
         train_online(cfg.clone(), sim.clone(), &o, ctx).unwrap();
         std::fs::read_to_string(out.join("train_log.csv")).unwrap()

@@ -3,7 +3,8 @@
 
 use burn::tensor::{Distribution, Tensor, TensorData};
 use grasplab::learner::drqv2::Trajectory;
-use grasplab::learner::dt::{Dt, DtConfig, DtOpts, dt_batch, train_dt};
+use grasplab::learner::dt::{Dt, DtConfig, dt_batch, train_dt};
+use grasplab::learner::harness::TrainOpts;
 
 fn dev() -> burn::tensor::Device {
     burn::tensor::Device::flex()
@@ -222,12 +223,10 @@ fn dt_train_resumes_exactly_and_rejects_bad_values() {
         checkpoint_every: 4,
         ..small()
     };
-    let opts = |out: &str, resume: bool| DtOpts {
-        dataset: data.clone(),
-        out: tmp.join(out),
+    let opts = |out: &str, resume: bool| TrainOpts {
         resume,
         force: !resume,
-        progress: false,
+        ..TrainOpts::offline(&data, tmp.join(out))
     };
     let full = train_dt(cfg.clone(), &opts("a", false), None).unwrap();
     assert_eq!(full.iterations, 8);

@@ -8,8 +8,10 @@
 
 use grasplab::collect::{CollectOpts, CollectSpec, collect};
 use grasplab::config::{Scene, SimConfig};
+use grasplab::learner::harness::TrainOpts;
 use grasplab::learner::qtopt::TrainFile;
-use grasplab::learner::run::{RunDir, TrainOpts, train};
+use grasplab::learner::qtopt::train;
+use grasplab::learner::run::RunDir;
 use grasplab::sim::{PolicyConfig, PolicyKind};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -153,11 +155,8 @@ fn tiny_file(iterations: u64) -> TrainFile {
 
 fn train_opts(dataset: &Path, out: &Path, resume: bool) -> TrainOpts {
     TrainOpts {
-        dataset: dataset.to_path_buf(),
-        out: out.to_path_buf(),
         resume,
-        force: false,
-        progress: false,
+        ..TrainOpts::offline(dataset, out)
     }
 }
 

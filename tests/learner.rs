@@ -424,14 +424,8 @@ fn tiny_dataset_in(dir: &Path, trajectories: u64, action_frame: ActionFrame) -> 
     DatasetReader::open(dir).unwrap()
 }
 
-fn train_opts(dataset: &Path, out: &Path) -> grasplab::learner::run::TrainOpts {
-    grasplab::learner::run::TrainOpts {
-        dataset: dataset.to_path_buf(),
-        out: out.to_path_buf(),
-        resume: false,
-        force: false,
-        progress: false,
-    }
+fn train_opts(dataset: &Path, out: &Path) -> grasplab::learner::harness::TrainOpts {
+    grasplab::learner::harness::TrainOpts::offline(dataset, out)
 }
 
 fn small_file(kind: MaximizerKind, alpha: f32, batch: usize) -> TrainFile {
@@ -1300,7 +1294,7 @@ fn mirror_augmentation_matches_its_reference_is_keyed_by_iteration_and_needs_the
     f.train.iterations = 1;
     let out = tmp.path().join("run");
     let topts = train_opts(&world, &out);
-    let e = grasplab::learner::run::train(f, &topts, None)
+    let e = grasplab::learner::qtopt::train(f, &topts, None)
         .err()
         .unwrap()
         .to_string();
@@ -1399,7 +1393,8 @@ fn mirror_average_scores_are_mirror_invariant_and_average_the_four_views() {
 
 #[test]
 fn kept_checkpoints_hold_every_saved_iteration_and_load() {
-    use grasplab::learner::run::{RunDir, load_checkpoint, train};
+    use grasplab::learner::qtopt::{load_checkpoint, train};
+    use grasplab::learner::run::RunDir;
     let tmp = tempfile::tempdir().unwrap();
     let data_dir = tmp.path().join("d");
     let data = tiny_dataset(&data_dir, 20);

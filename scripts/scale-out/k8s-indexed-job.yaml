@@ -4,7 +4,7 @@
 # a pod that is evicted restarts (backoffLimitPerIndex) and resumes its cells.
 #   kubectl apply -f scripts/scale-out/k8s-indexed-job.yaml
 #   kubectl logs -l job-name=grasplab-table2 --prefix
-# Afterwards: kubectl run --rm -it report --image=... -- grasplab experiment report /data/exp/table2
+# Afterwards: kubectl run --rm -it report --image=... -- grasplab experiment report /data/exp/paper-table2
 apiVersion: batch/v1
 kind: Job
 metadata:
@@ -24,8 +24,8 @@ spec:
           command: ["/bin/sh", "-c"]
           args:
             - >-
-              exec grasplab experiment run configs/experiments/table2.toml
-              --out /data/exp/table2 --shard "${JOB_COMPLETION_INDEX}/8"
+              exec grasplab experiment run configs/experiments/paper-table2.toml
+              --out /data/exp/paper-table2 --shard "${JOB_COMPLETION_INDEX}/8"
           env:
             - name: GRASPLAB_KERNEL_CACHE
               value: /cache/cubecl

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Slurm job array: N workers split one experiment plan with `--shard k/n`; no coordinator.
 # Submit from the repository root on a shared filesystem:
-#   sbatch --array=0-7 scripts/scale-out/slurm-array.sh configs/experiments/table2.toml /shared/exp/table2
+#   sbatch --array=0-7 scripts/scale-out/slurm-array.sh configs/experiments/paper-table2.toml /shared/exp/paper-table2
 # Arguments after the output directory go to `experiment run` (e.g. `--device cpu`).
 # Each task runs the cells i with i mod N = SLURM_ARRAY_TASK_ID. A task that is stopped or
 # preempted resumes its cells when resubmitted (same command); finished cells are skipped.
-# Afterwards, on any node:  grasplab experiment report /shared/exp/table2
+# Afterwards, on any node:  grasplab experiment report /shared/exp/paper-table2
 #SBATCH --job-name=grasplab-exp
 #SBATCH --gpus=1
 #SBATCH --cpus-per-task=8

@@ -12,8 +12,10 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::learner::diagnose::{DiagnoseOpts, diagnose};
 use crate::learner::eval::SearchFlags;
+use crate::learner::harness::TrainOpts;
 use crate::learner::qtopt::TrainFile;
-use crate::learner::run::{TrainOpts, burn_device, device_name, eval_checkpoint, train};
+use crate::learner::qtopt::{eval_checkpoint, train};
+use crate::learner::run::{burn_device, device_name};
 use crate::settings::Config;
 use crate::sim::PolicyKind;
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -489,7 +491,7 @@ fn cmd_train(g: &Global, cmd: Cmd) -> Result<()> {
     file.validate()?;
     let ctx = context(g)?;
     let opts = TrainOpts {
-        dataset,
+        dataset: Some(dataset),
         out,
         resume,
         force,
@@ -595,25 +597,19 @@ fn cmd_drqv2_train(g: &Global, cmd: Cmd) -> Result<()> {
     }
     d.validate()?;
     let ctx = context(g)?;
-    if let Some(dataset) = dataset {
-        let opts = crate::learner::drqv2::OfflineOpts {
-            dataset,
-            out,
-            resume,
-            force,
-            progress: !g.json,
-        };
-        let v = crate::learner::drqv2::train_offline(d, &opts, ctx)?;
-        emit(g, &v);
-        return Ok(());
-    }
-    let opts = crate::learner::drqv2::OnlineOpts {
+    let offline = dataset.is_some();
+    let opts = TrainOpts {
+        dataset,
         out,
         resume,
         force,
         progress: !g.json,
     };
-    let v = crate::learner::drqv2::train_online(d, cfg.sim, &opts, ctx)?;
+    let v = if offline {
+        crate::learner::drqv2::train_offline(d, &opts, ctx)?
+    } else {
+        crate::learner::drqv2::train_online(d, cfg.sim, &opts, ctx)?
+    };
     emit(g, &v);
     Ok(())
 }
@@ -658,8 +654,8 @@ fn cmd_dt_train(g: &Global, cmd: Cmd) -> Result<()> {
     }
     d.validate()?;
     let ctx = context(g)?;
-    let opts = crate::learner::dt::DtOpts {
-        dataset,
+    let opts = TrainOpts {
+        dataset: Some(dataset),
         out,
         resume,
         force,
@@ -808,6 +804,7 @@ fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
     if let Some(b) = batch {
         file.train.batch_size = b;
     }
+    let data = std::sync::Arc::new(data);
     let r =
         crate::learner::bench::bench_train(&data, &file, &dev, device_name(&ctx), steps, baseline)?;
     emit(g, &r);

@@ -11,11 +11,11 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, obs_grid, write_atomic, write_png};
 use crate::learner::eval::{Greedy, Scorer, act};
+use crate::learner::harness::TrainOpts;
 use crate::learner::maximizer::{Maximizer, MaximizerKind};
 use crate::learner::qtopt::TrainFile;
-use crate::learner::run::{
-    TrainOpts, burn_device, device_name, eval_checkpoint, eval_point, load_checkpoint, train,
-};
+use crate::learner::qtopt::{eval_checkpoint, eval_point, load_checkpoint, train};
+use crate::learner::run::{burn_device, device_name};
 use crate::settings::Config;
 use crate::sim::rollout::{ActionSource, Behaviour};
 use crate::sim::{AnySim, PolicyKind, SimSetup, run_episodes, wilson95};

@@ -16,7 +16,7 @@ pub struct QuickstartReport {
     pub policy_table: PolicyTable,
     pub collect: CollectReport,
     pub dataset_stats: Stats,
-    pub train: crate::learner::run::TrainSummary,
+    pub train: crate::learner::harness::TrainSummary,
     pub eval: Vec<crate::learner::run::EvalPoint>,
     pub bench_sim: SimBench,
 }
@@ -85,6 +85,25 @@ pub(crate) fn quickstart_curve(run: &Path, data_rate: f64, path: &Path) -> Resul
     })
 }
 
+/// The quickstart's learner: the shipped QT-Opt(PSO)+Regular unless a --config gave other
+/// learner tables, with the quickstart's budget on top.
+fn quickstart_learner(cfg: &Config, seed: u64) -> Result<crate::learner::qtopt::TrainFile> {
+    let mut tf = if cfg.learner() == Config::default().learner() {
+        Config::parse(SHIPPED_LEARNER, Path::new("configs/qtopt_pso_cql.toml"))?.learner()
+    } else {
+        cfg.learner()
+    };
+    tf.train.iterations = QS_ITERATIONS;
+    tf.train.batch_size = 128;
+    tf.train.eval_every = 100;
+    tf.train.eval_episodes = 50;
+    tf.train.checkpoint_every = 0;
+    tf.train.seed = seed;
+    tf.act.population = Some(64);
+    tf.act.iterations = Some(4);
+    Ok(tf)
+}
+
 pub fn quickstart(
     cfg: &Config,
     out: &Path,
@@ -151,31 +170,15 @@ pub fn quickstart(
         }
         other => other.clone(),
     };
-    // the shipped QT-Opt(PSO)+Regular learner unless a --config gave other learner tables,
-    // with the quickstart's budget on top
-    let mut tf = if cfg.learner() == Config::default().learner() {
-        Config::parse(SHIPPED_LEARNER, Path::new("configs/qtopt_pso_cql.toml"))?.learner()
-    } else {
-        cfg.learner()
-    };
-    tf.train.iterations = QS_ITERATIONS;
-    tf.train.batch_size = 128;
-    tf.train.eval_every = 100;
-    tf.train.eval_episodes = 50;
-    tf.train.checkpoint_every = 0;
-    tf.train.seed = seed;
-    tf.act.population = Some(64);
-    tf.act.iterations = Some(4);
+    let tf = quickstart_learner(&cfg, seed)?;
     eprintln!(
         "[4/5] training QT-Opt(PSO)+Regular for {QS_ITERATIONS} iterations (batch 128), evaluating every 100 on 50 episodes"
     );
     let run_dir = out.join("run_pso_cql");
     let topts = TrainOpts {
-        dataset: ds.clone(),
-        out: run_dir.clone(),
-        resume: false,
         force: true,
         progress,
+        ..TrainOpts::offline(&ds, &run_dir)
     };
     let trained = train(tf, &topts, learner_ctx.clone())?;
     eprintln!(

@@ -97,9 +97,8 @@ pub fn reeval(
     progress: bool,
 ) -> Result<ReevalReport> {
     use crate::config::ObjectSet;
-    use crate::learner::run::{
-        RunInfo, burn_device, curve_summary, eval_point, load_acting, parse_eval_points,
-    };
+    use crate::learner::qtopt::{eval_point, load_acting};
+    use crate::learner::run::{RunInfo, burn_device, curve_summary, parse_eval_points};
     use std::io::Write;
     let t0 = std::time::Instant::now();
     Error::check(

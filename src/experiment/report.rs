@@ -210,6 +210,9 @@ pub const SMOOTH_WINDOW: usize = 3;
 /// A named curve: (iteration, mean GSR, std) per evaluation.
 type Series = (String, Vec<(u64, f64, f64)>);
 
+/// A curve: (iteration, GSR) points.
+type Curve = Vec<(u64, f64)>;
+
 pub(crate) fn plot_dataset(path: &Path, dataset: &str, series: &[Series]) -> Result<()> {
     use crate::plot::{Frame, band_line, unit_chart};
     use plotters::style::{Color, Palette, Palette99};
@@ -256,18 +259,9 @@ pub fn report(
     report_with(dir, latency, reeval, true)
 }
 
-/// [`report`], writing its files (tables, curves) only with `write`: `docs generate --check`
-/// computes the tables of a records folder without touching it.
-pub fn report_with(
-    dir: &Path,
-    latency: Option<serde_json::Value>,
-    reeval: Option<&str>,
-    write: bool,
-) -> Result<ExperimentReport> {
-    use crate::config::ObjectSet;
-    use crate::learner::run::curve_summary;
-    let plan = resolved_plan(dir)?;
-    let spec: Option<ReevalSpec> = match reeval {
+/// The settings of the re-evaluation tagged `reeval`, if one is asked for.
+fn reeval_spec(dir: &Path, reeval: Option<&str>) -> Result<Option<ReevalSpec>> {
+    Ok(match reeval {
         Some(tag) => {
             let sp = ReevalSpec::settings_file(dir, tag);
             if !sp.exists() {
@@ -280,21 +274,20 @@ pub fn report_with(
             Some(crate::learner::run::read_json(&sp)?)
         }
         None => None,
-    };
-    let suffix = spec
-        .as_ref()
-        .map_or(String::new(), |s| format!("-{}", s.tag));
-    let mut rows = Vec::new();
-    let mut variants = Vec::new();
-    let mut figures = Vec::new();
-    let mut by_dataset: BTreeMap<String, Vec<Series>> = BTreeMap::new();
-    let mut per_variant: Vec<Vec<Vec<f64>>> = Vec::new(); // [variant][dataset][seed]
-    // A re-evaluation changes the QT-Opt cells' action search; a learner with no search (DT,
-    // DrQ-v2's actor) acts as it did in training, so its cells enter with their own curves,
-    // at the iterations the dataset's re-evaluated cells have (no checkpoint is kept at
-    // iteration 0): AUGSRC over the same points.
+    })
+}
+
+/// A re-evaluation changes the QT-Opt cells' action search; a learner with no search (DT,
+/// DrQ-v2's actor) acts as it did in training, so its cells enter with their own curves,
+/// at the iterations the dataset's re-evaluated cells have (no checkpoint is kept at
+/// iteration 0): AUGSRC over the same points. These are those iterations, by dataset.
+fn reeval_iterations(
+    dir: &Path,
+    plan: &Plan,
+    spec: Option<&ReevalSpec>,
+) -> BTreeMap<String, std::collections::BTreeSet<u64>> {
     let mut reeval_iters: BTreeMap<String, std::collections::BTreeSet<u64>> = BTreeMap::new();
-    if let Some(sp) = &spec {
+    if let Some(sp) = spec {
         for v in plan
             .variants
             .iter()
@@ -313,6 +306,116 @@ pub fn report_with(
             }
         }
     }
+    reeval_iters
+}
+
+/// A finished cell's summary and train-object curve: its own, or its re-evaluation's
+/// (`spec`); none where the cell has nothing to report under `spec`.
+fn cell_curve(
+    cd: &Path,
+    algorithm: Algorithm,
+    d: &str,
+    plan: &Plan,
+    spec: Option<&ReevalSpec>,
+    reeval_iters: &BTreeMap<String, std::collections::BTreeSet<u64>>,
+) -> Result<Option<(CellSummary, Curve)>> {
+    use crate::config::ObjectSet;
+    use crate::learner::run::curve_summary;
+    Ok(Some(match spec {
+        // Done: it parsed
+        None => (
+            CellSummary::load(cd)?,
+            curve(&RunDir::new(cd).eval_log(), "train"),
+        ),
+        Some(_) if algorithm != Algorithm::Qtopt => {
+            let Some(its) = reeval_iters.get(d) else {
+                return Ok(None); // nothing re-evaluated on this dataset
+            };
+            let log = RunDir::new(cd).eval_log();
+            let text = std::fs::read_to_string(&log).map_err(|e| Error::io(&log, e))?;
+            let pts: Vec<_> = crate::learner::run::parse_eval_points(&text)
+                .into_iter()
+                .filter(|p| its.contains(&p.iteration))
+                .collect();
+            let s = CellSummary {
+                iterations: plan.iterations,
+                train: curve_summary(&pts, ObjectSet::Train),
+                test: curve_summary(&pts, ObjectSet::Test),
+            };
+            let c = pts.iter().filter(|p| p.objects == ObjectSet::Train);
+            (s, c.map(|p| (p.iteration, p.gsr)).collect())
+        }
+        Some(sp) => {
+            let f = sp.summary_file(cd);
+            if !f.exists() {
+                return Ok(None); // not re-evaluated (yet)
+            }
+            let c: ReevalCell = crate::learner::run::read_json(&f)?;
+            let s = CellSummary {
+                iterations: plan.iterations,
+                train: c.train,
+                test: c.test,
+            };
+            (s, curve(&sp.points_file(cd), "train"))
+        }
+    }))
+}
+
+/// The report's files: report.md, report.csv and report.json (with the tag's suffix).
+fn write_report_files(dir: &Path, suffix: &str, rep: &ExperimentReport) -> Result<()> {
+    write_atomic(
+        &dir.join(format!("report{suffix}.md")),
+        rep.markdown().as_bytes(),
+    )?;
+    let mut csv = String::from(
+        "variant,dataset,seeds_done,seeds_failed,seeds_planned,augsrc_mean,augsrc_std,cv_mean,cv_std,final_gsr_iqm,ci_lo,ci_hi,test_augsrc_mean,test_augsrc_std\n",
+    );
+    for r in &rep.rows {
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.variant,
+            r.dataset,
+            r.seeds_done,
+            r.seeds_failed,
+            r.seeds_planned,
+            r.augsrc_mean,
+            r.augsrc_std,
+            r.cv_mean,
+            r.cv_std,
+            r.final_gsr_iqm,
+            r.final_gsr_ci95.0,
+            r.final_gsr_ci95.1,
+            r.test_augsrc_mean,
+            r.test_augsrc_std
+        );
+    }
+    write_atomic(&dir.join(format!("report{suffix}.csv")), csv.as_bytes())?;
+    write_atomic(
+        &dir.join(format!("report{suffix}.json")),
+        serde_json::to_string_pretty(&rep).expect("json").as_bytes(),
+    )?;
+    Ok(())
+}
+
+/// [`report`], writing its files (tables, curves) only with `write`: `docs generate --check`
+/// computes the tables of a records folder without touching it.
+pub fn report_with(
+    dir: &Path,
+    latency: Option<serde_json::Value>,
+    reeval: Option<&str>,
+    write: bool,
+) -> Result<ExperimentReport> {
+    let plan = resolved_plan(dir)?;
+    let spec = reeval_spec(dir, reeval)?;
+    let suffix = spec
+        .as_ref()
+        .map_or(String::new(), |s| format!("-{}", s.tag));
+    let mut rows = Vec::new();
+    let mut variants = Vec::new();
+    let mut figures = Vec::new();
+    let mut by_dataset: BTreeMap<String, Vec<Series>> = BTreeMap::new();
+    let mut per_variant: Vec<Vec<Vec<f64>>> = Vec::new(); // [variant][dataset][seed]
+    let reeval_iters = reeval_iterations(dir, &plan, spec.as_ref());
     for v in &plan.variants {
         let mut tasks = Vec::new();
         for d in plan.datasets.keys() {
@@ -328,43 +431,10 @@ pub fn report_with(
                     }
                     _ => continue,
                 }
-                let (s, train_curve) = match &spec {
-                    // Done: it parsed
-                    None => (
-                        CellSummary::load(&cd)?,
-                        curve(&RunDir::new(&cd).eval_log(), "train"),
-                    ),
-                    Some(_) if v.algorithm != Algorithm::Qtopt => {
-                        let Some(its) = reeval_iters.get(d) else {
-                            continue; // nothing re-evaluated on this dataset
-                        };
-                        let log = RunDir::new(&cd).eval_log();
-                        let text = std::fs::read_to_string(&log).map_err(|e| Error::io(&log, e))?;
-                        let pts: Vec<_> = crate::learner::run::parse_eval_points(&text)
-                            .into_iter()
-                            .filter(|p| its.contains(&p.iteration))
-                            .collect();
-                        let s = CellSummary {
-                            iterations: plan.iterations,
-                            train: curve_summary(&pts, ObjectSet::Train),
-                            test: curve_summary(&pts, ObjectSet::Test),
-                        };
-                        let c = pts.iter().filter(|p| p.objects == ObjectSet::Train);
-                        (s, c.map(|p| (p.iteration, p.gsr)).collect())
-                    }
-                    Some(sp) => {
-                        let f = sp.summary_file(&cd);
-                        if !f.exists() {
-                            continue; // not re-evaluated (yet)
-                        }
-                        let c: ReevalCell = crate::learner::run::read_json(&f)?;
-                        let s = CellSummary {
-                            iterations: plan.iterations,
-                            train: c.train,
-                            test: c.test,
-                        };
-                        (s, curve(&sp.points_file(&cd), "train"))
-                    }
+                let Some((s, train_curve)) =
+                    cell_curve(&cd, v.algorithm, d, &plan, spec.as_ref(), &reeval_iters)?
+                else {
+                    continue;
                 };
                 if let Some(g) = s.train.final_gsr {
                     aug.push(s.train.augsrc);
@@ -457,36 +527,6 @@ pub fn report_with(
     if !write {
         return Ok(rep);
     }
-    write_atomic(
-        &dir.join(format!("report{suffix}.md")),
-        rep.markdown().as_bytes(),
-    )?;
-    let mut csv = String::from(
-        "variant,dataset,seeds_done,seeds_failed,seeds_planned,augsrc_mean,augsrc_std,cv_mean,cv_std,final_gsr_iqm,ci_lo,ci_hi,test_augsrc_mean,test_augsrc_std\n",
-    );
-    for r in &rep.rows {
-        csv += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.variant,
-            r.dataset,
-            r.seeds_done,
-            r.seeds_failed,
-            r.seeds_planned,
-            r.augsrc_mean,
-            r.augsrc_std,
-            r.cv_mean,
-            r.cv_std,
-            r.final_gsr_iqm,
-            r.final_gsr_ci95.0,
-            r.final_gsr_ci95.1,
-            r.test_augsrc_mean,
-            r.test_augsrc_std
-        );
-    }
-    write_atomic(&dir.join(format!("report{suffix}.csv")), csv.as_bytes())?;
-    write_atomic(
-        &dir.join(format!("report{suffix}.json")),
-        serde_json::to_string_pretty(&rep).expect("json").as_bytes(),
-    )?;
+    write_report_files(dir, &suffix, &rep)?;
     Ok(rep)
 }

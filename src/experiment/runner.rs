@@ -175,37 +175,19 @@ pub fn run(
             );
         }
         let opts = TrainOpts {
-            dataset: c.dataset_dir.clone(),
-            out: dir.clone(),
             resume: true,
-            force: false,
             progress,
+            ..TrainOpts::offline(&c.dataset_dir, &dir)
         };
         let t = std::time::Instant::now();
         let result = match c.algorithm {
             Algorithm::Qtopt => train(c.file.clone(), &opts, ctx.clone()).map(|s| s.iterations),
             Algorithm::Drqv2 => {
-                let o = crate::learner::drqv2::OfflineOpts {
-                    dataset: opts.dataset.clone(),
-                    out: opts.out.clone(),
-                    resume: true,
-                    force: false,
-                    progress,
-                };
-                crate::learner::drqv2::train_offline(c.config.drqv2.clone(), &o, ctx.clone())
+                crate::learner::drqv2::train_offline(c.config.drqv2.clone(), &opts, ctx.clone())
                     .map(|s| s.iterations)
             }
-            Algorithm::Dt => {
-                let o = crate::learner::dt::DtOpts {
-                    dataset: opts.dataset.clone(),
-                    out: opts.out.clone(),
-                    resume: true,
-                    force: false,
-                    progress,
-                };
-                crate::learner::dt::train_dt(c.config.dt.clone(), &o, ctx.clone())
-                    .map(|s| s.iterations)
-            }
+            Algorithm::Dt => crate::learner::dt::train_dt(c.config.dt.clone(), &opts, ctx.clone())
+                .map(|s| s.iterations),
         };
         match result {
             Err(Error::Busy { .. }) => {

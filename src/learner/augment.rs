@@ -1,7 +1,9 @@
 //! Image augmentations shared by the learners: DrQ's random shift (pad by edge replication,
 //! crop at a per-sample offset), with its offsets drawn from a counter-based stream so a
-//! resumed run shifts exactly as an uninterrupted one.
+//! resumed run shifts exactly as an uninterrupted one; and QT-Opt's mirror of a transition
+//! about the gripper's axes, a symmetry of the gripper-frame simulator.
 
+use crate::dataset::BatchTensors;
 use burn::tensor::{Int, Tensor, TensorData};
 
 /// DrQ-v2's random shift: pad each image by `pad` pixels (edge replication), then crop the
@@ -58,4 +60,80 @@ pub fn shifts(seed: u64, it: u64, tag: u32, b: usize, pad: usize) -> Vec<(usize,
             )
         })
         .collect()
+}
+/// `b` with s and s' randomly shifted by up to `pad` pixels ([`TrainConfig::shift_pad`]),
+/// independent shifts per sample and for s and s', keyed by (seed, iteration).
+pub fn shift_batch(b: &BatchTensors, seed: u64, it: u64, pad: usize) -> BatchTensors {
+    let [bs, _, _, _] = b.obs.dims();
+    // tags 11 / 12: streams of their own (DrQ-v2's use 1 / 2 of a different key)
+    let s = |x: &Tensor<4>, tag| random_shift(x.clone(), &shifts(seed, it, tag, bs, pad), pad);
+    BatchTensors {
+        obs: s(&b.obs, 11),           // [B, 4, H, W]
+        next_obs: s(&b.next_obs, 12), // [B, 4, H, W]
+        ..b.clone()
+    }
+}
+
+/// The mirror of each sample of a batch ([`TrainConfig::mirror`]): bit 0 mirrors the
+/// columns (the finger axis, dx), bit 1 the rows (dy); 0..4, uniform, from the stream of
+/// (seed, iteration).
+pub fn mirror_codes(seed: u64, it: u64, b: usize) -> Vec<u8> {
+    let key = crate::rng::stream_key(seed ^ it.rotate_left(31), 13, 0x31f7);
+    (0..b as u32)
+        .map(|i| (crate::rng::draw_u32(key, i) % 4) as u8)
+        .collect()
+}
+
+/// The action of a mirrored transition (CPU reference of [`mirror_batch`]'s): a column
+/// mirror negates dx, a row mirror dy; a single mirror turns rotations the other way
+/// (dphi negated), two mirrors are a half turn (dphi kept). dz never changes.
+pub fn mirror_action(a: [f32; 4], code: u8) -> [f32; 4] {
+    let sc = if code & 1 != 0 { -1.0 } else { 1.0 };
+    let sr = if code & 2 != 0 { -1.0 } else { 1.0 };
+    [a[0] * sc, a[1] * sr, a[2], a[3] * sc * sr]
+}
+
+/// The source pixel (row, col) of output pixel (i, j) of an `h` x `w` image under `code`
+/// (CPU reference of [`mirror_batch`]'s gather; a mirror is its own inverse).
+pub fn mirror_pixel(i: usize, j: usize, h: usize, w: usize, code: u8) -> (usize, usize) {
+    let r = if code & 2 != 0 { h - 1 - i } else { i };
+    let c = if code & 1 != 0 { w - 1 - j } else { j };
+    (r, c)
+}
+
+/// `b` with each sample mirrored by its code ([`mirror_codes`]): s and s' by the same mirror
+/// (one gather each on the device), the action by [`mirror_action`]'s signs.
+pub fn mirror_batch(b: &BatchTensors, seed: u64, it: u64) -> BatchTensors {
+    let [bs, c, h, w] = b.obs.dims();
+    let dev = b.obs.device();
+    let codes = mirror_codes(seed, it, bs);
+    let mut idx = Vec::with_capacity(bs * h * w);
+    let mut signs = Vec::with_capacity(bs * 4);
+    for &code in &codes {
+        for i in 0..h {
+            for j in 0..w {
+                let (r, c) = mirror_pixel(i, j, h, w, code);
+                idx.push((r * w + c) as i64);
+            }
+        }
+        signs.extend(mirror_action([1.0; 4], code));
+    }
+    let idx = Tensor::<3, Int>::from_data(TensorData::new(idx, [bs, 1, h * w]), &dev).expand([
+        bs,
+        c,
+        h * w,
+    ]); // [B, C, H W]
+    let m = |x: &Tensor<4>| {
+        x.clone()
+            .reshape([bs, c, h * w])
+            .gather(2, idx.clone()) // [B, C, H W]
+            .reshape([bs, c, h, w])
+    };
+    let signs = Tensor::<2>::from_data(TensorData::new(signs, [bs, 4]), &dev); // [B, 4]
+    BatchTensors {
+        obs: m(&b.obs),                   // [B, 4, H, W]
+        next_obs: m(&b.next_obs),         // [B, 4, H, W]
+        action: b.action.clone() * signs, // [B, 4]
+        ..b.clone()
+    }
 }

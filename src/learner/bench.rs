@@ -3,12 +3,13 @@
 //! `benches/train.rs` and the CLI both call [`bench_train`].
 
 use super::qnet::ConvImpl;
-use super::qtopt::{QtOpt, StepPhases, TrainFile, with_prefetch};
+use super::qtopt::{Prefetcher, QtOpt, StepPhases, TrainFile};
 use crate::bench::{page_faults, peak_rss_bytes};
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use burn::tensor::Device;
 use serde::Serialize;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// One configuration's measurement of QT-Opt's step: the [`UpdateRate`] fields (sampling:
@@ -113,7 +114,7 @@ impl std::fmt::Display for TrainBench {
 }
 
 fn measure(
-    data: &DatasetReader,
+    data: &Arc<DatasetReader>,
     file: &TrainFile,
     resolution: usize,
     t_max: u32,
@@ -137,7 +138,8 @@ fn measure(
     let mut last_loss = f32::NAN;
     // as `train` does: the next minibatch is gathered on a second thread during the step
     let cfg = q.file.train.clone();
-    with_prefetch(data, &cfg, q.iteration, |pre| -> Result<()> {
+    let mut pre = Prefetcher::start(data.clone(), &cfg, q.iteration);
+    (|| -> Result<()> {
         for _ in 0..steps {
             let t = Instant::now();
             let b = pre.get(q.iteration).into_tensors(dev);
@@ -150,7 +152,7 @@ fn measure(
             last_loss = s.loss;
         }
         Ok(())
-    })?;
+    })()?;
     let n = steps as f64;
     let mean = totals.iter().sum::<f64>() / n;
     totals.sort_by(f64::total_cmp);
@@ -172,7 +174,7 @@ fn measure(
 /// Measure `steps` SGD steps (after two warm-up steps) of the learner `file` on `dev`;
 /// with `baseline`, also the same learner with burn's own conv2d, in this process.
 pub fn bench_train(
-    data: &DatasetReader,
+    data: &Arc<DatasetReader>,
     file: &TrainFile,
     dev: &Device,
     device_name: String,

@@ -423,6 +423,200 @@ fn object_json(o: &Object) -> serde_json::Value {
     })
 }
 
+/// What [`episodes`] counts over the steps and closes of its episodes.
+#[derive(Default)]
+struct Tally {
+    outcomes: std::collections::BTreeMap<String, u64>,
+    by_kind: std::collections::BTreeMap<String, (u64, u64)>,
+    by_rot: [(u64, u64); 4],
+    /// Sums of Q at the expert's, the behaviour's and the greedy action, over `states`.
+    q: [f64; 3],
+    above: u64,
+    states: u64,
+    dz: f64,
+    dphi: f64,
+    succ: u64,
+    len_sum: u64,
+    timeouts: u64,
+    phi_sum: f64,
+    hist: [u64; 8],
+}
+
+impl Tally {
+    /// One state of a running episode: `qv` its Q at (expert, behaviour, greedy), `taken`
+    /// the action the actor took.
+    fn state(&mut self, qv: &[f32], taken: &[f32; 4]) {
+        self.states += 1;
+        for (sum, v) in self.q.iter_mut().zip(qv) {
+            *sum += *v as f64;
+        }
+        self.above += (qv[0] > qv[2]) as u64;
+        self.dz += taken[2] as f64;
+        self.dphi += taken[3].abs() as f64;
+    }
+
+    /// Env `i`'s episode just closed: its outcome (and why), counted; returns its record.
+    fn close(&mut self, sim: &CpuSim, i: usize, start_rot: f64) -> serde_json::Value {
+        let p = &sim.params;
+        let no = p.n_objects as usize;
+        let st = &sim.states[i];
+        let ok = sim.info[i].success != 0;
+        let objs = &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no];
+        // closed by the step limit: neither at grasp height nor on palm contact
+        let palm =
+            p.close_on_palm != 0 && st.z <= model::palm_floor(p, objs, st.x, st.y, st.phi) + 1e-6;
+        let timeout = st.t >= p.t_max && st.z > p.grasp_z + 1e-6 && !palm;
+        self.succ += ok as u64;
+        self.len_sum += st.t as u64;
+        self.timeouts += timeout as u64;
+        let slip = crate::rng::draw_unit(
+            model::key_of(p, i as u32, st.episode),
+            crate::rng::DRAW_GRASP,
+        );
+        let why = if timeout {
+            if ok { "timeout_success" } else { "timeout" }.to_string()
+        } else {
+            match model::grasp_failure(p, st, objs, slip) {
+                None => "success".to_string(),
+                Some(f) => serde_json::to_value(f)
+                    .expect("json")
+                    .as_str()
+                    .unwrap_or("?")
+                    .to_string(),
+            }
+        };
+        *self.outcomes.entry(why.clone()).or_insert(0) += 1;
+        // success by object kind, and by the rotation the start pose needed (elongated kinds)
+        if let Some(o) = objs.first() {
+            let e = self
+                .by_kind
+                .entry(kind_name(o.kind).to_string())
+                .or_insert((0, 0));
+            e.0 += ok as u64;
+            e.1 += 1;
+            if o.kind == crate::sim::KIND_BOX || o.kind == crate::sim::KIND_CAPSULE {
+                let k = ((start_rot / 0.4) as usize).min(3);
+                self.by_rot[k].0 += ok as u64;
+                self.by_rot[k].1 += 1;
+            }
+        }
+        let ap = st.phi.abs() as f64;
+        self.phi_sum += ap;
+        self.hist[((ap / (std::f64::consts::PI / 8.0)) as usize).min(7)] += 1;
+        serde_json::json!({
+            "pose": [st.x, st.y, st.z, st.phi], "success": ok, "length": st.t,
+            "timeout": timeout, "outcome": why,
+        })
+    }
+
+    fn finish(self, actor: Actor, n: u32) -> (ActionValues, Behaviour) {
+        let sn = self.states.max(1) as f64;
+        let ne = n as f64;
+        let rot = |k: usize, (s, n): (u64, u64)| RotationBin {
+            from: 0.4 * k as f64,
+            to: if k == 3 {
+                std::f64::consts::FRAC_PI_2
+            } else {
+                0.4 * (k + 1) as f64
+            },
+            successes: s,
+            episodes: n,
+        };
+        (
+            ActionValues {
+                states: self.states,
+                q_expert: self.q[0] / sn,
+                q_behaviour: self.q[1] / sn,
+                q_greedy: self.q[2] / sn,
+                expert_above_greedy: self.above as f64 / sn,
+            },
+            Behaviour {
+                actor,
+                episodes: n as u64,
+                successes: self.succ,
+                gsr: self.succ as f64 / ne,
+                mean_length: self.len_sum as f64 / ne,
+                timeout_rate: self.timeouts as f64 / ne,
+                mean_dz: self.dz / self.states.max(1) as f64,
+                mean_abs_dphi: self.dphi / self.states.max(1) as f64,
+                mean_abs_phi_at_close: self.phi_sum / ne,
+                abs_phi_at_close_hist: self.hist.to_vec(),
+                outcomes: self.outcomes,
+                by_kind: self.by_kind,
+                by_required_rotation: self
+                    .by_rot
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &b)| rot(k, b))
+                    .collect(),
+            },
+        )
+    }
+}
+
+/// The actions at step `t` of every env: (expert, behaviour, greedy) each [N] x 4, and the
+/// network's Q at the three, [N, 3] flattened.
+#[allow(clippy::type_complexity)]
+fn step_actions(
+    q: &QtOpt,
+    net: &QNet,
+    sim: &CpuSim,
+    t: u32,
+    seed: u64,
+    dev: &Device,
+) -> Result<([Vec<[f32; 4]>; 3], Vec<f32>)> {
+    let p = &sim.params;
+    let (nn, res, no) = (
+        sim.states.len(),
+        p.resolution as usize,
+        p.n_objects as usize,
+    );
+    let ids: Vec<u32> = (0..nn as u32).collect();
+    let obs = Tensor::<4>::from_data(TensorData::new(sim.obs.clone(), [nn, 4, res, res]), dev);
+    let tt = Tensor::<1>::full([nn], t as f32 / p.t_max as f32, dev);
+    // the policy's own scoring (plain, or act.mirror_average)
+    let s = super::eval::Scorer::new(net, obs, tt, q.file.act.mirror_average);
+    let greedy = q
+        .act_maxi
+        .search(seed ^ ((t as u64) << 40), &ids, dev, |x| s.score(x))
+        .action; // [N, 4]
+    let g: Vec<f32> = greedy
+        .clone()
+        .into_data()
+        .try_into_vec::<f32>()
+        .map_err(|e| Error::Other(format!("{e:?}")))?;
+    let behaviour = sim.policy_actions();
+    let expert: Vec<[f32; 4]> = (0..nn)
+        .map(|i| {
+            let mut st = sim.states[i];
+            st.policy = POLICY_EXPERT;
+            model::policy_action(
+                p,
+                i as u32,
+                &st,
+                &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no],
+            )
+        })
+        .collect();
+    let flat = |v: &[[f32; 4]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+    let three = Tensor::cat(
+        vec![
+            Tensor::<2>::from_data(TensorData::new(flat(&expert), [nn, 4]), dev)
+                .reshape([nn, 1, 4]),
+            Tensor::<2>::from_data(TensorData::new(flat(&behaviour), [nn, 4]), dev)
+                .reshape([nn, 1, 4]),
+            greedy.reshape([nn, 1, 4]),
+        ],
+        1,
+    ); // [N, 3, 4]
+    let qv: Vec<f32> = sigmoid(s.score(three))
+        .into_data()
+        .try_into_vec::<f32>()
+        .map_err(|e| Error::Other(format!("{e:?}")))?; // [N, 3]
+    let g = g.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+    Ok(([expert, behaviour, g], qv))
+}
+
 /// Episodes in the simulator: action values, behaviour statistics and the episode dump.
 #[allow(clippy::too_many_arguments)]
 fn episodes(
@@ -440,12 +634,8 @@ fn episodes(
     s.render = true;
     s.validate(n)?;
     let mut sim = CpuSim::new(&s, n);
-    let p = sim.params;
-    let t_max = p.t_max;
-    let res = p.resolution as usize;
     let nn = n as usize;
-    let no = p.n_objects as usize;
-    let ids: Vec<u32> = (0..n).collect();
+    let no = sim.params.n_objects as usize;
     let mut steps: Vec<Vec<serde_json::Value>> = vec![Vec::new(); nn];
     let scenes: Vec<Vec<serde_json::Value>> = (0..nn)
         .map(|i| {
@@ -459,132 +649,32 @@ fn episodes(
     let start_rot: Vec<f64> = (0..nn)
         .map(|i| model::required_rotation(&sim.objs[i * OBJ_SLOTS], sim.states[i].phi) as f64)
         .collect();
-    let mut outcomes = std::collections::BTreeMap::new();
-    let mut by_kind = std::collections::BTreeMap::new();
-    let mut by_rot = [(0u64, 0u64); 4];
-    let (mut qe, mut qb, mut qg, mut above, mut states) = (0f64, 0f64, 0f64, 0u64, 0u64);
-    let (mut dz, mut dphi, mut acts) = (0f64, 0f64, 0u64);
+    let mut tally = Tally::default();
     let mut ended: Vec<Option<serde_json::Value>> = vec![None; nn];
-    let (mut succ, mut len_sum, mut timeouts, mut phi_sum) = (0u64, 0u64, 0u64, 0f64);
-    let mut hist = vec![0u64; 8];
-    for t in 0..t_max {
-        let obs = Tensor::<4>::from_data(TensorData::new(sim.obs.clone(), [nn, 4, res, res]), dev);
-        let tt = Tensor::<1>::full([nn], t as f32 / t_max as f32, dev);
-        // the policy's own scoring (plain, or act.mirror_average)
-        let s = super::eval::Scorer::new(net, obs, tt, q.file.act.mirror_average);
-        let greedy = q
-            .act_maxi
-            .search(seed ^ ((t as u64) << 40), &ids, dev, |x| s.score(x))
-            .action; // [N, 4]
-        let g: Vec<f32> = greedy
-            .clone()
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| Error::Other(format!("{e:?}")))?;
-        let behaviour = sim.policy_actions();
-        let expert: Vec<[f32; 4]> = (0..nn)
-            .map(|i| {
-                let mut st = sim.states[i];
-                st.policy = POLICY_EXPERT;
-                model::policy_action(
-                    &p,
-                    i as u32,
-                    &st,
-                    &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no],
-                )
-            })
-            .collect();
-        let flat = |v: &[[f32; 4]]| v.iter().flatten().copied().collect::<Vec<f32>>();
-        let three = Tensor::cat(
-            vec![
-                Tensor::<2>::from_data(TensorData::new(flat(&expert), [nn, 4]), dev)
-                    .reshape([nn, 1, 4]),
-                Tensor::<2>::from_data(TensorData::new(flat(&behaviour), [nn, 4]), dev)
-                    .reshape([nn, 1, 4]),
-                greedy.reshape([nn, 1, 4]),
-            ],
-            1,
-        ); // [N, 3, 4]
-        let qv: Vec<f32> = sigmoid(s.score(three))
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| Error::Other(format!("{e:?}")))?; // [N, 3]
+    for t in 0..sim.params.t_max {
+        let ([expert, behaviour, greedy], qv) = step_actions(q, net, &sim, t, seed, dev)?;
         let taken: Vec<[f32; 4]> = match actor {
-            Actor::Greedy => g.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
-            Actor::Behaviour => behaviour.clone(),
-            Actor::Expert => expert.clone(),
+            Actor::Greedy => greedy,
+            Actor::Behaviour => behaviour,
+            Actor::Expert => expert,
         };
-        let before = sim.states.clone();
         for i in 0..nn {
             if ended[i].is_some() {
                 continue;
             }
-            let st = &before[i];
-            states += 1;
-            qe += qv[3 * i] as f64;
-            qb += qv[3 * i + 1] as f64;
-            qg += qv[3 * i + 2] as f64;
-            above += (qv[3 * i] > qv[3 * i + 2]) as u64;
-            dz += taken[i][2] as f64;
-            dphi += taken[i][3].abs() as f64;
-            acts += 1;
+            let st = &sim.states[i];
+            let qi = &qv[3 * i..3 * i + 3];
+            tally.state(qi, &taken[i]);
             steps[i].push(serde_json::json!({
                 "t": t, "pose": [st.x, st.y, st.z, st.phi], "action": taken[i],
-                "q_expert": qv[3 * i], "q_behaviour": qv[3 * i + 1], "q_greedy": qv[3 * i + 2],
+                "q_expert": qi[0], "q_behaviour": qi[1], "q_greedy": qi[2],
             }));
         }
         sim.step(&taken);
         for (i, end) in ended.iter_mut().enumerate() {
-            if end.is_some() || sim.info[i].done == 0 {
-                continue;
+            if end.is_none() && sim.info[i].done != 0 {
+                *end = Some(tally.close(&sim, i, start_rot[i]));
             }
-            let st = &sim.states[i];
-            let ok = sim.info[i].success != 0;
-            let objs = &sim.objs[i * OBJ_SLOTS..i * OBJ_SLOTS + no];
-            // closed by the step limit: neither at grasp height nor on palm contact
-            let palm = p.close_on_palm != 0
-                && st.z <= model::palm_floor(&p, objs, st.x, st.y, st.phi) + 1e-6;
-            let timeout = st.t >= t_max && st.z > p.grasp_z + 1e-6 && !palm;
-            succ += ok as u64;
-            len_sum += st.t as u64;
-            timeouts += timeout as u64;
-            let slip = crate::rng::draw_unit(
-                model::key_of(&p, i as u32, st.episode),
-                crate::rng::DRAW_GRASP,
-            );
-            let why = if timeout {
-                if ok { "timeout_success" } else { "timeout" }.to_string()
-            } else {
-                match model::grasp_failure(&p, st, objs, slip) {
-                    None => "success".to_string(),
-                    Some(f) => serde_json::to_value(f)
-                        .expect("json")
-                        .as_str()
-                        .unwrap_or("?")
-                        .to_string(),
-                }
-            };
-            *outcomes.entry(why.clone()).or_insert(0) += 1;
-            // success by object kind, and by the rotation the start pose needed (elongated kinds)
-            if let Some(o) = objs.first() {
-                let kind = kind_name(o.kind).to_string();
-                let e = by_kind.entry(kind).or_insert((0, 0));
-                e.0 += ok as u64;
-                e.1 += 1;
-                if o.kind == crate::sim::KIND_BOX || o.kind == crate::sim::KIND_CAPSULE {
-                    let r = start_rot[i];
-                    let k = ((r / 0.4) as usize).min(3);
-                    by_rot[k].0 += ok as u64;
-                    by_rot[k].1 += 1;
-                }
-            }
-            let ap = st.phi.abs() as f64;
-            phi_sum += ap;
-            hist[((ap / (std::f64::consts::PI / 8.0)) as usize).min(7)] += 1;
-            *end = Some(serde_json::json!({
-                "pose": [st.x, st.y, st.z, st.phi], "success": ok, "length": st.t,
-                "timeout": timeout, "outcome": why,
-            }));
         }
     }
     // the episode dump, one JSON object per line, written whole or not at all
@@ -599,45 +689,7 @@ fn episodes(
         text.push('\n');
     }
     write_atomic(dump, text.as_bytes())?;
-    let sn = states.max(1) as f64;
-    let ne = n as f64;
-    Ok((
-        ActionValues {
-            states,
-            q_expert: qe / sn,
-            q_behaviour: qb / sn,
-            q_greedy: qg / sn,
-            expert_above_greedy: above as f64 / sn,
-        },
-        Behaviour {
-            actor,
-            episodes: n as u64,
-            successes: succ,
-            gsr: succ as f64 / ne,
-            mean_length: len_sum as f64 / ne,
-            timeout_rate: timeouts as f64 / ne,
-            mean_dz: dz / acts.max(1) as f64,
-            mean_abs_dphi: dphi / acts.max(1) as f64,
-            mean_abs_phi_at_close: phi_sum / ne,
-            abs_phi_at_close_hist: hist,
-            outcomes,
-            by_kind,
-            by_required_rotation: by_rot
-                .iter()
-                .enumerate()
-                .map(|(k, &(s, n))| RotationBin {
-                    from: 0.4 * k as f64,
-                    to: if k == 3 {
-                        std::f64::consts::FRAC_PI_2
-                    } else {
-                        0.4 * (k + 1) as f64
-                    },
-                    successes: s,
-                    episodes: n,
-                })
-                .collect(),
-        },
-    ))
+    Ok(tally.finish(actor, n))
 }
 
 fn plot_calibration(path: &Path, c: &Calibration) -> Result<()> {
@@ -687,7 +739,7 @@ pub fn diagnose(opts: &DiagnoseOpts, ctx: &Option<Arc<GpuContext>>) -> Result<Di
     let data = DatasetReader::open(&opts.dataset)?;
     let mut sim = data.sim.clone();
     let dev = burn_device(ctx)?;
-    let (mut q, dir) = super::run::load_checkpoint(&opts.checkpoint, &sim, &dev)?;
+    let (mut q, dir) = super::qtopt::load_checkpoint(&opts.checkpoint, &sim, &dev)?;
     let flags = opts.search.act();
     if flags != Default::default() {
         q.set_act(q.file.act.overridden_by(flags))?;

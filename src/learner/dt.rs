@@ -18,14 +18,13 @@
 //! Shapes: observations [B, T, 4, H, W] (the simulator's tensor per step), actions [B, T, 4].
 
 use super::eval::{sim_obs, step_with};
+use super::harness::{
+    Cadence, Learner, Logged, Ran, Start, TrainOpts, TrainSummary, check_same_config, fit,
+};
 use super::nets::init_params;
 use super::replay::{Trajectory, replay_from_dataset};
-use super::run::{
-    CurveSummary, EvalPoint, burn_device, curve_summary, device_name, open_logs, open_run,
-    parse_eval_points, plot_curve, read_state,
-};
+use super::run::{EvalPoint, read_state};
 use crate::config::{ObjectSet, SimConfig};
-use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
@@ -46,7 +45,6 @@ use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::cell::RefCell;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -531,47 +529,6 @@ pub fn eval_dt(
 
 // ------------------------------------------------------------ dt train
 
-pub struct DtOpts {
-    pub dataset: PathBuf,
-    pub out: PathBuf,
-    pub resume: bool,
-    pub force: bool,
-    pub progress: bool,
-}
-
-/// What `dt train` reports (RUN/summary.json): the same curve summaries as `train`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct DtSummary {
-    pub command: String,
-    pub out: PathBuf,
-    pub dataset: PathBuf,
-    pub iterations: u64,
-    pub target_return: f32,
-    pub train: CurveSummary,
-    pub test: CurveSummary,
-    pub ms_per_iteration: f64,
-    pub device: String,
-}
-
-impl std::fmt::Display for DtSummary {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let gsr = |g: Option<f64>| g.map_or("-".to_string(), |v| format!("{v:.2}"));
-        write!(
-            f,
-            "Decision Transformer: {} iterations ({:.1} ms/iteration on {}), target return {}; train objects: AUGSRC {:.1}, CV {:.1}, final GSR {}; test objects: AUGSRC {:.1}; results in {}",
-            self.iterations,
-            self.ms_per_iteration,
-            self.device,
-            self.target_return,
-            self.train.augsrc,
-            self.train.cv,
-            gsr(self.train.final_gsr),
-            self.test.augsrc,
-            self.out.display()
-        )
-    }
-}
-
 /// A DT run's resolved `config.toml`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DtFile {
@@ -581,150 +538,152 @@ pub struct DtFile {
 
 const LOG_HEADER: &str = "iteration,loss,lr,ms";
 
+/// The Decision Transformer on an offline dataset, as the harness drives it: one SGD step
+/// per iteration on whole trajectories, evaluated with the target return.
+pub struct DtRun {
+    pub dt: Dt,
+    trajs: Vec<Trajectory>,
+    sim: SimConfig,
+    dataset: PathBuf,
+    ctx: Option<Arc<GpuContext>>,
+}
+
+impl DtRun {
+    /// A fresh learner, or the run's checkpoint when resuming (trained with `cfg`, up to its
+    /// iteration count).
+    pub fn start(cfg: DtConfig, s: Start) -> Result<Self> {
+        let data = s.data("DT")?;
+        let sim = data.sim.clone();
+        let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
+        let mut dt = Dt::new(cfg.clone(), res, t_max, &s.dev)?;
+        if s.resuming {
+            let st: DtState = read_state(&s.checkpoint)?;
+            let mut same = st.config.clone();
+            same.iterations = cfg.iterations;
+            check_same_config(&s.checkpoint, "the DT config", &same, &cfg)?;
+            check_same_config(
+                &s.checkpoint,
+                "the image side and episode length",
+                &(st.resolution, st.t_max),
+                &(res, t_max),
+            )?;
+            dt.load_nets(&s.checkpoint)?;
+            dt.iteration = st.iteration;
+        }
+        let trajs: Vec<Trajectory> = replay_from_dataset(&data)?.trajs.into_iter().collect();
+        Ok(DtRun {
+            dt,
+            trajs,
+            sim,
+            dataset: s.dataset.map(Path::to_path_buf).unwrap_or_default(),
+            ctx: s.ctx,
+        })
+    }
+}
+
+impl Learner for DtRun {
+    fn algorithm(&self) -> super::Algorithm {
+        super::Algorithm::Dt
+    }
+    fn command(&self) -> &'static str {
+        "dt train"
+    }
+    fn title(&self) -> String {
+        "Decision Transformer".into()
+    }
+    fn config_toml(&self) -> String {
+        toml::to_string_pretty(&DtFile {
+            sim: self.sim.clone(),
+            dt: self.dt.cfg.clone(),
+        })
+        .expect("toml")
+    }
+    fn cadence(&self) -> Cadence {
+        let c = &self.dt.cfg;
+        Cadence {
+            iterations: c.iterations,
+            eval_every: c.eval_every,
+            eval_episodes: c.eval_episodes,
+            test_objects: true,
+            test_every: 0,
+            checkpoint_every: c.checkpoint_every,
+            keep_checkpoints: false,
+        }
+    }
+    fn iteration(&self) -> u64 {
+        self.dt.iteration
+    }
+    fn log_header(&self) -> &'static str {
+        LOG_HEADER
+    }
+    fn train_iteration(&mut self) -> Result<Logged> {
+        let t0 = std::time::Instant::now();
+        let (c, it) = (&self.dt.cfg, self.dt.iteration);
+        let (res, t_max) = (self.dt.resolution, self.dt.t_max);
+        let b = dt_batch(
+            &self.trajs,
+            res,
+            t_max,
+            c.batch_size,
+            c.seed,
+            it,
+            &self.dt.dev,
+        );
+        let lr = c.lr_at(it);
+        let loss = self.dt.step(&b);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let it = self.dt.iteration;
+        Ok(Logged {
+            row: Some(format!("{it},{loss},{lr},{ms:.3}")),
+            loss,
+            message: Some(format!("loss {loss:.4}")),
+        })
+    }
+    fn evaluate(&self, objects: ObjectSet) -> Result<EvalPoint> {
+        let c = &self.dt.cfg;
+        let net = self.dt.net.valid();
+        let policy = DtPolicy::new(&net, &self.dt.dev, c.target_return);
+        let it = self.dt.iteration;
+        eval_dt(
+            &policy,
+            &self.sim,
+            objects,
+            c.eval_episodes,
+            c.seed,
+            it,
+            &self.ctx,
+        )
+    }
+    fn save(&self, dir: &Path) -> Result<()> {
+        let st = DtState {
+            algorithm: super::Algorithm::Dt,
+            iteration: self.dt.iteration,
+            resolution: self.dt.resolution,
+            t_max: self.dt.t_max,
+            sim: self.sim.clone(),
+            dataset: self.dataset.clone(),
+            config: self.dt.cfg.clone(),
+        };
+        self.dt.save(dir, &st)
+    }
+    fn details(&self, _: Ran) -> (serde_json::Map<String, serde_json::Value>, String) {
+        let t = self.dt.cfg.target_return;
+        let mut m = serde_json::Map::new();
+        m.insert("target_return".into(), t.into());
+        (m, format!("target return {t}"))
+    }
+}
+
 /// `grasplab dt train`: offline, one SGD step per iteration on whole trajectories of the
 /// dataset, evaluated every `eval_every` iterations like `train`, with checkpoints and
 /// exact `--resume`.
-pub fn train_dt(cfg: DtConfig, opts: &DtOpts, ctx: Option<Arc<GpuContext>>) -> Result<DtSummary> {
+pub fn train_dt(
+    cfg: DtConfig,
+    opts: &TrainOpts,
+    ctx: Option<Arc<GpuContext>>,
+) -> Result<TrainSummary> {
     cfg.validate()?;
-    let data = DatasetReader::open(&opts.dataset)?;
-    let sim = data.sim.clone();
-    let (res, t_max) = (sim.resolution as usize, sim.t_max as usize);
-    let (rd, resuming, _lock) = open_run(&opts.out, opts.resume, opts.force)?;
-    super::run::RunInfo::check_resume(&rd, resuming, &data.manifest.spec)?;
-    let ckpt = rd.checkpoint();
-    let dev = burn_device(&ctx)?;
-    let mut dt = Dt::new(cfg.clone(), res, t_max, &dev)?;
-    if resuming {
-        let st: DtState = read_state(&ckpt)?;
-        let mut same = st.config.clone();
-        same.iterations = cfg.iterations;
-        if same != cfg || st.resolution != res || st.t_max != t_max {
-            return Err(Error::Mismatch {
-                path: ckpt.clone(),
-                what: "the DT config",
-                found: format!("{:?}", st.config),
-                expected: format!("{cfg:?}"),
-                hint: "resume with the same config, or use --force to start over",
-            });
-        }
-        dt.load_nets(&ckpt)?;
-        dt.iteration = st.iteration;
-    }
-    let trajs: Vec<Trajectory> = replay_from_dataset(&data)?.trajs.into_iter().collect();
-    write_atomic(
-        &rd.config(),
-        toml::to_string_pretty(&DtFile {
-            sim: sim.clone(),
-            dt: cfg.clone(),
-        })
-        .expect("toml")
-        .as_bytes(),
-    )?;
-    super::run::RunInfo::write(&rd, &opts.dataset, &data.manifest.spec, &ctx)?;
-    let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
-    let (mut csv, mut evl) = open_logs(&rd, resuming, dt.iteration, LOG_HEADER)?;
-    let do_eval = |dt: &Dt, evl: &mut std::fs::File| -> Result<()> {
-        let net = dt.net.valid();
-        let policy = DtPolicy::new(&net, &dt.dev, cfg.target_return);
-        for set in [ObjectSet::Train, ObjectSet::Test] {
-            let p = eval_dt(
-                &policy,
-                &sim,
-                set,
-                cfg.eval_episodes,
-                cfg.seed,
-                dt.iteration,
-                &ctx,
-            )?;
-            writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
-                .map_err(|e| Error::io(&eval_path, e))?;
-        }
-        Ok(())
-    };
-    if dt.iteration == 0 && cfg.eval_every > 0 {
-        do_eval(&dt, &mut evl)?;
-    }
-    let pb = crate::io::progress_bar(cfg.iterations, "it", opts.progress);
-    pb.set_position(dt.iteration);
-    let (start_it, mut train_secs) = (dt.iteration, 0.0);
-    while dt.iteration < cfg.iterations {
-        let t0 = std::time::Instant::now();
-        let b = dt_batch(
-            &trajs,
-            res,
-            t_max,
-            cfg.batch_size,
-            cfg.seed,
-            dt.iteration,
-            &dev,
-        );
-        let lr = cfg.lr_at(dt.iteration);
-        let loss = dt.step(&b);
-        let ms = t0.elapsed().as_secs_f64() * 1e3;
-        train_secs += ms / 1e3;
-        let it = dt.iteration;
-        writeln!(csv, "{it},{loss},{lr},{ms:.3}").map_err(|e| Error::io(&csv_path, e))?;
-        if !loss.is_finite() {
-            return Err(Error::Diverged {
-                iteration: it,
-                loss,
-                log: csv_path.clone(),
-            });
-        }
-        if cfg.eval_every > 0 && (it.is_multiple_of(cfg.eval_every) || it == cfg.iterations) {
-            do_eval(&dt, &mut evl)?;
-        }
-        if it.is_multiple_of(cfg.checkpoint_every) || it == cfg.iterations {
-            csv.flush().map_err(|e| Error::io(&csv_path, e))?;
-            evl.flush().map_err(|e| Error::io(&eval_path, e))?;
-            let st = DtState {
-                algorithm: super::Algorithm::Dt,
-                iteration: it,
-                resolution: res,
-                t_max,
-                sim: sim.clone(),
-                dataset: opts.dataset.clone(),
-                config: cfg.clone(),
-            };
-            rd.save_checkpoint_with(|d| dt.save(d, &st))?;
-        }
-        pb.set_position(it);
-        pb.set_message(format!("loss {loss:.4}"));
-    }
-    pb.finish_and_clear();
-    drop(csv);
-    drop(evl);
-    let text = std::fs::read_to_string(&eval_path).map_err(|e| Error::io(&eval_path, e))?;
-    let points = parse_eval_points(&text);
-    let name = opts.dataset.file_name().map_or_else(
-        || opts.dataset.display().to_string(),
-        |n| n.to_string_lossy().into_owned(),
-    );
-    if let Err(e) = plot_curve(
-        &rd.curve_png(),
-        &format!("Decision Transformer on {name}"),
-        &points,
-    ) {
-        eprintln!("warning: curve not drawn: {e}");
-    }
-    let summary = DtSummary {
-        command: "dt train".into(),
-        out: opts.out.clone(),
-        dataset: opts.dataset.clone(),
-        iterations: dt.iteration,
-        target_return: cfg.target_return,
-        train: curve_summary(&points, ObjectSet::Train),
-        test: curve_summary(&points, ObjectSet::Test),
-        ms_per_iteration: super::run::ms_per_iteration(&rd, train_secs, dt.iteration - start_it),
-        device: device_name(&ctx),
-    };
-    write_atomic(
-        &rd.summary(),
-        serde_json::to_string_pretty(&summary)
-            .expect("json")
-            .as_bytes(),
-    )?;
-    Ok(summary)
+    fit(opts, ctx, |s| DtRun::start(cfg, s))
 }
 
 fn dt_algorithm() -> super::Algorithm {

@@ -31,17 +31,6 @@ pub struct SearchFlags {
     pub search_dz_down: Option<f32>,
 }
 
-impl SearchFlags {
-    pub fn act(&self) -> super::qtopt::ActConfig {
-        super::qtopt::ActConfig {
-            population: self.search_population,
-            iterations: self.search_iterations,
-            mirror_average: self.mirror_average,
-            dz_down_fraction: self.search_dz_down,
-        }
-    }
-}
-
 /// The greedy action of `net` (maximiser over its Q) for a batch: obs [N, 4, H, W],
 /// t [N] (normalised timestep) -> [N, 4]. `ids` [N] key each search's random stream.
 pub fn act(
@@ -93,7 +82,7 @@ impl<'a> Scorer<'a> {
 }
 
 /// The encodings of the four mirrors of each state (codes 0..4 of
-/// [`super::qtopt::mirror_pixel`], code-major): obs [N, 4, H, W], t [N] -> [4 N, H1].
+/// [`super::augment::mirror_pixel`], code-major): obs [N, 4, H, W], t [N] -> [4 N, H1].
 pub fn mirror_encode(net: &QNet, obs: Tensor<4>, t: Tensor<1>) -> Tensor<2> {
     let views = vec![
         obs.clone(),
@@ -110,7 +99,7 @@ pub fn mirror_mean_logits(net: &QNet, enc: &Tensor<2>, x: Tensor<3>) -> Tensor<2
     let [n, p, _] = x.dims();
     let dev = x.device();
     let signs: Vec<f32> = (0..4u8)
-        .flat_map(|c| super::qtopt::mirror_action([1.0; 4], c))
+        .flat_map(|c| super::augment::mirror_action([1.0; 4], c))
         .collect();
     let signs = Tensor::<4>::from_data(TensorData::new(signs, [4, 1, 1, 4]), &dev);
     let x4 = x.unsqueeze_dim::<4>(0).expand([4, n, p, 4]) * signs.expand([4, n, p, 4]); // [4, N, P, 4]

@@ -9,6 +9,7 @@ pub mod diagnose;
 pub mod drqv2;
 pub mod dt;
 pub mod eval;
+pub mod harness;
 pub mod heatmap;
 pub mod maximizer;
 pub mod nets;

@@ -1,18 +1,15 @@
-//! `grasplab train` and `grasplab eval`: the paper's protocol around [`super::qtopt`]:
-//! periodic evaluation in the simulator scene of the dataset (train and test objects),
-//! per-iteration CSV and per-evaluation JSONL logs, checkpoints with exact `--resume`,
-//! AUGSRC and CV at the end, a success-rate curve PNG, and a JSON summary.
+//! A run directory and what every learner's run writes into it: the lock, `run.json`, the
+//! train and evaluation logs (cut back on resume), atomic checkpoints, the fixed evaluation
+//! scenes, AUGSRC and CV, and the success-rate curve. The loop that uses them is
+//! [`super::harness::fit`].
 
-use super::qtopt::{QtOpt, StepStats, TrainFile, augsrc, cv, with_prefetch};
 use crate::config::{ObjectSet, SimConfig};
-use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::io::{ensure_dir, write_atomic};
 use crate::sim::{PolicyKind, SimSetup, wilson95};
 use burn::tensor::Device;
 use serde::Serialize;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -193,20 +190,14 @@ impl RunDir {
     pub fn checkpoint_tmp(&self) -> PathBuf {
         self.0.join("checkpoints").join("latest.tmp")
     }
-    /// The previous checkpoint during the swap (see [`RunDir::save_checkpoint`]).
+    /// The previous checkpoint during the swap (see [`RunDir::save_checkpoint_with`]).
     pub fn checkpoint_old(&self) -> PathBuf {
         self.0.join("checkpoints").join("latest.old")
     }
 
-    /// Save `q` as the latest checkpoint without ever leaving a partial one: written into
-    /// `latest.tmp` (removed again if the save fails, e.g. on a full disk), then the old
+    /// Save the latest checkpoint without ever leaving a partial one: `save` writes its files
+    /// into `latest.tmp` (removed again if the save fails, e.g. on a full disk), then the old
     /// checkpoint is moved to `latest.old`, the new one renamed into place, the old removed.
-    pub fn save_checkpoint(&self, q: &QtOpt) -> Result<()> {
-        self.save_checkpoint_with(|tmp| q.save(tmp))
-    }
-
-    /// [`RunDir::save_checkpoint`] for any learner: `save` writes the checkpoint's files
-    /// into the directory it is given.
     pub fn save_checkpoint_with(&self, save: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
         let (ckpt, tmp, old) = (
             self.checkpoint(),
@@ -245,15 +236,6 @@ impl RunDir {
     pub fn failed(&self) -> PathBuf {
         self.0.join("failed.json")
     }
-}
-
-#[derive(Clone, Debug)]
-pub struct TrainOpts {
-    pub dataset: PathBuf,
-    pub out: PathBuf,
-    pub resume: bool,
-    pub force: bool,
-    pub progress: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -315,51 +297,7 @@ pub fn eval_source(
     })
 }
 
-/// One evaluation point of a QT-Opt learner's greedy policy ([`eval_source`]).
-pub fn eval_point(
-    q: &QtOpt,
-    sim: &SimConfig,
-    objects: ObjectSet,
-    episodes: u32,
-    seed: u64,
-    ctx: &Option<Arc<GpuContext>>,
-) -> Result<EvalPoint> {
-    let net = q.policy_net();
-    let policy = super::eval::Greedy {
-        net: &net,
-        maxi: &q.act_maxi,
-        dev: &q.dev,
-        seed: seed ^ 0xe7a1,
-        id_base: Some(0),
-        checkpoint: None,
-        mirror_average: q.file.act.mirror_average,
-    };
-    eval_source(&policy, sim, objects, episodes, seed, q.iteration, ctx)
-}
-
-const CSV_HEADER: &str = "iteration,loss,bellman_loss,cql_loss,td_error,q_data,q_sampled,cql_gap,target,lr,step_ms,cql_alpha";
-
-fn csv_line(s: &StepStats) -> String {
-    format!(
-        "{},{},{},{},{},{},{},{},{},{},{:.3},{}",
-        s.iteration,
-        s.loss,
-        s.bellman_loss,
-        s.cql_loss,
-        s.td_error,
-        s.q_data,
-        s.q_sampled,
-        s.cql_gap,
-        s.target,
-        s.lr,
-        s.step_ms,
-        s.cql_alpha
-    )
-}
-
-/// The keys (`table.key = value`) where two configs (learner tables, simulator settings)
-/// differ, from `a` (`left`) or `b`, joined by ", ".
-fn config_diff<T: Serialize>(a: &T, b: &T, left: bool) -> String {
+pub(crate) fn config_diff<T: Serialize>(a: &T, b: &T, left: bool) -> String {
     fn flat(v: &toml::Value, prefix: &str, out: &mut std::collections::BTreeMap<String, String>) {
         match v {
             toml::Value::Table(t) => {
@@ -580,71 +518,6 @@ pub struct CurveSummary {
     pub best_iteration: Option<u64>,
 }
 
-/// What `train` reports, and writes to RUN/summary.json.
-#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
-pub struct TrainSummary {
-    pub command: String,
-    pub out: PathBuf,
-    pub dataset: PathBuf,
-    pub maximizer: super::maximizer::MaximizerKind,
-    pub cql_alpha: f32,
-    /// Iterations trained so far (the checkpoint's).
-    pub iterations: u64,
-    pub train: CurveSummary,
-    pub test: CurveSummary,
-    pub wall_seconds: f64,
-    pub train_seconds: f64,
-    pub eval_seconds: f64,
-    pub ms_per_iteration: f64,
-    pub device: String,
-    pub curve_png: Option<PathBuf>,
-    pub checkpoint: PathBuf,
-}
-
-impl TrainSummary {
-    /// Read RUN/summary.json.
-    pub fn load(run: &Path) -> Result<Self> {
-        let p = RunDir::new(run).summary();
-        let t = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
-        serde_json::from_str(&t).map_err(|e| Error::Config {
-            path: p,
-            message: e.to_string(),
-        })
-    }
-}
-
-impl std::fmt::Display for TrainSummary {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let gsr = |g: Option<f64>| g.map_or("-".to_string(), |v| format!("{v:.2}"));
-        write!(
-            f,
-            "trained {} iterations ({:.1} ms/iteration on {}); train objects: AUGSRC {:.1}, CV {:.1}, final GSR {}; test objects: AUGSRC {:.1}; results in {}",
-            self.iterations,
-            self.ms_per_iteration,
-            self.device,
-            self.train.augsrc,
-            self.train.cv,
-            gsr(self.train.final_gsr),
-            self.test.augsrc,
-            self.out.display()
-        )
-    }
-}
-
-/// Milliseconds per iteration of the `iterations` this process trained in `train_secs`. A
-/// resume with nothing left to train keeps the `ms_per_iteration` of the summary it
-/// replaces (0 if there is none), instead of reporting 0.
-pub fn ms_per_iteration(run: &RunDir, train_secs: f64, iterations: u64) -> f64 {
-    if iterations > 0 {
-        return 1e3 * train_secs / iterations as f64;
-    }
-    std::fs::read_to_string(run.summary())
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["ms_per_iteration"].as_f64())
-        .unwrap_or(0.0)
-}
-
 /// The evaluation points of an `eval_log.jsonl` text (incomplete lines are skipped).
 pub fn parse_eval_points(text: &str) -> Vec<EvalPoint> {
     text.lines()
@@ -685,177 +558,6 @@ pub fn curve_summary(points: &[EvalPoint], set: ObjectSet) -> CurveSummary {
     }
 }
 
-/// Train with the paper's protocol; returns the summary (also written to RUN/summary.json).
-pub fn train(
-    file: TrainFile,
-    opts: &TrainOpts,
-    ctx: Option<Arc<GpuContext>>,
-) -> Result<TrainSummary> {
-    file.validate()?;
-    let data = DatasetReader::open(&opts.dataset)?;
-    let sim = data.sim.clone();
-    super::qtopt::check_mirror_frame(&file, sim.action_frame)?;
-    let dev = burn_device(&ctx)?;
-    let out = &opts.out;
-    let (rd, resuming, _lock) = open_run(out, opts.resume, opts.force)?;
-    RunInfo::check_resume(&rd, resuming, &data.manifest.spec)?;
-    let ckpt = rd.checkpoint();
-    let mut q = if resuming {
-        let q = QtOpt::load(&ckpt, sim.resolution as usize, sim.t_max, &dev)?;
-        q.check_frame(sim.action_frame, &ckpt)?;
-        q
-    } else {
-        let mut q = QtOpt::new(file.clone(), sim.resolution as usize, sim.t_max, &dev)?;
-        q.action_frame = sim.action_frame;
-        q
-    };
-    // a resumed run may be extended (more iterations); everything else must match
-    let mut same = q.file.clone();
-    same.train.iterations = file.train.iterations;
-    if resuming && same != file {
-        return Err(Error::Mismatch {
-            path: ckpt.clone(),
-            what: "the training config",
-            found: format!("{{{}}}", config_diff(&q.file, &file, true)),
-            expected: format!("{{{}}}", config_diff(&q.file, &file, false)),
-            hint: "resume with the same config, or use --force to start over",
-        });
-    }
-    q.file.train.iterations = file.train.iterations;
-    write_atomic(
-        &rd.config(),
-        toml::to_string_pretty(&q.file).expect("toml").as_bytes(),
-    )?;
-    RunInfo::write(&rd, &opts.dataset, &data.manifest.spec, &ctx)?;
-    let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
-    let (mut csv, mut evl) = open_logs(&rd, resuming, q.iteration, CSV_HEADER)?;
-    let cfg = q.file.train.clone();
-    let total = cfg.iterations;
-    let pb = crate::io::progress_bar(total, "it", opts.progress);
-    pb.set_position(q.iteration);
-
-    let sets: Vec<ObjectSet> = if cfg.eval_test_objects {
-        vec![ObjectSet::Train, ObjectSet::Test]
-    } else {
-        vec![ObjectSet::Train]
-    };
-    let t_start = std::time::Instant::now();
-    let start_it = q.iteration;
-    let mut train_secs = 0.0;
-    let mut eval_secs = 0.0;
-    let do_eval = |q: &QtOpt, evl: &mut std::fs::File| -> Result<Vec<EvalPoint>> {
-        let mut pts = Vec::new();
-        // test objects at every evaluation, or every eval_test_every and at the end
-        let test_now = cfg.eval_test_every == 0
-            || q.iteration.is_multiple_of(cfg.eval_test_every)
-            || q.iteration == cfg.iterations;
-        for &set in sets.iter().filter(|&&s| s == ObjectSet::Train || test_now) {
-            let p = eval_point(q, &sim, set, cfg.eval_episodes, cfg.seed, &ctx)?;
-            writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
-                .map_err(|e| Error::io(&eval_path, e))?;
-            pts.push(p);
-        }
-        Ok(pts)
-    };
-    if q.iteration == 0 && cfg.eval_every > 0 {
-        let t = std::time::Instant::now();
-        do_eval(&q, &mut evl)?;
-        eval_secs += t.elapsed().as_secs_f64();
-    }
-    let mut last_gsr = f64::NAN;
-    // the next minibatch is gathered on a second thread while this one trains
-    let cfg = q.file.train.clone();
-    with_prefetch(&data, &cfg, q.iteration, |pre| -> Result<()> {
-        while q.iteration < total {
-            let t = std::time::Instant::now();
-            let batch = pre.get(q.iteration).into_tensors(&q.dev);
-            let st = q.step(&batch);
-            train_secs += t.elapsed().as_secs_f64();
-            writeln!(csv, "{}", csv_line(&st)).map_err(|e| Error::io(&csv_path, e))?;
-            if !st.loss.is_finite() {
-                return Err(Error::Diverged {
-                    iteration: st.iteration,
-                    loss: st.loss,
-                    log: csv_path.clone(),
-                });
-            }
-            if cfg.eval_every > 0 && (q.iteration % cfg.eval_every == 0 || q.iteration == total) {
-                let t = std::time::Instant::now();
-                let pts = do_eval(&q, &mut evl)?;
-                eval_secs += t.elapsed().as_secs_f64();
-                last_gsr = pts[0].gsr;
-            }
-            if (cfg.checkpoint_every > 0 && q.iteration % cfg.checkpoint_every == 0)
-                || q.iteration == total
-            {
-                csv.flush().map_err(|e| Error::io(&csv_path, e))?;
-                evl.flush().map_err(|e| Error::io(&eval_path, e))?;
-                rd.save_checkpoint(&q)?;
-                if cfg.keep_checkpoints {
-                    rd.keep_checkpoint(q.iteration)?;
-                }
-            }
-            pb.set_position(q.iteration);
-            pb.set_message(format!(
-                "loss {:.4} q_data {:.3} gap {:.3} GSR {:.2}",
-                st.loss, st.q_data, st.cql_gap, last_gsr
-            ));
-        }
-        Ok(())
-    })?;
-    pb.finish_and_clear();
-    drop(csv);
-    drop(evl);
-    // summary over the whole evaluation log (including points before a resume)
-    let text = std::fs::read_to_string(&eval_path).map_err(|e| Error::io(&eval_path, e))?;
-    let points = parse_eval_points(&text);
-    let summary_of = |set: ObjectSet| curve_summary(&points, set);
-    let png = rd.curve_png();
-    let plot_err = plot_curve(
-        &png,
-        &format!(
-            "{} on {}",
-            cfg.paper_name(),
-            opts.dataset.file_name().map_or_else(
-                || opts.dataset.display().to_string(),
-                |n| n.to_string_lossy().into_owned()
-            )
-        ),
-        &points,
-    )
-    .err()
-    .map(|e| e.to_string());
-    if let Some(e) = &plot_err {
-        eprintln!("warning: curve not drawn: {e}");
-    }
-    let wall = t_start.elapsed().as_secs_f64();
-    let iters_done = q.iteration - start_it;
-    let summary = TrainSummary {
-        command: "train".into(),
-        out: out.clone(),
-        dataset: opts.dataset.clone(),
-        maximizer: cfg.maximizer,
-        cql_alpha: cfg.cql_alpha,
-        iterations: q.iteration,
-        train: summary_of(ObjectSet::Train),
-        test: summary_of(ObjectSet::Test),
-        wall_seconds: wall,
-        train_seconds: train_secs,
-        eval_seconds: eval_secs,
-        ms_per_iteration: ms_per_iteration(&rd, train_secs, iters_done),
-        device: device_name(&ctx),
-        curve_png: plot_err.is_none().then_some(png),
-        checkpoint: ckpt,
-    };
-    write_atomic(
-        &rd.summary(),
-        serde_json::to_string_pretty(&summary)
-            .expect("json")
-            .as_bytes(),
-    )?;
-    Ok(summary)
-}
-
 /// The checkpoint directory of `path`: a checkpoint itself, or a run's `checkpoints/latest`.
 pub fn checkpoint_dir(path: &Path) -> PathBuf {
     if path.join("state.json").exists() {
@@ -865,52 +567,26 @@ pub fn checkpoint_dir(path: &Path) -> PathBuf {
     }
 }
 
-/// Load the learner of `ckpt` (a run or checkpoint directory) to act in a simulator set up
-/// as `sim`: its resolution, episode length and action frame must be the checkpoint's.
-/// Returns the learner and its checkpoint directory.
-pub fn load_checkpoint(ckpt: &Path, sim: &SimConfig, dev: &Device) -> Result<(QtOpt, PathBuf)> {
-    let dir = checkpoint_dir(ckpt);
-    let algorithm = super::Algorithm::of_checkpoint(&dir)?;
-    if algorithm != super::Algorithm::Qtopt {
-        return Err(Error::Mismatch {
-            path: dir,
-            what: "the checkpoint's algorithm",
-            found: algorithm.name().into(),
-            expected: "qtopt".into(),
-            hint: "this command acts with QT-Opt's search over a Q-network; a DrQ-v2 or DT run's evaluations are in its eval_log.jsonl, and `collect --policy-checkpoint` acts with a DrQ-v2 actor",
-        });
+/// AUGSRC (paper eq. 17): mean of the success-rate curve x 100.
+pub fn augsrc(curve: &[f64]) -> f64 {
+    if curve.is_empty() {
+        return 0.0;
     }
-    let q = QtOpt::load(&dir, sim.resolution as usize, sim.t_max, dev)?;
-    q.check_frame(sim.action_frame, &dir)?;
-    Ok((q, dir))
+    100.0 * curve.iter().sum::<f64>() / curve.len() as f64
 }
 
-/// [`load_checkpoint`] acting with `act` (eval's search flags) over the checkpoint's `[act]`.
-pub fn load_acting(
-    ckpt: &Path,
-    sim: &SimConfig,
-    act: Option<super::qtopt::ActConfig>,
-    dev: &Device,
-) -> Result<QtOpt> {
-    let (mut q, _) = load_checkpoint(ckpt, sim, dev)?;
-    if let Some(a) = act {
-        q.set_act(q.file.act.overridden_by(a))?;
+/// CV (paper eq. 18): sample standard deviation / mean x 100.
+pub fn cv(curve: &[f64]) -> f64 {
+    let n = curve.len();
+    if n < 2 {
+        return 0.0;
     }
-    Ok(q)
-}
-
-/// `grasplab eval`: a checkpoint in the simulator.
-pub fn eval_checkpoint(
-    ckpt: &Path,
-    sim: &SimConfig,
-    objects: ObjectSet,
-    episodes: u32,
-    seed: u64,
-    act: Option<super::qtopt::ActConfig>,
-    ctx: Option<Arc<GpuContext>>,
-) -> Result<EvalPoint> {
-    let q = load_acting(ckpt, sim, act, &burn_device(&ctx)?)?;
-    eval_point(&q, sim, objects, episodes, seed, &ctx)
+    let m = curve.iter().sum::<f64>() / n as f64;
+    if m == 0.0 {
+        return 0.0;
+    }
+    let var = curve.iter().map(|y| (y - m) * (y - m)).sum::<f64>() / (n as f64 - 1.0);
+    100.0 * var.sqrt() / m
 }
 
 #[cfg(test)]

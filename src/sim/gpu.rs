@@ -186,6 +186,33 @@ fn bind(
     })
 }
 
+/// The bind group layouts: the step's and reset's (params, states, objects, templates,
+/// actions, info, reset mask), and the render's and policy's (params, states, objects, out).
+fn layouts(dev: &wgpu::Device) -> (wgpu::BindGroupLayout, wgpu::BindGroupLayout) {
+    let step_layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some("sim_step"),
+        entries: &[
+            uniform_entry(),
+            storage_entry(1, false),
+            storage_entry(2, false),
+            storage_entry(3, true),
+            storage_entry(4, true),
+            storage_entry(5, false),
+            storage_entry(6, false),
+        ],
+    });
+    let out_layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some("render/policy"),
+        entries: &[
+            uniform_entry(),
+            storage_entry(1, false),
+            storage_entry(2, false),
+            storage_entry(3, false),
+        ],
+    });
+    (step_layout, out_layout)
+}
+
 impl GpuSim {
     /// Bytes of one env's observation, [4, H, W] f32.
     pub fn obs_bytes_per_env(resolution: u32) -> u64 {
@@ -306,27 +333,7 @@ impl GpuSim {
         };
         let main_u = uniform(&params);
 
-        let step_layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("sim_step"),
-            entries: &[
-                uniform_entry(),
-                storage_entry(1, false),
-                storage_entry(2, false),
-                storage_entry(3, true),
-                storage_entry(4, true),
-                storage_entry(5, false),
-                storage_entry(6, false),
-            ],
-        });
-        let out_layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("render/policy"),
-            entries: &[
-                uniform_entry(),
-                storage_entry(1, false),
-                storage_entry(2, false),
-                storage_entry(3, false),
-            ],
-        });
+        let (step_layout, out_layout) = layouts(dev);
         let step_pl = build_pipeline(dev, "sim_step", SIM_STEP_WGSL, "step", &step_layout);
         let reset_pl = build_pipeline(dev, "sim_reset", SIM_STEP_WGSL, "reset", &step_layout);
         let render_pl = build_pipeline(dev, "render", RENDER_WGSL, "render", &out_layout);
