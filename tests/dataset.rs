@@ -4,11 +4,12 @@
 use grasplab::collect::{CollectOpts, CollectSpec, collect, merge};
 use grasplab::config::{Scene, SimConfig};
 use grasplab::dataset::{DatasetReader, Manifest, stats};
-use grasplab::gpu::GpuContext;
 use grasplab::sim::{PolicyConfig, PolicyKind};
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+
+mod common;
+use common::gpu;
 
 fn spec(trajectories: u64, policy: PolicyKind) -> CollectSpec {
     CollectSpec {
@@ -34,15 +35,6 @@ fn opts(out: &Path, envs: u32) -> CollectOpts {
         force: false,
         progress: false,
     }
-}
-
-fn gpu() -> Option<Arc<GpuContext>> {
-    if std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1") {
-        return None;
-    }
-    Some(Arc::new(
-        GpuContext::new(None).expect("wgpu adapter (set GRASPLAB_SKIP_GPU=1 to skip)"),
-    ))
 }
 
 /// (file name, CRC-32) of every shard, sorted.

@@ -14,18 +14,12 @@ use grasplab::learner::drqv2::{DrqV2Config, train_online};
 use grasplab::learner::harness::TrainOpts;
 use std::sync::Arc;
 
+mod common;
+
 #[test]
 fn online_loop_on_the_gpu_path_matches_the_cpu_path() {
-    let ctx = match GpuContext::new(None) {
-        Ok(c) => Arc::new(c),
-        Err(e) => {
-            assert!(
-                std::env::var("CI").map_or(true, |v| v != "true"),
-                "CI must provide a wgpu adapter (lavapipe): {e}"
-            );
-            eprintln!("no wgpu adapter ({e}); DrQ-v2 GPU test not run");
-            return;
-        }
+    let Some(ctx) = common::gpu() else {
+        return;
     };
     let sim = SimConfig {
         resolution: 24,

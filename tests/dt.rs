@@ -6,6 +6,8 @@ use grasplab::learner::drqv2::Trajectory;
 use grasplab::learner::dt::{Dt, DtConfig, dt_batch, train_dt};
 use grasplab::learner::harness::TrainOpts;
 
+mod common;
+
 fn dev() -> burn::tensor::Device {
     burn::tensor::Device::flex()
 }
@@ -190,31 +192,9 @@ fn padding_to_the_longest_trajectory_in_the_batch_is_padding_to_t_max() {
 
 #[test]
 fn dt_train_resumes_exactly_and_rejects_bad_values() {
-    use grasplab::collect::{CollectOpts, CollectSpec, collect};
-    use grasplab::config::SimConfig;
-    use grasplab::sim::{PolicyConfig, PolicyKind};
     let tmp = std::env::temp_dir().join(format!("grasplab-dt-{}", std::process::id()));
-    let spec = CollectSpec {
-        sim: SimConfig {
-            resolution: 16,
-            ..Default::default()
-        },
-        policy: PolicyKind::Mixed,
-        policy_cfg: PolicyConfig::default(),
-        trajectories: 30,
-        shard_trajectories: 30,
-        seed: 2,
-    };
     let data = tmp.join("d");
-    let copts = CollectOpts {
-        out: data.clone(),
-        envs: 30,
-        shard: (0, 1),
-        resume: false,
-        force: true,
-        progress: false,
-    };
-    collect(&spec, &copts, None).unwrap();
+    common::collect_in(&data, &common::tiny_spec(30, 30, 2), 30);
     let cfg = DtConfig {
         batch_size: 4,
         iterations: 8,

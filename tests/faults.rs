@@ -7,14 +7,14 @@
 //! because containers often forbid mounts).
 
 use grasplab::collect::{CollectOpts, CollectSpec, collect};
-use grasplab::config::{Scene, SimConfig};
 use grasplab::learner::harness::TrainOpts;
 use grasplab::learner::qtopt::TrainFile;
 use grasplab::learner::qtopt::train;
 use grasplab::learner::run::RunDir;
-use grasplab::sim::{PolicyConfig, PolicyKind};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+mod common;
 
 /// A tmpfs of `kb` KiB at `dir`, unmounted on drop.
 struct Tmpfs(PathBuf);
@@ -53,18 +53,7 @@ impl Drop for Tmpfs {
 }
 
 fn spec() -> CollectSpec {
-    CollectSpec {
-        sim: SimConfig {
-            scene: Scene::Single,
-            resolution: 16,
-            ..Default::default()
-        },
-        policy: PolicyKind::Mixed,
-        policy_cfg: PolicyConfig::default(),
-        trajectories: 40,
-        shard_trajectories: 5,
-        seed: 4,
-    }
+    common::tiny_spec(40, 5, 4)
 }
 
 fn opts(out: &Path, resume: bool) -> CollectOpts {

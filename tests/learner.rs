@@ -6,8 +6,7 @@
 use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
-use grasplab::collect::{CollectOpts, CollectSpec, collect};
-use grasplab::config::{ActionFrame, Scene, SimConfig};
+use grasplab::config::ActionFrame;
 use grasplab::dataset::DatasetReader;
 use grasplab::learner::maximizer::{CemConfig, MaximizerKind, PsoConfig, cem, neg_rastrigin, pso};
 use grasplab::learner::qnet::QNetConfig;
@@ -15,9 +14,11 @@ use grasplab::learner::qtopt::{
     ActWith, Backup, CqlForm, QtOpt, TrainFile, cql_gap, cql_penalty, cql_penalty_per_state,
     float_tensors, soft_update,
 };
-use grasplab::sim::{PolicyConfig, PolicyKind};
 use rand::SeedableRng;
 use std::path::Path;
+
+mod common;
+use common::tiny_dataset_in;
 
 fn dev() -> Device {
     Device::flex()
@@ -396,32 +397,6 @@ fn checkpoint_records_the_action_frame_and_loaders_check_it() {
 
 fn tiny_dataset(dir: &Path, trajectories: u64) -> DatasetReader {
     tiny_dataset_in(dir, trajectories, ActionFrame::Gripper)
-}
-
-fn tiny_dataset_in(dir: &Path, trajectories: u64, action_frame: ActionFrame) -> DatasetReader {
-    let spec = CollectSpec {
-        sim: SimConfig {
-            scene: Scene::Single,
-            resolution: 16,
-            action_frame,
-            ..Default::default()
-        },
-        policy: PolicyKind::Mixed,
-        policy_cfg: PolicyConfig::default(),
-        trajectories,
-        shard_trajectories: 100,
-        seed: 1,
-    };
-    let opts = CollectOpts {
-        out: dir.to_path_buf(),
-        envs: 64,
-        shard: (0, 1),
-        resume: false,
-        force: false,
-        progress: false,
-    };
-    collect(&spec, &opts, None).unwrap();
-    DatasetReader::open(dir).unwrap()
 }
 
 fn train_opts(dataset: &Path, out: &Path) -> grasplab::learner::harness::TrainOpts {

@@ -7,52 +7,22 @@
 //! near-equal candidates, so the losses agree to 2e-3 absolute (observed: about 1e-5), not
 //! bit for bit.
 
-use grasplab::collect::{CollectOpts, CollectSpec, collect};
 use grasplab::config::{Scene, SimConfig};
-use grasplab::dataset::DatasetReader;
-use grasplab::gpu::GpuContext;
 use grasplab::learner::maximizer::MaximizerKind;
 use grasplab::learner::qtopt::{QtOpt, TrainFile};
-use grasplab::sim::{PolicyConfig, PolicyKind};
+use grasplab::sim::PolicyKind;
 use std::time::Instant;
+
+mod common;
 
 #[test]
 fn two_training_steps_on_the_wgpu_device_match_flex() {
-    let ctx = match GpuContext::new(None) {
-        Ok(c) => c,
-        Err(e) => {
-            assert!(
-                std::env::var("CI").map_or(true, |v| v != "true"),
-                "CI must provide a wgpu adapter (lavapipe): {e}"
-            );
-            eprintln!("no wgpu adapter ({e}); GPU learner test not run");
-            return;
-        }
+    let Some(ctx) = common::gpu() else {
+        return;
     };
     let gpu = ctx.burn_device().expect("burn device on the wgpu adapter");
     let tmp = tempfile::tempdir().unwrap();
-    let spec = CollectSpec {
-        sim: SimConfig {
-            scene: Scene::Single,
-            resolution: 16,
-            ..Default::default()
-        },
-        policy: PolicyKind::Mixed,
-        policy_cfg: PolicyConfig::default(),
-        trajectories: 40,
-        shard_trajectories: 40,
-        seed: 3,
-    };
-    let opts = CollectOpts {
-        out: tmp.path().join("d"),
-        envs: 40,
-        shard: (0, 1),
-        resume: false,
-        force: false,
-        progress: false,
-    };
-    collect(&spec, &opts, None).unwrap();
-    let data = DatasetReader::open(&tmp.path().join("d")).unwrap();
+    let data = common::collect_in(&tmp.path().join("d"), &common::tiny_spec(40, 40, 3), 40);
 
     let mut f = TrainFile::default();
     f.train.batch_size = 16;
@@ -113,16 +83,8 @@ fn device_resident_evaluation_matches_cpu_evaluation() {
     use grasplab::learner::eval::Greedy;
     use grasplab::sim::rollout::rollout;
     use grasplab::sim::{AnySim, SimSetup};
-    let ctx = match GpuContext::new(None) {
-        Ok(c) => std::sync::Arc::new(c),
-        Err(e) => {
-            assert!(
-                std::env::var("CI").map_or(true, |v| v != "true"),
-                "CI must provide a wgpu adapter (lavapipe): {e}"
-            );
-            eprintln!("no wgpu adapter ({e}); GPU evaluation test not run");
-            return;
-        }
+    let Some(ctx) = common::gpu() else {
+        return;
     };
     let gpu = ctx.burn_device().expect("burn device on the wgpu adapter");
     let cpu = burn::tensor::Device::flex();
@@ -154,7 +116,7 @@ fn device_resident_evaluation_matches_cpu_evaluation() {
     setup.env_base = 1000;
     let n = 37;
     let run = |q: &QtOpt, dev: &burn::tensor::Device, gpu_sim: bool| {
-        let mut sim = AnySim::new(&setup, n, gpu_sim.then(|| std::sync::Arc::clone(&ctx))).unwrap();
+        let mut sim = AnySim::new(&setup, n, gpu_sim.then(|| ctx.clone())).unwrap();
         let net = q.online.valid();
         let policy = Greedy {
             net: &net,

@@ -6,12 +6,13 @@
 //! unless GRASPLAB_SKIP_GPU=1 is set, in which case they return early and say so.
 
 use grasplab::config::{ObjectSet, Scene, SimConfig};
-use grasplab::gpu::GpuContext;
 use grasplab::sim::cpu::CpuSim;
 use grasplab::sim::gpu::GpuSim;
 use grasplab::sim::model;
 use grasplab::sim::*;
-use std::sync::Arc;
+
+mod common;
+use common::gpu as ctx;
 
 // ------------------------------------------------------------ independent footprint geometry
 
@@ -308,20 +309,6 @@ fn parked_objects_are_never_seen_or_touched() {
 }
 
 // ------------------------------------------------------------ CPU/GPU parity
-
-fn ctx() -> Option<Arc<GpuContext>> {
-    match GpuContext::new(None) {
-        Ok(c) => Some(Arc::new(c)),
-        Err(e) => {
-            if std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1") {
-                eprintln!("GPU tests skipped (GRASPLAB_SKIP_GPU=1): {e}");
-                None
-            } else {
-                panic!("no wgpu adapter for the GPU tests: {e}");
-            }
-        }
-    }
-}
 
 #[test]
 fn gpu_places_exactly_as_the_cpu_reference() {

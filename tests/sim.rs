@@ -10,23 +10,10 @@ use grasplab::sim::cpu::CpuSim;
 use grasplab::sim::gpu::GpuSim;
 use grasplab::sim::model::{self, render_env};
 use grasplab::sim::*;
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
-fn ctx() -> Option<Arc<GpuContext>> {
-    static CTX: OnceLock<Option<Arc<GpuContext>>> = OnceLock::new();
-    CTX.get_or_init(|| match GpuContext::new(None) {
-        Ok(c) => Some(Arc::new(c)),
-        Err(e) => {
-            if std::env::var("GRASPLAB_SKIP_GPU").as_deref() == Ok("1") {
-                eprintln!("GPU tests skipped (GRASPLAB_SKIP_GPU=1): {e}");
-                None
-            } else {
-                panic!("no wgpu adapter for the GPU tests: {e}");
-            }
-        }
-    })
-    .clone()
-}
+mod common;
+use common::gpu as ctx;
 
 /// A world-frame setup (dql_grasping's frame); `gripper_setup` for the default frame.
 fn setup(scene: Scene, policy: PolicyKind, seed: u64, res: u32) -> SimSetup {

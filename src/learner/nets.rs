@@ -134,3 +134,21 @@ pub fn record_error(
         message: e.to_string(),
     }
 }
+
+/// The values of one-element tensors (autodiff or plain), read to the host in one
+/// transaction; NaN for any that cannot be read.
+pub fn read_scalars(ts: Vec<burn::tensor::Tensor<1>>) -> Vec<f32> {
+    ts.into_iter()
+        .fold(burn::tensor::Transaction::default(), |tr, t| {
+            tr.register(t.detach().without_autodiff())
+        })
+        .execute()
+        .into_iter()
+        .map(|d| {
+            d.try_into_vec::<f32>()
+                .ok()
+                .and_then(|v| v.first().copied())
+                .unwrap_or(f32::NAN)
+        })
+        .collect()
+}

@@ -30,7 +30,7 @@ use super::eval::{sim_obs, step_with};
 use super::harness::{
     Cadence, Learner, Logged, Ran, Start, TrainOpts, TrainSummary, check_same_config, fit,
 };
-use super::nets::{init_params, polyak};
+use super::nets::{init_params, polyak, read_scalars};
 use super::qnet::{Channels, ConvImpl};
 pub use super::replay::{
     DrqBatch, Replay, Trajectory, bytes_per_transition, nstep_return, replay_from_dataset,
@@ -46,7 +46,6 @@ use crate::sim::rollout::ActionSource;
 use crate::sim::{AnySim, PolicyKind};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::Transaction;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -488,21 +487,7 @@ impl DrqV2 {
         let tgt = self.critic_target.clone();
         self.critic_target = polyak(tgt, &self.enc_critic.critic.valid(), cfg.tau);
         self.updates += 1;
-        let plain = |t: Tensor<1>| t.detach().without_autodiff();
-        let vals: Vec<f32> = Transaction::default()
-            .register(plain(critic_loss))
-            .register(plain(actor_loss))
-            .register(plain(q1.mean()))
-            .register(plain(y.mean()))
-            .execute()
-            .into_iter()
-            .map(|d| {
-                d.try_into_vec::<f32>()
-                    .ok()
-                    .and_then(|v| v.first().copied())
-                    .unwrap_or(f32::NAN)
-            })
-            .collect();
+        let vals = read_scalars(vec![critic_loss, actor_loss, q1.mean(), y.mean()]);
         UpdateStats {
             critic_loss: vals[0],
             actor_loss: vals[1],

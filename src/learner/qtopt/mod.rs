@@ -27,7 +27,7 @@ mod train;
 pub use super::augment::{mirror_action, mirror_batch, mirror_codes, mirror_pixel, shift_batch};
 use super::maximizer::Maximizer;
 pub use super::nets::init_params;
-use super::nets::polyak;
+use super::nets::{polyak, read_scalars};
 use super::qnet::QNet;
 use crate::config::ActionFrame;
 use crate::dataset::{BatchTensors, DatasetReader};
@@ -35,7 +35,7 @@ use crate::error::{Error, Result};
 use burn::module::Module;
 use burn::optim::{AdamConfig, AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::activation::{sigmoid, softplus};
-use burn::tensor::{Device, Tensor, TensorData, Transaction};
+use burn::tensor::{Device, Tensor, TensorData};
 pub use config::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -318,25 +318,16 @@ impl Losses {
     /// One host read for all the logged scalars (plain tensors only in a transaction), in
     /// field order.
     fn read(self) -> Vec<f32> {
-        let plain = |t: Tensor<1>| t.detach().without_autodiff();
-        Transaction::default()
-            .register(plain(self.loss))
-            .register(plain(self.bellman))
-            .register(plain(self.cql))
-            .register(plain(self.td))
-            .register(plain(self.q_data))
-            .register(plain(self.q_sampled))
-            .register(plain(self.gap))
-            .register(plain(self.y))
-            .execute()
-            .into_iter()
-            .map(|d| {
-                d.try_into_vec::<f32>()
-                    .ok()
-                    .and_then(|v| v.first().copied())
-                    .unwrap_or(f32::NAN)
-            })
-            .collect()
+        read_scalars(vec![
+            self.loss,
+            self.bellman,
+            self.cql,
+            self.td,
+            self.q_data,
+            self.q_sampled,
+            self.gap,
+            self.y,
+        ])
     }
 }
 
