@@ -7,7 +7,8 @@
 //! - [`rng`]: counter-based random streams keyed by (seed, env, episode, draw);
 //! - [`config`]: the simulator's typed config;
 //! - [`settings`]: the one config file every command reads;
-//! - [`bench`]: throughput measurements; [`io`]: atomic output files;
+//! - [`bench`]: throughput measurements; [`io`]: atomic output files; [`tensorboard`]:
+//!   event files;
 //! - [`commands`], [`experiment`]: each command's work as a library function;
 //! - [`cli`]: the command line (clap structs and dispatch), used by `src/main.rs`.
 
@@ -28,6 +29,7 @@ pub mod plot;
 pub mod rng;
 pub mod settings;
 pub mod sim;
+pub mod tensorboard;
 
 pub use error::{Error, Result};
 

@@ -594,6 +594,55 @@ fn train_eval_bench_and_pso_grid_smoke() {
     let e = ok_json(&eval(&["--objects", "test", "--json"]));
     assert_eq!(e["episodes"], 5);
     assert_eq!(e["objects"], "test");
+    // `--video 3 --video-depth`: one GIF of the first 3 episodes (RGB over depth, 16 x 16 at
+    // twice the size, framed green or red once each ends), also a TensorBoard image
+    ok_json(&eval(&["--video", "3", "--video-depth", "--json"]));
+    let gif_path = Path::new(r).join("eval_video.gif");
+    let bytes = std::fs::read(&gif_path).unwrap();
+    let mut opts = gif::DecodeOptions::new();
+    opts.set_color_output(gif::ColorOutput::RGBA);
+    let mut dec = opts.read_info(bytes.as_slice()).unwrap();
+    // 2 x 2 tiles of (32 + 4) x (64 + 4) pixels, a 1-pixel gap around each
+    assert_eq!((dec.width(), dec.height()), (75, 139));
+    let mut frames = Vec::new();
+    while let Some(f) = dec.read_next_frame().unwrap() {
+        frames.push(f.buffer.to_vec());
+    }
+    assert!(frames.len() >= 2, "{} frames", frames.len());
+    let px = |f: &[u8], x: usize, y: usize| {
+        let o = (y * 75 + x) * 4;
+        (f[o], f[o + 1], f[o + 2])
+    };
+    let last = frames.last().unwrap();
+    for (x, y) in [(1, 1), (38, 1), (1, 70)] {
+        let (r, g, b) = px(last, x, y);
+        assert!(
+            (g > 150 && r < 100) || (r > 180 && g < 100),
+            "tile border at ({x}, {y}) is {:?}, neither green nor red",
+            (r, g, b)
+        );
+    }
+    assert_eq!(
+        px(last, 40, 72),
+        (255, 255, 255),
+        "the fourth tile is empty"
+    );
+    let images: Vec<Vec<u8>> = grasplab::tensorboard::event_files(Path::new(r))
+        .iter()
+        .flat_map(|f| grasplab::tensorboard::read_events(f).unwrap())
+        .flat_map(|e| e.values)
+        .filter(|(tag, _)| tag == "eval/train/video")
+        .filter_map(|(_, v)| match v {
+            grasplab::tensorboard::Value::Image { encoded, .. } => Some(encoded),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        images,
+        vec![bytes],
+        "the GIF is in the run's TensorBoard events"
+    );
+    fails_with(&eval(&["--video", "9"]), &["--video", "1..=5"]);
     // a larger acting search at evaluation; a budget out of the maximiser's range is named
     let wide = ok_json(&eval(&[
         "--search-population",

@@ -230,3 +230,57 @@ fn the_golden_runs_reproduce_their_logs() {
         }
     }
 }
+
+/// Every learner's TensorBoard events carry the numbers of its CSV train log (each column as
+/// `train/<column>` at the row's iteration) and of its evaluation log (`eval/<set>/gsr`),
+/// read back with the event-file reader, CRCs checked.
+#[test]
+fn tensorboard_events_carry_every_learners_logs() {
+    use grasplab::tensorboard::{Value, event_files, read_events};
+    let dir = tempfile::tempdir().unwrap();
+    golden_runs(dir.path());
+    for name in ["qtopt", "drqv2-offline", "dt", "drqv2-online"] {
+        let run = dir.path().join(name);
+        let files = event_files(&run);
+        assert_eq!(files.len(), 1, "{name}: one event file");
+        let mut got: BTreeMap<(String, i64), f32> = BTreeMap::new();
+        for e in read_events(&files[0]).unwrap() {
+            for (tag, v) in e.values {
+                if let Value::Scalar(x) = v {
+                    got.insert((tag, e.step), x);
+                }
+            }
+        }
+        let csv = std::fs::read_to_string(run.join("train_log.csv")).unwrap();
+        let mut lines = csv.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let mut rows = 0;
+        for l in lines {
+            let f: Vec<&str> = l.split(',').collect();
+            let it: i64 = f[0].parse().unwrap();
+            for (c, v) in header.iter().zip(&f).skip(1) {
+                let key = (format!("train/{c}"), it);
+                assert_eq!(
+                    got.get(&key),
+                    Some(&v.parse::<f32>().unwrap()),
+                    "{name} {key:?}"
+                );
+            }
+            rows += 1;
+        }
+        assert!(rows > 0, "{name}: no train-log rows");
+        let evl = std::fs::read_to_string(run.join("eval_log.jsonl")).unwrap();
+        for l in evl.lines() {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let key = (
+                format!("eval/{}/gsr", v["objects"].as_str().unwrap()),
+                v["iteration"].as_i64().unwrap(),
+            );
+            assert_eq!(
+                got.get(&key),
+                Some(&(v["gsr"].as_f64().unwrap() as f32)),
+                "{name} {key:?}"
+            );
+        }
+    }
+}

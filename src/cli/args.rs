@@ -178,6 +178,8 @@ pub enum Cmd {
         episodes: u32,
         #[command(flatten)]
         search: SearchFlags,
+        #[command(flatten)]
+        video: VideoFlags,
     },
     /// Why a checkpoint acts as it does: Q calibration against Monte-Carlo returns, terminal
     /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
@@ -495,4 +497,20 @@ pub enum BenchCmd {
         #[arg(long, value_enum, default_value_t = PolicyKind::Random)]
         policy: PolicyKind,
     },
+}
+
+/// `eval --video`: an animated GIF of the first episodes of the evaluation.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct VideoFlags {
+    /// Record the first K episodes (1..=64) as one tiled GIF, each tile framed green
+    /// (grasped) or red (failed) when its episode ends; also written to the run's
+    /// TensorBoard events as an image.
+    #[arg(long, value_name = "K")]
+    pub video: Option<usize>,
+    /// Add each episode's depth image under its RGB image.
+    #[arg(long)]
+    pub video_depth: bool,
+    /// Where to write the GIF (default RUN/eval_video.gif).
+    #[arg(long, value_name = "FILE")]
+    pub video_out: Option<PathBuf>,
 }

@@ -672,6 +672,7 @@ fn cmd_eval(g: &Global, cmd: Cmd) -> Result<()> {
         sim,
         episodes,
         search,
+        video,
     } = cmd
     else {
         return Err(misrouted());
@@ -682,6 +683,22 @@ fn cmd_eval(g: &Global, cmd: Cmd) -> Result<()> {
     // the checkpoint's [act] config, where these flags override it
     let flags = search.act();
     let search = (flags != Default::default()).then_some(flags);
+    let mut rec = match video.video {
+        Some(k) => {
+            check_range_u(
+                "--video",
+                k.min(u32::MAX as usize) as u32,
+                1,
+                episodes.min(64),
+            )?;
+            Some(crate::sim::video::VideoRecorder::new(
+                k,
+                sc.resolution as usize,
+                video.video_depth,
+            )?)
+        }
+        None => None,
+    };
     let p = eval_checkpoint(
         &checkpoint,
         &sc,
@@ -690,8 +707,20 @@ fn cmd_eval(g: &Global, cmd: Cmd) -> Result<()> {
         sim.seed,
         search,
         ctx,
+        rec.as_mut()
+            .map(|r| r as &mut dyn crate::sim::rollout::Recorder),
     )?;
-    let human = format!(
+    let video_file = match &rec {
+        Some(r) => Some(crate::commands::write_eval_video(
+            r,
+            &checkpoint,
+            video.video_out.as_deref(),
+            p.objects,
+            p.iteration,
+        )?),
+        None => None,
+    };
+    let mut human = format!(
         "{:?} scene, {:?} objects: GSR {:.1}% [{:.1}, {:.1}] over {} episodes (mean {:.2} steps)",
         sc.scene,
         p.objects,
@@ -701,6 +730,9 @@ fn cmd_eval(g: &Global, cmd: Cmd) -> Result<()> {
         p.episodes,
         p.mean_length
     );
+    if let Some(v) = &video_file {
+        human += &format!("; video {}", v.display());
+    }
     emit(g, &Said { value: p, human });
     Ok(())
 }

@@ -359,3 +359,29 @@ pub fn do_heatmap(
         q_max: qv.iter().cloned().fold(f32::MIN, f32::max),
     })
 }
+
+/// The GIF of an evaluation's first episodes: written to `out`, or to the run's
+/// `eval_video.gif` (the run holding `checkpoint`), and added to the run's TensorBoard
+/// events as the image `eval/<objects>/video` at the checkpoint's iteration. Returns the
+/// GIF's path.
+pub fn write_eval_video(
+    rec: &crate::sim::video::VideoRecorder,
+    checkpoint: &Path,
+    out: Option<&Path>,
+    objects: crate::config::ObjectSet,
+    iteration: u64,
+) -> Result<PathBuf> {
+    // the run directory: the first of the checkpoint's folder and two above with a config
+    let run = checkpoint
+        .ancestors()
+        .take(3)
+        .find(|a| a.join("config.toml").exists())
+        .unwrap_or(checkpoint)
+        .to_path_buf();
+    let path = out.map_or_else(|| run.join("eval_video.gif"), Path::to_path_buf);
+    let (w, h) = rec.write_gif(&path)?;
+    let mut tb = crate::tensorboard::EventWriter::create(&run)?;
+    let tag = format!("eval/{}/video", format!("{objects:?}").to_lowercase());
+    tb.image(&tag, iteration, (h, w), rec.gif()?)?;
+    Ok(path)
+}

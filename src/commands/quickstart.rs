@@ -18,6 +18,8 @@ pub struct QuickstartReport {
     pub dataset_stats: Stats,
     pub train: crate::learner::harness::TrainSummary,
     pub eval: Vec<crate::learner::run::EvalPoint>,
+    /// The GIF of the first 16 train-object evaluation episodes.
+    pub video: std::path::PathBuf,
     pub bench_sim: SimBench,
 }
 
@@ -189,14 +191,38 @@ pub fn quickstart(
             .curve_png()
             .display()
     );
-    let evals: Vec<crate::learner::run::EvalPoint> = [ObjectSet::Train, ObjectSet::Test]
-        .into_iter()
-        .map(|set| {
-            let mut sc = dcfg.sim.clone();
-            sc.objects = set;
-            eval_checkpoint(&run_dir, &sc, set, 100, seed, None, learner_ctx.clone())
-        })
-        .collect::<Result<_>>()?;
+    // the first 16 train-object episodes as a GIF (and in the run's TensorBoard events)
+    let mut video = crate::sim::video::VideoRecorder::new(16, QS_RESOLUTION as usize, false)?;
+    let mut evals = Vec::new();
+    for set in [ObjectSet::Train, ObjectSet::Test] {
+        let mut sc = dcfg.sim.clone();
+        sc.objects = set;
+        let rec = (set == ObjectSet::Train)
+            .then_some(&mut video as &mut dyn crate::sim::rollout::Recorder);
+        evals.push(eval_checkpoint(
+            &run_dir,
+            &sc,
+            set,
+            100,
+            seed,
+            None,
+            learner_ctx.clone(),
+            rec,
+        )?);
+    }
+    let video_gif = out.join("eval_video.gif");
+    write_eval_video(
+        &video,
+        &run_dir,
+        Some(&video_gif),
+        ObjectSet::Train,
+        trained.iterations,
+    )?;
+    eprintln!(
+        "video of 16 train-object episodes ({} grasped): {}",
+        video.outcomes().0,
+        video_gif.display()
+    );
     let data_rate = ds_stats.success_rate;
     eprintln!(
         "success rate: the data (random policy) {:.1}% [{:.1}, {:.1}]",
@@ -238,6 +264,7 @@ pub fn quickstart(
         dataset_stats: ds_stats,
         train: trained,
         eval: evals,
+        video: video_gif,
         bench_sim: b,
     };
     save_config(&out, &cfg, &serde_json::to_value(&r).expect("json"))?;

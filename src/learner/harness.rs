@@ -4,8 +4,10 @@
 //! resume, from a checkpoint), one training iteration (its SGD steps on minibatches, and for
 //! an online learner its env step), act for evaluation, save its state. Everything a run
 //! shares is [`fit`]: the run directory and its lock, the resume checks against the
-//! checkpoint and the dataset, the resolved config next to the output, the train log (CSV)
-//! and the evaluation log (JSONL), the evaluation cadence over train and test objects,
+//! checkpoint and the dataset, the resolved config next to the output, the train log (CSV),
+//! the evaluation log (JSONL) and the same numbers as TensorBoard events
+//! (`events.out.tfevents.*` in the run directory, so `tensorboard --logdir EXP` compares an
+//! experiment's cells), the evaluation cadence over train and test objects,
 //! atomic checkpoints, the success-rate curve, the summary and the progress bar.
 //!
 //! Adding an algorithm is one file that implements [`Learner`] plus one arm of
@@ -291,35 +293,53 @@ pub fn fit<L: Learner>(
     let c = l.cadence();
     let (csv_path, eval_path) = (rd.train_log(), rd.eval_log());
     let (mut csv, mut evl) = open_logs(&rd, resuming, l.iteration(), l.log_header())?;
+    // a fresh run starts its events afresh; a resumed one adds a file (TensorBoard drops the
+    // orphaned steps after the checkpoint when it reads the lower step that follows)
+    if !resuming {
+        for f in crate::tensorboard::event_files(rd.path()) {
+            std::fs::remove_file(&f).map_err(|e| Error::io(&f, e))?;
+        }
+    }
+    let mut tb = crate::tensorboard::EventWriter::create(rd.path())?;
+    let header = l.log_header();
     let pb = crate::io::progress_bar(c.iterations, "it", opts.progress);
     pb.set_position(l.iteration());
     let (mut train_secs, mut eval_secs) = (0.0, 0.0);
-    let mut evaluate = |l: &L, evl: &mut std::fs::File| -> Result<f64> {
-        let t = std::time::Instant::now();
-        let it = l.iteration();
-        // test objects at every evaluation, or every test_every and at the end
-        let test_now = c.test_objects
-            && (c.test_every == 0 || it.is_multiple_of(c.test_every) || it == c.iterations);
-        let mut train_gsr = f64::NAN;
-        for set in [ObjectSet::Train, ObjectSet::Test] {
-            if set == ObjectSet::Test && !test_now {
-                continue;
+    let mut evaluate =
+        |l: &L, evl: &mut std::fs::File, tb: &mut crate::tensorboard::EventWriter| -> Result<f64> {
+            let t = std::time::Instant::now();
+            let it = l.iteration();
+            // test objects at every evaluation, or every test_every and at the end
+            let test_now = c.test_objects
+                && (c.test_every == 0 || it.is_multiple_of(c.test_every) || it == c.iterations);
+            let mut train_gsr = f64::NAN;
+            for set in [ObjectSet::Train, ObjectSet::Test] {
+                if set == ObjectSet::Test && !test_now {
+                    continue;
+                }
+                let p = l.evaluate(set)?;
+                writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
+                    .map_err(|e| Error::io(&eval_path, e))?;
+                let name = format!("{set:?}").to_lowercase();
+                tb.scalars(
+                    it,
+                    &[
+                        (format!("eval/{name}/gsr"), p.gsr as f32),
+                        (format!("eval/{name}/mean_length"), p.mean_length as f32),
+                    ],
+                )?;
+                if set == ObjectSet::Train {
+                    train_gsr = p.gsr;
+                }
             }
-            let p = l.evaluate(set)?;
-            writeln!(evl, "{}", serde_json::to_string(&p).expect("json"))
-                .map_err(|e| Error::io(&eval_path, e))?;
-            if set == ObjectSet::Train {
-                train_gsr = p.gsr;
-            }
-        }
-        eval_secs += t.elapsed().as_secs_f64();
-        Ok(train_gsr)
-    };
+            eval_secs += t.elapsed().as_secs_f64();
+            Ok(train_gsr)
+        };
     let t_start = std::time::Instant::now();
     let start_it = l.iteration();
     let mut last_gsr = f64::NAN;
     if l.iteration() == 0 && c.eval_every > 0 {
-        last_gsr = evaluate(&l, &mut evl)?;
+        last_gsr = evaluate(&l, &mut evl, &mut tb)?;
     }
     while l.iteration() < c.iterations {
         let t = std::time::Instant::now();
@@ -328,6 +348,7 @@ pub fn fit<L: Learner>(
         let it = l.iteration();
         if let Some(row) = &logged.row {
             writeln!(csv, "{row}").map_err(|e| Error::io(&csv_path, e))?;
+            tb.csv_row(header, row)?;
         }
         if !logged.loss.is_finite() {
             return Err(Error::Diverged {
@@ -337,7 +358,7 @@ pub fn fit<L: Learner>(
             });
         }
         if c.eval_every > 0 && (it.is_multiple_of(c.eval_every) || it == c.iterations) {
-            last_gsr = evaluate(&l, &mut evl)?;
+            last_gsr = evaluate(&l, &mut evl, &mut tb)?;
         }
         if (c.checkpoint_every > 0 && it.is_multiple_of(c.checkpoint_every)) || it == c.iterations {
             csv.flush().map_err(|e| Error::io(&csv_path, e))?;

@@ -276,6 +276,22 @@ pub fn eval_source(
     iteration: u64,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
+    eval_source_recorded(source, sim, objects, episodes, seed, iteration, ctx, None)
+}
+
+/// [`eval_source`] with a recorder of the rollout (e.g. a
+/// [`crate::sim::video::VideoRecorder`] of its first episodes).
+#[allow(clippy::too_many_arguments)]
+pub fn eval_source_recorded(
+    source: &dyn crate::sim::rollout::ActionSource,
+    sim: &SimConfig,
+    objects: ObjectSet,
+    episodes: u32,
+    seed: u64,
+    iteration: u64,
+    ctx: &Option<Arc<GpuContext>>,
+    rec: Option<&mut dyn crate::sim::rollout::Recorder>,
+) -> Result<EvalPoint> {
     let t0 = std::time::Instant::now();
     let mut s = sim.clone();
     s.objects = objects;
@@ -284,7 +300,7 @@ pub fn eval_source(
     setup.auto_reset = false;
     setup.render = true;
     let mut env = crate::sim::AnySim::new(&setup, episodes, ctx.clone())?;
-    let st = crate::sim::rollout::rollout(&mut env, source, None)?;
+    let st = crate::sim::rollout::rollout(&mut env, source, rec)?;
     Ok(EvalPoint {
         iteration,
         objects,

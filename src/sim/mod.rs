@@ -16,6 +16,7 @@ pub mod model;
 pub mod pack;
 pub mod rollout;
 pub mod types;
+pub mod video;
 
 use crate::config::{MAX_OBJECTS, SimConfig};
 use crate::error::{Error, Result};

@@ -11,7 +11,8 @@ use crate::learner::Algorithm;
 use crate::learner::harness::{
     Cadence, Learner, Logged, Start, TrainOpts, TrainSummary, check_same_config, fit,
 };
-use crate::learner::run::{EvalPoint, burn_device, checkpoint_dir, eval_source};
+use crate::learner::run::{EvalPoint, burn_device, checkpoint_dir, eval_source_recorded};
+use crate::sim::rollout::Recorder;
 use burn::tensor::Device;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -225,6 +226,19 @@ pub fn eval_point(
     seed: u64,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<EvalPoint> {
+    eval_point_recorded(q, sim, objects, episodes, seed, ctx, None)
+}
+
+/// [`eval_point`] with a recorder of its rollout (`eval --video`).
+pub fn eval_point_recorded(
+    q: &QtOpt,
+    sim: &SimConfig,
+    objects: ObjectSet,
+    episodes: u32,
+    seed: u64,
+    ctx: &Option<Arc<GpuContext>>,
+    rec: Option<&mut dyn Recorder>,
+) -> Result<EvalPoint> {
     let net = q.policy_net();
     let policy = crate::learner::eval::Greedy {
         net: &net,
@@ -235,7 +249,7 @@ pub fn eval_point(
         checkpoint: None,
         mirror_average: q.file.act.mirror_average,
     };
-    eval_source(&policy, sim, objects, episodes, seed, q.iteration, ctx)
+    eval_source_recorded(&policy, sim, objects, episodes, seed, q.iteration, ctx, rec)
 }
 
 /// Load the learner of `ckpt` (a run or checkpoint directory) to act in a simulator set up
@@ -272,7 +286,8 @@ pub fn load_acting(
     Ok(q)
 }
 
-/// `grasplab eval`: a checkpoint in the simulator.
+/// `grasplab eval`: a checkpoint in the simulator, its rollout recorded by `rec` if given.
+#[allow(clippy::too_many_arguments)]
 pub fn eval_checkpoint(
     ckpt: &Path,
     sim: &SimConfig,
@@ -281,7 +296,8 @@ pub fn eval_checkpoint(
     seed: u64,
     act: Option<super::ActConfig>,
     ctx: Option<Arc<GpuContext>>,
+    rec: Option<&mut dyn Recorder>,
 ) -> Result<EvalPoint> {
     let q = load_acting(ckpt, sim, act, &burn_device(&ctx)?)?;
-    eval_point(&q, sim, objects, episodes, seed, &ctx)
+    eval_point_recorded(&q, sim, objects, episodes, seed, &ctx, rec)
 }
