@@ -409,6 +409,7 @@ pub struct Batch {
     pub outcome: Vec<f32>,
 }
 
+#[cfg(feature = "learner")]
 /// A minibatch as burn tensors on `dev` (the learner's input).
 #[derive(Clone)]
 pub struct BatchTensors {
@@ -431,6 +432,7 @@ pub struct BatchTensors {
 }
 
 impl Batch {
+    #[cfg(feature = "learner")]
     /// Upload to the device without copying the host vectors first.
     pub fn into_tensors(self, dev: &burn::tensor::Device) -> BatchTensors {
         use burn::tensor::{Tensor, TensorData};
@@ -450,6 +452,7 @@ impl Batch {
         }
     }
 
+    #[cfg(feature = "learner")]
     /// Upload to the device (asynchronous uploads; no host read).
     pub fn to_tensors(&self, dev: &burn::tensor::Device) -> BatchTensors {
         use burn::tensor::{Tensor, TensorData};

@@ -4,6 +4,7 @@
 
 use crate::error::{Error, Result};
 use serde::Serialize;
+#[cfg(feature = "learner")]
 use std::sync::OnceLock;
 
 /// Environment variable that forces an adapter by (case-insensitive) name substring.
@@ -16,6 +17,7 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
+    #[cfg(feature = "learner")]
     burn: OnceLock<std::result::Result<burn::tensor::Device, String>>,
 }
 
@@ -122,6 +124,7 @@ impl GpuContext {
             queue,
             info,
             limits,
+            #[cfg(feature = "learner")]
             burn: OnceLock::new(),
         })
     }
@@ -150,6 +153,7 @@ impl GpuContext {
     }
 
     /// burn's device for this very wgpu device (registered on first use).
+    #[cfg(feature = "learner")]
     pub fn burn_device(&self) -> Result<burn::tensor::Device> {
         self.burn
             .get_or_init(|| {
@@ -225,6 +229,7 @@ pub fn kernel_cache_dir() -> Option<std::path::PathBuf> {
 /// folder, and on a software adapter the `minimal` autotune level (autotune benchmarks every
 /// candidate kernel, which costs minutes on lavapipe and picks nothing that matters there).
 /// `CUBECL_AUTOTUNE_LEVEL` and a `cubecl.toml` still win over these defaults.
+#[cfg(feature = "learner")]
 fn configure_cubecl(software: bool) {
     use burn::cubecl::config::{CubeClRuntimeConfig, RuntimeConfig, cache::CacheConfig};
     let mut c = CubeClRuntimeConfig::from_current_dir();

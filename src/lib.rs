@@ -11,22 +11,34 @@
 //!   event files;
 //! - [`commands`], [`experiment`]: each command's work as a library function;
 //! - [`cli`]: the command line (clap structs and dispatch), used by `src/main.rs`.
+//!
+//! Without the `learner` feature (on by default) the crate is the simulator, its datasets
+//! and its I/O only: `learner`, `settings`, `commands`, `experiment`, `cli`, `interop`,
+//! `plot` and `docgen` need burn.
 
 pub mod bench;
+#[cfg(feature = "learner")]
 pub mod cli;
 pub mod collect;
+#[cfg(feature = "learner")]
 pub mod commands;
 pub mod config;
 pub mod dataset;
+#[cfg(feature = "learner")]
 pub mod docgen;
 pub mod error;
+#[cfg(feature = "learner")]
 pub mod experiment;
 pub mod gpu;
+#[cfg(feature = "learner")]
 pub mod interop;
 pub mod io;
+#[cfg(feature = "learner")]
 pub mod learner;
+#[cfg(feature = "learner")]
 pub mod plot;
 pub mod rng;
+#[cfg(feature = "learner")]
 pub mod settings;
 pub mod sim;
 pub mod tensorboard;

@@ -13,9 +13,7 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// Global env id of the first evaluation scene: evaluation scenes never coincide with
-/// dataset trajectories (ids 0..trajectories), and every evaluation uses the same scenes.
-pub const EVAL_ENV_BASE: u32 = 0x8000_0000;
+pub use crate::sim::EVAL_ENV_BASE;
 
 /// A run's `run.json`: what it trained on and where.
 #[derive(Clone, Debug, Serialize, serde::Deserialize)]

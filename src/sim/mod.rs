@@ -188,6 +188,11 @@ impl SimSetup {
 /// Slots per env in the object buffer.
 pub const OBJ_SLOTS: usize = MAX_OBJECTS as usize;
 
+/// Global env id of the first evaluation scene: evaluation scenes never coincide with
+/// dataset trajectories (ids 0..trajectories), and every evaluation (of every learner, and
+/// of a Python policy through the Python package's evaluation scenes) uses the same scenes.
+pub const EVAL_ENV_BASE: u32 = 0x8000_0000;
+
 /// Summary of finished episodes, from the per-env counters.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct EpisodeStats {
