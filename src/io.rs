@@ -92,3 +92,28 @@ pub fn progress_bar(total: u64, unit: &str, show: bool) -> indicatif::ProgressBa
     );
     pb
 }
+
+/// The commit this process runs in: `GRASPLAB_COMMIT` if set, else `git rev-parse HEAD` of
+/// the working directory with `+dirty` where tracked files have uncommitted changes, else
+/// "unknown". Recorded in run.json and in experiment records.
+pub fn git_commit() -> String {
+    if let Ok(c) = std::env::var("GRASPLAB_COMMIT") {
+        return c;
+    }
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match git(&["rev-parse", "HEAD"]) {
+        Some(h) => {
+            let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
+                .is_some_and(|s| !s.is_empty());
+            if dirty { format!("{h}+dirty") } else { h }
+        }
+        None => "unknown".into(),
+    }
+}

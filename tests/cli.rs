@@ -643,6 +643,37 @@ fn train_eval_bench_and_pso_grid_smoke() {
         "the GIF is in the run's TensorBoard events"
     );
     fails_with(&eval(&["--video", "9"]), &["--video", "1..=5"]);
+    // `export-weights`: the acting network and its probe; a bad probe count is named
+    let wf = dir.path().join("q.safetensors");
+    let w = ok_json(&[
+        "export-weights",
+        r,
+        "--out",
+        wf.to_str().unwrap(),
+        "--probe",
+        "4",
+        "--json",
+    ]);
+    assert_eq!(w["probe"], 4);
+    assert!(w["tensors"].as_u64().unwrap() >= 20, "{w}");
+    let st = safetensors::SafeTensors::deserialize(&std::fs::read(&wf).unwrap())
+        .unwrap()
+        .tensor("probe.q")
+        .unwrap()
+        .shape()
+        .to_vec();
+    assert_eq!(st, vec![4]);
+    fails_with(
+        &[
+            "export-weights",
+            r,
+            "--out",
+            wf.to_str().unwrap(),
+            "--probe",
+            "0",
+        ],
+        &["--probe", "1..=1024"],
+    );
     // a larger acting search at evaluation; a budget out of the maximiser's range is named
     let wide = ok_json(&eval(&[
         "--search-population",

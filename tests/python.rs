@@ -2,7 +2,8 @@
 //! builds the simulator part of the crate, without the learner), then its pytest suite runs
 //! against the grasplab binary of this build (python/tests/test_grasplab.py: Gymnasium's
 //! checks, the same episodes as `grasplab collect` on the CPU and on the GPU, a
-//! random-policy loop's rate, the errors of bad arguments).
+//! random-policy loop's rate, the errors of bad arguments; python/tests/test_minari.py: the
+//! Minari export read back by minari; the numpy forward pass of exported weights).
 //!
 //! It needs python3 with pip, maturin, gymnasium, pytest, numpy and safetensors: skipped
 //! with a note without them on a developer's machine, a failure under CI (`.ci/run`
@@ -17,7 +18,7 @@ fn the_python_package_installs_and_passes_its_tests() {
     let probe = Command::new("python3")
         .args([
             "-c",
-            "import pip, maturin, gymnasium, pytest, numpy, safetensors",
+            "import pip, maturin, gymnasium, pytest, numpy, safetensors, minari, pyarrow, PIL",
         ])
         .output();
     if !probe.as_ref().is_ok_and(|o| o.status.success()) {

@@ -237,5 +237,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Sim>()?;
     m.add_function(wrap_pyfunction!(eval_env_base, m)?)?;
     m.add("VERSION", env!("CARGO_PKG_VERSION"))?;
+    m.add("COMMIT", env!("GRASPLAB_BUILD_COMMIT"))?;
     Ok(())
 }

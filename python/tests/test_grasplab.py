@@ -167,3 +167,30 @@ def test_the_readme_example_runs_as_written(capsys):
     exec(compile(code, "README.md", "exec"), {})
     out = capsys.readouterr().out
     assert "'gsr'" in out and "'episodes': 100" in out, out
+
+
+@pytest.mark.skipif("GRASPLAB_BIN" not in os.environ, reason="needs the grasplab binary")
+def test_exported_weights_give_grasplabs_q_values_in_numpy(tmp_path):
+    from grasplab.qnet import QNet
+
+    bin_ = os.environ["GRASPLAB_BIN"]
+    run = lambda *a: subprocess.run([bin_, *a], check=True, capture_output=True)
+    data, out = tmp_path / "d", tmp_path / "run"
+    run("collect", "--device", "cpu", "--policy", "mixed", "--resolution", str(RES),
+        "--trajectories", "40", "--envs", "40", "--out", str(data))
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text("[train]\nbatch_size = 16\ncql_candidates = 4\n[qnet]\nconv_widths = [8, 8, 8]\n"
+                   "hidden = [16, 16]\n[pso]\nparticles = 8\niterations = 2\n")
+    run("--config", str(cfg), "train", "--device", "cpu", "--dataset", str(data), "--out",
+        str(out), "--iterations", "20", "--eval-every", "0")
+    f = tmp_path / "qnet.safetensors"
+    run("export-weights", str(out), "--out", str(f), "--probe", "32")
+    net = QNet(str(f))
+    assert net.meta["resolution"] == str(RES)
+    err = net.check()
+    assert err < 1e-4, f"numpy Q differs from grasplab's by {err}"
+    # and the network is not constant: the probe's Q values differ
+    assert np.ptp(net.w["probe.q"]) > 1e-4
+    info = json.loads((out / "run.json").read_text())
+    assert info["grasplab_version"] == grasplab.__version__
+    assert len(info["dataset_manifest_crc32"]) == 8 and info["commit"]

@@ -185,6 +185,18 @@ pub enum Cmd {
     /// AUC, Q of the expert's / behaviour's / maximiser's actions on evaluation states,
     /// greedy behaviour statistics and an episode dump (OUT/episodes.jsonl).
     Diagnose(DiagnoseOpts),
+    /// A QT-Opt checkpoint's acting Q-network as one safetensors file (docs/weights.md),
+    /// with probe states and grasplab's Q values for them (a numpy reader:
+    /// python/pysrc/grasplab/qnet.py).
+    ExportWeights {
+        /// A run directory or a checkpoint directory.
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Probe states (evaluation scenes, timesteps and uniform actions), 1..=1024.
+        #[arg(long, default_value_t = 16)]
+        probe: u32,
+    },
     /// Q-value heatmaps over (dx, dy) for steps of a dataset trajectory (paper Figs. 10-11).
     Heatmap {
         #[arg(long)]

@@ -182,6 +182,7 @@ pub fn run(cli: Cli) -> Result<()> {
         c @ Cmd::Eval { .. } => cmd_eval(g, c),
         c @ Cmd::Diagnose(..) => cmd_diagnose(g, c),
         c @ Cmd::Heatmap { .. } => cmd_heatmap(g, c),
+        c @ Cmd::ExportWeights { .. } => cmd_export_weights(g, c),
         c @ Cmd::PsoGrid { .. } => cmd_pso_grid(g, c),
         c @ Cmd::Bench {
             what: BenchCmd::Act { .. },
@@ -762,6 +763,20 @@ fn cmd_heatmap(g: &Global, cmd: Cmd) -> Result<()> {
     };
     let ctx = context(g)?;
     let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
+    emit(g, &r);
+    Ok(())
+}
+
+fn cmd_export_weights(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::ExportWeights {
+        checkpoint,
+        out,
+        probe,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    let r = export_weights(&checkpoint, &out, probe)?;
     emit(g, &r);
     Ok(())
 }

@@ -385,3 +385,136 @@ pub fn write_eval_video(
     tb.image(&tag, iteration, (h, w), rec.gif()?)?;
     Ok(path)
 }
+
+/// What `export-weights` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct WeightsReport {
+    pub command: &'static str,
+    pub checkpoint: PathBuf,
+    pub out: PathBuf,
+    pub tensors: usize,
+    pub parameters: usize,
+    /// Probe states written with grasplab's Q values (`probe.*`).
+    pub probe: usize,
+    pub resolution: usize,
+    pub t_max: u32,
+}
+
+impl std::fmt::Display for WeightsReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} tensors ({} parameters) of the {}x{} Q-network, with {} probe states and their Q values: {}",
+            self.tensors,
+            self.parameters,
+            self.resolution,
+            self.resolution,
+            self.probe,
+            self.out.display()
+        )
+    }
+}
+
+/// `grasplab export-weights`: a QT-Opt checkpoint's acting Q-network as one safetensors file
+/// with the tensor names and layout of docs/weights.md, and `probe` evaluation-scene states
+/// (observations, timesteps, actions) with the Q values grasplab computes for them, so a
+/// reader can check its own forward pass (python/pysrc/grasplab/qnet.py does, in numpy).
+pub fn export_weights(checkpoint: &Path, out: &Path, probe: u32) -> Result<WeightsReport> {
+    use crate::learner::qtopt::QtOpt;
+    use burn::tensor::activation::sigmoid;
+    use burn::tensor::{Device, Tensor, TensorData};
+    use safetensors::tensor::{Dtype, TensorView};
+    Error::check("--probe", (1..=1024).contains(&probe), probe, "1..=1024")?;
+    let dir = crate::learner::run::checkpoint_dir(checkpoint);
+    let algorithm = crate::learner::Algorithm::of_checkpoint(&dir)?;
+    if algorithm != crate::learner::Algorithm::Qtopt {
+        return Err(Error::Mismatch {
+            path: dir,
+            what: "the checkpoint's algorithm",
+            found: algorithm.name().into(),
+            expected: "qtopt".into(),
+            hint: "export-weights writes a QT-Opt Q-network",
+        });
+    }
+    let st = QtOpt::read_state(&dir)?;
+    let (Some(res), Some(t_max)) = (st.resolution, st.t_max) else {
+        return Err(Error::Other(format!(
+            "{}: the checkpoint does not record its image side and episode length (an old checkpoint); train it again to export it",
+            dir.display()
+        )));
+    };
+    let dev = Device::flex();
+    let q = QtOpt::load(&dir, res, t_max, &dev)?;
+    let net = q.policy_net();
+    let named = net.named_tensors()?;
+    // probe states: evaluation scenes, each at its own timestep, with uniform actions
+    let n = probe as usize;
+    let mut sim_cfg = crate::learner::run::RunInfo::find(&dir)?
+        .map(|r| r.dataset_spec.sim)
+        .unwrap_or_default();
+    sim_cfg.resolution = res as u32;
+    sim_cfg.t_max = t_max;
+    sim_cfg.action_frame = q.action_frame;
+    let mut setup = SimSetup::new(sim_cfg, PolicyKind::Random, 0);
+    setup.env_base = crate::sim::EVAL_ENV_BASE;
+    setup.auto_reset = false;
+    let sim = crate::sim::cpu::CpuSim::new(&setup, probe);
+    let obs = sim.obs.clone();
+    let t: Vec<f32> = (0..n)
+        .map(|i| (i as u32 % t_max) as f32 / t_max as f32)
+        .collect();
+    let key = crate::rng::stream_key(0x5eed, 17, 0x9e1);
+    let a: Vec<f32> = (0..4 * n as u32)
+        .map(|i| crate::rng::draw_range(key, i, -1.0, 1.0))
+        .collect();
+    let qv = sigmoid(net.forward(
+        Tensor::<4>::from_data(TensorData::new(obs.clone(), [n, 4, res, res]), &dev),
+        Tensor::<1>::from_data(TensorData::new(t.clone(), [n]), &dev),
+        Tensor::<2>::from_data(TensorData::new(a.clone(), [n, 4]), &dev),
+    ))
+    .into_data()
+    .try_into_vec::<f32>()
+    .map_err(|e| Error::Other(format!("probe Q: {e:?}")))?;
+    let mut all = named.clone();
+    all.push(("probe.obs".into(), vec![n, 4, res, res], obs));
+    all.push(("probe.t".into(), vec![n], t));
+    all.push(("probe.action".into(), vec![n, 4], a));
+    all.push(("probe.q".into(), vec![n], qv));
+    let bytes: Vec<Vec<u8>> = all
+        .iter()
+        .map(|(_, _, v)| bytemuck::cast_slice(v).to_vec())
+        .collect();
+    let views: Vec<(String, TensorView)> = all
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), b)| {
+            TensorView::new(Dtype::F32, shape.clone(), b)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| Error::Other(format!("{name}: {e}")))
+        })
+        .collect::<Result<_>>()?;
+    let mut meta: std::collections::HashMap<String, String> =
+        net.export_metadata().into_iter().collect();
+    meta.insert("format".into(), "grasplab-qnet/1".into());
+    meta.insert("resolution".into(), res.to_string());
+    meta.insert("t_max".into(), t_max.to_string());
+    meta.insert(
+        "action_frame".into(),
+        format!("{:?}", q.action_frame).to_lowercase(),
+    );
+    meta.insert("iteration".into(), q.iteration.to_string());
+    meta.insert("grasplab_version".into(), env!("CARGO_PKG_VERSION").into());
+    let file = safetensors::serialize(views, Some(meta))
+        .map_err(|e| Error::Other(format!("safetensors: {e}")))?;
+    write_atomic(out, &file)?;
+    Ok(WeightsReport {
+        command: "export-weights",
+        checkpoint: dir,
+        out: out.to_path_buf(),
+        tensors: named.len(),
+        parameters: named.iter().map(|(_, _, v)| v.len()).sum(),
+        probe: n,
+        resolution: res,
+        t_max,
+    })
+}

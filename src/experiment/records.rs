@@ -94,29 +94,6 @@ fn crc_of(path: &Path) -> Result<String> {
     crate::dataset::crc32_file(path).map(|(crc, _)| crc)
 }
 
-/// The commit this build runs from, as `CellRecord::commit` describes.
-pub fn git_commit() -> String {
-    if let Ok(c) = std::env::var("GRASPLAB_COMMIT") {
-        return c;
-    }
-    let git = |args: &[&str]| {
-        std::process::Command::new("git")
-            .args(args)
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-    };
-    match git(&["rev-parse", "HEAD"]) {
-        Some(h) => {
-            let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
-                .is_some_and(|s| !s.is_empty());
-            if dirty { format!("{h}+dirty") } else { h }
-        }
-        None => "unknown".into(),
-    }
-}
-
 /// The training log with at most about [`TRAIN_LOG_ROWS`] rows: every k-th and the last.
 fn decimate(csv: &str) -> (String, usize, usize) {
     let mut lines = csv.lines();
@@ -195,7 +172,7 @@ pub fn write_record(
         algorithm: c.algorithm,
         plan_crc32: crc_of(&pp)?,
         config_crc32: crc_of(&rd.config()).unwrap_or_else(|_| "none".into()),
-        commit: git_commit(),
+        commit: crate::io::git_commit(),
         dataset_dir: c.dataset_dir.clone(),
         dataset_manifest_crc32: crc_of(&manifest)?,
         dataset_sim_semantics: semantics,

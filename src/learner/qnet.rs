@@ -190,6 +190,9 @@ impl QNetConfig {
     }
 }
 
+/// A tensor as `export-weights` writes it: (name, shape, values).
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 #[derive(Module, Debug)]
 pub struct QNet {
     /// The spatial head's per-location layer on the features, and its action part.
@@ -422,5 +425,85 @@ impl QNet {
         );
         let x = self.act(self.ln2.forward(self.fc2.forward(x)));
         self.out.forward(x).reshape([b])
+    }
+
+    /// The network's tensors under the names of docs/weights.md, for `export-weights`:
+    /// (name, shape, values), conv weights [O, C, 3, 3], linear weights [in, out] (burn's
+    /// layout: y = x W + b), BatchNorm's running statistics. The additive head only.
+    pub fn named_tensors(&self) -> crate::Result<Vec<NamedTensor>> {
+        if self.mix.is_some() {
+            return Err(crate::Error::Other(
+                "export-weights: the spatial head (qnet.head = \"spatial\") is not exported; the additive head is".into(),
+            ));
+        }
+        fn t<const D: usize>(name: &str, x: Tensor<D>) -> crate::Result<NamedTensor> {
+            let shape = x.dims().to_vec();
+            let v = x
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .map_err(|e| crate::Error::Other(format!("{name}: {e:?}")))?;
+            Ok((name.to_string(), shape, v))
+        }
+        let mut out = Vec::new();
+        for (i, (conv, bn)) in [
+            (&self.conv1, &self.bn1),
+            (&self.conv2, &self.bn2),
+            (&self.conv3, &self.bn3),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let k = i + 1;
+            out.push(t(&format!("conv{k}.weight"), conv.weight.val())?);
+            let b = conv.bias.as_ref().map_or_else(
+                || Tensor::zeros([conv.weight.val().dims()[0]], &conv.weight.val().device()),
+                |b| b.val(),
+            );
+            out.push(t(&format!("conv{k}.bias"), b)?);
+            out.push(t(&format!("bn{k}.gamma"), bn.gamma.val())?);
+            out.push(t(&format!("bn{k}.beta"), bn.beta.val())?);
+            out.push(t(&format!("bn{k}.running_mean"), bn.running_mean.value())?);
+            out.push(t(&format!("bn{k}.running_var"), bn.running_var.value())?);
+        }
+        for (name, l) in [
+            ("act_fc", &self.act_fc),
+            ("fc1", &self.fc1),
+            ("fc2", &self.fc2),
+            ("out", &self.out),
+        ] {
+            out.push(t(&format!("{name}.weight"), l.weight.val())?);
+            if let Some(b) = &l.bias {
+                out.push(t(&format!("{name}.bias"), b.val())?);
+            }
+        }
+        for (name, ln) in [
+            ("act_ln", &self.act_ln),
+            ("ln1", &self.ln1),
+            ("ln2", &self.ln2),
+        ] {
+            out.push(t(&format!("{name}.gamma"), ln.gamma.val())?);
+            if let Some(b) = &ln.beta {
+                out.push(t(&format!("{name}.beta"), b.val())?);
+            }
+        }
+        Ok(out)
+    }
+
+    /// What a reader needs besides the tensors: (key, value) for the file's metadata.
+    pub fn export_metadata(&self) -> Vec<(String, String)> {
+        vec![
+            (
+                "channels".into(),
+                if self.rgbd { "rgbd" } else { "rgb" }.into(),
+            ),
+            (
+                "activation".into(),
+                if self.silu { "silu" } else { "relu" }.into(),
+            ),
+            ("feature_side".into(), self.side.to_string()),
+            ("batchnorm_epsilon".into(), format!("{}", self.bn1.epsilon)),
+            ("layernorm_epsilon".into(), "1e-5".into()),
+        ]
     }
 }

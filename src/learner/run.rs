@@ -21,6 +21,16 @@ pub struct RunInfo {
     pub dataset: PathBuf,
     pub dataset_spec: crate::dataset::DatasetSpec,
     pub device: String,
+    /// The grasplab that trained it (absent in runs written before the key).
+    #[serde(default)]
+    pub grasplab_version: String,
+    /// `git rev-parse HEAD` where it ran, `+dirty` with uncommitted changes (see
+    /// [`crate::io::git_commit`]); "unknown" outside a checkout.
+    #[serde(default)]
+    pub commit: String,
+    /// CRC-32 of the dataset's manifest.json (which lists its shards' CRC-32s).
+    #[serde(default)]
+    pub dataset_manifest_crc32: String,
 }
 
 impl RunInfo {
@@ -101,6 +111,12 @@ impl RunInfo {
                 dataset: dataset.to_path_buf(),
                 dataset_spec: spec.clone(),
                 device: device_name(ctx),
+                grasplab_version: env!("CARGO_PKG_VERSION").into(),
+                commit: crate::io::git_commit(),
+                dataset_manifest_crc32: crate::dataset::crc32_file(
+                    &dataset.join(crate::dataset::MANIFEST),
+                )?
+                .0,
             })
             .expect("json")
             .as_bytes(),
