@@ -32,7 +32,7 @@ fn main() {
     match GpuContext::new(None) {
         Ok(ctx) => {
             let name = ctx.info.name.clone();
-            let (g, _) = bench_gpu(Arc::new(ctx), &setup, envs, steps).expect("gpu bench");
+            let (g, _, _) = bench_gpu(Arc::new(ctx), &setup, envs, steps).expect("gpu bench");
             println!(
                 "gpu path ({name}): {:.0} env-steps/s ({} envs); ratio gpu/cpu = {:.2}",
                 g.env_steps_per_s,

@@ -32,6 +32,9 @@ pub struct SimBench {
     pub speedup: Option<f64>,
     /// Bytes of the simulator's device buffers.
     pub gpu_buffer_bytes: Option<u64>,
+    /// What one batched step of the timed loop sends to and reads from the device (queue
+    /// submissions, compute dispatches, host reads and their bytes; [`crate::gpu::Traffic`]).
+    pub gpu_traffic_per_step: Option<crate::gpu::TrafficRate>,
     /// Peak resident memory of this process (VmHWM), bytes.
     pub peak_rss_bytes: u64,
     pub cpu_threads: usize,
@@ -85,19 +88,21 @@ pub fn bench_gpu(
     setup: &SimSetup,
     envs: u32,
     steps: u32,
-) -> Result<(PathRate, u64)> {
+) -> Result<(PathRate, u64, crate::gpu::TrafficRate)> {
     let sim = GpuSim::new(ctx.clone(), setup, envs)?;
     sim.step_policy_n(2); // warm-up: pipelines, first dispatches
     ctx.wait()?;
+    let before = ctx.traffic.read();
     let t0 = Instant::now();
     for _ in 0..steps {
         sim.step_policy();
     }
     ctx.wait()?;
     let secs = t0.elapsed().as_secs_f64();
+    let traffic = ctx.traffic.read().since(before).per(steps as u64);
     let per = GpuSim::obs_bytes_per_env(setup.sim.resolution);
     let bytes = envs as u64 * (2 * per + 48 + 8 * 48 + 16 + 32 + 4);
-    Ok((rate(envs, steps, secs), bytes))
+    Ok((rate(envs, steps, secs), bytes, traffic))
 }
 
 /// Time `steps` policy steps (with rendering) on the CPU reference.

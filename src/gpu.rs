@@ -17,8 +17,80 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
+    /// What grasplab's own code sends to and reads from the device ([`Traffic`]).
+    pub traffic: Traffic,
     #[cfg(feature = "learner")]
     burn: OnceLock<std::result::Result<burn::tensor::Device, String>>,
+}
+
+/// Counters of the device traffic grasplab's own code makes: queue submissions, compute
+/// dispatches, and reads back to the host (count and bytes). burn's kernels (the learner's
+/// forward, backward and searches on the wgpu path) submit through cubecl and are not in
+/// these counters; every host read of a burn tensor is grasplab's own call and is counted
+/// where the learner makes it (`count_tensor_read`).
+#[derive(Debug, Default)]
+pub struct Traffic {
+    pub submissions: std::sync::atomic::AtomicU64,
+    pub dispatches: std::sync::atomic::AtomicU64,
+    pub readbacks: std::sync::atomic::AtomicU64,
+    pub readback_bytes: std::sync::atomic::AtomicU64,
+}
+
+/// A [`Traffic`] reading, or the difference of two.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct TrafficCount {
+    pub submissions: u64,
+    pub dispatches: u64,
+    pub readbacks: u64,
+    pub readback_bytes: u64,
+}
+
+impl Traffic {
+    pub fn add(&self, c: &std::sync::atomic::AtomicU64, n: u64) {
+        c.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    pub fn read(&self) -> TrafficCount {
+        let r = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+        TrafficCount {
+            submissions: r(&self.submissions),
+            dispatches: r(&self.dispatches),
+            readbacks: r(&self.readbacks),
+            readback_bytes: r(&self.readback_bytes),
+        }
+    }
+}
+
+impl TrafficCount {
+    /// The traffic since `earlier`.
+    pub fn since(self, earlier: TrafficCount) -> TrafficCount {
+        TrafficCount {
+            submissions: self.submissions - earlier.submissions,
+            dispatches: self.dispatches - earlier.dispatches,
+            readbacks: self.readbacks - earlier.readbacks,
+            readback_bytes: self.readback_bytes - earlier.readback_bytes,
+        }
+    }
+
+    /// Per unit of work (env steps, iterations): each counter over `n`.
+    pub fn per(self, n: u64) -> TrafficRate {
+        let d = n.max(1) as f64;
+        TrafficRate {
+            submissions: self.submissions as f64 / d,
+            dispatches: self.dispatches as f64 / d,
+            readbacks: self.readbacks as f64 / d,
+            readback_bytes: self.readback_bytes as f64 / d,
+        }
+    }
+}
+
+/// [`TrafficCount`] per unit of work.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct TrafficRate {
+    pub submissions: f64,
+    pub dispatches: f64,
+    pub readbacks: f64,
+    pub readback_bytes: f64,
 }
 
 /// What `grasplab info` prints.
@@ -124,6 +196,7 @@ impl GpuContext {
             queue,
             info,
             limits,
+            traffic: Traffic::default(),
             #[cfg(feature = "learner")]
             burn: OnceLock::new(),
         })
@@ -174,6 +247,12 @@ impl GpuContext {
             .map_err(Error::Gpu)
     }
 
+    /// Submit one command buffer (counted in [`Traffic::submissions`]).
+    pub fn submit(&self, enc: wgpu::CommandEncoder) {
+        self.traffic.add(&self.traffic.submissions, 1);
+        self.queue.submit([enc.finish()]);
+    }
+
     /// Block until all submitted work is done.
     pub fn wait(&self) -> Result<()> {
         self.device
@@ -192,7 +271,9 @@ impl GpuContext {
         });
         let mut enc = self.device.create_command_encoder(&Default::default());
         enc.copy_buffer_to_buffer(src, offset, &staging, 0, size);
-        self.queue.submit([enc.finish()]);
+        self.submit(enc);
+        self.traffic.add(&self.traffic.readbacks, 1);
+        self.traffic.add(&self.traffic.readback_bytes, size);
         let (tx, rx) = std::sync::mpsc::channel();
         staging.map_async(wgpu::MapMode::Read, .., move |r| {
             let _ = tx.send(r);

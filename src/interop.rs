@@ -52,7 +52,7 @@ pub fn obs_tensor(sim: &GpuSim, dev: &Device) -> Result<Tensor<4>> {
             Some(p.envs as u64 * per),
         );
     }
-    sim.ctx.queue.submit([enc.finish()]);
+    sim.ctx.submit(enc);
     Ok(obs)
 }
 
@@ -71,6 +71,6 @@ pub fn actions_into_sim(sim: &GpuSim, actions: &Tensor<2>, dev: &Device) -> Resu
     dev.flush().map_err(|e| Error::Gpu(format!("{e:?}")))?;
     let mut enc = sim.ctx.device.create_command_encoder(&Default::default());
     enc.copy_buffer_to_buffer(&buf, off, sim.actions_buffer(), 0, Some(n * 16));
-    sim.ctx.queue.submit([enc.finish()]);
+    sim.ctx.submit(enc);
     Ok(())
 }

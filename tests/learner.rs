@@ -1402,3 +1402,109 @@ fn kept_checkpoints_hold_every_saved_iteration_and_load() {
     let (q, _) = load_checkpoint(&rd.kept_checkpoint(2), &data.sim, &dev()).unwrap();
     assert_eq!(q.iteration, 2);
 }
+
+/// Evaluation searches only the envs whose episode still runs (`Greedy::skip_idle`, the CPU
+/// path): every running env gets the same action as in a full-batch search, at every step,
+/// to 1e-6 (the searches are keyed by env id; only the batch size differs), so the
+/// episodes are the same.
+#[test]
+fn searching_only_running_envs_chooses_the_same_actions() {
+    use grasplab::config::{Scene, SimConfig};
+    use grasplab::learner::eval::Greedy;
+    use grasplab::sim::rollout::{Recorder, rollout};
+    use grasplab::sim::{AnySim, FLAG_IDLE, PolicyKind, SimSetup};
+    struct Actions {
+        /// per step, per env: Some(action) while it runs
+        steps: Vec<Vec<Option<[f32; 4]>>>,
+        running: Vec<bool>,
+    }
+    impl Recorder for Actions {
+        fn before(&mut self, sim: &AnySim, _t: u32) -> grasplab::Result<()> {
+            self.running = sim
+                .states()?
+                .iter()
+                .map(|s| s.flags & FLAG_IDLE == 0)
+                .collect();
+            Ok(())
+        }
+        fn after(&mut self, _: &AnySim, _t: u32, a: &[[f32; 4]]) -> grasplab::Result<()> {
+            let row = a
+                .iter()
+                .zip(&self.running)
+                .map(|(a, &r)| r.then_some(*a))
+                .collect();
+            self.steps.push(row);
+            Ok(())
+        }
+    }
+    let dev = Device::flex();
+    let mut f = TrainFile::default();
+    f.qnet.conv_widths = [8, 8, 8];
+    f.qnet.hidden = [16, 16];
+    f.pso.particles = 32;
+    f.pso.iterations = 3;
+    f.train.cql_candidates = 4;
+    f.act.mirror_average = true;
+    let q = QtOpt::new(f, 16, 15, &dev).unwrap();
+    let net = q.policy_net();
+    let mut setup = SimSetup::new(
+        SimConfig {
+            scene: Scene::Single,
+            resolution: 16,
+            action_frame: ActionFrame::Gripper,
+            // just above the closing height, so that the untrained net's episodes end at
+            // different steps (any dz below -0.5 closes) instead of all timing out
+            start_height: 0.1,
+            grasp_height: 0.07,
+            ..Default::default()
+        },
+        PolicyKind::Random,
+        4,
+    );
+    setup.auto_reset = false;
+    let n = 37;
+    let run = |skip_idle: bool| {
+        let mut sim = AnySim::new(&setup, n, None).unwrap();
+        let policy = Greedy {
+            net: &net,
+            maxi: &q.act_maxi,
+            dev: &dev,
+            seed: 9,
+            id_base: Some(0),
+            checkpoint: None,
+            mirror_average: true,
+            skip_idle,
+        };
+        let mut rec = Actions {
+            steps: Vec::new(),
+            running: Vec::new(),
+        };
+        let t0 = std::time::Instant::now();
+        let stats = rollout(&mut sim, &policy, Some(&mut rec)).unwrap();
+        (stats, rec.steps, t0.elapsed().as_secs_f64())
+    };
+    let (full, full_a, full_s) = run(false);
+    let (skip, skip_a, skip_s) = run(true);
+    assert_eq!(full.successes, skip.successes);
+    assert_eq!(full.steps, skip.steps);
+    let mut worst = 0f32;
+    let mut compared = 0;
+    for (a, b) in full_a.iter().zip(&skip_a) {
+        for (x, y) in a.iter().zip(b) {
+            assert_eq!(x.is_some(), y.is_some(), "the same envs run");
+            if let (Some(x), Some(y)) = (x, y) {
+                compared += 1;
+                for k in 0..4 {
+                    worst = worst.max((x[k] - y[k]).abs());
+                }
+            }
+        }
+    }
+    eprintln!(
+        "{compared} running-env actions of {} env steps, largest difference {worst:e}; full batch {full_s:.2} s, running envs only {skip_s:.2} s",
+        n * 15
+    );
+    assert!(worst <= 1e-6, "{worst}");
+    // the episodes end at different steps, early enough for the skipping to matter
+    assert!(compared > n && compared < n * 15 * 3 / 4, "{compared}");
+}

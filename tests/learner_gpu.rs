@@ -126,12 +126,35 @@ fn device_resident_evaluation_matches_cpu_evaluation() {
             id_base: None,
             checkpoint: None,
             mirror_average: false,
+            skip_idle: true,
         };
+        let before = ctx.traffic.read();
         let stats = rollout(&mut sim, &policy, None).unwrap();
-        (stats, sim.states().unwrap())
+        let traffic = ctx.traffic.read().since(before);
+        (stats, sim.states().unwrap(), traffic)
     };
-    let (sc, stc) = run(&qc, &cpu, false);
-    let (sg, stg) = run(&qg, &gpu, true);
+    let (sc, stc, _) = run(&qc, &cpu, false);
+    let (sg, stg, tg) = run(&qg, &gpu, true);
+    // the device-resident loop reads back one thing, the final states for the statistics:
+    // never an image, a particle or an action (burn's kernels stay on the device too: the
+    // search makes no host read)
+    let t_max = 15u64;
+    eprintln!(
+        "device-resident evaluation of {n} envs x {t_max} steps: {tg:?} ({:.2} bytes per env per step)",
+        tg.readback_bytes as f64 / (n as f64 * t_max as f64)
+    );
+    assert_eq!(tg.readbacks, 1, "{tg:?}");
+    assert_eq!(
+        tg.readback_bytes,
+        n as u64 * std::mem::size_of::<grasplab::sim::EnvState>() as u64,
+        "{tg:?}"
+    );
+    assert!(
+        tg.readback_bytes
+            <= n as u64 * t_max * std::mem::size_of::<grasplab::sim::StepInfo>() as u64
+    );
+    // per step: the observation copy into burn, the action copy out, the step itself
+    assert!(tg.submissions <= 3 * t_max + 1, "{tg:?}");
     assert_eq!(sc.episodes, n as u64);
     assert_eq!(sg.episodes, n as u64);
     let same = stc

@@ -100,6 +100,7 @@ pub fn do_collect_with(
             id_base: None,
             checkpoint: Some(dir),
             mirror_average: *mirror,
+            skip_idle: true,
         },
         None => &behaviour,
     };

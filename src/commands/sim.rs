@@ -121,12 +121,12 @@ pub fn do_bench_sim(
     let mut setup = SimSetup::new(cfg.sim.clone(), policy, seed);
     setup.policy_cfg = cfg.policy.clone();
     setup.validate(envs)?;
-    let (gpu, bytes, adapter, software) = match &ctx {
+    let (gpu, bytes, traffic, adapter, software) = match &ctx {
         Some(c) => {
-            let (r, b) = bench_gpu(c.clone(), &setup, envs, steps)?;
-            (Some(r), Some(b), c.info.name.clone(), c.is_software())
+            let (r, b, t) = bench_gpu(c.clone(), &setup, envs, steps)?;
+            (Some(r), Some(b), Some(t), c.info.name.clone(), c.is_software())
         }
-        None => (None, None, "none (--device cpu)".to_string(), false),
+        None => (None, None, None, "none (--device cpu)".to_string(), false),
     };
     let cpu = bench_cpu(&setup, cpu_envs, cpu_steps);
     let speedup = gpu
@@ -142,6 +142,7 @@ pub fn do_bench_sim(
         cpu,
         speedup,
         gpu_buffer_bytes: bytes,
+        gpu_traffic_per_step: traffic,
         peak_rss_bytes: peak_rss_bytes(),
         cpu_threads: std::thread::available_parallelism()
             .map(|v| v.get())

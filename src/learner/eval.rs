@@ -8,8 +8,8 @@ use super::maximizer::Maximizer;
 use super::qnet::QNet;
 use crate::error::{Error, Result};
 use crate::interop::{actions_into_sim, obs_tensor};
-use crate::sim::AnySim;
 use crate::sim::rollout::ActionSource;
+use crate::sim::{AnySim, FLAG_IDLE};
 use burn::tensor::{Device, Tensor, TensorData};
 
 /// `eval`'s, `diagnose`'s and `experiment reeval`'s overrides of a checkpoint's `[act]` table.
@@ -128,6 +128,13 @@ pub struct Greedy<'a> {
     pub checkpoint: Option<&'a std::path::Path>,
     /// Score by the mean over the four mirrors ([`Scorer`]; `act.mirror_average`).
     pub mirror_average: bool,
+    /// On the CPU path, search only for the envs whose episode still runs (a finished env
+    /// without auto-reset is idle and ignores its action): an evaluation's episodes end at
+    /// about 5 of their 15 steps, so most of a full-batch search is wasted. The searches are
+    /// keyed by env id, so each env gets the same action either way, up to floating-point
+    /// differences between batch sizes (tests/learner.rs measures them: none). The GPU path
+    /// always searches the whole batch, which needs no host read of the states.
+    pub skip_idle: bool,
 }
 
 impl ActionSource for Greedy<'_> {
@@ -144,6 +151,12 @@ impl ActionSource for Greedy<'_> {
         let (n, t_max) = (p.num_envs as usize, p.t_max);
         let base = self.id_base.unwrap_or(p.env_base);
         let ids: Vec<u32> = (0..n as u32).map(|i| base.wrapping_add(i)).collect();
+        if self.skip_idle
+            && let AnySim::Cpu(c) = sim
+            && c.states.iter().any(|s| s.flags & FLAG_IDLE != 0)
+        {
+            return self.step_running(c, &ids, t, keep);
+        }
         let obs = sim_obs(sim, self.dev)?;
         let tt = Tensor::<1>::full([n], t as f32 / t_max as f32, self.dev);
         let s = Scorer::new(self.net, obs, tt, self.mirror_average);
@@ -154,6 +167,52 @@ impl ActionSource for Greedy<'_> {
             })
             .action; // [N, 4]
         step_with(sim, a, self.dev, keep)
+    }
+}
+
+impl Greedy<'_> {
+    /// [`Greedy::step`] on the CPU path searching only the running envs (`skip_idle`): their
+    /// observations gathered into one batch [M, 4, H, W], each searched under its own id;
+    /// an idle env is given the zero action, which it ignores.
+    fn step_running(
+        &self,
+        c: &mut crate::sim::cpu::CpuSim,
+        ids: &[u32],
+        t: u32,
+        keep: bool,
+    ) -> Result<Option<Vec<[f32; 4]>>> {
+        let p = c.params;
+        let (res, t_max) = (p.resolution as usize, p.t_max);
+        let per = 4 * res * res;
+        let running: Vec<usize> = (0..ids.len())
+            .filter(|&i| c.states[i].flags & FLAG_IDLE == 0)
+            .collect();
+        let mut actions = vec![[0.0f32; 4]; ids.len()];
+        if !running.is_empty() {
+            let m = running.len();
+            let obs: Vec<f32> = running
+                .iter()
+                .flat_map(|&i| c.obs[i * per..(i + 1) * per].iter().copied())
+                .collect();
+            let obs = Tensor::<4>::from_data(TensorData::new(obs, [m, 4, res, res]), self.dev);
+            let tt = Tensor::<1>::full([m], t as f32 / t_max as f32, self.dev);
+            let s = Scorer::new(self.net, obs, tt, self.mirror_average);
+            let run_ids: Vec<u32> = running.iter().map(|&i| ids[i]).collect();
+            let a: Vec<f32> = self
+                .maxi
+                .search(self.seed ^ ((t as u64) << 40), &run_ids, self.dev, |x| {
+                    s.score(x)
+                })
+                .action // [M, 4]
+                .into_data()
+                .try_into_vec::<f32>()
+                .map_err(|e| Error::Other(format!("{e:?}")))?;
+            for (k, &i) in running.iter().enumerate() {
+                actions[i].copy_from_slice(&a[4 * k..4 * k + 4]);
+            }
+        }
+        c.step(&actions);
+        Ok(keep.then_some(actions))
     }
 }
 

@@ -418,7 +418,7 @@ impl GpuSim {
         );
         let mut enc = sim.ctx.device.create_command_encoder(&Default::default());
         sim.encode_reset_render(&mut enc);
-        sim.ctx.queue.submit([enc.finish()]);
+        sim.ctx.submit(enc);
         Ok(sim)
     }
 
@@ -441,6 +441,7 @@ impl GpuSim {
         pass.set_pipeline(pl);
         pass.set_bind_group(0, bg, &[]);
         pass.dispatch_workgroups(x, y, 1);
+        self.ctx.traffic.add(&self.ctx.traffic.dispatches, 1);
     }
 
     fn encode_render(&self, enc: &mut wgpu::CommandEncoder, pages: &[Page]) {
@@ -475,7 +476,7 @@ impl GpuSim {
         for _ in 0..k {
             self.encode_step(&mut enc, true);
         }
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
     }
 
     pub fn step_policy(&self) {
@@ -495,7 +496,7 @@ impl GpuSim {
     pub fn step_device(&self) {
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         self.encode_step(&mut enc, false);
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
     }
 
     /// Overwrite every env's state and objects ([N] and [N, OBJ_SLOTS]) and re-render.
@@ -509,7 +510,7 @@ impl GpuSim {
             .write_buffer(&self.objs, 0, bytemuck::cast_slice(objects));
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         self.encode_render(&mut enc, &self.obs_pages);
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
     }
 
     /// Compile every kernel and report validation errors (used by tests and `info`).
@@ -541,7 +542,7 @@ impl GpuSim {
             .write_buffer(&self.reset_mask, 0, bytemuck::cast_slice(&m));
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         self.encode_reset_render(&mut enc);
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
     }
 
     fn read<T: bytemuck::Pod>(&self, buf: &wgpu::Buffer, count: usize) -> Result<Vec<T>> {

@@ -168,9 +168,10 @@ impl Packer {
                     let groups = words.div_ceil(64);
                     pass.set_pipeline(pipe);
                     pass.dispatch_workgroups(groups.min(65535), groups.div_ceil(65535), 1);
+                    ctx.traffic.add(&ctx.traffic.dispatches, 1);
                 }
             }
-            ctx.queue.submit([enc.finish()]);
+            ctx.submit(enc);
             let r = ctx.read_buffer(&rb, 0, q.rgb_words as u64 * 4)?;
             rgb.extend_from_slice(&r[..envs * 3 * hw]);
             let d = ctx.read_buffer(&db, 0, q.depth_words as u64 * 4)?;

@@ -248,6 +248,7 @@ pub fn eval_point_recorded(
         id_base: Some(0),
         checkpoint: None,
         mirror_average: q.file.act.mirror_average,
+        skip_idle: true,
     };
     eval_source_recorded(&policy, sim, objects, episodes, seed, q.iteration, ctx, rec)
 }
