@@ -839,6 +839,18 @@ fn train_eval_bench_and_pso_grid_smoke() {
     ]);
     assert_eq!(a["rows"][1]["maximizer"], "pso");
     assert_eq!(a["rows"][1]["budget"], 16);
+    // the acting row's flop count and its ratio to the bound: 16 head evaluations per
+    // action (no mirror average) plus one encoding
+    let ac = &a["acting"];
+    assert_eq!(ac["head_evals_per_action"], 16);
+    let f = |k: &str| ac[k].as_f64().unwrap();
+    assert!(
+        (f("flop_per_action") - (16.0 * f("head_flop_per_eval") + f("encode_flop_per_state")))
+            .abs()
+            < 1.0
+    );
+    assert!(f("matmul_gflop_per_s") > 0.0 && f("ratio_to_bound") > 0.0);
+    assert!((f("ms_per_100_episode_point") - 500.0 * f("amortised_ms_per_action")).abs() < 1e-6);
     let p = ok_json(&[
         "policy-table",
         "--device",

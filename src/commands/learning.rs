@@ -34,6 +34,24 @@ pub struct ActingRow {
     /// Its batched time over the training-budget search's of the same kind (the row above,
     /// measured in the same process).
     pub cost_over_training_search: f64,
+    /// Head evaluations per action (the budget, times 4 with the mirror average).
+    pub head_evals_per_action: usize,
+    /// Multiply-adds x 2 of one head evaluation (action branch, the split first layer, the
+    /// second layer, the logit) and of one state's encoding (conv blocks, the first layer's
+    /// per-state half), and their sum per action.
+    pub head_flop_per_eval: f64,
+    pub encode_flop_per_state: f64,
+    pub flop_per_action: f64,
+    /// This device's matmul rate in this process (a 1024^3 product), the bound's peak.
+    pub matmul_gflop_per_s: f64,
+    /// The action's flop at that rate, and the measured time over it.
+    pub bound_ms_per_action: f64,
+    pub ratio_to_bound: f64,
+    /// A 100-episode evaluation point at `episode_length` steps per episode (the shipped
+    /// learner's measured mean is 5 of 15; finished episodes are not searched): 100 x
+    /// `episode_length` x the amortised time per action.
+    pub episode_length: f64,
+    pub ms_per_100_episode_point: f64,
 }
 
 /// `bench act`: per-action latency of CEM and PSO at equal budget (the training search),
@@ -74,6 +92,19 @@ impl std::fmt::Display for ActBench {
             a.amortised_ms_per_action,
             a.envs,
             a.cost_over_training_search
+        )?;
+        write!(
+            f,
+            "\n  {} head evaluations ({:.1} kflop each) + {:.1} Mflop of encoding = {:.1} Mflop per action; at this device's matmul rate ({:.1} Gflop/s) {:.3} ms: {:.1}x the bound; a 100-episode point at {} steps an episode: {:.2} s",
+            a.head_evals_per_action,
+            a.head_flop_per_eval / 1e3,
+            a.encode_flop_per_state * if a.mirror_average { 4.0 } else { 1.0 } / 1e6,
+            a.flop_per_action / 1e6,
+            a.matmul_gflop_per_s,
+            a.bound_ms_per_action,
+            a.ratio_to_bound,
+            a.episode_length,
+            a.ms_per_100_episode_point / 1e3
         )?;
         Ok(())
     }
@@ -156,14 +187,52 @@ pub fn do_bench_act(
         .iter()
         .find(|r| r.maximizer == am.kind)
         .map_or(f64::NAN, |r| r.batched_ms);
+    // the flop of one action: its head evaluations and its state's encoding(s)
+    let q = &file.qnet;
+    let f1 = (q.conv_widths[2] + 1) as f64;
+    let (h1, h2) = (q.hidden[0] as f64, q.hidden[1] as f64);
+    let head = 2.0 * (4.0 * f1 + f1 * h1 + h1 * h2 + h2);
+    let mut side = res;
+    let mut cin = q.in_channels();
+    let mut encode = 0.0;
+    for &c in &q.conv_widths {
+        side = (side - 1) / 2 + 1;
+        encode += 2.0 * (side * side * c * cin * 9) as f64;
+        cin = c;
+    }
+    encode += 2.0 * f1 * (side * side) as f64 * h1;
+    let views = if mirror { 4 } else { 1 };
+    let evals = am.budget() * views;
+    let flop = evals as f64 * head + views as f64 * encode;
+    let peak = {
+        let a = Tensor::<2>::random([1024, 1024], Distribution::Default, &dev);
+        let _ = a.clone().matmul(a.clone()).into_data(); // warm-up
+        let t0 = std::time::Instant::now();
+        for _ in 0..3 {
+            let _ = a.clone().matmul(a.clone()).into_data();
+        }
+        3.0 * 2.0 * 1024f64.powi(3) / t0.elapsed().as_secs_f64() / 1e9
+    };
+    let amortised = 1e3 * batched / envs as f64;
+    let bound = flop / (peak * 1e9) * 1e3;
+    let episode_length = 5.0;
     let acting = ActingRow {
         maximizer: am.kind,
         budget: am.budget(),
         mirror_average: mirror,
         latency_ms_1_env: 1e3 * one,
         envs,
-        amortised_ms_per_action: 1e3 * batched / envs as f64,
+        amortised_ms_per_action: amortised,
         cost_over_training_search: 1e3 * batched / base,
+        head_evals_per_action: evals,
+        head_flop_per_eval: head,
+        encode_flop_per_state: encode,
+        flop_per_action: flop,
+        matmul_gflop_per_s: peak,
+        bound_ms_per_action: bound,
+        ratio_to_bound: amortised / bound,
+        episode_length,
+        ms_per_100_episode_point: 100.0 * episode_length * amortised,
     };
     Ok(ActBench {
         command: "bench act",

@@ -124,7 +124,13 @@ pub fn do_bench_sim(
     let (gpu, bytes, traffic, adapter, software) = match &ctx {
         Some(c) => {
             let (r, b, t) = bench_gpu(c.clone(), &setup, envs, steps)?;
-            (Some(r), Some(b), Some(t), c.info.name.clone(), c.is_software())
+            (
+                Some(r),
+                Some(b),
+                Some(t),
+                c.info.name.clone(),
+                c.is_software(),
+            )
         }
         None => (None, None, None, "none (--device cpu)".to_string(), false),
     };
