@@ -242,6 +242,18 @@ fn quickstart_runs_end_to_end() {
         "trained {trained} against the data's {data}"
     );
     assert!(out.join("learning_curve.png").exists());
+    // the GIF of 16 train-object episodes, also an image in the run's TensorBoard events
+    let gif = std::fs::read(out.join("eval_video.gif")).unwrap();
+    assert_eq!(&gif[..6], b"GIF89a");
+    assert_eq!(v["video"], out.join("eval_video.gif").to_str().unwrap());
+    let run = out.join("run_pso_cql");
+    let images = grasplab::tensorboard::event_files(&run)
+        .iter()
+        .flat_map(|f| grasplab::tensorboard::read_events(f).unwrap())
+        .flat_map(|e| e.values)
+        .filter(|(t, _)| t == "eval/train/video")
+        .count();
+    assert_eq!(images, 1);
     // ... and the library function in process, on the wgpu device where there is one
     let ctx = if gpu_skipped() {
         None

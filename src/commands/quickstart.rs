@@ -106,6 +106,51 @@ fn quickstart_learner(cfg: &Config, seed: u64) -> Result<crate::learner::qtopt::
     Ok(tf)
 }
 
+/// The quickstart's trained policy on 100 train-object and 100 test-object episodes, the
+/// first 16 train-object ones recorded as a GIF (and in the run's TensorBoard events).
+fn evaluate_trained(
+    run_dir: &Path,
+    sim: &SimConfig,
+    out: &Path,
+    seed: u64,
+    iteration: u64,
+    learner_ctx: &Option<Arc<GpuContext>>,
+) -> Result<(Vec<crate::learner::run::EvalPoint>, std::path::PathBuf)> {
+    // the first 16 train-object episodes as a GIF (and in the run's TensorBoard events)
+    let mut video = crate::sim::video::VideoRecorder::new(16, QS_RESOLUTION as usize, false)?;
+    let mut evals = Vec::new();
+    for set in [ObjectSet::Train, ObjectSet::Test] {
+        let mut sc = sim.clone();
+        sc.objects = set;
+        let rec = (set == ObjectSet::Train)
+            .then_some(&mut video as &mut dyn crate::sim::rollout::Recorder);
+        evals.push(eval_checkpoint(
+            run_dir,
+            &sc,
+            set,
+            100,
+            seed,
+            None,
+            learner_ctx.clone(),
+            rec,
+        )?);
+    }
+    let video_gif = out.join("eval_video.gif");
+    write_eval_video(
+        &video,
+        run_dir,
+        Some(&video_gif),
+        ObjectSet::Train,
+        iteration,
+    )?;
+    eprintln!(
+        "video of 16 train-object episodes ({} grasped): {}",
+        video.outcomes().0,
+        video_gif.display()
+    );
+    Ok((evals, video_gif))
+}
+
 pub fn quickstart(
     cfg: &Config,
     out: &Path,
@@ -191,38 +236,14 @@ pub fn quickstart(
             .curve_png()
             .display()
     );
-    // the first 16 train-object episodes as a GIF (and in the run's TensorBoard events)
-    let mut video = crate::sim::video::VideoRecorder::new(16, QS_RESOLUTION as usize, false)?;
-    let mut evals = Vec::new();
-    for set in [ObjectSet::Train, ObjectSet::Test] {
-        let mut sc = dcfg.sim.clone();
-        sc.objects = set;
-        let rec = (set == ObjectSet::Train)
-            .then_some(&mut video as &mut dyn crate::sim::rollout::Recorder);
-        evals.push(eval_checkpoint(
-            &run_dir,
-            &sc,
-            set,
-            100,
-            seed,
-            None,
-            learner_ctx.clone(),
-            rec,
-        )?);
-    }
-    let video_gif = out.join("eval_video.gif");
-    write_eval_video(
-        &video,
+    let (evals, video_gif) = evaluate_trained(
         &run_dir,
-        Some(&video_gif),
-        ObjectSet::Train,
+        &dcfg.sim,
+        &out,
+        seed,
         trained.iterations,
+        &learner_ctx,
     )?;
-    eprintln!(
-        "video of 16 train-object episodes ({} grasped): {}",
-        video.outcomes().0,
-        video_gif.display()
-    );
     let data_rate = ds_stats.success_rate;
     eprintln!(
         "success rate: the data (random policy) {:.1}% [{:.1}, {:.1}]",

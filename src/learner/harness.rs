@@ -377,7 +377,25 @@ pub fn fit<L: Learner>(
     drop(csv);
     drop(evl);
     let loop_seconds = t_start.elapsed().as_secs_f64();
-    // the summary is over the whole evaluation log (including points before a resume)
+    let ran = Ran {
+        iterations: l.iteration() - start_it,
+        loop_seconds,
+    };
+    summarize(&l, opts, &ctx, &rd, ran, (train_secs, eval_secs))
+}
+
+/// The summary of a finished `fit`: the curves of the whole evaluation log (points before a
+/// resume included), the curve picture, the learner's own figures and the timings; written
+/// to RUN/summary.json.
+fn summarize<L: Learner>(
+    l: &L,
+    opts: &TrainOpts,
+    ctx: &Option<Arc<GpuContext>>,
+    rd: &RunDir,
+    ran: Ran,
+    (train_secs, eval_secs): (f64, f64),
+) -> Result<TrainSummary> {
+    let eval_path = rd.eval_log();
     let text = std::fs::read_to_string(&eval_path).map_err(|e| Error::io(&eval_path, e))?;
     let points = parse_eval_points(&text);
     let title = match &opts.dataset {
@@ -385,14 +403,10 @@ pub fn fit<L: Learner>(
         None => l.title(),
     };
     let curve_png = l
-        .plot(&rd, &title, &points)
+        .plot(rd, &title, &points)
         .inspect_err(|e| eprintln!("warning: curve not drawn: {e}"))
         .ok();
-    let iterations = l.iteration() - start_it;
-    let (details, note) = l.details(Ran {
-        iterations,
-        loop_seconds,
-    });
+    let (details, note) = l.details(ran);
     let summary = TrainSummary {
         command: l.command().into(),
         algorithm: l.algorithm(),
@@ -402,11 +416,11 @@ pub fn fit<L: Learner>(
         iterations: l.iteration(),
         train: curve_summary(&points, ObjectSet::Train),
         test: curve_summary(&points, ObjectSet::Test),
-        wall_seconds: loop_seconds,
+        wall_seconds: ran.loop_seconds,
         train_seconds: train_secs,
         eval_seconds: eval_secs,
-        ms_per_iteration: ms_per_iteration(&rd, train_secs, iterations),
-        device: device_name(&ctx),
+        ms_per_iteration: ms_per_iteration(rd, train_secs, ran.iterations),
+        device: device_name(ctx),
         curve_png,
         checkpoint: rd.checkpoint(),
         note,
