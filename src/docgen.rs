@@ -148,9 +148,47 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         }
         return Ok(s);
     }
+    if let Some(folder) = name.strip_prefix("datasets:") {
+        return datasets_table(&root.join("results").join(folder));
+    }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER)"
     )))
+}
+
+/// The datasets of a folder of `dataset stats --record` records, one row each (the paper's
+/// Table 1 columns and the success rate), by name.
+fn datasets_table(dir: &Path) -> Result<String> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    files.sort();
+    let mut s = String::from(
+        "| dataset | scene | policy | trajectories | transitions | mean steps | success | 95% CI (%) | ended by t_max | manifest CRC-32 |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for f in files {
+        let r = read(&f)?;
+        let st = &r["stats"];
+        let pct = |v: &serde_json::Value| 100.0 * v.as_f64().unwrap_or(f64::NAN);
+        let n = st["trajectories"].as_f64().unwrap_or(f64::NAN);
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {:.2} | {:.1}% | [{:.1}, {:.1}] | {:.1}% | `{}` |\n",
+            r["dataset"].as_str().unwrap_or("?"),
+            st["scene"].as_str().unwrap_or("?"),
+            st["policy"].as_str().unwrap_or("?"),
+            st["trajectories"],
+            st["transitions"],
+            st["average_trajectory_steps"].as_f64().unwrap_or(f64::NAN),
+            pct(&st["success_rate"]),
+            pct(&st["success_ci95"][0]),
+            pct(&st["success_ci95"][1]),
+            100.0 * st["truncated"].as_f64().unwrap_or(f64::NAN) / n,
+            r["manifest_crc32"].as_str().unwrap_or("?"),
+        );
+    }
+    Ok(s)
 }
 
 fn read(p: &Path) -> Result<serde_json::Value> {

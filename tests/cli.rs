@@ -381,6 +381,26 @@ fn collect_stats_show_merge_and_bench_dataset() {
     let st = ok_json(&["dataset", "stats", f, "--json"]);
     assert_eq!(st["trajectories"], 24);
     assert!(st["average_trajectory_steps"].as_f64().unwrap() >= 1.0);
+    // --record: the same figures with the manifest's CRC-32, as a small file to commit
+    let recs = dir.path().join("records");
+    ok_json(&[
+        "dataset",
+        "stats",
+        f,
+        "--record",
+        recs.to_str().unwrap(),
+        "--json",
+    ]);
+    let name = Path::new(f).file_name().unwrap().to_str().unwrap();
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(recs.join(format!("{name}.json"))).unwrap())
+            .unwrap();
+    assert_eq!(rec["stats"], st);
+    let manifest = std::fs::read(Path::new(f).join("manifest.json")).unwrap();
+    assert_eq!(
+        rec["manifest_crc32"],
+        format!("{:08x}", crc32fast::hash(&manifest))
+    );
     let png = dir.path().join("show.png");
     ok_json(&[
         "dataset",

@@ -352,7 +352,14 @@ pub enum DrqCmd {
 #[derive(Subcommand)]
 pub enum DatasetCmd {
     /// Table 1 columns (trajectories, average steps) and more.
-    Stats { dir: PathBuf },
+    Stats {
+        dir: PathBuf,
+        /// Also write them as a small record, FOLDER/<dataset name>.json (with the
+        /// manifest's CRC-32 and the collection spec), from which `docs generate` builds
+        /// the datasets table of docs/results.md.
+        #[arg(long, value_name = "FOLDER")]
+        record: Option<PathBuf>,
+    },
     /// A PNG grid of frames from several trajectories.
     Show {
         dir: PathBuf,

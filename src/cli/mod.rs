@@ -417,9 +417,12 @@ fn cmd_dataset(g: &Global, cmd: Cmd) -> Result<()> {
             emit(g, &r);
             Ok(())
         }
-        DatasetCmd::Stats { dir } => {
+        DatasetCmd::Stats { dir, record } => {
             let r = DatasetReader::open(&dir)?;
             let s = stats(&r);
+            if let Some(folder) = record {
+                crate::commands::write_dataset_record(&r, &s, &folder)?;
+            }
             emit(g, &s);
             Ok(())
         }

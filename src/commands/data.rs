@@ -384,3 +384,27 @@ pub fn do_make_all(
     }
     Ok(r)
 }
+
+/// `dataset stats --record FOLDER`: the dataset's statistics, its collection spec and its
+/// manifest's CRC-32 as FOLDER/<dataset name>.json, a record small enough to commit.
+pub fn write_dataset_record(r: &DatasetReader, s: &Stats, folder: &Path) -> Result<PathBuf> {
+    let name = r
+        .dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .ok_or_else(|| Error::Other(format!("{}: a dataset folder has a name", r.dir.display())))?;
+    let (crc, _) = crate::dataset::crc32_file(&r.dir.join(crate::dataset::MANIFEST))?;
+    let rec = serde_json::json!({
+        "dataset": name,
+        "manifest_crc32": crc,
+        "spec": r.manifest.spec,
+        "stats": s,
+    });
+    ensure_dir(folder)?;
+    let p = folder.join(format!("{name}.json"));
+    write_atomic(
+        &p,
+        serde_json::to_string_pretty(&rec).expect("json").as_bytes(),
+    )?;
+    Ok(p)
+}
