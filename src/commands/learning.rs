@@ -340,7 +340,7 @@ pub fn do_pso_grid(
                 };
                 if episodes > 0 {
                     q.act_maxi = maxi;
-                    let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx)?;
+                    let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx, None)?;
                     row.gsr = Some(p.gsr);
                 }
                 rows.push(row);

@@ -198,7 +198,7 @@ pub fn reeval(
             // loaded once for both object sets
             let q = load_acting(ck, &sim, Some(spec.act), &dev)?;
             for set in missing {
-                let p = eval_point(&q, &sim, set, spec.episodes, *seed, &ctx)?;
+                let p = eval_point(&q, &sim, set, spec.episodes, *seed, &ctx, None)?;
                 writeln!(file, "{}", serde_json::to_string(&p).expect("json"))
                     .map_err(|e| Error::io(&pf, e))?;
                 file.flush().map_err(|e| Error::io(&pf, e))?;

@@ -514,19 +514,6 @@ impl ActionSource for DtPolicy<'_> {
     }
 }
 
-/// The greedy DT policy on `episodes` fixed scenes (QT-Opt's evaluation scenes).
-pub fn eval_dt(
-    policy: &DtPolicy,
-    sim: &SimConfig,
-    objects: ObjectSet,
-    episodes: u32,
-    seed: u64,
-    iteration: u64,
-    ctx: &Option<Arc<GpuContext>>,
-) -> Result<EvalPoint> {
-    super::run::eval_source(policy, sim, objects, episodes, seed, iteration, ctx)
-}
-
 // ------------------------------------------------------------ dt train
 
 /// A DT run's resolved `config.toml`.
@@ -644,7 +631,7 @@ impl Learner for DtRun {
         let net = self.dt.net.valid();
         let policy = DtPolicy::new(&net, &self.dt.dev, c.target_return);
         let it = self.dt.iteration;
-        eval_dt(
+        super::run::eval_source(
             &policy,
             &self.sim,
             objects,
@@ -652,6 +639,7 @@ impl Learner for DtRun {
             c.seed,
             it,
             &self.ctx,
+            None,
         )
     }
     fn save(&self, dir: &Path) -> Result<()> {

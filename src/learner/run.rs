@@ -280,23 +280,10 @@ pub fn device_name(ctx: &Option<Arc<GpuContext>>) -> String {
 
 /// One evaluation point of any policy: episode 0 of `episodes` fixed scenes of `sim`'s
 /// scene with `objects` (global ids from [`EVAL_ENV_BASE`], the same scenes for every
-/// learner and every evaluation), driven by `source`.
-pub fn eval_source(
-    source: &dyn crate::sim::rollout::ActionSource,
-    sim: &SimConfig,
-    objects: ObjectSet,
-    episodes: u32,
-    seed: u64,
-    iteration: u64,
-    ctx: &Option<Arc<GpuContext>>,
-) -> Result<EvalPoint> {
-    eval_source_recorded(source, sim, objects, episodes, seed, iteration, ctx, None)
-}
-
-/// [`eval_source`] with a recorder of the rollout (e.g. a
-/// [`crate::sim::video::VideoRecorder`] of its first episodes).
+/// learner and every evaluation), driven by `source`; `rec` records the rollout if given
+/// (e.g. a [`crate::sim::video::VideoRecorder`] of its first episodes).
 #[allow(clippy::too_many_arguments)]
-pub fn eval_source_recorded(
+pub fn eval_source(
     source: &dyn crate::sim::rollout::ActionSource,
     sim: &SimConfig,
     objects: ObjectSet,

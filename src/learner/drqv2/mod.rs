@@ -761,7 +761,7 @@ pub fn eval_actor(
         key: 0,
         checkpoint: None,
     };
-    super::run::eval_source(&policy, sim, objects, episodes, seed, iteration, ctx)
+    super::run::eval_source(&policy, sim, objects, episodes, seed, iteration, ctx, None)
 }
 
 // ------------------------------------------------------------ loading

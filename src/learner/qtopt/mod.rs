@@ -40,8 +40,8 @@ pub use config::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 pub use train::{
-    Prefetcher, QtOptRun, eval_checkpoint, eval_point, eval_point_recorded, load_acting,
-    load_checkpoint, minibatch, train,
+    Prefetcher, QtOptRun, eval_checkpoint, eval_point, load_acting, load_checkpoint, minibatch,
+    train,
 };
 // ------------------------------------------------------------ soft target update
 

@@ -11,7 +11,7 @@ use crate::learner::Algorithm;
 use crate::learner::harness::{
     Cadence, Learner, Logged, Start, TrainOpts, TrainSummary, check_same_config, fit,
 };
-use crate::learner::run::{EvalPoint, burn_device, checkpoint_dir, eval_source_recorded};
+use crate::learner::run::{EvalPoint, burn_device, checkpoint_dir, eval_source};
 use crate::sim::rollout::Recorder;
 use burn::tensor::Device;
 use std::path::{Path, PathBuf};
@@ -186,6 +186,7 @@ impl Learner for QtOptRun {
             t.eval_episodes,
             t.seed,
             &self.ctx,
+            None,
         )
     }
     fn save(&self, dir: &Path) -> Result<()> {
@@ -217,20 +218,9 @@ pub fn train(
     fit(opts, ctx, |s| QtOptRun::start(file, s))
 }
 
-/// One evaluation point of a QT-Opt learner's greedy policy ([`eval_source`]).
+/// One evaluation point of a QT-Opt learner's greedy policy ([`eval_source`]), its rollout
+/// recorded by `rec` if given (`eval --video`).
 pub fn eval_point(
-    q: &QtOpt,
-    sim: &SimConfig,
-    objects: ObjectSet,
-    episodes: u32,
-    seed: u64,
-    ctx: &Option<Arc<GpuContext>>,
-) -> Result<EvalPoint> {
-    eval_point_recorded(q, sim, objects, episodes, seed, ctx, None)
-}
-
-/// [`eval_point`] with a recorder of its rollout (`eval --video`).
-pub fn eval_point_recorded(
     q: &QtOpt,
     sim: &SimConfig,
     objects: ObjectSet,
@@ -250,7 +240,7 @@ pub fn eval_point_recorded(
         mirror_average: q.file.act.mirror_average,
         skip_idle: true,
     };
-    eval_source_recorded(&policy, sim, objects, episodes, seed, q.iteration, ctx, rec)
+    eval_source(&policy, sim, objects, episodes, seed, q.iteration, ctx, rec)
 }
 
 /// Load the learner of `ckpt` (a run or checkpoint directory) to act in a simulator set up
@@ -300,5 +290,5 @@ pub fn eval_checkpoint(
     rec: Option<&mut dyn Recorder>,
 ) -> Result<EvalPoint> {
     let q = load_acting(ckpt, sim, act, &burn_device(&ctx)?)?;
-    eval_point_recorded(&q, sim, objects, episodes, seed, &ctx, rec)
+    eval_point(&q, sim, objects, episodes, seed, &ctx, rec)
 }
