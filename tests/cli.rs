@@ -2403,6 +2403,75 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     fails_with(&args, &["record.json", "manifest", "CRC-32"]);
 }
 
+/// `--commit-records` commits each record with the docs regenerated from it, so a committed
+/// record and the tables built from it never disagree.
+#[test]
+fn committed_records_carry_their_regenerated_docs() {
+    let (dir, ds) = tiny_dataset(30);
+    let plan = smoke_plan(dir.path(), &ds);
+    let root = dir.path().join("repo");
+    std::fs::create_dir_all(root.join("docs")).unwrap();
+    std::fs::write(
+        root.join("docs/results.md"),
+        "# Results\n<!-- generated:experiment:smoke -->\n<!-- /generated:experiment:smoke -->\n",
+    )
+    .unwrap();
+    let git = |args: &[&str]| {
+        let o = Command::new("git")
+            .current_dir(&root)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "git {args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    git(&["init", "-q"]);
+    git(&["config", "user.email", "grid@example.invalid"]);
+    git(&["config", "user.name", "grid"]);
+    git(&["add", "docs/results.md"]);
+    git(&["commit", "-q", "-m", "docs"]);
+    let (out, recs) = (dir.path().join("exp"), root.join("results/smoke"));
+    ok_json(&[
+        "experiment",
+        "run",
+        plan.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--records",
+        recs.to_str().unwrap(),
+        "--commit-records",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    // one commit per cell, each with the docs as they stood after it
+    let log = git(&["log", "--name-only", "--format=%s"]);
+    assert_eq!(log.matches("results: ").count(), 4, "{log}");
+    assert!(
+        log.contains("docs/results.md") && log.contains("record.json"),
+        "{log}"
+    );
+    assert_eq!(
+        git(&["status", "--porcelain"]),
+        "",
+        "everything is committed"
+    );
+    ok_json(&[
+        "docs",
+        "generate",
+        "--check",
+        "--root",
+        root.to_str().unwrap(),
+        "--json",
+    ]);
+    let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    assert!(doc.contains("| cem | single | 2/0/2 |"), "{doc}");
+}
+
 #[test]
 fn test_objects_can_be_evaluated_on_a_sparser_cadence() {
     let (dir, ds) = tiny_dataset(12);

@@ -148,6 +148,45 @@ fn run_sim(ckpt: &Path, f: &SimFlags) -> Result<SimConfig> {
 
 /// Run one parsed command line.
 /// A handler given another command than its own (a dispatch bug, never user input).
+/// After a record is written (`experiment run --commit-records`): regenerate the docs'
+/// generated blocks of the repository that holds `records` (its parent folders up to the one
+/// with `results/`), and return the doc files that changed. A failure is printed, and the
+/// record is committed alone.
+fn regenerate_docs(records: &Path) -> Vec<PathBuf> {
+    let Some(root) = records
+        .ancestors()
+        .find(|a| a.file_name().is_some_and(|n| n == "results"))
+        .and_then(Path::parent)
+    else {
+        return Vec::new();
+    };
+    match crate::docgen::generate(root, false) {
+        Ok(rep) => {
+            let mut files: Vec<PathBuf> = rep
+                .blocks
+                .iter()
+                .filter(|b| b.changed)
+                .map(|b| root.join(&b.file))
+                .collect();
+            files.dedup();
+            // the report and curves that the records' block wrote beside them
+            let made = std::fs::read_dir(records).into_iter().flatten().flatten();
+            files.extend(made.map(|e| e.path()).filter(|p| {
+                p.is_file()
+                    && p.file_name().is_some_and(|n| {
+                        let n = n.to_string_lossy();
+                        n.starts_with("report") || n.starts_with("curves")
+                    })
+            }));
+            files
+        }
+        Err(e) => {
+            eprintln!("  note: docs not regenerated after the record: {e}");
+            Vec::new()
+        }
+    }
+}
+
 fn misrouted() -> Error {
     Error::Other("internal: a command reached another command's handler".into())
 }
@@ -335,6 +374,7 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
             let rec = records.map(|dir| crate::experiment::RecordOpts {
                 dir,
                 git_commit: commit_records,
+                before_commit: Some(regenerate_docs),
             });
             if let Some(r) = rec.as_ref().filter(|r| r.dir.is_dir()) {
                 crate::experiment::check_records(&r.dir)?;

@@ -29,6 +29,11 @@ pub struct RecordOpts {
     /// `git add` + `git commit` each record as its cell finishes (in the records folder's
     /// repository). A failing git is reported and the run goes on.
     pub git_commit: bool,
+    /// Called after a record is written and before it is committed, with the records
+    /// folder; returns more files for the same commit. The command line regenerates the
+    /// docs' generated blocks here, so that a committed record and the tables built from it
+    /// never disagree (CI's drift test), whoever runs the grid.
+    pub before_commit: Option<fn(&Path) -> Vec<PathBuf>>,
 }
 
 /// The provenance of one cell's record (`record.json`).
@@ -188,6 +193,9 @@ pub fn write_record(
     )?;
     files.push(rp);
     if opts.git_commit {
+        if let Some(hook) = opts.before_commit {
+            files.extend(hook(&opts.dir));
+        }
         commit_files(
             &files,
             &format!("results: {} ({})", c.name(), plan_name(root)),
