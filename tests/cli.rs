@@ -2432,22 +2432,38 @@ fn committed_records_carry_their_regenerated_docs() {
     git(&["init", "-q"]);
     git(&["config", "user.email", "grid@example.invalid"]);
     git(&["config", "user.name", "grid"]);
-    git(&["add", "docs/results.md"]);
+    // the plan names its variant config relative to the repository root
+    std::fs::create_dir_all(root.join("configs/experiments")).unwrap();
+    std::fs::copy(
+        "configs/experiments/smoke-net.toml",
+        root.join("configs/experiments/smoke-net.toml"),
+    )
+    .unwrap();
+    git(&["add", "docs/results.md", "configs"]);
     git(&["commit", "-q", "-m", "docs"]);
-    let (out, recs) = (dir.path().join("exp"), root.join("results/smoke"));
-    ok_json(&[
-        "experiment",
-        "run",
-        plan.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--records",
-        recs.to_str().unwrap(),
-        "--commit-records",
-        "--device",
-        "cpu",
-        "--json",
-    ]);
+    // run from the repository with a relative records folder, as the plans' headers do
+    let out = dir.path().join("exp");
+    let o = Command::new(env!("CARGO_BIN_EXE_grasplab"))
+        .current_dir(&root)
+        .args([
+            "experiment",
+            "run",
+            plan.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--records",
+            "results/smoke",
+            "--commit-records",
+            "--device",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && !err.contains("not committed"),
+        "{err}"
+    );
     // one commit per cell, each with the docs as they stood after it
     let log = git(&["log", "--name-only", "--format=%s"]);
     assert_eq!(log.matches("results: ").count(), 4, "{log}");

@@ -212,6 +212,11 @@ fn plan_name(root: &Path) -> String {
 /// `git add` and `git commit` just these files; a failure is printed, not fatal (the record
 /// is on disk either way).
 fn commit_files(files: &[PathBuf], message: &str) {
+    // absolute: git runs in the records folder, the paths may be relative to this process's
+    let files: Vec<PathBuf> = files
+        .iter()
+        .map(|f| std::path::absolute(f).unwrap_or_else(|_| f.clone()))
+        .collect();
     let Some(dir) = files.first().and_then(|f| f.parent()) else {
         return;
     };
