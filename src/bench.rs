@@ -35,6 +35,9 @@ pub struct SimBench {
     /// What one batched step of the timed loop sends to and reads from the device (queue
     /// submissions, compute dispatches, host reads and their bytes; [`crate::gpu::Traffic`]).
     pub gpu_traffic_per_step: Option<crate::gpu::TrafficRate>,
+    /// The same for a collection step: the policy step, then the packed observations and the
+    /// step infos read back, as `collect` does on the wgpu path.
+    pub gpu_collect_traffic_per_step: Option<crate::gpu::TrafficRate>,
     /// Peak resident memory of this process (VmHWM), bytes.
     pub peak_rss_bytes: u64,
     pub cpu_threads: usize,
@@ -88,7 +91,7 @@ pub fn bench_gpu(
     setup: &SimSetup,
     envs: u32,
     steps: u32,
-) -> Result<(PathRate, u64, crate::gpu::TrafficRate)> {
+) -> Result<(PathRate, u64, [crate::gpu::TrafficRate; 2])> {
     let sim = GpuSim::new(ctx.clone(), setup, envs)?;
     sim.step_policy_n(2); // warm-up: pipelines, first dispatches
     ctx.wait()?;
@@ -100,9 +103,18 @@ pub fn bench_gpu(
     ctx.wait()?;
     let secs = t0.elapsed().as_secs_f64();
     let traffic = ctx.traffic.read().since(before).per(steps as u64);
+    // a collection step: the step, the packed frames and the infos read back
+    let packer = crate::sim::pack::Packer::new(&ctx.device);
+    let before = ctx.traffic.read();
+    for _ in 0..steps.min(4) {
+        sim.step_policy();
+        packer.pack(&sim, false)?;
+        sim.read_info()?;
+    }
+    let collect = ctx.traffic.read().since(before).per(steps.min(4) as u64);
     let per = GpuSim::obs_bytes_per_env(setup.sim.resolution);
     let bytes = envs as u64 * (2 * per + 48 + 8 * 48 + 16 + 32 + 4);
-    Ok((rate(envs, steps, secs), bytes, traffic))
+    Ok((rate(envs, steps, secs), bytes, [traffic, collect]))
 }
 
 /// Time `steps` policy steps (with rendering) on the CPU reference.

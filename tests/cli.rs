@@ -189,6 +189,17 @@ fn bench_sim_reports_both_paths_and_their_ratio() {
     if dev == "gpu" {
         assert!(v["gpu"]["env_steps_per_s"].as_f64().unwrap() > 0.0);
         assert!(v["speedup"].as_f64().unwrap() > 0.0);
+        // the device traffic: a policy step is one submission and reads nothing back; a
+        // collection step reads the packed frames (RGB u8 and depth u16, padded to words)
+        // and the step infos of its 33 envs
+        let t = &v["gpu_traffic_per_step"];
+        assert_eq!(t["submissions"], 1.0);
+        assert_eq!(t["readback_bytes"], 0.0);
+        let c = &v["gpu_collect_traffic_per_step"];
+        let frames = 33.0 * 16.0 * 16.0 * (3.0 + 2.0);
+        let info = 33.0 * 32.0;
+        let got = c["readback_bytes"].as_f64().unwrap();
+        assert!(got >= frames + info && got <= frames + info + 64.0, "{c}");
     }
 }
 
@@ -882,6 +893,8 @@ fn train_eval_bench_and_pso_grid_smoke() {
             < 1.0
     );
     assert!(f("matmul_gflop_per_s") > 0.0 && f("ratio_to_bound") > 0.0);
+    // the evaluation rollout's device traffic is measured on the wgpu path only
+    assert!(ac["eval_traffic_per_step"].is_null());
     assert!((f("ms_per_100_episode_point") - 500.0 * f("amortised_ms_per_action")).abs() < 1e-6);
     let p = ok_json(&[
         "policy-table",

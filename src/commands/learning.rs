@@ -52,6 +52,10 @@ pub struct ActingRow {
     /// `episode_length` x the amortised time per action.
     pub episode_length: f64,
     pub ms_per_100_episode_point: f64,
+    /// On the wgpu path: what one step of a device-resident evaluation rollout of `envs`
+    /// envs with this acting sends to and reads from the device (grasplab's own traffic;
+    /// burn's kernels are not counted). None on the CPU path.
+    pub eval_traffic_per_step: Option<crate::gpu::TrafficRate>,
 }
 
 /// `bench act`: per-action latency of CEM and PSO at equal budget (the training search),
@@ -216,6 +220,28 @@ pub fn do_bench_act(
     let amortised = 1e3 * batched / envs as f64;
     let bound = flop / (peak * 1e9) * 1e3;
     let episode_length = 5.0;
+    let eval_traffic_per_step = match ctx {
+        Some(c) => {
+            let mut setup = SimSetup::new(sim.clone(), PolicyKind::Random, 0);
+            setup.auto_reset = false;
+            setup.env_base = crate::sim::EVAL_ENV_BASE;
+            let mut s = AnySim::new(&setup, envs, Some(c.clone()))?;
+            let policy = Greedy {
+                net: &net,
+                maxi: &am,
+                dev: &dev,
+                seed: 0,
+                id_base: Some(0),
+                checkpoint: None,
+                mirror_average: mirror,
+                skip_idle: true,
+            };
+            let before = c.traffic.read();
+            crate::sim::rollout::rollout(&mut s, &policy, None)?;
+            Some(c.traffic.read().since(before).per(sim.t_max as u64))
+        }
+        None => None,
+    };
     let acting = ActingRow {
         maximizer: am.kind,
         budget: am.budget(),
@@ -233,6 +259,7 @@ pub fn do_bench_act(
         ratio_to_bound: amortised / bound,
         episode_length,
         ms_per_100_episode_point: 100.0 * episode_length * amortised,
+        eval_traffic_per_step,
     };
     Ok(ActBench {
         command: "bench act",

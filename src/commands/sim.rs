@@ -148,7 +148,8 @@ pub fn do_bench_sim(
         cpu,
         speedup,
         gpu_buffer_bytes: bytes,
-        gpu_traffic_per_step: traffic,
+        gpu_traffic_per_step: traffic.map(|t| t[0]),
+        gpu_collect_traffic_per_step: traffic.map(|t| t[1]),
         peak_rss_bytes: peak_rss_bytes(),
         cpu_threads: std::thread::available_parallelism()
             .map(|v| v.get())
