@@ -14,5 +14,7 @@ fn main() {
         commit.unwrap_or_else(|| "unknown".into())
     );
     println!("cargo:rerun-if-env-changed=GRASPLAB_COMMIT");
+    // HEAD names a branch; its log changes with every commit and checkout
     println!("cargo:rerun-if-changed=../.git/HEAD");
+    println!("cargo:rerun-if-changed=../.git/logs/HEAD");
 }

@@ -33,6 +33,10 @@ def test_a_minari_export_loads_with_minari_and_matches_the_shards(tmp_path):
     assert ds.total_steps == manifest["transitions"]
     meta = ds.storage.metadata
     assert meta["grasplab_version"] == grasplab_version()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                          cwd=os.path.dirname(__file__))
+    if head.returncode == 0:  # built from this checkout: the commit it was built at
+        assert meta["grasplab_commit"] == head.stdout.strip()
     assert meta["grasplab_manifest_crc32"] == f"{zlib.crc32((src / 'manifest.json').read_bytes()):08x}"
     assert json.loads(meta["grasplab_shard_crc32"]) == {s["file"]: s["crc32"] for s in manifest["shards"]}
     assert meta["data_format"] == "arrow"
