@@ -2409,6 +2409,14 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         "{doc}"
     );
     ok_json(&["docs", "generate", "--check", "--root", r, "--json"]);
+    // a machine that lost the output folder: the recorded cells are not trained again
+    std::fs::remove_dir_all(&out).unwrap();
+    let again = ok_json(&[&args[..], &["--json"]].concat());
+    assert_eq!(
+        (again["completed"].clone(), again["skipped"].clone()),
+        (0.into(), 4.into()),
+        "{again}"
+    );
     // a dataset made again differently no longer matches its records: refused
     let mpath = ds.join("manifest.json");
     let m = std::fs::read_to_string(&mpath).unwrap();

@@ -144,16 +144,25 @@ pub fn run(
     };
     // ETA from the step times measured in this process
     let (mut secs, mut iters) = (0f64, 0u64);
-    // which cells were finished before this run (read once)
+    // which cells were finished before this run (read once): in the output folder, or, on a
+    // machine that lost it, by a committed record of a cell that did not fail
+    let recorded = |c: &Cell| {
+        records.is_some_and(|r| {
+            crate::learner::run::read_json::<serde_json::Value>(&c.dir(&r.dir).join("record.json"))
+                .is_ok_and(|v| v["failed"] == false)
+        })
+    };
     let done: Vec<bool> = mine
         .iter()
-        .map(|c| cell_state(&c.dir(out), plan.iterations) == CellState::Done)
+        .map(|c| cell_state(&c.dir(out), plan.iterations) == CellState::Done || recorded(c))
         .collect();
     for (i, c) in mine.iter().enumerate() {
         let dir = c.dir(out);
         if done[i] {
             rep.skipped += 1;
-            if records.is_some_and(|r| !c.dir(&r.dir).join("record.json").exists()) {
+            if records.is_some_and(|r| !c.dir(&r.dir).join("record.json").exists())
+                && cell_state(&dir, plan.iterations) == CellState::Done
+            {
                 record(c)?;
             }
             continue;
