@@ -475,10 +475,12 @@ pub fn write_eval_video(
         .unwrap_or(checkpoint)
         .to_path_buf();
     let path = out.map_or_else(|| run.join("eval_video.gif"), Path::to_path_buf);
-    let (w, h) = rec.write_gif(&path)?;
+    // encoded once: the same bytes go to the file and to the TensorBoard image
+    let ((w, h), gif) = rec.gif()?;
+    write_atomic(&path, &gif)?;
     let mut tb = crate::tensorboard::EventWriter::create(&run)?;
     let tag = format!("eval/{}/video", format!("{objects:?}").to_lowercase());
-    tb.image(&tag, iteration, (h, w), rec.gif()?)?;
+    tb.image(&tag, iteration, (h, w), gif)?;
     Ok(path)
 }
 

@@ -7,7 +7,6 @@
 use super::AnySim;
 use super::rollout::Recorder;
 use crate::error::{Error, Result};
-use std::path::Path;
 
 /// The frame border (pixels) and its colours.
 const BORDER: usize = 2;
@@ -111,8 +110,8 @@ impl VideoRecorder {
         (w, h, out)
     }
 
-    /// The animated GIF of the recorded episodes (looping).
-    pub fn gif(&self) -> Result<Vec<u8>> {
+    /// The animated GIF of the recorded episodes (looping), with its (width, height).
+    pub fn gif(&self) -> Result<((u32, u32), Vec<u8>)> {
         let (w, h, frames) = self.tiles();
         let bad = |e: gif::EncodingError| Error::Other(format!("GIF encoding: {e}"));
         let mut bytes = Vec::new();
@@ -125,14 +124,7 @@ impl VideoRecorder {
                 enc.write_frame(&f).map_err(bad)?;
             }
         }
-        Ok(bytes)
-    }
-
-    /// Write the GIF to `path` (atomically); returns its (width, height).
-    pub fn write_gif(&self, path: &Path) -> Result<(u32, u32)> {
-        let (w, h, _) = self.tiles();
-        crate::io::write_atomic(path, &self.gif()?)?;
-        Ok((w as u32, h as u32))
+        Ok(((w as u32, h as u32), bytes))
     }
 }
 
