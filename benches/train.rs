@@ -61,6 +61,7 @@ fn main() {
         "cpu (flex)".into(),
         steps,
         true,
+        grasplab::learner::peer::PeerMode::Auto,
     )
     .expect("bench train");
     println!("{r}");

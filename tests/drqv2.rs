@@ -2,7 +2,7 @@
 //! the clipped double-Q target, and the config's checks.
 
 use burn::tensor::{Tensor, TensorData};
-use grasplab::learner::augment::random_shift;
+use grasplab::learner::augment::{random_shift, random_shift_ops};
 use grasplab::learner::drqv2::{DrqV2Config, clipped_target, nstep_return};
 
 fn dev() -> burn::tensor::Device {
@@ -43,6 +43,22 @@ fn random_shift_moves_pixels_and_replicates_edges() {
     // pad 0 is the identity
     let obs = Tensor::<4>::from_data(TensorData::new(img.clone(), [1, 1, h, w]), &dev());
     assert_eq!(vals(random_shift(obs, &[(0, 0)], 0)), img);
+}
+
+#[test]
+fn the_flex_shift_copies_exactly_what_the_gather_does() {
+    use burn::tensor::Distribution;
+    // odd sides, 3 channels, pads 1..=3, every offset 0..=2 pad somewhere in the batch
+    for (pad, h, w) in [(1, 5, 7), (2, 9, 6), (3, 11, 13)] {
+        let b = 2 * pad + 3;
+        let obs = Tensor::<4>::random([b, 3, h, w], Distribution::Default, &dev());
+        let shifts: Vec<(usize, usize)> = (0..b)
+            .map(|i| (i % (2 * pad + 1), (b - 1 - i) % (2 * pad + 1)))
+            .collect();
+        let fast = vals(random_shift(obs.clone(), &shifts, pad));
+        let ops = vals(random_shift_ops(obs, &shifts, pad));
+        assert_eq!(fast, ops, "pad {pad}, {h} x {w}");
+    }
 }
 
 #[test]

@@ -89,6 +89,55 @@ fn spatial_head_scores_candidates_as_single_forwards_and_trains() {
 }
 
 #[test]
+fn the_fused_head_matches_burns_ops_on_awkward_shapes() {
+    use grasplab::learner::qnet::Activation;
+    // odd widths (not multiples of the 8-lane or 32-column tiles), an odd row count per task,
+    // ReLU and SiLU; the searches' and acting's untracked flex networks take the fused path
+    for (widths, hidden, act, b, k) in [
+        ([5, 7, 11], [37, 29], Activation::Relu, 3, 13),
+        ([32, 32, 32], [64, 64], Activation::Relu, 7, 129),
+        ([4, 6, 9], [70, 33], Activation::Silu, 5, 27),
+    ] {
+        let cfg = QNetConfig {
+            conv_widths: widths,
+            hidden,
+            activation: act,
+            ..Default::default()
+        };
+        let d = dev();
+        let net = cfg.init(20, &d);
+        let obs = Tensor::<4>::random([b, 4, 20, 20], Distribution::Default, &d);
+        let t = Tensor::<1>::random([b], Distribution::Default, &d);
+        let enc = net.encode(obs, t);
+        let acts = Tensor::<3>::random([b, k, 4], Distribution::Uniform(-1.0, 1.0), &d);
+        let fused = vec2(net.head(enc.clone(), acts.clone()));
+        let ops = vec2(net.head_ops(enc.clone(), acts.clone()));
+        assert_eq!(fused.len(), b * k);
+        let worst = fused
+            .iter()
+            .zip(&ops)
+            .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{widths:?} {hidden:?} {act:?}: {worst}");
+        // the last state's scores are the same bits alone as in the batch (its rows start
+        // at an odd offset within the batch's row tiles when k is odd)
+        let last = vec2(net.head(
+            enc.clone().narrow(0, b - 1, 1),
+            acts.clone().narrow(0, b - 1, 1),
+        ));
+        assert_eq!(
+            &last[..],
+            &fused[(b - 1) * k..],
+            "{widths:?}: batch-independent"
+        );
+    }
+}
+
+fn vec2(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().unwrap()
+}
+
+#[test]
 fn qnet_shapes_gradients_and_split_identity() {
     let d = dev();
     let ad = d.clone().autodiff();

@@ -472,6 +472,10 @@ pub enum BenchCmd {
         envs: u32,
         #[arg(long, default_value_t = 10)]
         repeats: u32,
+        /// Also time the PyTorch peer (benches/peer_torch.py) in this sitting and print the
+        /// ratio: `auto` runs it where python3 imports torch.
+        #[arg(long, value_enum, default_value_t = crate::learner::peer::PeerMode::Auto)]
+        peer: crate::learner::peer::PeerMode,
     },
     /// SGD steps/s at a batch size and the share of each phase (QT-Opt), or the update rate
     /// of DrQ-v2 or the Decision Transformer (`--algorithm`, its `[drqv2]` / `[dt]` table).
@@ -490,6 +494,10 @@ pub enum BenchCmd {
         /// the same process.
         #[arg(long)]
         baseline: bool,
+        /// Also time the PyTorch peer's step of the same shapes (benches/peer_torch.py; QT-Opt
+        /// with PSO on the CPU) and print the ratio: `auto` runs it where python3 imports torch.
+        #[arg(long, value_enum, default_value_t = crate::learner::peer::PeerMode::Auto)]
+        peer: crate::learner::peer::PeerMode,
     },
     /// Minibatch sampling rate of the dataset reader (and upload to the device).
     Dataset {

@@ -135,14 +135,20 @@ pub(super) fn cmd_pso_grid(g: &Global, cmd: Cmd) -> Result<()> {
 
 pub(super) fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {
     let Cmd::Bench {
-        what: BenchCmd::Act { sim, envs, repeats },
+        what:
+            BenchCmd::Act {
+                sim,
+                envs,
+                repeats,
+                peer,
+            },
     } = cmd
     else {
         return Err(misrouted());
     };
     let cfg = load_config(g, &sim)?;
     let ctx = context(g)?;
-    let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx)?;
+    let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx, peer)?;
     emit(g, &v);
     Ok(())
 }
@@ -156,6 +162,7 @@ pub(super) fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
                 batch,
                 steps,
                 baseline,
+                peer,
             },
     } = cmd
     else {
@@ -188,8 +195,15 @@ pub(super) fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
         file.train.batch_size = b;
     }
     let data = std::sync::Arc::new(data);
-    let r =
-        crate::learner::bench::bench_train(&data, &file, &dev, device_name(&ctx), steps, baseline)?;
+    let r = crate::learner::bench::bench_train(
+        &data,
+        &file,
+        &dev,
+        device_name(&ctx),
+        steps,
+        baseline,
+        peer,
+    )?;
     emit(g, &r);
     Ok(())
 }

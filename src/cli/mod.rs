@@ -416,7 +416,14 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
             let lat = if latency {
                 let ctx = context(g)?;
                 let c = base_config(g)?;
-                let b = do_bench_act(&c.sim, &c.learner(), latency_envs, 10, &ctx)?;
+                let b = do_bench_act(
+                    &c.sim,
+                    &c.learner(),
+                    latency_envs,
+                    10,
+                    &ctx,
+                    crate::learner::peer::PeerMode::Off,
+                )?;
                 Some(serde_json::to_value(&b).expect("json"))
             } else {
                 None

@@ -67,6 +67,10 @@ pub struct ActBench {
     pub device: String,
     pub rows: Vec<ActRow>,
     pub acting: ActingRow,
+    /// The PyTorch peer's acting search of the same shapes (`benches/peer_torch.py act`).
+    pub peer: crate::learner::peer::Peer,
+    /// grasplab's amortised ms per action of the acting search / the peer's.
+    pub acting_ratio_to_peer: Option<f64>,
 }
 
 impl std::fmt::Display for ActBench {
@@ -110,6 +114,21 @@ impl std::fmt::Display for ActBench {
             a.episode_length,
             a.ms_per_100_episode_point / 1e3
         )?;
+        match (&self.peer.result, self.acting_ratio_to_peer) {
+            (Some(p), Some(r)) => write!(
+                f,
+                "\n  PyTorch peer (torch {}, {} threads): {:.3} ms/action amortised over {} envs; grasplab / PyTorch = {r:.2}",
+                p.torch,
+                p.threads,
+                p.ms_per_action.unwrap_or(f64::NAN),
+                p.envs.unwrap_or(0)
+            )?,
+            _ => write!(
+                f,
+                "\n  PyTorch peer: not run ({})",
+                self.peer.note.as_deref().unwrap_or("-")
+            )?,
+        }
         Ok(())
     }
 }
@@ -120,6 +139,7 @@ pub fn do_bench_act(
     envs: u32,
     repeats: u32,
     ctx: &Option<Arc<GpuContext>>,
+    peer: crate::learner::peer::PeerMode,
 ) -> Result<ActBench> {
     use burn::tensor::{Distribution, Tensor};
     crate::config::check_range_u("envs", envs, 1, 65_536)?;
@@ -261,13 +281,77 @@ pub fn do_bench_act(
         ms_per_100_episode_point: 100.0 * episode_length * amortised,
         eval_traffic_per_step,
     };
+    let peer = acting_peer(file, &am, res, envs, repeats, ctx, peer);
+    let acting_ratio_to_peer = peer
+        .result
+        .as_ref()
+        .and_then(|p| p.ms_per_action)
+        .map(|p| acting.amortised_ms_per_action / p);
     Ok(ActBench {
         command: "bench act",
         resolution: res,
         device: device_name(ctx),
         rows,
         acting,
+        peer,
+        acting_ratio_to_peer,
     })
+}
+
+/// The PyTorch peer of the acting search, where it has the same shapes: the CPU path, PSO,
+/// the RGB additive-head network.
+fn acting_peer(
+    file: &TrainFile,
+    am: &Maximizer,
+    res: usize,
+    envs: u32,
+    repeats: u32,
+    ctx: &Option<Arc<GpuContext>>,
+    mode: crate::learner::peer::PeerMode,
+) -> crate::learner::peer::Peer {
+    use crate::learner::peer::{Peer, list, run};
+    use crate::learner::qnet::{Channels, Head};
+    let q = &file.qnet;
+    let why_not = if ctx.is_some() {
+        Some("the peer acts on the CPU; this is the wgpu device")
+    } else if am.kind != MaximizerKind::Pso {
+        Some("the peer searches with PSO only")
+    } else if q.channels != Channels::Rgb || q.head != Head::Additive {
+        Some("the peer has the RGB, additive-head network only")
+    } else {
+        None
+    };
+    if let Some(w) = why_not {
+        return Peer {
+            result: None,
+            note: Some(w.into()),
+        };
+    }
+    let args: Vec<String> = [
+        "act",
+        "--envs",
+        &envs.to_string(),
+        "--resolution",
+        &res.to_string(),
+        "--repeats",
+        &repeats.div_ceil(4).to_string(),
+        "--threads",
+        &rayon::current_num_threads().to_string(),
+        "--widths",
+        &list(&q.conv_widths),
+        "--hidden",
+        &list(&q.hidden),
+        "--pso",
+        &list(&[am.pso.particles, am.pso.iterations]),
+        "--dz-down",
+        &am.pso.dz_down_fraction.to_string(),
+        "--mirror",
+        if file.act.mirror_average { "1" } else { "0" },
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    run(mode, &args)
 }
 
 /// One PSO setting of `pso-grid`.

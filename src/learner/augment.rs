@@ -10,8 +10,26 @@ use burn::tensor::{Int, Tensor, TensorData};
 /// original size at an integer offset (dy, dx) in 0..=2 pad per sample. `obs` [B, C, H, W],
 /// `shifts` [B] of (dy, dx) -> [B, C, H, W]. One gather on the device.
 pub fn random_shift(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Tensor<4> {
+    assert_eq!(shifts.len(), obs.dims()[0], "one shift per sample");
+    if pad == 0 {
+        return obs;
+    }
+    for &(dy, dx) in shifts {
+        assert!(
+            dy <= 2 * pad && dx <= 2 * pad,
+            "shift ({dy}, {dx}) beyond 2 pad"
+        );
+    }
+    if let Some(y) = random_shift_flex(&obs, shifts, pad) {
+        return y;
+    }
+    random_shift_ops(obs, shifts, pad)
+}
+
+/// [`random_shift`] as burn tensor ops (pad by concatenation, one gather): other backends,
+/// and the reference of the flex path.
+pub fn random_shift_ops(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Tensor<4> {
     let [b, c, h, w] = obs.dims();
-    assert_eq!(shifts.len(), b, "one shift per sample");
     if pad == 0 {
         return obs;
     }
@@ -28,10 +46,6 @@ pub fn random_shift(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Te
     // flat source index of every output pixel, per sample
     let mut idx = Vec::with_capacity(b * h * w);
     for &(dy, dx) in shifts {
-        assert!(
-            dy <= 2 * pad && dx <= 2 * pad,
-            "shift ({dy}, {dx}) beyond 2 pad"
-        );
         for i in 0..h {
             for j in 0..w {
                 idx.push(((i + dy) * wp + (j + dx)) as i64);
@@ -46,6 +60,41 @@ pub fn random_shift(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Te
     x.reshape([b, c, hp * wp])
         .gather(2, idx) // [B, C, H W]
         .reshape([b, c, h, w])
+}
+
+/// [`random_shift`] on an untracked flex f32 tensor: a copy per output row from the clamped
+/// source row and columns, images in parallel. The same values as the gather (a copy either
+/// way), without materialising the padded batch. `None` for other tensors.
+fn random_shift_flex(obs: &Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Option<Tensor<4>> {
+    use rayon::prelude::*;
+    let p = obs
+        .clone()
+        .try_into_primitive::<burn::backend::Flex>()
+        .ok()?;
+    let x = super::conv::flex_f32(&p)?;
+    let [b, c, h, w] = obs.dims();
+    let src = x.storage::<f32>();
+    let mut out = vec![0.0f32; b * c * h * w];
+    out.par_chunks_mut(c * h * w)
+        .zip(src.par_chunks(c * h * w))
+        .zip(shifts)
+        .for_each(|((o, s), &(dy, dx))| {
+            // source column of output column j: clamp(j + dx - pad) into 0..w
+            let col = |j: usize| (j + dx).saturating_sub(pad).min(w - 1);
+            for ch in 0..c {
+                for i in 0..h {
+                    let si = (i + dy).saturating_sub(pad).min(h - 1);
+                    let srow = &s[(ch * h + si) * w..(ch * h + si + 1) * w];
+                    let orow = &mut o[(ch * h + i) * w..(ch * h + i + 1) * w];
+                    for (j, v) in orow.iter_mut().enumerate() {
+                        *v = srow[col(j)];
+                    }
+                }
+            }
+        });
+    Some(Tensor::from_primitive::<burn::backend::Flex>(
+        super::conv::flex_vec(out, &[b, c, h, w]),
+    ))
 }
 
 /// Per-sample random-shift offsets in 0..=2 pad from the stream of (seed, iteration, tag).

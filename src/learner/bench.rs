@@ -46,6 +46,10 @@ pub struct TrainBench {
     pub peak_rss_bytes: u64,
     /// Device memory reserved by burn's allocator at the end (GPU path), bytes.
     pub device_bytes_reserved: Option<u64>,
+    /// The PyTorch peer's step of the same shapes, run after the measurement.
+    pub peer: super::peer::Peer,
+    /// grasplab's mean ms per step / the peer's.
+    pub ratio_to_peer: Option<f64>,
 }
 
 impl std::fmt::Display for TrainRate {
@@ -96,6 +100,18 @@ impl std::fmt::Display for TrainBench {
         }
         if let Some(s) = self.speedup_vs_baseline {
             writeln!(f, "speed-up over burn's conv2d: {s:.2}x")?;
+        }
+        match (&self.peer.result, self.ratio_to_peer) {
+            (Some(p), Some(r)) => writeln!(
+                f,
+                "PyTorch peer (torch {}, {} threads): {:.1} ms/step (median {:.1}); grasplab / PyTorch = {r:.2}",
+                p.torch, p.threads, p.mean_ms, p.median_ms
+            )?,
+            _ => writeln!(
+                f,
+                "PyTorch peer: not run ({})",
+                self.peer.note.as_deref().unwrap_or("-")
+            )?,
         }
         write!(
             f,
@@ -180,6 +196,7 @@ pub fn bench_train(
     device_name: String,
     steps: u32,
     baseline: bool,
+    peer: super::peer::PeerMode,
 ) -> Result<TrainBench> {
     Error::check("steps", (1..=100_000).contains(&steps), steps, "1..=100000")?;
     file.validate()?;
@@ -193,6 +210,11 @@ pub fn bench_train(
     } else {
         None
     };
+    let peer = train_peer(file, res, steps, dev, peer);
+    let ratio_to_peer = peer
+        .result
+        .as_ref()
+        .map(|p| main.rate.ms_per_step / p.mean_ms);
     Ok(TrainBench {
         command: "bench train",
         device: device_name,
@@ -209,7 +231,68 @@ pub fn bench_train(
         baseline,
         peak_rss_bytes: peak_rss_bytes(),
         device_bytes_reserved: dev.memory_pool_usage().map(|u| u.bytes_reserved),
+        peer,
+        ratio_to_peer,
     })
+}
+
+/// The PyTorch peer of this step, where it has the same shapes: the CPU path, PSO, RGB, the
+/// additive head (the peer implements those).
+fn train_peer(
+    file: &TrainFile,
+    res: usize,
+    steps: u32,
+    dev: &Device,
+    mode: super::peer::PeerMode,
+) -> super::peer::Peer {
+    use super::maximizer::MaximizerKind;
+    use super::peer::{Peer, list, run};
+    use super::qnet::{Channels, Head};
+    let (t, q) = (&file.train, &file.qnet);
+    let why_not = if !matches!(dev.as_dispatch(), burn::backend::DispatchDevice::Flex(_)) {
+        Some("the peer is a CPU step; this is the wgpu device")
+    } else if t.maximizer != MaximizerKind::Pso {
+        Some("the peer searches with PSO only")
+    } else if q.channels != Channels::Rgb || q.head != Head::Additive {
+        Some("the peer has the RGB, additive-head network only")
+    } else {
+        None
+    };
+    if let Some(w) = why_not {
+        return Peer {
+            result: None,
+            note: Some(w.into()),
+        };
+    }
+    let args: Vec<String> = [
+        "train",
+        "--batch",
+        &t.batch_size.to_string(),
+        "--resolution",
+        &res.to_string(),
+        "--steps",
+        &steps.to_string(),
+        "--shift-pad",
+        &t.shift_pad.to_string(),
+        "--threads",
+        &rayon::current_num_threads().to_string(),
+        "--widths",
+        &list(&q.conv_widths),
+        "--hidden",
+        &list(&q.hidden),
+        "--pso",
+        &list(&[file.pso.particles, file.pso.iterations]),
+        "--cql-alpha",
+        &t.cql_alpha.to_string(),
+        "--cql-uniform",
+        &t.cql_uniform.to_string(),
+        "--cql-candidates",
+        &t.cql_candidates.to_string(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    run(mode, &args)
 }
 
 /// One configuration's update rate ([`bench_updates`]; QT-Opt's [`TrainRate`] holds one).

@@ -376,6 +376,42 @@ impl QNet {
 
     /// Logits for `k` candidate actions per state: `enc` [B, H1], `actions` [B, K, 4] -> [B, K].
     pub fn head(&self, enc: Tensor<2>, actions: Tensor<3>) -> Tensor<2> {
+        // untracked flex tensors (the searches, acting): one fused pass per row block
+        if self.act_mix.is_none()
+            && !enc.device().is_autodiff()
+            && let Some(y) = self
+                .head_tensors()
+                .and_then(|p| super::head::fused_head(&enc, &actions, &p))
+        {
+            return y;
+        }
+        self.head_ops(enc, actions)
+    }
+
+    /// The additive head's parameters for [`super::head::fused_head`] (`None` if a bias is
+    /// absent).
+    fn head_tensors(&self) -> Option<super::head::HeadTensors> {
+        Some(super::head::HeadTensors {
+            act_w: self.act_fc.weight.val(),
+            act_b: self.act_fc.bias.as_ref()?.val(),
+            act_g: self.act_ln.gamma.val(),
+            act_beta: self.act_ln.beta.as_ref().map(|b| b.val()),
+            w_sum: self.w_sum(),
+            ln1_g: self.ln1.gamma.val(),
+            ln1_b: self.ln1.beta.as_ref().map(|b| b.val()),
+            fc2_w: self.fc2.weight.val(),
+            fc2_b: self.fc2.bias.as_ref()?.val(),
+            ln2_g: self.ln2.gamma.val(),
+            ln2_b: self.ln2.beta.as_ref().map(|b| b.val()),
+            out_w: self.out.weight.val(),
+            out_b: self.out.bias.as_ref()?.val(),
+            silu: self.silu,
+        })
+    }
+
+    /// [`QNet::head`] as burn tensor ops (the training forward, other backends, the
+    /// spatial head; the reference of the fused path).
+    pub fn head_ops(&self, enc: Tensor<2>, actions: Tensor<3>) -> Tensor<2> {
         let [b, k, _] = actions.dims();
         let [_, h1] = enc.dims();
         let z = self.act(
