@@ -133,6 +133,42 @@ fn the_fused_head_matches_burns_ops_on_awkward_shapes() {
     }
 }
 
+#[test]
+fn the_acting_search_picks_the_same_actions_with_the_fused_head() {
+    // the shipped acting's PSO (1,024 x 4, dz prior 0.25) on 48 fixed states, scored by the
+    // fused head and by burn's ops: the scores differ by rounding only, so a pick can change
+    // only where two candidates tie to ~1e-7. Tolerance: every state's pick within 1e-4, or
+    // (at most 2 of 48 states) a different pick whose Q under burn's ops is within 1e-4 of
+    // the ops search's best.
+    let d = dev();
+    let net = QNetConfig::default().init(32, &d);
+    let n = 48;
+    let obs = Tensor::<4>::random([n, 4, 32, 32], Distribution::Default, &d);
+    let t = Tensor::<1>::random([n], Distribution::Uniform(0.0, 1.0), &d);
+    let enc = net.encode(obs, t);
+    let ids: Vec<u32> = (0..n as u32).collect();
+    let cfg = PsoConfig {
+        particles: 1024,
+        iterations: 4,
+        dz_down_fraction: 0.25,
+        ..Default::default()
+    };
+    let fused = pso(&cfg, 7, &ids, &d, |x| net.head(enc.clone(), x));
+    let ops = pso(&cfg, 7, &ids, &d, |x| net.head_ops(enc.clone(), x));
+    let (af, ao) = (vec2(fused.action.clone()), vec2(ops.action));
+    let q_of = |a: Tensor<2>| vec2(net.head_ops(enc.clone(), a.reshape([n, 1, 4])));
+    let (qf, qo) = (q_of(fused.action), vec1(ops.value));
+    let mut differ = 0;
+    for i in 0..n {
+        let da = (0..4).map(|j| (af[4 * i + j] - ao[4 * i + j]).abs()).fold(0.0, f32::max);
+        if da > 1e-4 {
+            differ += 1;
+            assert!((qf[i] - qo[i]).abs() < 1e-4, "state {i}: Q {} vs {}", qf[i], qo[i]);
+        }
+    }
+    assert!(differ <= 2, "{differ} of {n} picks differ");
+}
+
 fn vec2(t: Tensor<2>) -> Vec<f32> {
     t.into_data().try_into_vec::<f32>().unwrap()
 }
