@@ -160,13 +160,83 @@ fn the_acting_search_picks_the_same_actions_with_the_fused_head() {
     let (qf, qo) = (q_of(fused.action), vec1(ops.value));
     let mut differ = 0;
     for i in 0..n {
-        let da = (0..4).map(|j| (af[4 * i + j] - ao[4 * i + j]).abs()).fold(0.0, f32::max);
+        let da = (0..4)
+            .map(|j| (af[4 * i + j] - ao[4 * i + j]).abs())
+            .fold(0.0, f32::max);
         if da > 1e-4 {
             differ += 1;
-            assert!((qf[i] - qo[i]).abs() < 1e-4, "state {i}: Q {} vs {}", qf[i], qo[i]);
+            assert!(
+                (qf[i] - qo[i]).abs() < 1e-4,
+                "state {i}: Q {} vs {}",
+                qf[i],
+                qo[i]
+            );
         }
     }
     assert!(differ <= 2, "{differ} of {n} picks differ");
+}
+
+#[test]
+fn the_fused_training_head_has_burns_gradients() {
+    use burn::optim::{GradientsParams, SgdConfig};
+    use grasplab::learner::qnet::Activation;
+    // the training forward's head as one custom op (flex autodiff) against burn's ops, through
+    // the encoder: every parameter's gradient (one SGD step of lr 1 = the gradient) on odd
+    // shapes, with rows that do not fill the 128-row blocks, ReLU and SiLU
+    for (widths, hidden, act, b, k) in [
+        ([5, 7, 11], [37, 29], Activation::Relu, 6, 23),
+        ([8, 8, 8], [64, 64], Activation::Silu, 11, 21),
+    ] {
+        let cfg = QNetConfig {
+            conv_widths: widths,
+            hidden,
+            activation: act,
+            ..Default::default()
+        };
+        let d = dev();
+        let ad = d.clone().autodiff();
+        let net = cfg.init(20, &ad);
+        let obs = Tensor::<4>::random([b, 4, 20, 20], Distribution::Default, &d);
+        let t = Tensor::<1>::random([b], Distribution::Default, &d);
+        let acts = Tensor::<3>::random([b, k, 4], Distribution::Uniform(-1.0, 1.0), &d);
+        let r = Tensor::<2>::random([b, k], Distribution::Uniform(-1.0, 1.0), &d);
+        let step = |fused: bool| {
+            let enc = net.encode(obs.clone(), t.clone());
+            let y = if fused {
+                net.head(enc, acts.clone())
+            } else {
+                net.head_ops(enc, acts.clone())
+            };
+            let gp = GradientsParams::from_grads((y * r.clone()).sum().backward(), &net);
+            let mut opt = SgdConfig::new().init();
+            float_tensors(&opt.step(1.0, net.clone(), gp))
+        };
+        let before = float_tensors(&net);
+        let (f, o) = (step(true), step(false));
+        // BatchNorm's running statistics move with every training encode (a shared state,
+        // not a gradient): they are the tensors that differ between two identical ops steps
+        let o2 = step(false);
+        assert_eq!(f.len(), o.len());
+        let mut moved = 0;
+        for (i, ((bf, nf), no)) in before.iter().zip(&f).zip(&o).enumerate() {
+            if o2[i] != *no {
+                continue;
+            }
+            let gf: Vec<f32> = bf.iter().zip(nf).map(|(a, b)| a - b).collect();
+            let go: Vec<f32> = bf.iter().zip(no).map(|(a, b)| a - b).collect();
+            let scale = go.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            let worst = gf
+                .iter()
+                .zip(&go)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                worst <= 2e-3 * scale,
+                "{widths:?} tensor {i}: {worst} (scale {scale})"
+            );
+            moved += usize::from(go.iter().any(|v| *v != 0.0));
+        }
+        assert!(moved >= 24, "{moved} of 26 tensors got a gradient");
+    }
 }
 
 fn vec2(t: Tensor<2>) -> Vec<f32> {

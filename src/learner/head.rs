@@ -1,6 +1,7 @@
 //! The Q-network's additive head over many candidate actions, fused into one pass per row
-//! on burn's pure-Rust `flex` backend, for the untracked (eval-mode) networks: the target
-//! search, the CQL search and acting.
+//! block on burn's pure-Rust `flex` backend: for the untracked (eval-mode) networks of the
+//! target search, the CQL search and acting, and as one custom autodiff op (forward and
+//! backward) for the training forward.
 //!
 //! Per row r = (state b, candidate k) of `actions` [B, K, 4] ([`super::qnet::QNet::head`]):
 //!
@@ -16,7 +17,12 @@
 //! scores do not depend on which batch it is scored in. The results differ from burn's ops
 //! by rounding only (tested to 1e-4 on awkward shapes).
 
-use burn::backend::Flex;
+use super::conv::{flex_f32, flex_vec};
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
@@ -89,23 +95,61 @@ pub fn head_logits(enc: &[f32], actions: &[f32], k: usize, w: &HeadWeights) -> V
     );
     assert_eq!(enc.len(), rows / k * h1, "head_logits: enc not [B, H1]");
     let mut out = vec![0.0f32; rows];
-    #[cfg(target_arch = "x86_64")]
-    let fma =
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    let fma = has_fma();
     out.par_chunks_mut(ROWS_PER_TASK)
         .enumerate()
         .for_each(|(t, o)| {
             let r0 = t * ROWS_PER_TASK;
             let a = &actions[r0 * 4..(r0 + o.len()) * 4];
-            #[cfg(target_arch = "x86_64")]
-            if fma {
-                // SAFETY: the CPU has AVX2 and FMA (checked above).
-                unsafe { block_avx2(enc, a, r0, k, w, o) };
-                return;
-            }
-            block(enc, a, r0, k, w, o);
+            run_block(fma, enc, a, r0, k, w, o, None);
         });
     out
+}
+
+/// [`block`] through the AVX2 + FMA build where `fma`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn run_block(
+    fma: bool,
+    enc: &[f32],
+    a: &[f32],
+    r0: usize,
+    k: usize,
+    w: &HeadWeights,
+    o: &mut [f32],
+    trace: Option<&mut Trace>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if fma {
+        // SAFETY: the caller checked that the CPU has AVX2 and FMA.
+        unsafe { block_avx2(enc, a, r0, k, w, o, trace) };
+        return;
+    }
+    let _ = fma;
+    block(enc, a, r0, k, w, o, trace);
+}
+
+/// Whether this CPU runs the AVX2 + FMA build.
+fn has_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// What the training forward keeps of a block of rows for the backward: each LayerNorm's
+/// input (the action layer's u [n, F1], the first layer's p [n, H1], the second's r [n, H2])
+/// and its (mean, 1 / std) per row. Everything else is recomputed from these with the
+/// forward's own expressions, so the backward sees the forward's exact values.
+#[derive(Clone, Debug, Default)]
+pub struct Trace {
+    u: Vec<f32>,
+    p: Vec<f32>,
+    r: Vec<f32>,
+    /// [n, 6]: mean and 1 / std of u, p, r.
+    stats: Vec<f32>,
 }
 
 /// [`block`] compiled for AVX2 + FMA: `f32::mul_add` becomes one instruction (without the
@@ -119,15 +163,31 @@ unsafe fn block_avx2(
     k: usize,
     w: &HeadWeights,
     out: &mut [f32],
+    trace: Option<&mut Trace>,
 ) {
-    block(enc, actions, r0, k, w, out);
+    block(enc, actions, r0, k, w, out, trace);
 }
 
-/// Rows r0 .. r0 + out.len(); `actions` holds just those rows.
+/// Rows r0 .. r0 + out.len(); `actions` holds just those rows. With `trace`, also keeps
+/// what the backward needs.
 #[inline(always)]
-fn block(enc: &[f32], actions: &[f32], r0: usize, k: usize, w: &HeadWeights, out: &mut [f32]) {
+fn block(
+    enc: &[f32],
+    actions: &[f32],
+    r0: usize,
+    k: usize,
+    w: &HeadWeights,
+    out: &mut [f32],
+    mut trace: Option<&mut Trace>,
+) {
     let (f1, h1, h2) = w.dims();
     let n = out.len();
+    if let Some(t) = trace.as_deref_mut() {
+        t.u = vec![0.0; n * f1];
+        t.p = vec![0.0; n * h1];
+        t.r = vec![0.0; n * h2];
+        t.stats = vec![0.0; n * 6];
+    }
     // scratch for the whole block: z [n, F1], x [n, H1], x2 [n, H2]
     let mut z = vec![0.0f32; n * f1];
     let mut x = vec![0.0f32; n * h1];
@@ -143,22 +203,40 @@ fn block(enc: &[f32], actions: &[f32], r0: usize, k: usize, w: &HeadWeights, out
         for (c, &ac) in a.iter().enumerate() {
             axpy(zr, ac, &w.act_w[c * f1..(c + 1) * f1]);
         }
-        layer_norm_act(zr, w.act_g, act_b, w.silu);
+        if let Some(t) = trace.as_deref_mut() {
+            t.u[i * f1..(i + 1) * f1].copy_from_slice(zr);
+        }
+        let st = layer_norm_act(zr, w.act_g, act_b, w.silu);
+        if let Some(t) = trace.as_deref_mut() {
+            (t.stats[6 * i], t.stats[6 * i + 1]) = st;
+        }
     }
     for (i, xr) in x.chunks_exact_mut(h1).enumerate() {
         let b = (r0 + i) / k;
         xr.copy_from_slice(&enc[b * h1..(b + 1) * h1]);
     }
     matmul_acc(&z, f1, w.w_sum, h1, &mut x);
-    for xr in x.chunks_exact_mut(h1) {
-        layer_norm_act(xr, w.ln1_g, ln1_b, w.silu);
+    if let Some(t) = trace.as_deref_mut() {
+        t.p.copy_from_slice(&x);
+    }
+    for (i, xr) in x.chunks_exact_mut(h1).enumerate() {
+        let st = layer_norm_act(xr, w.ln1_g, ln1_b, w.silu);
+        if let Some(t) = trace.as_deref_mut() {
+            (t.stats[6 * i + 2], t.stats[6 * i + 3]) = st;
+        }
     }
     for xr in x2.chunks_exact_mut(h2) {
         xr.copy_from_slice(w.fc2_b);
     }
     matmul_acc(&x, h1, w.fc2_w, h2, &mut x2);
-    for (o, xr) in out.iter_mut().zip(x2.chunks_exact_mut(h2)) {
-        layer_norm_act(xr, w.ln2_g, ln2_b, w.silu);
+    if let Some(t) = trace.as_deref_mut() {
+        t.r.copy_from_slice(&x2);
+    }
+    for (i, (o, xr)) in out.iter_mut().zip(x2.chunks_exact_mut(h2)).enumerate() {
+        let st = layer_norm_act(xr, w.ln2_g, ln2_b, w.silu);
+        if let Some(t) = trace.as_deref_mut() {
+            (t.stats[6 * i + 4], t.stats[6 * i + 5]) = st;
+        }
         *o = dot(xr, w.out_w) + w.out_b;
     }
 }
@@ -237,25 +315,37 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
 }
 
 /// In place: LayerNorm (biased variance, [`LN_EPS`]), the affine map (`b`: beta, or zeros),
-/// then the activation. Branch-free inner loops, so each vectorises.
+/// then the activation. Branch-free inner loops, so each vectorises. Returns (mean, 1 / std).
 #[inline(always)]
-fn layer_norm_act(x: &mut [f32], g: &[f32], b: &[f32], silu: bool) {
-    let n = x.len() as f32;
-    let mean = lane_sum(x, |v| v) / n;
-    let var = lane_sum(x, |v| (v - mean) * (v - mean)) / n;
-    let inv = 1.0 / (var + LN_EPS).sqrt();
+fn layer_norm_act(x: &mut [f32], g: &[f32], b: &[f32], silu: bool) -> (f32, f32) {
+    let (mean, inv) = ln_stats(x);
     for ((v, &gj), &bj) in x.iter_mut().zip(g).zip(b) {
         *v = (*v - mean) * inv * gj + bj;
     }
     if silu {
         for v in x.iter_mut() {
-            *v /= 1.0 + (-*v).exp();
+            *v = silu_of(*v);
         }
     } else {
         for v in x.iter_mut() {
             *v = v.max(0.0);
         }
     }
+    (mean, inv)
+}
+
+/// LayerNorm's mean and 1 / sqrt(biased variance + eps) of one row.
+#[inline(always)]
+fn ln_stats(x: &[f32]) -> (f32, f32) {
+    let n = x.len() as f32;
+    let mean = lane_sum(x, |v| v) / n;
+    let var = lane_sum(x, |v| (v - mean) * (v - mean)) / n;
+    (mean, 1.0 / (var + LN_EPS).sqrt())
+}
+
+#[inline(always)]
+fn silu_of(v: f32) -> f32 {
+    v / (1.0 + (-v).exp())
 }
 
 /// The dot product in 8 interleaved lanes (fused multiply-adds), then the lanes in order.
@@ -275,77 +365,501 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]))
 }
 
-// ------------------------------------------------------------ burn glue
+// ------------------------------------------------------------ training: forward and backward
+//
+// The training forward is [`head_logits`] keeping a [`Trace`] per block of rows. The backward
+// of row r, from dl = dL/dlogit (relu' / silu' at the pre-activations; LN' the LayerNorm's
+// input gradient 1/std (dh - mean(dh) - h^ mean(dh h^)) of its normalised h^):
+//
+// dy = dl w_out; ds = dy act'(s)   -> d ln2 (gamma += ds r^, beta += ds); dr = LN'(ds g2)
+// d fc2 (W += x^T dr, b += dr);     dx = dr W2^T; dq = dx act'(q) -> d ln1; dp = LN'(dq g1)
+// d enc[b] += dp;  d W_sum += z^T dp; dz = dp W_sum^T; dv = dz act'(v) -> d act_ln; du = LN'
+// d act_fc (W += a^T du, b += du)
+//
+// The weight gradients are summed over the rows of each block in row order, then over the
+// blocks in block order, and d enc over each state's rows in row order: the same bits for any
+// thread count.
 
-/// A contiguous f32 copy of an untracked flex tensor, else `None`.
-fn flex_of<const D: usize>(t: &Tensor<D>) -> Option<burn::backend::flex::FlexTensor> {
-    let p = t.clone().try_into_primitive::<Flex>().ok()?;
-    super::conv::flex_f32(&p)
+/// Rows per block of the training forward and backward (fixed: the gradient sums' order).
+const TRAIN_ROWS: usize = 128;
+
+/// [`head_logits`] with the trace of every block, for [`head_backward`].
+pub fn head_logits_traced(
+    enc: &[f32],
+    actions: &[f32],
+    k: usize,
+    w: &HeadWeights,
+) -> (Vec<f32>, Vec<Trace>) {
+    assert!(w.consistent(), "head_logits: inconsistent weights");
+    let rows = actions.len() / 4;
+    assert!(k > 0 && rows.is_multiple_of(k) && enc.len() == rows / k * w.dims().1);
+    let fma = has_fma();
+    let mut out = vec![0.0f32; rows];
+    let traces: Vec<Trace> = out
+        .par_chunks_mut(TRAIN_ROWS)
+        .enumerate()
+        .map(|(t, o)| {
+            let r0 = t * TRAIN_ROWS;
+            let mut tr = Trace::default();
+            run_block(
+                fma,
+                enc,
+                &actions[r0 * 4..(r0 + o.len()) * 4],
+                r0,
+                k,
+                w,
+                o,
+                Some(&mut tr),
+            );
+            tr
+        })
+        .collect();
+    (out, traces)
 }
 
-/// The head's parameters as untracked flex tensors (order of [`HeadWeights`]), else `None`.
+/// Gradients of the head's inputs (`enc`) and parameters, in [`HeadWeights`]' layouts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeadGrads {
+    pub enc: Vec<f32>,
+    pub act_w: Vec<f32>,
+    pub act_b: Vec<f32>,
+    pub act_g: Vec<f32>,
+    pub act_beta: Vec<f32>,
+    pub w_sum: Vec<f32>,
+    pub ln1_g: Vec<f32>,
+    pub ln1_b: Vec<f32>,
+    pub fc2_w: Vec<f32>,
+    pub fc2_b: Vec<f32>,
+    pub ln2_g: Vec<f32>,
+    pub ln2_b: Vec<f32>,
+    pub out_w: Vec<f32>,
+    pub out_b: Vec<f32>,
+}
+
+impl HeadGrads {
+    fn zeros(f1: usize, h1: usize, h2: usize, enc: usize) -> HeadGrads {
+        let z = |n: usize| vec![0.0f32; n];
+        HeadGrads {
+            enc: z(enc),
+            act_w: z(4 * f1),
+            act_b: z(f1),
+            act_g: z(f1),
+            act_beta: z(f1),
+            w_sum: z(f1 * h1),
+            ln1_g: z(h1),
+            ln1_b: z(h1),
+            fc2_w: z(h1 * h2),
+            fc2_b: z(h2),
+            ln2_g: z(h2),
+            ln2_b: z(h2),
+            out_w: z(h2),
+            out_b: z(1),
+        }
+    }
+
+    /// The parameter gradients of `o` added to these (not `enc`).
+    fn add_params(&mut self, o: &HeadGrads) {
+        let add = |a: &mut Vec<f32>, b: &Vec<f32>| a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+        add(&mut self.act_w, &o.act_w);
+        add(&mut self.act_b, &o.act_b);
+        add(&mut self.act_g, &o.act_g);
+        add(&mut self.act_beta, &o.act_beta);
+        add(&mut self.w_sum, &o.w_sum);
+        add(&mut self.ln1_g, &o.ln1_g);
+        add(&mut self.ln1_b, &o.ln1_b);
+        add(&mut self.fc2_w, &o.fc2_w);
+        add(&mut self.fc2_b, &o.fc2_b);
+        add(&mut self.ln2_g, &o.ln2_g);
+        add(&mut self.ln2_b, &o.ln2_b);
+        add(&mut self.out_w, &o.out_w);
+        add(&mut self.out_b, &o.out_b);
+    }
+}
+
+/// The backward of [`head_logits_traced`]: `dlogit` [rows] -> the gradients.
+pub fn head_backward(
+    enc_len: usize,
+    actions: &[f32],
+    k: usize,
+    w: &HeadWeights,
+    traces: &[Trace],
+    dlogit: &[f32],
+) -> HeadGrads {
+    let (f1, h1, h2) = w.dims();
+    let rows = actions.len() / 4;
+    assert_eq!(dlogit.len(), rows, "head_backward: dlogit size");
+    assert_eq!(
+        traces.len(),
+        rows.div_ceil(TRAIN_ROWS),
+        "head_backward: traces"
+    );
+    let fma = has_fma();
+    // per block: its parameter gradients and d p [n, H1] (d enc before the sum per state)
+    let parts: Vec<(HeadGrads, Vec<f32>)> = traces
+        .par_iter()
+        .enumerate()
+        .map(|(t, tr)| {
+            let r0 = t * TRAIN_ROWS;
+            let n = tr.stats.len() / 6;
+            let mut g = HeadGrads::zeros(f1, h1, h2, 0);
+            let mut dp = vec![0.0f32; n * h1];
+            let a = &actions[r0 * 4..(r0 + n) * 4];
+            let d = &dlogit[r0..r0 + n];
+            #[cfg(target_arch = "x86_64")]
+            if fma {
+                // SAFETY: the CPU has AVX2 and FMA.
+                unsafe { backward_block_avx2(a, w, tr, d, &mut g, &mut dp) };
+                return (g, dp);
+            }
+            backward_block(a, w, tr, d, &mut g, &mut dp);
+            (g, dp)
+        })
+        .collect();
+    let mut g = HeadGrads::zeros(f1, h1, h2, enc_len);
+    for (t, (pg, dp)) in parts.iter().enumerate() {
+        g.add_params(pg);
+        for (i, row) in dp.chunks_exact(h1).enumerate() {
+            let b = (t * TRAIN_ROWS + i) / k;
+            g.enc[b * h1..(b + 1) * h1]
+                .iter_mut()
+                .zip(row)
+                .for_each(|(x, y)| *x += y);
+        }
+    }
+    g
+}
+
+/// The activation and its derivative at a pre-activation.
+#[inline(always)]
+fn act_and_grad(v: f32, silu: bool) -> (f32, f32) {
+    if silu {
+        let s = 1.0 / (1.0 + (-v).exp());
+        (silu_of(v), s * (1.0 + v * (1.0 - s)))
+    } else if v > 0.0 {
+        (v, 1.0)
+    } else {
+        (0.0, 0.0)
+    }
+}
+
+/// One LayerNorm + affine + activation stage recomputed from its input `x` and (mean, inv):
+/// writes the normalised x^ into `hat`, the activation into `out` and act' into `grad`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn stage(
+    x: &[f32],
+    mean: f32,
+    inv: f32,
+    g: &[f32],
+    b: &[f32],
+    silu: bool,
+    hat: &mut [f32],
+    out: &mut [f32],
+    grad: &mut [f32],
+) {
+    for j in 0..x.len() {
+        let h = (x[j] - mean) * inv;
+        hat[j] = h;
+        let (a, d) = act_and_grad(h * g[j] + b[j], silu);
+        out[j] = a;
+        grad[j] = d;
+    }
+}
+
+/// LN' in place: `dh` (the gradient of the normalised values x^) -> the input gradient.
+#[inline(always)]
+fn ln_backward(dh: &mut [f32], hat: &[f32], inv: f32) {
+    let n = dh.len() as f32;
+    let m1 = lane_sum(dh, |v| v) / n;
+    let mut l = [0.0f32; 8];
+    for (j, (&d, &h)) in dh.iter().zip(hat).enumerate() {
+        l[j % 8] += d * h;
+    }
+    let m2 = (((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]))) / n;
+    for (d, &h) in dh.iter_mut().zip(hat) {
+        *d = inv * (*d - m1 - h * m2);
+    }
+}
+
+/// [`backward_block`] compiled for AVX2 + FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn backward_block_avx2(
+    actions: &[f32],
+    w: &HeadWeights,
+    tr: &Trace,
+    dl: &[f32],
+    g: &mut HeadGrads,
+    dp_out: &mut [f32],
+) {
+    backward_block(actions, w, tr, dl, g, dp_out);
+}
+
+#[inline(always)]
+fn backward_block(
+    actions: &[f32],
+    w: &HeadWeights,
+    tr: &Trace,
+    dl: &[f32],
+    g: &mut HeadGrads,
+    dp_out: &mut [f32],
+) {
+    let (f1, h1, h2) = w.dims();
+    let zeros = vec![0.0f32; f1.max(h1).max(h2)];
+    let act_b = w.act_beta.unwrap_or(&zeros[..f1]);
+    let ln1_b = w.ln1_b.unwrap_or(&zeros[..h1]);
+    let ln2_b = w.ln2_b.unwrap_or(&zeros[..h2]);
+    let mx = f1.max(h1).max(h2);
+    let (mut hat, mut out, mut grad) = (vec![0.0f32; mx], vec![0.0f32; mx], vec![0.0f32; mx]);
+    let (mut z, mut zg, mut uhat) = (vec![0.0f32; f1], vec![0.0f32; f1], vec![0.0f32; f1]);
+    let (mut x, mut xg, mut phat) = (vec![0.0f32; h1], vec![0.0f32; h1], vec![0.0f32; h1]);
+    let (mut d2, mut d1, mut d0) = (vec![0.0f32; h2], vec![0.0f32; h1], vec![0.0f32; f1]);
+    for (i, &dli) in dl.iter().enumerate() {
+        let st = &tr.stats[6 * i..6 * i + 6];
+        // recompute the three stages
+        stage(
+            &tr.u[i * f1..(i + 1) * f1],
+            st[0],
+            st[1],
+            w.act_g,
+            act_b,
+            w.silu,
+            &mut uhat,
+            &mut z,
+            &mut zg,
+        );
+        stage(
+            &tr.p[i * h1..(i + 1) * h1],
+            st[2],
+            st[3],
+            w.ln1_g,
+            ln1_b,
+            w.silu,
+            &mut phat,
+            &mut x,
+            &mut xg,
+        );
+        let (rh, y, yg) = (&mut hat[..h2], &mut out[..h2], &mut grad[..h2]);
+        stage(
+            &tr.r[i * h2..(i + 1) * h2],
+            st[4],
+            st[5],
+            w.ln2_g,
+            ln2_b,
+            w.silu,
+            rh,
+            y,
+            yg,
+        );
+        // output layer and the second LayerNorm
+        g.out_b[0] += dli;
+        axpy(&mut g.out_w, dli, y);
+        for j in 0..h2 {
+            d2[j] = dli * w.out_w[j] * yg[j]; // ds
+        }
+        for j in 0..h2 {
+            g.ln2_g[j] += d2[j] * rh[j];
+            g.ln2_b[j] += d2[j];
+            d2[j] *= w.ln2_g[j];
+        }
+        ln_backward(&mut d2, rh, st[5]); // dr
+        // the second layer
+        for (j, v) in g.fc2_b.iter_mut().enumerate() {
+            *v += d2[j];
+        }
+        for c in 0..h1 {
+            axpy(&mut g.fc2_w[c * h2..(c + 1) * h2], x[c], &d2);
+            d1[c] = dot(&w.fc2_w[c * h2..(c + 1) * h2], &d2) * xg[c]; // dq
+        }
+        for c in 0..h1 {
+            g.ln1_g[c] += d1[c] * phat[c];
+            g.ln1_b[c] += d1[c];
+            d1[c] *= w.ln1_g[c];
+        }
+        ln_backward(&mut d1, &phat, st[3]); // dp
+        dp_out[i * h1..(i + 1) * h1].copy_from_slice(&d1);
+        // the split first layer and the action branch
+        for c in 0..f1 {
+            axpy(&mut g.w_sum[c * h1..(c + 1) * h1], z[c], &d1);
+            d0[c] = dot(&w.w_sum[c * h1..(c + 1) * h1], &d1) * zg[c]; // dv
+        }
+        for c in 0..f1 {
+            g.act_g[c] += d0[c] * uhat[c];
+            g.act_beta[c] += d0[c];
+            d0[c] *= w.act_g[c];
+        }
+        ln_backward(&mut d0, &uhat, st[1]); // du
+        for (c, &ac) in actions[i * 4..i * 4 + 4].iter().enumerate() {
+            axpy(&mut g.act_w[c * f1..(c + 1) * f1], ac, &d0);
+        }
+        for (v, &d) in g.act_b.iter_mut().zip(&d0) {
+            *v += d;
+        }
+    }
+}
+
+// ------------------------------------------------------------ burn glue
+
+type Ft = burn::backend::flex::FlexTensor;
+type AdTensor = burn::backend::tensor::FloatTensor<Autodiff<Flex>>;
+
+/// A contiguous f32 copy of an untracked flex tensor, else `None`.
+fn flex_of<const D: usize>(t: &Tensor<D>) -> Option<Ft> {
+    let p = t.clone().try_into_primitive::<Flex>().ok()?;
+    flex_f32(&p)
+}
+
+/// The head's parameters, each as a 2-D tensor (1-D ones as [1, n]), in [`HeadWeights`]'
+/// order: act_w, act_b, act_g, act_beta, w_sum, ln1_g, ln1_b, fc2_w, fc2_b, ln2_g, ln2_b,
+/// out_w, out_b. A LayerNorm beta may be absent.
 pub struct HeadTensors {
-    pub act_w: Tensor<2>,
-    pub act_b: Tensor<1>,
-    pub act_g: Tensor<1>,
-    pub act_beta: Option<Tensor<1>>,
-    pub w_sum: Tensor<2>,
-    pub ln1_g: Tensor<1>,
-    pub ln1_b: Option<Tensor<1>>,
-    pub fc2_w: Tensor<2>,
-    pub fc2_b: Tensor<1>,
-    pub ln2_g: Tensor<1>,
-    pub ln2_b: Option<Tensor<1>>,
-    pub out_w: Tensor<2>,
-    pub out_b: Tensor<1>,
+    pub params: [Option<Tensor<2>>; 13],
     pub silu: bool,
 }
 
-fn s(t: &burn::backend::flex::FlexTensor) -> &[f32] {
+fn s(t: &Ft) -> &[f32] {
     t.storage::<f32>()
+}
+
+/// [`HeadWeights`] over the flat parameters (order of [`HeadTensors`]), if the required
+/// ones are present and the shapes agree.
+fn weights(t: &[Option<Ft>], silu: bool) -> Option<HeadWeights<'_>> {
+    let r = |i: usize| t[i].as_ref().map(s);
+    let w = HeadWeights {
+        act_w: r(0)?,
+        act_b: r(1)?,
+        act_g: r(2)?,
+        act_beta: r(3),
+        w_sum: r(4)?,
+        ln1_g: r(5)?,
+        ln1_b: r(6),
+        fc2_w: r(7)?,
+        fc2_b: r(8)?,
+        ln2_g: r(9)?,
+        ln2_b: r(10),
+        out_w: r(11)?,
+        out_b: *r(12)?.first()?,
+        silu,
+    };
+    w.consistent().then_some(w)
 }
 
 /// [`head_logits`] on burn tensors: `enc` [B, H1], `actions` [B, K, 4] -> [B, K], when all
 /// of them are untracked flex f32 tensors; `None` otherwise (then burn's ops run).
 pub fn fused_head(enc: &Tensor<2>, actions: &Tensor<3>, p: &HeadTensors) -> Option<Tensor<2>> {
     let [b, k, _] = actions.dims();
-    let e = flex_of(enc)?;
-    let a = flex_of(actions)?;
-    let opt = |t: &Option<Tensor<1>>| -> Option<Option<burn::backend::flex::FlexTensor>> {
-        match t {
-            None => Some(None),
-            Some(t) => flex_of(t).map(Some),
-        }
-    };
-    let (aw, ab, ag) = (flex_of(&p.act_w)?, flex_of(&p.act_b)?, flex_of(&p.act_g)?);
-    let abeta = opt(&p.act_beta)?;
-    let (ws, l1g, l1b) = (flex_of(&p.w_sum)?, flex_of(&p.ln1_g)?, opt(&p.ln1_b)?);
-    let (f2w, f2b) = (flex_of(&p.fc2_w)?, flex_of(&p.fc2_b)?);
-    let (l2g, l2b) = (flex_of(&p.ln2_g)?, opt(&p.ln2_b)?);
-    let (ow, ob) = (flex_of(&p.out_w)?, flex_of(&p.out_b)?);
-    let w = HeadWeights {
-        act_w: s(&aw),
-        act_b: s(&ab),
-        act_g: s(&ag),
-        act_beta: abeta.as_ref().map(s),
-        w_sum: s(&ws),
-        ln1_g: s(&l1g),
-        ln1_b: l1b.as_ref().map(s),
-        fc2_w: s(&f2w),
-        fc2_b: s(&f2b),
-        ln2_g: s(&l2g),
-        ln2_b: l2b.as_ref().map(s),
-        out_w: s(&ow),
-        out_b: *s(&ob).first()?,
-        silu: p.silu,
-    };
-    let enc_s = s(&e);
-    if !w.consistent() || b * k == 0 || enc_s.len() != b * w.ln1_g.len() {
+    let (e, a) = (flex_of(enc)?, flex_of(actions)?);
+    let mut pf: Vec<Option<Ft>> = Vec::with_capacity(13);
+    for t in &p.params {
+        pf.push(match t {
+            Some(t) => Some(flex_of(t)?),
+            None => None,
+        });
+    }
+    let w = weights(&pf, p.silu)?;
+    if b * k == 0 || s(&e).len() != b * w.ln1_g.len() {
         return None;
     }
-    let y = head_logits(enc_s, s(&a), k, &w);
-    Some(Tensor::from_primitive::<Flex>(super::conv::flex_vec(
-        y,
-        &[b, k],
-    )))
+    let y = head_logits(s(&e), s(&a), k, &w);
+    Some(Tensor::from_primitive::<Flex>(flex_vec(y, &[b, k])))
+}
+
+#[derive(Debug)]
+struct HeadBackward;
+
+/// What the backward keeps: the actions, K, the parameters (flat), the traces, and the
+/// shapes of the 14 inputs (enc, then the parameters).
+#[derive(Clone, Debug)]
+struct HeadState {
+    actions: Ft,
+    k: usize,
+    params: Vec<Option<Ft>>,
+    silu: bool,
+    traces: Vec<Trace>,
+    shapes: Vec<[usize; 2]>,
+}
+
+impl Backward<Flex, 14> for HeadBackward {
+    type State = HeadState;
+
+    fn backward(self, ops: Ops<Self::State, 14>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let st = ops.state;
+        let w = weights(&st.params, st.silu).expect("checked in the forward");
+        let [eb, eh] = st.shapes[0];
+        let g = head_backward(eb * eh, s(&st.actions), st.k, &w, &st.traces, s(&dy));
+        let outs = [
+            g.enc, g.act_w, g.act_b, g.act_g, g.act_beta, g.w_sum, g.ln1_g, g.ln1_b, g.fc2_w,
+            g.fc2_b, g.ln2_g, g.ln2_b, g.out_w, g.out_b,
+        ];
+        for ((node, v), shape) in ops.parents.into_iter().zip(outs).zip(&st.shapes) {
+            if let Some(node) = node {
+                grads.register::<Flex>(node.id, flex_vec(v, shape));
+            }
+        }
+    }
+}
+
+/// The training forward of the head on autodiff flex (one custom op whose backward is
+/// [`head_backward`]): `enc` [B, H1] tracked, `actions` [B, K, 4] plain data (no gradient
+/// flows to them), every parameter present (the betas too). `None` otherwise.
+pub fn fused_head_train(
+    enc: &Tensor<2>,
+    actions: &Tensor<3>,
+    p: &HeadTensors,
+) -> Option<Tensor<2>> {
+    let [b, k, _] = actions.dims();
+    let ea = enc.clone().try_into_primitive::<Autodiff<Flex>>().ok()?;
+    let a = flex_of(actions)?;
+    let lift = |t: &Tensor<2>| -> Option<AdTensor> {
+        match t.clone().try_into_primitive::<Autodiff<Flex>>() {
+            Ok(x) => Some(x),
+            Err(_) => t
+                .clone()
+                .try_into_primitive::<Flex>()
+                .ok()
+                .map(AdTensor::new),
+        }
+    };
+    let mut pa: Vec<AdTensor> = Vec::with_capacity(13);
+    for t in &p.params {
+        pa.push(lift(t.as_ref()?)?);
+    }
+    let mut pf: Vec<Option<Ft>> = Vec::with_capacity(13);
+    for t in &pa {
+        pf.push(Some(flex_f32(t.primitive())?));
+    }
+    let e = flex_f32(ea.primitive())?;
+    let (y, traces) = {
+        let w = weights(&pf, p.silu)?;
+        if b * k == 0 || s(&e).len() != b * w.ln1_g.len() {
+            return None;
+        }
+        head_logits_traced(s(&e), s(&a), k, &w)
+    };
+    let mut shapes = vec![[b, s(&e).len() / b]];
+    for t in &p.params {
+        shapes.push(t.as_ref()?.dims());
+    }
+    let nodes: [_; 14] = std::array::from_fn(|i| if i == 0 { ea.node() } else { pa[i - 1].node() });
+    let yt = flex_vec(y, &[b, k]);
+    let out = match HeadBackward
+        .prepare::<NoCheckpointing>(nodes)
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish(
+            HeadState {
+                actions: a,
+                k,
+                params: pf,
+                silu: p.silu,
+                traces,
+                shapes,
+            },
+            yt,
+        ),
+        OpsKind::UnTracked(prep) => prep.finish(yt),
+    };
+    Some(Tensor::from_primitive::<Autodiff<Flex>>(out))
 }

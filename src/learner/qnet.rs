@@ -37,11 +37,12 @@ pub enum Channels {
 #[serde(rename_all = "lowercase")]
 pub enum ConvImpl {
     /// `learner::conv`: im2col + gemm forward and backward on flex (one custom autodiff op),
-    /// eval-mode BatchNorm folded into the conv; burn's conv2d on other backends.
+    /// eval-mode BatchNorm folded into the conv, and the head fused (`learner::head`);
+    /// burn's ops on other backends.
     #[default]
     Fast,
     /// burn's `Conv2d` and `BatchNorm` modules as they are (flex's forward, burn-backend's
-    /// generic backward): the baseline of `bench train --baseline`.
+    /// generic backward), and the head as burn's ops: the baseline of `bench train --baseline`.
     Burn,
 }
 
@@ -376,14 +377,20 @@ impl QNet {
 
     /// Logits for `k` candidate actions per state: `enc` [B, H1], `actions` [B, K, 4] -> [B, K].
     pub fn head(&self, enc: Tensor<2>, actions: Tensor<3>) -> Tensor<2> {
-        // untracked flex tensors (the searches, acting): one fused pass per row block
+        // flex tensors: one fused pass per row block; untracked (the searches, acting), or
+        // the training forward as one custom autodiff op (burn's conv path keeps its ops)
         if self.act_mix.is_none()
-            && !enc.device().is_autodiff()
-            && let Some(y) = self
-                .head_tensors()
-                .and_then(|p| super::head::fused_head(&enc, &actions, &p))
+            && !self.burn_conv
+            && let Some(p) = self.head_tensors()
         {
-            return y;
+            let y = if enc.device().is_autodiff() {
+                super::head::fused_head_train(&enc, &actions, &p)
+            } else {
+                super::head::fused_head(&enc, &actions, &p)
+            };
+            if let Some(y) = y {
+                return y;
+            }
         }
         self.head_ops(enc, actions)
     }
@@ -391,20 +398,24 @@ impl QNet {
     /// The additive head's parameters for [`super::head::fused_head`] (`None` if a bias is
     /// absent).
     fn head_tensors(&self) -> Option<super::head::HeadTensors> {
+        let v = |t: Tensor<1>| Some(t.unsqueeze_dim::<2>(0)); // [1, n]
+        let beta = |ln: &LayerNorm| ln.beta.as_ref().and_then(|b| v(b.val()));
         Some(super::head::HeadTensors {
-            act_w: self.act_fc.weight.val(),
-            act_b: self.act_fc.bias.as_ref()?.val(),
-            act_g: self.act_ln.gamma.val(),
-            act_beta: self.act_ln.beta.as_ref().map(|b| b.val()),
-            w_sum: self.w_sum(),
-            ln1_g: self.ln1.gamma.val(),
-            ln1_b: self.ln1.beta.as_ref().map(|b| b.val()),
-            fc2_w: self.fc2.weight.val(),
-            fc2_b: self.fc2.bias.as_ref()?.val(),
-            ln2_g: self.ln2.gamma.val(),
-            ln2_b: self.ln2.beta.as_ref().map(|b| b.val()),
-            out_w: self.out.weight.val(),
-            out_b: self.out.bias.as_ref()?.val(),
+            params: [
+                Some(self.act_fc.weight.val()),
+                v(self.act_fc.bias.as_ref()?.val()),
+                v(self.act_ln.gamma.val()),
+                beta(&self.act_ln),
+                Some(self.w_sum()),
+                v(self.ln1.gamma.val()),
+                beta(&self.ln1),
+                Some(self.fc2.weight.val()),
+                v(self.fc2.bias.as_ref()?.val()),
+                v(self.ln2.gamma.val()),
+                beta(&self.ln2),
+                Some(self.out.weight.val()),
+                v(self.out.bias.as_ref()?.val()),
+            ],
             silu: self.silu,
         })
     }
