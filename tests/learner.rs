@@ -98,12 +98,7 @@ fn the_fused_head_matches_burns_ops_on_awkward_shapes() {
         ([32, 32, 32], [64, 64], Activation::Relu, 7, 129),
         ([4, 6, 9], [70, 33], Activation::Silu, 5, 27),
     ] {
-        let cfg = QNetConfig {
-            conv_widths: widths,
-            hidden,
-            activation: act,
-            ..Default::default()
-        };
+        let cfg = head_cfg(widths, hidden, act);
         let d = dev();
         let net = cfg.init(20, &d);
         let obs = Tensor::<4>::random([b, 4, 20, 20], Distribution::Default, &d);
@@ -187,12 +182,7 @@ fn the_fused_training_head_has_burns_gradients() {
         ([5, 7, 11], [37, 29], Activation::Relu, 6, 23),
         ([8, 8, 8], [64, 64], Activation::Silu, 11, 21),
     ] {
-        let cfg = QNetConfig {
-            conv_widths: widths,
-            hidden,
-            activation: act,
-            ..Default::default()
-        };
+        let cfg = head_cfg(widths, hidden, act);
         let d = dev();
         let ad = d.clone().autodiff();
         let net = cfg.init(20, &ad);
@@ -236,6 +226,20 @@ fn the_fused_training_head_has_burns_gradients() {
             moved += usize::from(go.iter().any(|v| *v != 0.0));
         }
         assert!(moved >= 24, "{moved} of 26 tensors got a gradient");
+    }
+}
+
+/// The Q-network of the fused-head tests: odd conv and head widths, an activation.
+fn head_cfg(
+    widths: [usize; 3],
+    hidden: [usize; 2],
+    activation: grasplab::learner::qnet::Activation,
+) -> QNetConfig {
+    QNetConfig {
+        conv_widths: widths,
+        hidden,
+        activation,
+        ..Default::default()
     }
 }
 

@@ -298,8 +298,8 @@ pub fn do_bench_act(
     })
 }
 
-/// The PyTorch peer of the acting search, where it has the same shapes: the CPU path, PSO,
-/// the RGB additive-head network.
+/// The PyTorch peer of the acting search, with its shapes
+/// ([`crate::learner::peer::run_mirrored`]).
 fn acting_peer(
     file: &TrainFile,
     am: &Maximizer,
@@ -309,49 +309,23 @@ fn acting_peer(
     ctx: &Option<Arc<GpuContext>>,
     mode: crate::learner::peer::PeerMode,
 ) -> crate::learner::peer::Peer {
-    use crate::learner::peer::{Peer, list, run};
-    use crate::learner::qnet::{Channels, Head};
-    let q = &file.qnet;
-    let why_not = if ctx.is_some() {
-        Some("the peer acts on the CPU; this is the wgpu device")
-    } else if am.kind != MaximizerKind::Pso {
-        Some("the peer searches with PSO only")
-    } else if q.channels != Channels::Rgb || q.head != Head::Additive {
-        Some("the peer has the RGB, additive-head network only")
-    } else {
-        None
-    };
-    if let Some(w) = why_not {
-        return Peer {
-            result: None,
-            note: Some(w.into()),
-        };
-    }
-    let args: Vec<String> = [
-        "act",
-        "--envs",
-        &envs.to_string(),
-        "--resolution",
-        &res.to_string(),
-        "--repeats",
-        &repeats.div_ceil(4).to_string(),
-        "--threads",
-        &rayon::current_num_threads().to_string(),
-        "--widths",
-        &list(&q.conv_widths),
-        "--hidden",
-        &list(&q.hidden),
-        "--pso",
-        &list(&[am.pso.particles, am.pso.iterations]),
-        "--dz-down",
-        &am.pso.dz_down_fraction.to_string(),
-        "--mirror",
-        if file.act.mirror_average { "1" } else { "0" },
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    run(mode, &args)
+    use crate::learner::peer::{list, run_mirrored};
+    let args = [
+        "act".to_string(),
+        "--envs".into(),
+        envs.to_string(),
+        "--resolution".into(),
+        res.to_string(),
+        "--repeats".into(),
+        repeats.div_ceil(4).to_string(),
+        "--pso".into(),
+        list(&[am.pso.particles, am.pso.iterations]),
+        "--dz-down".into(),
+        am.pso.dz_down_fraction.to_string(),
+        "--mirror".into(),
+        if file.act.mirror_average { "1" } else { "0" }.into(),
+    ];
+    run_mirrored(mode, ctx.is_none(), am.kind, &file.qnet, args.to_vec())
 }
 
 /// One PSO setting of `pso-grid`.

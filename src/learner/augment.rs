@@ -10,15 +10,9 @@ use burn::tensor::{Int, Tensor, TensorData};
 /// original size at an integer offset (dy, dx) in 0..=2 pad per sample. `obs` [B, C, H, W],
 /// `shifts` [B] of (dy, dx) -> [B, C, H, W]. One gather on the device.
 pub fn random_shift(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Tensor<4> {
-    assert_eq!(shifts.len(), obs.dims()[0], "one shift per sample");
+    check_shifts(&obs, shifts, pad);
     if pad == 0 {
         return obs;
-    }
-    for &(dy, dx) in shifts {
-        assert!(
-            dy <= 2 * pad && dx <= 2 * pad,
-            "shift ({dy}, {dx}) beyond 2 pad"
-        );
     }
     if let Some(y) = random_shift_flex(&obs, shifts, pad) {
         return y;
@@ -29,6 +23,7 @@ pub fn random_shift(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Te
 /// [`random_shift`] as burn tensor ops (pad by concatenation, one gather): other backends,
 /// and the reference of the flex path.
 pub fn random_shift_ops(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> Tensor<4> {
+    check_shifts(&obs, shifts, pad);
     let [b, c, h, w] = obs.dims();
     if pad == 0 {
         return obs;
@@ -60,6 +55,17 @@ pub fn random_shift_ops(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -
     x.reshape([b, c, hp * wp])
         .gather(2, idx) // [B, C, H W]
         .reshape([b, c, h, w])
+}
+
+/// One shift per sample, each offset in 0..=2 pad (both paths index with them).
+fn check_shifts(obs: &Tensor<4>, shifts: &[(usize, usize)], pad: usize) {
+    assert_eq!(shifts.len(), obs.dims()[0], "one shift per sample");
+    for &(dy, dx) in shifts {
+        assert!(
+            dy <= 2 * pad && dx <= 2 * pad,
+            "shift ({dy}, {dx}) beyond 2 pad"
+        );
+    }
 }
 
 /// [`random_shift`] on an untracked flex f32 tensor: a copy per output row from the clamped

@@ -236,8 +236,7 @@ pub fn bench_train(
     })
 }
 
-/// The PyTorch peer of this step, where it has the same shapes: the CPU path, PSO, RGB, the
-/// additive head (the peer implements those).
+/// The PyTorch peer of this step, with its shapes ([`super::peer::run_mirrored`]).
 fn train_peer(
     file: &TrainFile,
     res: usize,
@@ -245,54 +244,28 @@ fn train_peer(
     dev: &Device,
     mode: super::peer::PeerMode,
 ) -> super::peer::Peer {
-    use super::maximizer::MaximizerKind;
-    use super::peer::{Peer, list, run};
-    use super::qnet::{Channels, Head};
-    let (t, q) = (&file.train, &file.qnet);
-    let why_not = if !matches!(dev.as_dispatch(), burn::backend::DispatchDevice::Flex(_)) {
-        Some("the peer is a CPU step; this is the wgpu device")
-    } else if t.maximizer != MaximizerKind::Pso {
-        Some("the peer searches with PSO only")
-    } else if q.channels != Channels::Rgb || q.head != Head::Additive {
-        Some("the peer has the RGB, additive-head network only")
-    } else {
-        None
-    };
-    if let Some(w) = why_not {
-        return Peer {
-            result: None,
-            note: Some(w.into()),
-        };
-    }
-    let args: Vec<String> = [
-        "train",
-        "--batch",
-        &t.batch_size.to_string(),
-        "--resolution",
-        &res.to_string(),
-        "--steps",
-        &steps.to_string(),
-        "--shift-pad",
-        &t.shift_pad.to_string(),
-        "--threads",
-        &rayon::current_num_threads().to_string(),
-        "--widths",
-        &list(&q.conv_widths),
-        "--hidden",
-        &list(&q.hidden),
-        "--pso",
-        &list(&[file.pso.particles, file.pso.iterations]),
-        "--cql-alpha",
-        &t.cql_alpha.to_string(),
-        "--cql-uniform",
-        &t.cql_uniform.to_string(),
-        "--cql-candidates",
-        &t.cql_candidates.to_string(),
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    run(mode, &args)
+    let t = &file.train;
+    let on_cpu = matches!(dev.as_dispatch(), burn::backend::DispatchDevice::Flex(_));
+    let args = [
+        "train".to_string(),
+        "--batch".into(),
+        t.batch_size.to_string(),
+        "--resolution".into(),
+        res.to_string(),
+        "--steps".into(),
+        steps.to_string(),
+        "--shift-pad".into(),
+        t.shift_pad.to_string(),
+        "--pso".into(),
+        super::peer::list(&[file.pso.particles, file.pso.iterations]),
+        "--cql-alpha".into(),
+        t.cql_alpha.to_string(),
+        "--cql-uniform".into(),
+        t.cql_uniform.to_string(),
+        "--cql-candidates".into(),
+        t.cql_candidates.to_string(),
+    ];
+    super::peer::run_mirrored(mode, on_cpu, t.maximizer, &file.qnet, args.to_vec())
 }
 
 /// One configuration's update rate ([`bench_updates`]; QT-Opt's [`TrainRate`] holds one).

@@ -457,22 +457,50 @@ impl HeadGrads {
         }
     }
 
+    /// The 14 gradients in the order of the op's inputs: enc, then [`HeadTensors`]' order.
+    fn into_array(self) -> [Vec<f32>; 14] {
+        [
+            self.enc,
+            self.act_w,
+            self.act_b,
+            self.act_g,
+            self.act_beta,
+            self.w_sum,
+            self.ln1_g,
+            self.ln1_b,
+            self.fc2_w,
+            self.fc2_b,
+            self.ln2_g,
+            self.ln2_b,
+            self.out_w,
+            self.out_b,
+        ]
+    }
+
+    /// The 13 parameter gradients, mutably, in [`HeadTensors`]' order.
+    fn params_mut(&mut self) -> [&mut Vec<f32>; 13] {
+        [
+            &mut self.act_w,
+            &mut self.act_b,
+            &mut self.act_g,
+            &mut self.act_beta,
+            &mut self.w_sum,
+            &mut self.ln1_g,
+            &mut self.ln1_b,
+            &mut self.fc2_w,
+            &mut self.fc2_b,
+            &mut self.ln2_g,
+            &mut self.ln2_b,
+            &mut self.out_w,
+            &mut self.out_b,
+        ]
+    }
+
     /// The parameter gradients of `o` added to these (not `enc`).
-    fn add_params(&mut self, o: &HeadGrads) {
-        let add = |a: &mut Vec<f32>, b: &Vec<f32>| a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-        add(&mut self.act_w, &o.act_w);
-        add(&mut self.act_b, &o.act_b);
-        add(&mut self.act_g, &o.act_g);
-        add(&mut self.act_beta, &o.act_beta);
-        add(&mut self.w_sum, &o.w_sum);
-        add(&mut self.ln1_g, &o.ln1_g);
-        add(&mut self.ln1_b, &o.ln1_b);
-        add(&mut self.fc2_w, &o.fc2_w);
-        add(&mut self.fc2_b, &o.fc2_b);
-        add(&mut self.ln2_g, &o.ln2_g);
-        add(&mut self.ln2_b, &o.ln2_b);
-        add(&mut self.out_w, &o.out_w);
-        add(&mut self.out_b, &o.out_b);
+    fn add_params(&mut self, mut o: HeadGrads) {
+        for (a, b) in self.params_mut().into_iter().zip(o.params_mut()) {
+            a.iter_mut().zip(b.iter()).for_each(|(x, y)| *x += y);
+        }
     }
 }
 
@@ -516,7 +544,7 @@ pub fn head_backward(
         })
         .collect();
     let mut g = HeadGrads::zeros(f1, h1, h2, enc_len);
-    for (t, (pg, dp)) in parts.iter().enumerate() {
+    for (t, (pg, dp)) in parts.into_iter().enumerate() {
         g.add_params(pg);
         for (i, row) in dp.chunks_exact(h1).enumerate() {
             let b = (t * TRAIN_ROWS + i) / k;
@@ -788,11 +816,7 @@ impl Backward<Flex, 14> for HeadBackward {
         let w = weights(&st.params, st.silu).expect("checked in the forward");
         let [eb, eh] = st.shapes[0];
         let g = head_backward(eb * eh, s(&st.actions), st.k, &w, &st.traces, s(&dy));
-        let outs = [
-            g.enc, g.act_w, g.act_b, g.act_g, g.act_beta, g.w_sum, g.ln1_g, g.ln1_b, g.fc2_w,
-            g.fc2_b, g.ln2_g, g.ln2_b, g.out_w, g.out_b,
-        ];
-        for ((node, v), shape) in ops.parents.into_iter().zip(outs).zip(&st.shapes) {
+        for ((node, v), shape) in ops.parents.into_iter().zip(g.into_array()).zip(&st.shapes) {
             if let Some(node) = node {
                 grads.register::<Flex>(node.id, flex_vec(v, shape));
             }

@@ -115,6 +115,37 @@ pub fn run_script(python: &str, script: &std::path::Path, args: &[String]) -> Pe
     }
 }
 
+/// Run the peer for a configuration it mirrors (the CPU path, PSO, the RGB additive-head
+/// network), else a [`Peer`] that says why not. `args` are the script's command and shapes;
+/// the thread count and the network's widths are added here.
+pub fn run_mirrored(
+    mode: PeerMode,
+    on_cpu: bool,
+    maximizer: super::maximizer::MaximizerKind,
+    q: &super::qnet::QNetConfig,
+    mut args: Vec<String>,
+) -> Peer {
+    use super::qnet::{Channels, Head};
+    if !on_cpu {
+        return Peer::none("the peer runs on the CPU; this is the wgpu device");
+    }
+    if maximizer != super::maximizer::MaximizerKind::Pso {
+        return Peer::none("the peer searches with PSO only");
+    }
+    if q.channels != Channels::Rgb || q.head != Head::Additive {
+        return Peer::none("the peer has the RGB, additive-head network only");
+    }
+    args.extend([
+        "--threads".to_string(),
+        rayon::current_num_threads().to_string(),
+        "--widths".to_string(),
+        list(&q.conv_widths),
+        "--hidden".to_string(),
+        list(&q.hidden),
+    ]);
+    run(mode, &args)
+}
+
 /// "a,b,c" of a list of numbers (the script's list arguments).
 pub fn list(v: &[usize]) -> String {
     v.iter()
