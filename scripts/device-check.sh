@@ -100,11 +100,14 @@ rm -rf "$WORK/run"
 step train-$TRAIN_IT 300 train --dataset "$DATA" --out "$WORK/run" --iterations $TRAIN_IT \
   --batch-size $BATCH --eval-every $EVAL_EVERY --eval-episodes $EVAL_EP --force
 cp "$WORK/run/summary.json" "$OUT/train-summary.json" 2>/dev/null || true
-# the device-resident evaluation loop's traffic on this GPU (queue submissions, dispatches,
-# host reads and their bytes per rollout: tests/learner_gpu.rs prints them); bench sim's
-# JSON above holds the simulator step's (gpu_traffic_per_step)
+# the device-resident evaluation loop's traffic on this GPU (the simulator's queue
+# submissions, dispatches and host reads, and the learner's uploads, reads and kernel
+# launches per rollout and per training step: tests/learner_gpu.rs prints them). The JSON
+# above holds the same counters: bench sim's gpu_traffic_per_step, bench act's
+# eval_traffic_per_step and eval_learner_transfers_per_step, bench train's
+# main.transfers_per_step.
 t0=$(date +%s)
-timeout 300 cargo test --release --test learner_gpu device_resident -- --nocapture >"$OUT/eval-traffic.txt" 2>&1
+timeout 300 cargo test --release --test learner_gpu -- --nocapture >"$OUT/eval-traffic.txt" 2>&1
 rc=$?
 printf '{"step":"eval-traffic","rc":%s,"seconds":%s}\n' "$rc" "$(( $(date +%s) - t0 ))" >>"$OUT/steps.jsonl"
 echo "device-check: done in $(( $(date +%s) - t_start ))s; results in $OUT"

@@ -97,7 +97,7 @@ pub struct SimConfig {
     /// Depth is stored as z-depth / depth_max clamped to [0, 1], (0, 10]. Default 1.0.
     pub depth_max: f32,
     /// Frame of an action's dx, dy: "world" or "gripper" (see [`ActionFrame`]). Default
-    /// "gripper" (docs/results.md: AUGSRC 39.4 vs 33.1 in world, same data budget and seed).
+    /// "gripper" (docs/explorations.md: AUGSRC 39.4 vs 33.1 in world, same data budget and seed).
     /// A dataset's manifest records it; one written before the key existed is "world".
     pub action_frame: ActionFrame,
     /// The gripper also closes when its palm comes to rest on an object (a contact switch),

@@ -435,14 +435,15 @@ impl Batch {
     #[cfg(feature = "learner")]
     /// Upload to the device without copying the host vectors first.
     pub fn into_tensors(self, dev: &burn::tensor::Device) -> BatchTensors {
-        use burn::tensor::{Tensor, TensorData};
+        use crate::learner::transfer::upload;
+        use burn::tensor::TensorData;
         let b = self.size;
         let r = self.resolution as usize;
-        let t4 = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [b, 4, r, r]), dev);
-        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), dev);
+        let t4 = |v: Vec<f32>| upload::<4>(TensorData::new(v, [b, 4, r, r]), dev);
+        let t1 = |v: Vec<f32>| upload::<1>(TensorData::new(v, [b]), dev);
         BatchTensors {
             obs: t4(self.obs),
-            action: Tensor::<2>::from_data(TensorData::new(self.action, [b, 4]), dev),
+            action: upload::<2>(TensorData::new(self.action, [b, 4]), dev),
             reward: t1(self.reward),
             next_obs: t4(self.next_obs),
             done: t1(self.done),
@@ -455,15 +456,15 @@ impl Batch {
     #[cfg(feature = "learner")]
     /// Upload to the device (asynchronous uploads; no host read).
     pub fn to_tensors(&self, dev: &burn::tensor::Device) -> BatchTensors {
-        use burn::tensor::{Tensor, TensorData};
+        use crate::learner::transfer::upload;
+        use burn::tensor::TensorData;
         let b = self.size;
         let r = self.resolution as usize;
-        let t4 =
-            |v: &Vec<f32>| Tensor::<4>::from_data(TensorData::new(v.clone(), [b, 4, r, r]), dev);
-        let t1 = |v: &Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [b]), dev);
+        let t4 = |v: &Vec<f32>| upload::<4>(TensorData::new(v.clone(), [b, 4, r, r]), dev);
+        let t1 = |v: &Vec<f32>| upload::<1>(TensorData::new(v.clone(), [b]), dev);
         BatchTensors {
             obs: t4(&self.obs),
-            action: Tensor::<2>::from_data(TensorData::new(self.action.clone(), [b, 4]), dev),
+            action: upload::<2>(TensorData::new(self.action.clone(), [b, 4]), dev),
             reward: t1(&self.reward),
             next_obs: t4(&self.next_obs),
             done: t1(&self.done),

@@ -13,7 +13,11 @@
 //!   (`grasplab policy-table --json` records);
 //! - `experiment:FOLDER`: the report tables of the records folder `results/FOLDER`
 //!   (`experiment run --records results/FOLDER`), as `experiment report` computes them; the
-//!   curves are written beside the records (`results/FOLDER/curves_<dataset>.png`).
+//!   curves are written beside the records (`results/FOLDER/curves_<dataset>.png`);
+//! - `paper:table2:FOLDER`, `paper:claim:CLAIM:FOLDER` and
+//!   `paper:baselines:BASE:QTOPT:VARIANT`: the paper's figures
+//!   (`assets/paper.toml`) beside the records' ([`crate::experiment::table2_block`],
+//!   [`crate::experiment::claim_block`], [`crate::experiment::baselines_block`]);
 //!
 //! `--check` writes nothing and fails, naming each block, where a block differs from what
 //! the records give (CI runs it: a number typed into a block, or a record changed without
@@ -148,11 +152,26 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         }
         return Ok(s);
     }
+    if let Some(folder) = name.strip_prefix("paper:table2:") {
+        return crate::experiment::table2_block(root, folder);
+    }
+    if let Some(spec) = name.strip_prefix("paper:claim:") {
+        return crate::experiment::claim_block(root, spec);
+    }
+    if let Some(spec) = name.strip_prefix("paper:baselines:") {
+        return crate::experiment::baselines_block(root, spec);
+    }
+    if let Some(folder) = name.strip_prefix("latency:") {
+        return latency_table(root, &root.join("results").join(folder));
+    }
+    if let Some(folder) = name.strip_prefix("checks:") {
+        return checks_table(&root.join("results").join(folder));
+    }
     if let Some(folder) = name.strip_prefix("datasets:") {
         return datasets_table(&root.join("results").join(folder));
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT)"
     )))
 }
 
@@ -187,6 +206,120 @@ fn datasets_table(dir: &Path) -> Result<String> {
             100.0 * st["truncated"].as_f64().unwrap_or(f64::NAN) / n,
             r["manifest_crc32"].as_str().unwrap_or("?"),
         );
+    }
+    Ok(s)
+}
+
+/// The paper's latency per action beside every `bench act --record` record of a folder
+/// (`act-*.json`): CEM and PSO at the training budget, one env and amortised over a batch,
+/// and the shipped acting search.
+fn latency_table(root: &Path, dir: &Path) -> Result<String> {
+    let paper = crate::experiment::PaperFile::load(root)?;
+    let mut s = String::from(
+        "| where | resolution | CEM, 1 env | PSO, 1 env | CEM, amortised | PSO, amortised | acting search, amortised |\n|---|---|---|---|---|---|---|\n",
+    );
+    s += &format!(
+        "| the paper (its machine; budget not stated) | - | {:.2} ms | {:.2} ms | - | - | - |\n",
+        paper.latency.cem_ms_per_action, paper.latency.pso_ms_per_action
+    );
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .map(|d| {
+            d.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.extension().is_some_and(|x| x == "json")
+                        && p.file_name()
+                            .is_some_and(|n| n.to_string_lossy().starts_with("act-"))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    files.sort();
+    for f in files {
+        let r = read(&f)?;
+        let ms = |v: &serde_json::Value| v.as_f64().map_or("-".into(), |x| format!("{x:.2} ms"));
+        let row = |k: &str| {
+            r["rows"]
+                .as_array()
+                .and_then(|a| a.iter().find(|x| x["maximizer"] == k))
+                .cloned()
+                .unwrap_or_default()
+        };
+        let (c, p, a) = (row("cem"), row("pso"), &r["acting"]);
+        let m = &r["machine"];
+        s += &format!(
+            "| {} ({} threads), {}, commit `{}` | {} | {} | {} | {} ({} envs, {} candidates) | {} | {} ({} candidates{}) |\n",
+            m["cpu"].as_str().unwrap_or("?"),
+            m["threads"],
+            r["device"].as_str().unwrap_or("?"),
+            r["commit"]
+                .as_str()
+                .unwrap_or("?")
+                .chars()
+                .take(10)
+                .collect::<String>(),
+            r["resolution"],
+            ms(&c["latency_ms_1_env"]),
+            ms(&p["latency_ms_1_env"]),
+            ms(&c["amortised_ms_per_action"]),
+            c["envs"],
+            c["budget"],
+            ms(&p["amortised_ms_per_action"]),
+            ms(&a["amortised_ms_per_action"]),
+            a["budget"],
+            if a["mirror_average"] == true {
+                ", x4 mirrors"
+            } else {
+                ""
+            },
+        );
+    }
+    Ok(s)
+}
+
+/// The check records of a folder (`{check, protocol, machine, runs: {NAME: {commit, summary}}}`),
+/// one row per run: what was checked, and each run's AUGSRC and final GSR on train and test
+/// objects.
+fn checks_table(dir: &Path) -> Result<String> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    files.sort();
+    let mut s = String::new();
+    for f in files {
+        let r = read(&f)?;
+        let name = f.file_name().map(|n| n.to_string_lossy().to_string());
+        s += &format!(
+            "**{}** (`results/checks/{}`): {}. Protocol: {}. Machine: {}.\n\n\
+             | run | commit | train AUGSRC | train final GSR | test AUGSRC | test final GSR |\n\
+             |---|---|---|---|---|---|\n",
+            name.as_deref().unwrap_or("?").trim_end_matches(".json"),
+            name.as_deref().unwrap_or("?"),
+            r["check"].as_str().unwrap_or("?"),
+            r["protocol"].as_str().unwrap_or("?"),
+            r["machine"].as_str().unwrap_or("?"),
+        );
+        let empty = serde_json::Map::new();
+        for (run, v) in r["runs"].as_object().unwrap_or(&empty) {
+            let sm = &v["summary"];
+            let f1 = |x: &serde_json::Value| x.as_f64().map_or("-".into(), |x| format!("{x:.1}"));
+            let f2 = |x: &serde_json::Value| x.as_f64().map_or("-".into(), |x| format!("{x:.2}"));
+            s += &format!(
+                "| {run} | `{}` | {} | {} | {} | {} |\n",
+                v["commit"]
+                    .as_str()
+                    .unwrap_or("?")
+                    .chars()
+                    .take(10)
+                    .collect::<String>(),
+                f1(&sm["train"]["augsrc"]),
+                f2(&sm["train"]["final_gsr"]),
+                f1(&sm["test"]["augsrc"]),
+                f2(&sm["test"]["final_gsr"]),
+            );
+        }
+        s += "\n";
     }
     Ok(s)
 }

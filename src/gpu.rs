@@ -26,8 +26,8 @@ pub struct GpuContext {
 /// Counters of the device traffic grasplab's own code makes: queue submissions, compute
 /// dispatches, and reads back to the host (count and bytes). burn's kernels (the learner's
 /// forward, backward and searches on the wgpu path) submit through cubecl and are not in
-/// these counters; every host read of a burn tensor is grasplab's own call and is counted
-/// where the learner makes it (`count_tensor_read`).
+/// these counters: the learner's uploads, reads and kernel launches are counted in
+/// `learner::transfer`.
 #[derive(Debug, Default)]
 pub struct Traffic {
     pub submissions: std::sync::atomic::AtomicU64,
@@ -238,6 +238,7 @@ impl GpuContext {
                     queue: self.queue.clone(),
                     backend: self.info.backend,
                 };
+                crate::learner::transfer::watch_kernel_launches();
                 burn::tensor::Device::wgpu_options()
                     .setup(setup)
                     .init()

@@ -936,6 +936,20 @@ fn train_eval_bench_and_pso_grid_smoke() {
         t["baseline"]["last_loss"].as_f64().unwrap(),
     );
     assert!((l1 - l0).abs() < 1e-3, "fast {l1} vs burn {l0}");
+    // what a step moves: one host read (the 8 logged statistics, f32, in one transaction),
+    // the minibatch's two image stacks (8 x 4 x 16 x 16 f32 each) among its uploads, and no
+    // kernel launch on flex
+    let tr = &t["main"]["transfers_per_step"];
+    assert_eq!(
+        (tr["reads"].as_f64(), tr["read_bytes"].as_f64()),
+        (Some(1.0), Some(32.0)),
+        "{tr}"
+    );
+    assert_eq!(tr["kernel_launches"], 0.0, "{tr}");
+    assert!(
+        tr["upload_bytes"].as_f64().unwrap() >= 2.0 * 8.0 * 4.0 * 256.0 * 4.0,
+        "{tr}"
+    );
     // collection with the learned policy through the same rollout driver: the spec names it
     let lds = dir.path().join("learned");
     let l = ok_json(&[
@@ -2409,6 +2423,53 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         "{doc}"
     );
     ok_json(&["docs", "generate", "--check", "--root", r, "--json"]);
+    // the paper's figures beside the records': a claim block counts where the ordering holds,
+    // in the paper (1 of 1 here) and in the records (pso_cql's AUGSRC above cem's or not)
+    std::fs::create_dir_all(root.join("assets")).unwrap();
+    std::fs::write(
+        root.join("assets/paper.toml"),
+        "[variants]\ncem = \"cem\"\npso = \"pso_cql\"\nregular = \"pso_cql\"\n\
+         [latency]\ncem_ms_per_action = 3.0\npso_ms_per_action = 4.0\n[baselines]\n\
+         [[table2]]\ndataset = \"single\"\nvariant = \"cem\"\naugsrc = 1.0\ncv = 50.0\n\
+         [[table2]]\ndataset = \"single\"\nvariant = \"pso_cql\"\naugsrc = 2.0\ncv = 40.0\n",
+    )
+    .unwrap();
+    std::fs::write(
+        root.join("docs/results.md"),
+        "<!-- generated:paper:claim:pso-vs-cem:smoke -->\n<!-- /generated:paper:claim:pso-vs-cem:smoke -->\n",
+    )
+    .unwrap();
+    ok_json(&["docs", "generate", "--root", r, "--json"]);
+    let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    let aug = |v: &str| {
+        b["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["variant"] == v)
+            .unwrap()["augsrc_mean"]
+            .as_f64()
+            .unwrap()
+    };
+    let holds = aug("pso_cql") > aug("cem");
+    assert!(
+        doc.contains("| 2.00 | 1.00 |")
+            && doc.contains(&format!("| yes | {} |", if holds { "yes" } else { "no" }))
+            && doc.contains(&format!(
+                "in the paper on 1 of 1 datasets; here on {} of 1 datasets with all seeds",
+                holds as u8
+            )),
+        "{doc}"
+    );
+    std::fs::write(
+        root.join("docs/results.md"),
+        "<!-- generated:paper:claim:speed:smoke -->\n<!-- /generated:paper:claim:speed:smoke -->\n",
+    )
+    .unwrap();
+    fails_with(
+        &["docs", "generate", "--root", r],
+        &["speed", "pso-vs-cem, regular, stability"],
+    );
     // a machine that lost the output folder: the recorded cells are not trained again
     std::fs::remove_dir_all(&out).unwrap();
     let again = ok_json(&[&args[..], &["--json"]].concat());

@@ -10,13 +10,18 @@
 use grasplab::config::{Scene, SimConfig};
 use grasplab::learner::maximizer::MaximizerKind;
 use grasplab::learner::qtopt::{QtOpt, TrainFile};
+use grasplab::learner::transfer::Transfers;
 use grasplab::sim::PolicyKind;
 use std::time::Instant;
 
 mod common;
 
+/// The learner's transfer counters are process-wide: the two tests take turns.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn two_training_steps_on_the_wgpu_device_match_flex() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let Some(ctx) = common::gpu() else {
         return;
     };
@@ -46,7 +51,15 @@ fn two_training_steps_on_the_wgpu_device_match_flex() {
         let bc = qc.sample(&data);
         let bg = qg.sample(&data); // the same indices: the stream is keyed by (seed, iteration)
         let sc = qc.step(&bc);
+        let moved = Transfers::now();
         let sg = qg.step(&bg);
+        // a step on the device reads back one thing: its logged statistics, in one
+        // transaction (the minibatch was uploaded by `sample`)
+        let t = Transfers::now().since(moved);
+        eprintln!("step {step} on the device: {t:?}");
+        assert_eq!(t.reads, 1, "{t:?}");
+        assert!(t.read_bytes <= 16 * 4, "{t:?}");
+        assert!(t.kernel_launches > 0, "{t:?}");
         eprintln!(
             "step {step}: flex loss {:.6}, wgpu loss {:.6} ({} in {:.1} s)",
             sc.loss,
@@ -83,6 +96,7 @@ fn device_resident_evaluation_matches_cpu_evaluation() {
     use grasplab::learner::eval::Greedy;
     use grasplab::sim::rollout::rollout;
     use grasplab::sim::{AnySim, SimSetup};
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let Some(ctx) = common::gpu() else {
         return;
     };
@@ -128,13 +142,26 @@ fn device_resident_evaluation_matches_cpu_evaluation() {
             mirror_average: false,
             skip_idle: true,
         };
-        let before = ctx.traffic.read();
+        let (before, moved) = (ctx.traffic.read(), Transfers::now());
         let stats = rollout(&mut sim, &policy, None).unwrap();
         let traffic = ctx.traffic.read().since(before);
-        (stats, sim.states().unwrap(), traffic)
+        (
+            stats,
+            sim.states().unwrap(),
+            traffic,
+            Transfers::now().since(moved),
+        )
     };
-    let (sc, stc, _) = run(&qc, &cpu, false);
-    let (sg, stg, tg) = run(&qg, &gpu, true);
+    let (sc, stc, _, lc) = run(&qc, &cpu, false);
+    let (sg, stg, tg, lg) = run(&qg, &gpu, true);
+    // the learner's side of the same loop: on the device the search reads nothing back and
+    // launches its kernels through cubecl; on the CPU path every step uploads the
+    // observations and reads the actions
+    eprintln!("learner transfers, device-resident: {lg:?}; CPU path: {lc:?}");
+    assert_eq!((lg.reads, lg.read_bytes), (0, 0), "{lg:?}");
+    assert!(lg.kernel_launches > 0, "{lg:?}");
+    assert_eq!(lc.kernel_launches, 0, "{lc:?}");
+    assert!(lc.reads >= 1 && lc.read_bytes > 0, "{lc:?}");
     // the device-resident loop reads back one thing, the final states for the statistics:
     // never an image, a particle or an action (burn's kernels stay on the device too: the
     // search makes no host read)

@@ -11,7 +11,7 @@ two bootstraps draw different resamples). Exits 0 with a message when rliable is
 installed (pip install rliable "pandas<3": rliable's `arch` dependency breaks on pandas 3),
 1 on a mismatch. Besides each (variant, dataset) cell it checks each variant over all
 datasets with rliable's stratified bootstrap. Run on configs/experiments/statcheck.toml
-(docs/results.md, "rliable cross-check").
+(docs/explorations.md, "rliable cross-check").
 """
 import json
 import os

@@ -476,6 +476,10 @@ pub enum BenchCmd {
         /// ratio: `auto` runs it where python3 imports torch.
         #[arg(long, value_enum, default_value_t = crate::learner::peer::PeerMode::Auto)]
         peer: crate::learner::peer::PeerMode,
+        /// Also write the JSON as a record, `DIR/act-<host>-<device>-<resolution>.json`, for
+        /// the latency table of docs/results.md (`results/bench`).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// SGD steps/s at a batch size and the share of each phase (QT-Opt), or the update rate
     /// of DrQ-v2 or the Decision Transformer (`--algorithm`, its `[drqv2]` / `[dt]` table).

@@ -141,6 +141,7 @@ pub(super) fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {
                 envs,
                 repeats,
                 peer,
+                record,
             },
     } = cmd
     else {
@@ -149,6 +150,18 @@ pub(super) fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {
     let cfg = load_config(g, &sim)?;
     let ctx = context(g)?;
     let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx, peer)?;
+    if let Some(dir) = record {
+        crate::io::ensure_dir(&dir)?;
+        let slug = format!("{}-{}", v.machine.hostname, v.device)
+            .to_ascii_lowercase()
+            .split(|c: char| !c.is_ascii_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .collect::<Vec<_>>()
+            .join("-");
+        let path = dir.join(format!("act-{slug}-{}.json", v.resolution));
+        let json = serde_json::to_string_pretty(&v).map_err(|e| Error::Other(e.to_string()))?;
+        crate::io::write_atomic(&path, format!("{json}\n").as_bytes())?;
+    }
     emit(g, &v);
     Ok(())
 }

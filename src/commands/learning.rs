@@ -56,6 +56,10 @@ pub struct ActingRow {
     /// envs with this acting sends to and reads from the device (grasplab's own traffic;
     /// burn's kernels are not counted). None on the CPU path.
     pub eval_traffic_per_step: Option<crate::gpu::TrafficRate>,
+    /// On the wgpu path, the same rollout step's learner side: the tensors the acting
+    /// search uploads and reads back, and the kernels burn launches
+    /// ([`crate::learner::transfer`]). None on the CPU path.
+    pub eval_learner_transfers_per_step: Option<crate::learner::transfer::TransferRate>,
 }
 
 /// `bench act`: per-action latency of CEM and PSO at equal budget (the training search),
@@ -65,6 +69,10 @@ pub struct ActBench {
     pub command: &'static str,
     pub resolution: usize,
     pub device: String,
+    /// Where it ran: the machine and the commit (a record under results/bench with
+    /// `bench act --record`).
+    pub machine: crate::experiment::Machine,
+    pub commit: String,
     pub rows: Vec<ActRow>,
     pub acting: ActingRow,
     /// The PyTorch peer's acting search of the same shapes (`benches/peer_torch.py act`).
@@ -240,7 +248,7 @@ pub fn do_bench_act(
     let amortised = 1e3 * batched / envs as f64;
     let bound = flop / (peak * 1e9) * 1e3;
     let episode_length = 5.0;
-    let eval_traffic_per_step = match ctx {
+    let (eval_traffic_per_step, eval_learner_transfers_per_step) = match ctx {
         Some(c) => {
             let mut setup = SimSetup::new(sim.clone(), PolicyKind::Random, 0);
             setup.auto_reset = false;
@@ -256,11 +264,19 @@ pub fn do_bench_act(
                 mirror_average: mirror,
                 skip_idle: true,
             };
-            let before = c.traffic.read();
+            let (before, moved) = (c.traffic.read(), crate::learner::transfer::Transfers::now());
             crate::sim::rollout::rollout(&mut s, &policy, None)?;
-            Some(c.traffic.read().since(before).per(sim.t_max as u64))
+            let steps = sim.t_max as u64;
+            (
+                Some(c.traffic.read().since(before).per(steps)),
+                Some(
+                    crate::learner::transfer::Transfers::now()
+                        .since(moved)
+                        .per(steps),
+                ),
+            )
         }
-        None => None,
+        None => (None, None),
     };
     let acting = ActingRow {
         maximizer: am.kind,
@@ -280,6 +296,7 @@ pub fn do_bench_act(
         episode_length,
         ms_per_100_episode_point: 100.0 * episode_length * amortised,
         eval_traffic_per_step,
+        eval_learner_transfers_per_step,
     };
     let peer = acting_peer(file, &am, res, envs, repeats, ctx, peer);
     let acting_ratio_to_peer = peer
@@ -291,6 +308,8 @@ pub fn do_bench_act(
         command: "bench act",
         resolution: res,
         device: device_name(ctx),
+        machine: crate::experiment::Machine::here(device_name(ctx)),
+        commit: crate::io::git_commit(),
         rows,
         acting,
         peer,

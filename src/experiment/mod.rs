@@ -46,6 +46,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+mod paper;
 mod plan;
 mod records;
 mod reeval;
@@ -53,6 +54,7 @@ mod report;
 mod runner;
 mod stats;
 
+pub use paper::*;
 pub use plan::*;
 pub use records::*;
 pub use reeval::*;

@@ -3,6 +3,7 @@
 //! resumed run shifts exactly as an uninterrupted one; and QT-Opt's mirror of a transition
 //! about the gripper's axes, a symmetry of the gripper-frame simulator.
 
+use super::transfer::{upload, upload_as};
 use crate::dataset::BatchTensors;
 use burn::tensor::{Int, Tensor, TensorData};
 
@@ -47,11 +48,7 @@ pub fn random_shift_ops(obs: Tensor<4>, shifts: &[(usize, usize)], pad: usize) -
             }
         }
     }
-    let idx = Tensor::<3, Int>::from_data(TensorData::new(idx, [b, 1, h * w]), &dev).expand([
-        b,
-        c,
-        h * w,
-    ]); // [B, C, H W]
+    let idx = upload_as::<3, Int>(TensorData::new(idx, [b, 1, h * w]), &dev).expand([b, c, h * w]); // [B, C, H W]
     x.reshape([b, c, hp * wp])
         .gather(2, idx) // [B, C, H W]
         .reshape([b, c, h, w])
@@ -173,18 +170,15 @@ pub fn mirror_batch(b: &BatchTensors, seed: u64, it: u64) -> BatchTensors {
         }
         signs.extend(mirror_action([1.0; 4], code));
     }
-    let idx = Tensor::<3, Int>::from_data(TensorData::new(idx, [bs, 1, h * w]), &dev).expand([
-        bs,
-        c,
-        h * w,
-    ]); // [B, C, H W]
+    let idx =
+        upload_as::<3, Int>(TensorData::new(idx, [bs, 1, h * w]), &dev).expand([bs, c, h * w]); // [B, C, H W]
     let m = |x: &Tensor<4>| {
         x.clone()
             .reshape([bs, c, h * w])
             .gather(2, idx.clone()) // [B, C, H W]
             .reshape([bs, c, h, w])
     };
-    let signs = Tensor::<2>::from_data(TensorData::new(signs, [bs, 4]), &dev); // [B, 4]
+    let signs = upload::<2>(TensorData::new(signs, [bs, 4]), &dev); // [B, 4]
     BatchTensors {
         obs: m(&b.obs),                   // [B, 4, H, W]
         next_obs: m(&b.next_obs),         // [B, 4, H, W]

@@ -4,6 +4,7 @@
 
 use super::qnet::ConvImpl;
 use super::qtopt::{Prefetcher, QtOpt, StepPhases, TrainFile};
+use super::transfer::{TransferRate, Transfers};
 use crate::bench::{page_faults, peak_rss_bytes};
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
@@ -22,6 +23,9 @@ pub struct TrainRate {
     pub phases: StepPhases,
     /// Minor page faults per measured step.
     pub minor_faults_per_step: f64,
+    /// What one measured step (its minibatch upload included) moves between host memory and
+    /// the device, and the kernels it launches on the wgpu path ([`Transfers`]).
+    pub transfers_per_step: TransferRate,
 }
 
 /// What `bench train` reports.
@@ -60,7 +64,8 @@ impl std::fmt::Display for TrainRate {
             "conv {:?}: {:.1} ms/step (median {:.1}, {:.2} steps/s; first step {:.0} ms)\n  \
              sampling {:.1} | target search {:.1} | CQL search {:.1} | forward {:.1} | \
              backward {:.1} | Adam {:.1} | soft update {:.1} | stats {:.1} ms; \
-             {:.0} minor faults/step; last loss {:.5}",
+             {:.0} minor faults/step; last loss {:.5}\n  \
+             per step: {}",
             self.rate.conv,
             self.rate.ms_per_step,
             self.rate.median_ms_per_step,
@@ -75,7 +80,8 @@ impl std::fmt::Display for TrainRate {
             p.target_update_ms,
             p.read_stats_ms,
             self.minor_faults_per_step,
-            self.rate.last_loss
+            self.rate.last_loss,
+            self.transfers_per_step
         )
     }
 }
@@ -155,6 +161,7 @@ fn measure(
     // as `train` does: the next minibatch is gathered on a second thread during the step
     let cfg = q.file.train.clone();
     let mut pre = Prefetcher::start(data.clone(), &cfg, q.iteration);
+    let moved = Transfers::now();
     (|| -> Result<()> {
         for _ in 0..steps {
             let t = Instant::now();
@@ -169,6 +176,7 @@ fn measure(
         }
         Ok(())
     })()?;
+    let transfers_per_step = Transfers::now().since(moved).per(steps as u64);
     let n = steps as f64;
     let mean = totals.iter().sum::<f64>() / n;
     totals.sort_by(f64::total_cmp);
@@ -184,6 +192,7 @@ fn measure(
         },
         phases: phases.scaled(1.0 / n),
         minor_faults_per_step: (page_faults().0 - faults0) as f64 / n,
+        transfers_per_step,
     })
 }
 

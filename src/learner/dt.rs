@@ -24,6 +24,7 @@ use super::harness::{
 use super::nets::init_params;
 use super::replay::{Trajectory, replay_from_dataset};
 use super::run::{EvalPoint, read_state};
+use super::transfer::{read, upload};
 use crate::config::{ObjectSet, SimConfig};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -350,10 +351,10 @@ fn batch_of(
         }
     }
     DtBatch {
-        rtg: Tensor::<2>::from_data(TensorData::new(rtg, [b, t_max]), dev),
-        obs: Tensor::<5>::from_data(TensorData::new(obs, [b, t_max, 4, res, res]), dev),
-        actions: Tensor::<3>::from_data(TensorData::new(act, [b, t_max, 4]), dev),
-        mask: Tensor::<2>::from_data(TensorData::new(mask, [b, t_max]), dev),
+        rtg: upload::<2>(TensorData::new(rtg, [b, t_max]), dev),
+        obs: upload::<5>(TensorData::new(obs, [b, t_max, 4, res, res]), dev),
+        actions: upload::<3>(TensorData::new(act, [b, t_max, 4]), dev),
+        mask: upload::<2>(TensorData::new(mask, [b, t_max]), dev),
     }
 }
 
@@ -410,9 +411,7 @@ impl Dt {
         let net = self.net.clone();
         self.net = self.optim.step(self.cfg.lr_at(self.iteration), net, grads);
         self.iteration += 1;
-        loss.detach()
-            .without_autodiff()
-            .into_data()
+        read(loss.detach().without_autodiff())
             .try_into_vec::<f32>()
             .ok()
             .and_then(|v| v.first().copied())

@@ -6,6 +6,7 @@
 
 use super::maximizer::Maximizer;
 use super::qnet::QNet;
+use super::transfer::{read, upload};
 use crate::error::{Error, Result};
 use crate::interop::{actions_into_sim, obs_tensor};
 use crate::sim::rollout::ActionSource;
@@ -101,7 +102,7 @@ pub fn mirror_mean_logits(net: &QNet, enc: &Tensor<2>, x: Tensor<3>) -> Tensor<2
     let signs: Vec<f32> = (0..4u8)
         .flat_map(|c| super::augment::mirror_action([1.0; 4], c))
         .collect();
-    let signs = Tensor::<4>::from_data(TensorData::new(signs, [4, 1, 1, 4]), &dev);
+    let signs = upload::<4>(TensorData::new(signs, [4, 1, 1, 4]), &dev);
     let x4 = x.unsqueeze_dim::<4>(0).expand([4, n, p, 4]) * signs.expand([4, n, p, 4]); // [4, N, P, 4]
     net.head(enc.clone(), x4.reshape([4 * n, p, 4])) // [4 N, P]
         .reshape([4, n, p])
@@ -194,19 +195,19 @@ impl Greedy<'_> {
                 .iter()
                 .flat_map(|&i| c.obs[i * per..(i + 1) * per].iter().copied())
                 .collect();
-            let obs = Tensor::<4>::from_data(TensorData::new(obs, [m, 4, res, res]), self.dev);
+            let obs = upload::<4>(TensorData::new(obs, [m, 4, res, res]), self.dev);
             let tt = Tensor::<1>::full([m], t as f32 / t_max as f32, self.dev);
             let s = Scorer::new(self.net, obs, tt, self.mirror_average);
             let run_ids: Vec<u32> = running.iter().map(|&i| ids[i]).collect();
-            let a: Vec<f32> = self
-                .maxi
-                .search(self.seed ^ ((t as u64) << 40), &run_ids, self.dev, |x| {
-                    s.score(x)
-                })
-                .action // [M, 4]
-                .into_data()
-                .try_into_vec::<f32>()
-                .map_err(|e| Error::Other(format!("{e:?}")))?;
+            let a: Vec<f32> = read(
+                self.maxi
+                    .search(self.seed ^ ((t as u64) << 40), &run_ids, self.dev, |x| {
+                        s.score(x)
+                    })
+                    .action, // [M, 4]
+            )
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Other(format!("{e:?}")))?;
             for (k, &i) in running.iter().enumerate() {
                 actions[i].copy_from_slice(&a[4 * k..4 * k + 4]);
             }
@@ -222,7 +223,7 @@ pub fn sim_obs(sim: &AnySim, dev: &Device) -> Result<Tensor<4>> {
     let (n, res) = (p.num_envs as usize, p.resolution as usize);
     match sim {
         AnySim::Gpu(g) => obs_tensor(g, dev),
-        AnySim::Cpu(c) => Ok(Tensor::<4>::from_data(
+        AnySim::Cpu(c) => Ok(upload::<4>(
             TensorData::new(c.obs.clone(), [n, 4, res, res]),
             dev,
         )),
@@ -238,8 +239,7 @@ pub fn step_with(
     keep: bool,
 ) -> Result<Option<Vec<[f32; 4]>>> {
     let host = |a: Tensor<2>| -> Result<Vec<[f32; 4]>> {
-        let v: Vec<f32> = a
-            .into_data()
+        let v: Vec<f32> = read(a)
             .try_into_vec::<f32>()
             .map_err(|e| Error::Other(format!("{e:?}")))?;
         Ok(v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect())

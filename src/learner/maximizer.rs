@@ -8,6 +8,7 @@
 //! streams of `crate::rng`, keyed by (search seed, state id), so a state gets the same
 //! search whether it is searched alone or in any batch.
 
+use super::transfer::{upload, upload_as};
 use crate::error::{Error, Result};
 use crate::rng::{draw_normal, draw_unit, lowbias32};
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -251,12 +252,12 @@ where
     let p = cfg.population;
     let n = noise(seed, ids, cfg.iterations * p * 4, true);
     // [B, iters, P, 4] standard normals
-    let eps = Tensor::<4>::from_data(TensorData::new(n, [b, cfg.iterations, p, 4]), dev);
+    let eps = upload::<4>(TensorData::new(n, [b, cfg.iterations, p, 4]), dev);
     let mut mean_v = vec![0.0f32; 4];
     if cfg.dz_down_mean {
         mean_v[2] = -1.0;
     }
-    let mut mean = Tensor::<1>::from_data(TensorData::new(mean_v, [4]), dev)
+    let mut mean = upload::<1>(TensorData::new(mean_v, [4]), dev)
         .reshape([1, 1, 4])
         .expand([b, 1, 4]); // [B, 1, 4]
     let mut std = Tensor::<3>::full([b, 1, 4], cfg.init_std, dev);
@@ -301,7 +302,7 @@ where
     let it = cfg.iterations;
     // per state: initial X and V, then r1 and r2 for each update: [B, 2 + 2 (it - 1), P, 4]
     let slots = 2 + 2 * (it - 1);
-    let u = Tensor::<4>::from_data(
+    let u = upload::<4>(
         TensorData::new(noise(seed, ids, slots * p * 4, false), [b, slots, p, 4]),
         dev,
     );
@@ -312,7 +313,7 @@ where
     if down > 0 {
         // the dz prior: the first `down` particles start at dz = -1
         let m: Vec<bool> = (0..p * 4).map(|j| j / 4 < down && j % 4 == 2).collect();
-        let mask = Tensor::<3, burn::tensor::Bool>::from_data(TensorData::new(m, [1, p, 4]), dev)
+        let mask = upload_as::<3, burn::tensor::Bool>(TensorData::new(m, [1, p, 4]), dev)
             .expand([b, p, 4]);
         x = x.mask_fill(mask, -1.0);
     }

@@ -138,12 +138,14 @@ pub fn record_error(
 /// The values of one-element tensors (autodiff or plain), read to the host in one
 /// transaction; NaN for any that cannot be read.
 pub fn read_scalars(ts: Vec<burn::tensor::Tensor<1>>) -> Vec<f32> {
-    ts.into_iter()
+    let data = ts
+        .into_iter()
         .fold(burn::tensor::Transaction::default(), |tr, t| {
             tr.register(t.detach().without_autodiff())
         })
-        .execute()
-        .into_iter()
+        .execute();
+    super::transfer::count_read(data.iter().map(|d| d.as_bytes().len()).sum());
+    data.into_iter()
         .map(|d| {
             d.try_into_vec::<f32>()
                 .ok()

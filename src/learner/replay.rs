@@ -2,6 +2,7 @@
 //! batched simulator; offline: a dataset read whole) and that the Decision Transformer
 //! samples trajectories from: n-step minibatches gathered on the host and uploaded once.
 
+use super::transfer::upload;
 use crate::dataset::DatasetReader;
 use crate::error::{Error, Result};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -176,11 +177,11 @@ impl Replay {
             disc.push(d);
             term.push(end as u8 as f32);
         }
-        let t4 = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [b, 4, r, r]), dev);
-        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), dev);
+        let t4 = |v: Vec<f32>| upload::<4>(TensorData::new(v, [b, 4, r, r]), dev);
+        let t1 = |v: Vec<f32>| upload::<1>(TensorData::new(v, [b]), dev);
         DrqBatch {
             obs: t4(obs),
-            action: Tensor::<2>::from_data(TensorData::new(act, [b, 4]), dev),
+            action: upload::<2>(TensorData::new(act, [b, 4]), dev),
             ret: t1(ret),
             disc: t1(disc),
             terminal: t1(term),

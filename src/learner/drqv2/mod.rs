@@ -38,6 +38,7 @@ pub use super::replay::{
 use super::run::{
     EvalPoint, checkpoint_dir, load_net, load_optim, read_state, save_net, save_optim,
 };
+use super::transfer::upload;
 use crate::config::{ObjectSet, SimConfig};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -424,7 +425,7 @@ impl DrqV2 {
         if std == 0.0 {
             return mu;
         }
-        let eps = Tensor::<2>::from_data(
+        let eps = upload::<2>(
             TensorData::new(normals(self.cfg.seed, key, 7, n * 4), [n, 4]),
             &self.dev,
         );
@@ -454,7 +455,7 @@ impl DrqV2 {
         let enc_plain = self.enc_critic.encoder.valid();
         let h_next = enc_plain.forward(next_obs); // [B, repr]
         let mu_next = self.actor.valid().mean(h_next.clone()); // [B, 4]
-        let eps = Tensor::<2>::from_data(
+        let eps = upload::<2>(
             TensorData::new(normals(seed, it, 3, bs * 4), [bs, 4]),
             &self.dev,
         );
@@ -473,7 +474,7 @@ impl DrqV2 {
         // 3. actor on detached features, through the updated critic
         let h = h.detach();
         let mu = self.actor.mean(h.clone()); // [B, 4]
-        let eps = Tensor::<2>::from_data(
+        let eps = upload::<2>(
             TensorData::new(normals(seed, it, 4, bs * 4), [bs, 4]),
             &self.dev,
         );

@@ -124,7 +124,7 @@ pub struct TrainConfig {
     /// Default "bellman".
     pub backup: Backup,
     /// CQL weight alpha, [0, 100]; 0 = plain QT-Opt. Default 0.1 (with the hinge form; the
-    /// CQL-form sweep in docs/results.md). With the unbounded "logits" form, alpha 1 is
+    /// CQL-form sweep in docs/explorations.md). With the unbounded "logits" form, alpha 1 is
     /// CQL's usual weight.
     pub cql_alpha: f32,
     /// Uniform actions in the CQL logsumexp, 0..=1024. Default 10 (CQL).
@@ -163,7 +163,7 @@ pub struct TrainConfig {
     /// Step size of that update of log alpha, (0, 1]. Default 0.01.
     pub cql_alpha_lr: f32,
     /// Floor of the adapted alpha, [1e-4, 100]. Default 1e-4. With a floor the Lagrange form
-    /// cannot switch CQL off once its term is below target (the collapse in docs/results.md).
+    /// cannot switch CQL off once its term is below target (the collapse in docs/explorations.md).
     pub cql_alpha_min: f32,
     /// Clipped double Q (QT-Opt): when > 0, a second target network is a copy of the target
     /// network taken every this many iterations, and the Bellman target uses
@@ -210,11 +210,11 @@ pub struct TrainConfig {
     /// pixels, 0..=8 and below half the image side. The action is not shifted, so this
     /// teaches Q that a shift of up to `shift_pad` pixels does not change a grasp's outcome.
     /// Acting never shifts. Default 0 (off): not measured yet; the candidate against the
-    /// protocol's late decline on test objects (docs/results.md).
+    /// protocol's late decline on test objects (docs/explorations.md).
     pub shift_pad: usize,
     /// Decoupled weight decay (AdamW: every parameter shrinks by lr * `weight_decay` per
     /// step, beside the Adam step), [0, 1]. 0 (default): Adam without decay, as the paper's
-    /// QT-Opt. The second candidate against the protocol's late decline (docs/results.md:
+    /// QT-Opt. The second candidate against the protocol's late decline (docs/explorations.md:
     /// the training BCE keeps falling while held-out calibration does not).
     pub weight_decay: f32,
     /// Mirror augmentation in every SGD step: each sample's s and s' are mirrored together
@@ -292,7 +292,7 @@ impl Default for TrainConfig {
 /// `[pso]` / `[cem]` budget, and so do the CQL candidates' unless
 /// `train.cql_search_budget = "act"`. Acting costs one search per env
 /// step, training one per minibatch state per SGD step, so a larger acting search is cheap
-/// (docs/results.md: it finds actions the training budget misses).
+/// (docs/explorations.md: it finds actions the training budget misses).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActConfig {

@@ -29,6 +29,7 @@ use super::maximizer::Maximizer;
 pub use super::nets::init_params;
 use super::nets::{polyak, read_scalars};
 use super::qnet::QNet;
+use super::transfer::upload;
 use crate::config::ActionFrame;
 use crate::dataset::{BatchTensors, DatasetReader};
 use crate::error::{Error, Result};
@@ -237,7 +238,7 @@ pub fn cql_gap_per_state(sampled: Tensor<2>, data: Tensor<1>, temperature: f32) 
 /// - `Hinge`: relu([`cql_gap`] + `margin`) per state, on the logits. Where the data logit
 ///   leads the sampled soft maximum by more than the margin, the state adds nothing and no
 ///   gradient, so the term has a fixed point at any alpha (the "logits" form pushes the
-///   sampled logits down for ever: -61 nats by 15,000 iterations, docs/results.md).
+///   sampled logits down for ever: -61 nats by 15,000 iterations, docs/explorations.md).
 ///
 /// `margin` is used by `Hinge` only.
 pub fn cql_penalty(
@@ -299,7 +300,7 @@ fn uniform_actions(seed: u64, it: u64, tag: u32, b: usize, k: usize, dev: &Devic
     let v: Vec<f32> = (0..(b * k * 4) as u32)
         .map(|i| crate::rng::draw_range(key, i, -1.0, 1.0))
         .collect();
-    Tensor::<3>::from_data(TensorData::new(v, [b, k, 4]), dev)
+    upload::<3>(TensorData::new(v, [b, k, 4]), dev)
 }
 
 /// The logged scalars of one step's losses (each [1]; `loss` carries the graph).

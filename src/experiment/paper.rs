@@ -1,0 +1,364 @@
+//! The paper's reported figures (`assets/paper.toml`) beside the records', for the
+//! generated blocks of docs/results.md (`grasplab docs generate`):
+//! - `paper:table2:FOLDER`: Table 2 cell by cell;
+//! - `paper:claim:CLAIM:FOLDER`: one of Table 2's three claims (PSO above CEM, the
+//!   regulariser above plain PSO, the regulariser the most stable), dataset by dataset;
+//! - `paper:baselines:BASELINE_FOLDER:QTOPT_FOLDER:VARIANT`: a baseline plan's variant
+//!   against one QT-Opt variant, both over the baseline plan's length, per dataset.
+//!
+//! Every figure is computed from the records when the docs are generated; the paper's come
+//! from the assets file.
+
+#[allow(unused_imports)]
+use super::*;
+
+/// `assets/paper.toml`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperFile {
+    pub latency: PaperLatency,
+    /// The plan's names of the paper's three QT-Opt variants.
+    pub variants: PaperVariants,
+    pub table2: Vec<PaperCell>,
+    /// The claim of each baseline variant's figure, in the paper's words, by variant name.
+    pub baselines: BTreeMap<String, String>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperLatency {
+    pub cem_ms_per_action: f64,
+    pub pso_ms_per_action: f64,
+}
+
+/// The plan variant that stands for each of the paper's QT-Opt variants.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperVariants {
+    /// QT-Opt(CEM)
+    pub cem: String,
+    /// QT-Opt(PSO)
+    pub pso: String,
+    /// QT-Opt(PSO)+Regular
+    pub regular: String,
+}
+
+/// One cell of the paper's Table 2.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperCell {
+    pub dataset: String,
+    pub variant: String,
+    pub augsrc: Option<f64>,
+    pub cv: Option<f64>,
+    /// What the paper's text prints, where its two numbers cannot be told apart.
+    pub text: Option<String>,
+}
+
+impl PaperFile {
+    pub fn load(root: &Path) -> Result<Self> {
+        let p = root.join("assets/paper.toml");
+        let s = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
+        toml::from_str(&s).map_err(|e| Error::Other(format!("{}: {e}", p.display())))
+    }
+
+    fn cell(&self, dataset: &str, variant: &str) -> Option<&PaperCell> {
+        self.table2
+            .iter()
+            .find(|c| c.dataset == dataset && c.variant == variant)
+    }
+}
+
+fn num(v: Option<f64>, digits: usize) -> String {
+    v.map_or("?".into(), |x| format!("{x:.digits$}"))
+}
+
+/// The `paper:table2:FOLDER` block.
+pub fn table2_block(root: &Path, folder: &str) -> Result<String> {
+    let paper = PaperFile::load(root)?;
+    let dir = root.join("results").join(folder);
+    let mut s = String::from(
+        "AUGSRC and CV (%, the paper's equations 17 and 18) on train objects; ours as mean +- \
+         std over the seeds done. `?`: unreadable in the paper's text.\n\n\
+         | dataset | variant | paper AUGSRC | our AUGSRC | paper CV | our CV | seeds done |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    let rep = if dir.join("plan.json").exists() {
+        Some(report_with(&dir, None, None, false)?)
+    } else {
+        None
+    };
+    let row = |d: &str, v: &str| {
+        rep.as_ref()
+            .and_then(|r| r.rows.iter().find(|x| x.dataset == d && x.variant == v))
+    };
+    for c in &paper.table2 {
+        let ours = row(&c.dataset, &c.variant).filter(|r| r.seeds_done > 0);
+        let planned = row(&c.dataset, &c.variant).map_or(0, |r| r.seeds_planned);
+        s += &format!(
+            "| {} | {} | {}{} | {} | {} | {} | {}/{} |\n",
+            c.dataset,
+            c.variant,
+            num(c.augsrc, 2),
+            c.text
+                .as_ref()
+                .map_or(String::new(), |t| format!(" (text: `{t}`)")),
+            ours.map_or("-".into(), |r| pm(r.augsrc_mean, r.augsrc_std, 1)),
+            num(c.cv, 2),
+            ours.map_or("-".into(), |r| pm(r.cv_mean, r.cv_std, 1)),
+            ours.map_or(0, |r| r.seeds_done),
+            planned,
+        );
+    }
+    Ok(s)
+}
+
+/// The `paper:claim:CLAIM:FOLDER` block: one claim of Table 2, dataset by dataset, the paper's
+/// figures beside ours, and on how many datasets it holds in each (here: datasets whose cells
+/// all have every planned seed). CLAIM: `pso-vs-cem`, `regular` (the regulariser above
+/// plain PSO) or `stability` (the regulariser's CV the lowest of the three).
+pub fn claim_block(root: &Path, spec: &str) -> Result<String> {
+    let (claim, folder) = spec.split_once(':').ok_or_else(|| {
+        Error::Other(format!(
+            "generated block `paper:claim:{spec}`: expected CLAIM:FOLDER"
+        ))
+    })?;
+    let paper = PaperFile::load(root)?;
+    let pv = &paper.variants;
+    let (cem, pso, reg) = (pv.cem.as_str(), pv.pso.as_str(), pv.regular.as_str());
+    let (vs, cv, what): (Vec<&str>, bool, &str) = match claim {
+        "pso-vs-cem" => (vec![pso, cem], false, "PSO's AUGSRC above CEM's"),
+        "regular" => (
+            vec![reg, pso],
+            false,
+            "the regulariser's AUGSRC above plain PSO's",
+        ),
+        "stability" => (
+            vec![reg, pso, cem],
+            true,
+            "the regulariser's CV the lowest of the three",
+        ),
+        _ => {
+            return Err(Error::Other(format!(
+                "generated block `paper:claim:{spec}`: unknown claim `{claim}` (known: pso-vs-cem, regular, stability)"
+            )));
+        }
+    };
+    let holds = |x: &[f64]| x[1..].iter().all(|&y| if cv { x[0] < y } else { x[0] > y });
+    let dir = root.join("results").join(folder);
+    let rep = if dir.join("plan.json").exists() {
+        Some(report_with(&dir, None, None, false)?)
+    } else {
+        None
+    };
+    let row = |d: &str, v: &str| {
+        rep.as_ref()
+            .and_then(|r| r.rows.iter().find(|x| x.dataset == d && x.variant == v))
+    };
+    let mut s = String::new();
+    s += "| dataset |";
+    for v in &vs {
+        s += &format!(" paper {v} |");
+    }
+    for v in &vs {
+        s += &format!(" our {v} |");
+    }
+    s += " holds: paper | holds: here |\n|---|";
+    s += &"---|".repeat(2 * vs.len() + 2);
+    s += "\n";
+    let mut datasets: Vec<&str> = Vec::new();
+    for c in &paper.table2 {
+        if !datasets.contains(&c.dataset.as_str()) {
+            datasets.push(&c.dataset);
+        }
+    }
+    let (mut pa, mut pn, mut oa, mut on) = (0, 0, 0, 0);
+    let yes = |b: bool| if b { "yes" } else { "no" };
+    for d in &datasets {
+        let p: Vec<Option<f64>> = vs
+            .iter()
+            .map(|v| {
+                paper
+                    .cell(d, v)
+                    .and_then(|c| if cv { c.cv } else { c.augsrc })
+            })
+            .collect();
+        let o: Vec<Option<&ReportRow>> = vs.iter().map(|v| row(d, v)).collect();
+        s += &format!("| {d} |");
+        for x in &p {
+            s += &format!(" {} |", num(*x, 2));
+        }
+        for r in &o {
+            s += &format!(
+                " {} |",
+                r.filter(|r| r.seeds_done > 0)
+                    .map_or("-".into(), |r| format!(
+                        "{} ({}/{})",
+                        if cv {
+                            pm(r.cv_mean, r.cv_std, 1)
+                        } else {
+                            pm(r.augsrc_mean, r.augsrc_std, 1)
+                        },
+                        r.seeds_done,
+                        r.seeds_planned
+                    ))
+            );
+        }
+        let pv: Option<Vec<f64>> = p.iter().copied().collect();
+        let paper_holds = pv.as_deref().map(holds);
+        if let Some(h) = paper_holds {
+            pn += 1;
+            pa += h as usize;
+        }
+        let complete = o
+            .iter()
+            .all(|r| r.is_some_and(|r| r.seeds_done == r.seeds_planned && r.seeds_done > 0));
+        let ours_holds = complete.then(|| {
+            let ov: Vec<f64> = o
+                .iter()
+                .flatten()
+                .map(|r| if cv { r.cv_mean } else { r.augsrc_mean })
+                .collect();
+            holds(&ov)
+        });
+        if let Some(h) = ours_holds {
+            on += 1;
+            oa += h as usize;
+        }
+        s += &format!(
+            " {} | {} |\n",
+            paper_holds.map_or("?", yes),
+            ours_holds.map_or("-", yes)
+        );
+    }
+    let ours = if on == 0 {
+        "no dataset has all its seeds yet".to_string()
+    } else {
+        format!("on {oa} of {on} datasets with all seeds")
+    };
+    s += &format!("\n**{what}**: in the paper on {pa} of {pn} datasets; here {ours}");
+    if !cv
+        && rep
+            .as_ref()
+            .is_some_and(|r| r.variants.iter().all(|v| v.runs > 0))
+        && let Some(i) = rep
+            .as_ref()
+            .and_then(|r| r.improvement.iter().find(|i| i.a == vs[0] && i.b == vs[1]))
+    {
+        s += &format!(
+            ". Over every finished cell, P({} > {}) in final GSR = {:.2} [{:.2}, {:.2}], \
+             one-sided permutation p = {:.3}{}",
+            vs[0],
+            vs[1],
+            i.probability,
+            i.ci95.0,
+            i.ci95.1,
+            i.permutation_p,
+            if i.permutation_exact {
+                ""
+            } else {
+                " (Monte Carlo)"
+            }
+        );
+    }
+    s += ".\n";
+    Ok(s)
+}
+
+/// AUGSRC (%, equation 17) of a cell's train-object curve over the points at or before
+/// `iterations`; None without any.
+fn augsrc_upto(cell: &Path, iterations: u64) -> Option<f64> {
+    let c: Vec<f64> = curve(&cell.join("eval_log.jsonl"), "train")
+        .into_iter()
+        .filter(|&(i, _)| i <= iterations)
+        .map(|(_, g)| g)
+        .collect();
+    (!c.is_empty()).then(|| 100.0 * c.iter().sum::<f64>() / c.len() as f64)
+}
+
+/// Per dataset of `plan`: the AUGSRCs over `iterations` of `variant`'s finished cells in
+/// records folder `dir` (planned at `plan_iterations`).
+fn augsrcs(dir: &Path, plan: &Plan, variant: &str, iterations: u64) -> BTreeMap<String, Vec<f64>> {
+    let mut out = BTreeMap::new();
+    for d in plan.datasets.keys() {
+        let v: Vec<f64> = plan
+            .seeds
+            .iter()
+            .map(|s| dir.join(variant).join(d).join(format!("seed{s}")))
+            .filter(|c| matches!(cell_state(c, plan.iterations), CellState::Done))
+            .filter_map(|c| augsrc_upto(&c, iterations))
+            .collect();
+        out.insert(d.clone(), v);
+    }
+    out
+}
+
+/// The `paper:baselines:BASE:QTOPT:VARIANT` block: every variant of records folder BASE
+/// against QT-Opt variant VARIANT of records folder QTOPT, per dataset of BASE, both as
+/// AUGSRC over BASE's length (the QT-Opt curve cut there), with the paper's claim.
+pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
+    let parts: Vec<&str> = spec.split(':').collect();
+    let [base, qtopt, qv] = parts[..] else {
+        return Err(Error::Other(format!(
+            "generated block `paper:baselines:{spec}`: expected BASE_FOLDER:QTOPT_FOLDER:VARIANT"
+        )));
+    };
+    let paper = PaperFile::load(root)?;
+    let (bdir, qdir) = (
+        root.join("results").join(base),
+        root.join("results").join(qtopt),
+    );
+    if !bdir.join("plan.json").exists() {
+        return Ok(format!("No cell of `results/{base}` has finished yet.\n"));
+    }
+    let bplan = resolved_plan(&bdir)?;
+    let qplan = qdir
+        .join("plan.json")
+        .exists()
+        .then(|| resolved_plan(&qdir))
+        .transpose()?;
+    let n = bplan.iterations;
+    let mut s = String::new();
+    for v in &bplan.variants {
+        if let Some(claim) = paper.baselines.get(&v.name) {
+            s += &format!("The paper: \"{claim}\"\n\n");
+        }
+        s += &format!(
+            "| dataset | {} AUGSRC | {qv} AUGSRC over its first {n} iterations | seeds ({}, {qv}) |\n|---|---|---|---|\n",
+            v.name, v.name
+        );
+        let b = augsrcs(&bdir, &bplan, &v.name, n);
+        let q = qplan
+            .as_ref()
+            .map(|p| augsrcs(&qdir, p, qv, n))
+            .unwrap_or_default();
+        let (mut ahead, mut both) = (0, 0);
+        for (d, bv) in &b {
+            let qv_d = q.get(d).cloned().unwrap_or_default();
+            let cell = |x: &[f64]| {
+                if x.is_empty() {
+                    "-".to_string()
+                } else {
+                    let (m, sd) = mean_std(x);
+                    pm(m, sd, 1)
+                }
+            };
+            if !bv.is_empty() && !qv_d.is_empty() {
+                both += 1;
+                ahead += (mean_std(&qv_d).0 > mean_std(bv).0) as usize;
+            }
+            s += &format!(
+                "| {d} | {} | {} | {}, {} |\n",
+                cell(bv),
+                cell(&qv_d),
+                bv.len(),
+                qv_d.len()
+            );
+        }
+        s += &format!(
+            "\n{qv} ahead of {} on {ahead} of the {both} datasets where both have finished seeds.\n",
+            v.name
+        );
+    }
+    Ok(s)
+}
