@@ -161,6 +161,9 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(spec) = name.strip_prefix("paper:baselines:") {
         return crate::experiment::baselines_block(root, spec);
     }
+    if let Some(folder) = name.strip_prefix("quickstart:") {
+        return quickstart_lines(&root.join("results").join(folder));
+    }
     if let Some(folder) = name.strip_prefix("latency:") {
         return latency_table(root, &root.join("results").join(folder));
     }
@@ -171,7 +174,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         return datasets_table(&root.join("results").join(folder));
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, quickstart:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT)"
     )))
 }
 
@@ -205,6 +208,52 @@ fn datasets_table(dir: &Path) -> Result<String> {
             pct(&st["success_ci95"][1]),
             100.0 * st["truncated"].as_f64().unwrap_or(f64::NAN) / n,
             r["manifest_crc32"].as_str().unwrap_or("?"),
+        );
+    }
+    Ok(s)
+}
+
+/// One line per `quickstart --record` record of a folder (`quickstart-*.json`): its wall
+/// time and machine, and the trained policy's success against its data's.
+fn quickstart_lines(dir: &Path) -> Result<String> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension().is_some_and(|x| x == "json")
+                && p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("quickstart-"))
+        })
+        .collect();
+    files.sort();
+    let mut s = String::new();
+    for f in files {
+        let r = read(&f)?;
+        let pct = |v: &serde_json::Value| {
+            v.as_f64()
+                .map_or("-".into(), |x| format!("{:.0}%", 100.0 * x))
+        };
+        let m = &r["machine"];
+        s += &format!(
+            "- {:.0} s on {} ({} threads), {}, commit `{}`: the trained policy reached {} on train \
+             objects ({} on held-out test objects) from data that succeed {:.1}% of the time \
+             ({} trajectories, {} iterations, seed {}).\n",
+            r["seconds"].as_f64().unwrap_or(f64::NAN),
+            m["cpu"].as_str().unwrap_or("?"),
+            m["threads"],
+            m["device"].as_str().unwrap_or("?"),
+            r["commit"]
+                .as_str()
+                .unwrap_or("?")
+                .chars()
+                .take(10)
+                .collect::<String>(),
+            pct(&r["trained_gsr_train_objects"]),
+            pct(&r["trained_gsr_test_objects"]),
+            100.0 * r["data_success_rate"].as_f64().unwrap_or(f64::NAN),
+            r["trajectories"],
+            r["iterations"],
+            r["seed"],
         );
     }
     Ok(s)

@@ -249,6 +249,11 @@ pub enum Cmd {
         learner_gpu: bool,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Also write its headline figures as a record, `DIR/quickstart-<host>-<device>.json`
+        /// (wall time, the data's and the trained policy's success rates, machine, commit),
+        /// for the README's generated block (`results/quickstart`).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
 }
 

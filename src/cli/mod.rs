@@ -724,6 +724,7 @@ fn cmd_quickstart(g: &Global, cmd: Cmd) -> Result<()> {
         out,
         seed,
         learner_gpu,
+        record,
     } = cmd
     else {
         return Err(misrouted());
@@ -736,8 +737,26 @@ fn cmd_quickstart(g: &Global, cmd: Cmd) -> Result<()> {
         seed,
     };
     let cfg = load_config(g, &flags)?;
+    let t0 = std::time::Instant::now();
     let ctx = context(g)?;
+    let device = match &ctx {
+        Some(c) if c.is_software() && !learner_gpu => {
+            format!(
+                "{} ({:?}), learner on cpu (flex)",
+                c.info.name, c.info.backend
+            )
+        }
+        Some(c) => format!("{} ({:?})", c.info.name, c.info.backend),
+        None => "cpu (flex)".to_string(),
+    };
     let v = quickstart(&cfg, &out, seed, learner_gpu, ctx, !g.json)?;
+    if let Some(dir) = record {
+        let r = crate::commands::QuickstartRecord::of(&v, t0.elapsed().as_secs_f64(), seed, device);
+        crate::io::ensure_dir(&dir)?;
+        let path = dir.join(format!("quickstart-{}.json", r.slug()));
+        let json = serde_json::to_string_pretty(&r).map_err(|e| Error::Other(e.to_string()))?;
+        crate::io::write_atomic(&path, format!("{json}\n").as_bytes())?;
+    }
     emit(g, &v);
     Ok(())
 }

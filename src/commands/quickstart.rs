@@ -23,6 +23,59 @@ pub struct QuickstartReport {
     pub bench_sim: SimBench,
 }
 
+/// The quickstart's headline figures with where they were measured (`quickstart --record`):
+/// what the README quotes, through a generated block.
+#[derive(Debug, Serialize)]
+pub struct QuickstartRecord {
+    pub format: &'static str,
+    pub commit: String,
+    pub machine: crate::experiment::Machine,
+    pub seed: u64,
+    /// The command's wall time, seconds.
+    pub seconds: f64,
+    pub trajectories: u64,
+    pub iterations: u64,
+    pub data_success_rate: f64,
+    /// The trained policy's last evaluation on each object set.
+    pub trained_gsr_train_objects: f64,
+    pub trained_gsr_test_objects: Option<f64>,
+}
+
+impl QuickstartRecord {
+    /// `device`: the simulator's adapter and the learner's backend, in words.
+    pub fn of(v: &QuickstartReport, seconds: f64, seed: u64, device: String) -> Self {
+        let last = |o: crate::config::ObjectSet| {
+            v.eval
+                .iter()
+                .filter(|p| p.objects == o)
+                .max_by_key(|p| p.iteration)
+                .map(|p| p.gsr)
+        };
+        QuickstartRecord {
+            format: "grasplab/quickstart-record/1",
+            commit: crate::io::git_commit(),
+            machine: crate::experiment::Machine::here(device),
+            seed,
+            seconds,
+            trajectories: v.dataset_stats.trajectories,
+            iterations: v.train.iterations,
+            data_success_rate: v.data_success_rate,
+            trained_gsr_train_objects: v.trained_gsr_train_objects,
+            trained_gsr_test_objects: last(crate::config::ObjectSet::Test),
+        }
+    }
+
+    /// The record's file-name part: host and device, lower-case words joined by dashes.
+    pub fn slug(&self) -> String {
+        format!("{}-{}", self.machine.hostname, self.machine.device)
+            .to_ascii_lowercase()
+            .split(|c: char| !c.is_ascii_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .collect::<Vec<_>>()
+            .join("-")
+    }
+}
+
 impl std::fmt::Display for QuickstartReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "results in {}", self.out.display())
