@@ -1063,6 +1063,46 @@ fn train_eval_bench_and_pso_grid_smoke() {
     }
 }
 
+/// `--order seed` runs every variant of a dataset at a seed before the next seed, and shards
+/// that order: of cem/0, pso_cql/0, cem/1, pso_cql/1, shard 1/2 is both pso_cql cells (in the
+/// plan's order it would be cem/1 and pso_cql/1).
+#[test]
+fn experiment_cells_run_seed_first_with_order_seed() {
+    let (dir, ds) = tiny_dataset(30);
+    let plan = smoke_plan(dir.path(), &ds);
+    let out = dir.path().join("exp");
+    let r = ok_json(&[
+        "experiment",
+        "run",
+        plan.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--order",
+        "seed",
+        "--shard",
+        "1/2",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert_eq!(r["completed"], 2, "{r}");
+    assert!(out.join("pso_cql/single/seed0/summary.json").exists());
+    assert!(out.join("pso_cql/single/seed1/summary.json").exists());
+    assert!(!out.join("cem").exists(), "shard 0's cells");
+    fails_with(
+        &[
+            "experiment",
+            "run",
+            plan.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--order",
+            "random",
+        ],
+        &["--order", "plan", "seed"],
+    );
+}
+
 #[test]
 fn experiment_runs_shards_resumes_and_reports() {
     let (dir, ds) = tiny_dataset(30);

@@ -428,6 +428,11 @@ pub enum ExperimentCmd {
         /// Run only cells i with i mod n = k (0-based), e.g. --shard 3/8.
         #[arg(long)]
         shard: Option<String>,
+        /// The order the cells run in (sharding applies to it): `plan` (variants, datasets,
+        /// seeds) or `seed` (seeds outermost, then datasets, then variants: the variants of
+        /// a dataset side by side from the first cells).
+        #[arg(long, value_enum, default_value_t = crate::experiment::CellOrder::Plan)]
+        order: crate::experiment::CellOrder,
         /// Write each finished cell's record (summary, every evaluation point, a decimated
         /// training log, provenance) under DIR, e.g. results/<plan>; `experiment report DIR`
         /// reads it like OUT.

@@ -363,6 +363,7 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
             plan,
             out,
             shard,
+            order,
             records,
             commit_records,
         } => {
@@ -380,7 +381,7 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
                 crate::experiment::check_records(&r.dir)?;
             }
             let ctx = context(g)?;
-            let r = crate::experiment::run(&p, &out, shard, rec.as_ref(), ctx, !g.json)?;
+            let r = crate::experiment::run(&p, &out, shard, order, rec.as_ref(), ctx, !g.json)?;
             emit(g, &r);
             if r.failed.is_empty() {
                 Ok(())

@@ -227,6 +227,39 @@ impl Plan {
     }
 }
 
+/// The order `experiment run` takes a plan's cells in (`--order`); sharding (`--shard k/n`)
+/// applies to this order. The plan itself, its records and its report do not depend on it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum CellOrder {
+    /// The plan's order: variants, then datasets by name, then seeds.
+    #[default]
+    Plan,
+    /// Seeds outermost, then datasets, then variants: every variant of a dataset at the
+    /// first seed before the next dataset, and the whole table at one seed before the next
+    /// seed, so a long grid can be compared (variants on the same dataset and seed) from its
+    /// first few cells.
+    Seed,
+}
+
+/// The plan-order indices of a grid of `variants` x `datasets` x `seeds` cells, in `order`.
+pub fn cell_order(order: CellOrder, variants: usize, datasets: usize, seeds: usize) -> Vec<usize> {
+    let at = |v: usize, d: usize, s: usize| (v * datasets + d) * seeds + s;
+    let mut out = Vec::with_capacity(variants * datasets * seeds);
+    match order {
+        CellOrder::Plan => out.extend(0..variants * datasets * seeds),
+        CellOrder::Seed => {
+            for s in 0..seeds {
+                for d in 0..datasets {
+                    for v in 0..variants {
+                        out.push(at(v, d, s));
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
 /// The cells of shard k of n: indices i with i mod n = k.
 pub fn shard_cells<T: Clone>(cells: &[T], shard: (u32, u32)) -> Vec<T> {
     cells
@@ -235,4 +268,28 @@ pub fn shard_cells<T: Clone>(cells: &[T], shard: (u32, u32)) -> Vec<T> {
         .filter(|(i, _)| (*i as u32) % shard.1 == shard.0)
         .map(|(_, c)| c.clone())
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_order_puts_the_variants_of_a_dataset_side_by_side() {
+        // plan order index = (variant x 2 + dataset) x 2 + seed, 2 x 2 x 2 cells
+        assert_eq!(
+            cell_order(CellOrder::Plan, 2, 2, 2),
+            (0..8).collect::<Vec<_>>()
+        );
+        assert_eq!(
+            cell_order(CellOrder::Seed, 2, 2, 2),
+            vec![0, 4, 2, 6, 1, 5, 3, 7]
+        );
+        // 3 variants x 1 dataset x 2 seeds: v0s0 v1s0 v2s0, then the second seed
+        assert_eq!(cell_order(CellOrder::Seed, 3, 1, 2), vec![0, 2, 4, 1, 3, 5]);
+        // a permutation whatever the shape
+        let mut o = cell_order(CellOrder::Seed, 3, 6, 3);
+        o.sort();
+        assert_eq!(o, (0..54).collect::<Vec<_>>());
+    }
 }

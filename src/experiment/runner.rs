@@ -105,6 +105,7 @@ pub fn run(
     plan: &Plan,
     out: &Path,
     shard: (u32, u32),
+    order: CellOrder,
     records: Option<&RecordOpts>,
     ctx: Option<Arc<GpuContext>>,
     progress: bool,
@@ -118,7 +119,18 @@ pub fn run(
         Ok(())
     };
     let t0 = std::time::Instant::now();
-    let cells = plan.cells()?;
+    let cells = {
+        let plan_order = plan.cells()?;
+        cell_order(
+            order,
+            plan.variants.len(),
+            plan.datasets.len(),
+            plan.seeds.len(),
+        )
+        .into_iter()
+        .map(|i| plan_order[i].clone())
+        .collect::<Vec<_>>()
+    };
     ensure_dir(out)?;
     // the resolved plan beside the outputs; a different plan may not reuse the directory
     let pp = out.join("plan.json");
