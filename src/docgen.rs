@@ -161,6 +161,9 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(spec) = name.strip_prefix("paper:baselines:") {
         return crate::experiment::baselines_block(root, spec);
     }
+    if let Some(folder) = name.strip_prefix("steps:") {
+        return steps_table(&root.join("results").join(folder));
+    }
     if let Some(folder) = name.strip_prefix("quickstart:") {
         return quickstart_lines(&root.join("results").join(folder));
     }
@@ -174,7 +177,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         return datasets_table(&root.join("results").join(folder));
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, quickstart:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT)"
     )))
 }
 
@@ -208,6 +211,68 @@ fn datasets_table(dir: &Path) -> Result<String> {
             pct(&st["success_ci95"][1]),
             100.0 * st["truncated"].as_f64().unwrap_or(f64::NAN) / n,
             r["manifest_crc32"].as_str().unwrap_or("?"),
+        );
+    }
+    Ok(s)
+}
+
+/// The `bench train --record` records of a folder (`train-*.json`), one row each: the QT-Opt
+/// step by phase and the PyTorch peer's step of the same shapes in the same sitting.
+fn steps_table(dir: &Path) -> Result<String> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .map(|d| {
+            d.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.extension().is_some_and(|x| x == "json")
+                        && p.file_name()
+                            .is_some_and(|n| n.to_string_lossy().starts_with("train-"))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    files.sort();
+    let mut s = String::from(
+        "| machine | device | image, batch | grasplab ms/step (median) | searches / forward / backward ms | PyTorch ms/step (median) | grasplab / PyTorch | commit |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for f in files {
+        let r = read(&f)?;
+        let m = &r["machine"];
+        let main = &r["main"];
+        let ph = &main["phases"];
+        let x = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+        let peer = &r["peer"]["result"];
+        s += &format!(
+            "| {} ({} threads) | {} | {} x {}, {} | {:.1} ({:.1}) | {:.1} / {:.1} / {:.1} | {} | {} | `{}` |\n",
+            m["cpu"].as_str().unwrap_or("?"),
+            m["threads"],
+            r["device"].as_str().unwrap_or("?"),
+            r["resolution"],
+            r["resolution"],
+            r["batch"],
+            x(&main["ms_per_step"]),
+            x(&main["median_ms_per_step"]),
+            x(&ph["target_search_ms"]) + x(&ph["cql_search_ms"]),
+            x(&ph["forward_ms"]),
+            x(&ph["backward_ms"]),
+            if peer.is_object() {
+                format!(
+                    "{:.1} ({:.1}), torch {}",
+                    x(&peer["mean_ms"]),
+                    x(&peer["median_ms"]),
+                    peer["torch"].as_str().unwrap_or("?")
+                )
+            } else {
+                format!("not run ({})", r["peer"]["note"].as_str().unwrap_or("-"))
+            },
+            r["ratio_to_peer"]
+                .as_f64()
+                .map_or("-".into(), |v| format!("{v:.2}")),
+            r["commit"]
+                .as_str()
+                .unwrap_or("?")
+                .chars()
+                .take(10)
+                .collect::<String>(),
         );
     }
     Ok(s)

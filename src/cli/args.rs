@@ -512,6 +512,10 @@ pub enum BenchCmd {
         /// with PSO on the CPU) and print the ratio: `auto` runs it where python3 imports torch.
         #[arg(long, value_enum, default_value_t = crate::learner::peer::PeerMode::Auto)]
         peer: crate::learner::peer::PeerMode,
+        /// Also write the JSON (QT-Opt) as a record, `DIR/train-<host>-<device>-<resolution>.json`,
+        /// for the generated step table of docs/performance.md (`results/bench`).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// Minibatch sampling rate of the dataset reader (and upload to the device).
     Dataset {

@@ -151,16 +151,12 @@ pub(super) fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {
     let ctx = context(g)?;
     let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx, peer)?;
     if let Some(dir) = record {
-        crate::io::ensure_dir(&dir)?;
-        let slug = format!("{}-{}", v.machine.hostname, v.device)
-            .to_ascii_lowercase()
-            .split(|c: char| !c.is_ascii_alphanumeric())
-            .filter(|w| !w.is_empty())
-            .collect::<Vec<_>>()
-            .join("-");
-        let path = dir.join(format!("act-{slug}-{}.json", v.resolution));
-        let json = serde_json::to_string_pretty(&v).map_err(|e| Error::Other(e.to_string()))?;
-        crate::io::write_atomic(&path, format!("{json}\n").as_bytes())?;
+        let name = format!(
+            "act-{}-{}.json",
+            slug(&v.machine.hostname, &v.device),
+            v.resolution
+        );
+        write_record(&dir, &name, &v)?;
     }
     emit(g, &v);
     Ok(())
@@ -176,12 +172,20 @@ pub(super) fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
                 steps,
                 baseline,
                 peer,
+                record,
             },
     } = cmd
     else {
         return Err(misrouted());
     };
     use crate::learner::Algorithm;
+    if record.is_some() && algorithm != Algorithm::Qtopt {
+        return Err(Error::invalid(
+            "--record",
+            format!("with --algorithm {}", algorithm.name()),
+            "QT-Opt's step only (--algorithm qtopt)",
+        ));
+    }
     let ctx = context(g)?;
     let data = DatasetReader::open(&dataset)?;
     let dev = burn_device(&ctx)?;
@@ -217,6 +221,31 @@ pub(super) fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
         baseline,
         peer,
     )?;
+    if let Some(dir) = record {
+        let name = format!(
+            "train-{}-{}.json",
+            slug(&r.machine.hostname, &r.device),
+            r.resolution
+        );
+        write_record(&dir, &name, &r)?;
+    }
     emit(g, &r);
     Ok(())
+}
+
+/// `host` and `device` as lower-case words joined by dashes, for a record's file name.
+fn slug(host: &str, device: &str) -> String {
+    format!("{host}-{device}")
+        .to_ascii_lowercase()
+        .split(|c: char| !c.is_ascii_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
+}
+
+/// `v` as pretty JSON in `dir/name` (written whole or not at all).
+fn write_record<T: serde::Serialize>(dir: &Path, name: &str, v: &T) -> Result<()> {
+    crate::io::ensure_dir(dir)?;
+    let json = serde_json::to_string_pretty(v).map_err(|e| Error::Other(e.to_string()))?;
+    crate::io::write_atomic(&dir.join(name), format!("{json}\n").as_bytes())
 }

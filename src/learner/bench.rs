@@ -33,6 +33,10 @@ pub struct TrainRate {
 pub struct TrainBench {
     pub command: &'static str,
     pub device: String,
+    /// Where it ran: the machine and the commit (a record under results/bench with
+    /// `bench train --record`).
+    pub machine: crate::experiment::Machine,
+    pub commit: String,
     /// rayon threads (the flex backend's and the conv kernels' pool).
     pub threads: usize,
     pub batch: usize,
@@ -226,6 +230,8 @@ pub fn bench_train(
         .map(|p| main.rate.ms_per_step / p.mean_ms);
     Ok(TrainBench {
         command: "bench train",
+        machine: crate::experiment::Machine::here(device_name.clone()),
+        commit: crate::io::git_commit(),
         device: device_name,
         threads: rayon::current_num_threads(),
         batch: file.train.batch_size,
