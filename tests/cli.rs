@@ -921,8 +921,51 @@ fn train_eval_bench_and_pso_grid_smoke() {
         "--steps",
         "2",
         "--baseline",
+        "--peer",
+        "off",
+        "--record",
+        dir.path().join("bench").to_str().unwrap(),
         "--json",
     ]);
+    // the record is the JSON itself (f32s written at their own precision), with where it ran
+    let recs: Vec<_> = std::fs::read_dir(dir.path().join("bench"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    assert_eq!(recs.len(), 1, "{recs:?}");
+    let name = recs[0].file_name().unwrap().to_string_lossy().to_string();
+    assert!(
+        name.starts_with("train-") && name.ends_with("-16.json"),
+        "{name}"
+    );
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&recs[0]).unwrap()).unwrap();
+    assert_eq!(rec["main"]["ms_per_step"], t["main"]["ms_per_step"]);
+    assert_eq!(
+        rec["main"]["transfers_per_step"],
+        t["main"]["transfers_per_step"]
+    );
+    assert_eq!(
+        (&rec["commit"], &rec["machine"]),
+        (&t["commit"], &t["machine"])
+    );
+    assert!(rec["machine"]["threads"].as_u64().unwrap() >= 1 && rec["commit"].is_string());
+    fails_with(
+        &[
+            "bench",
+            "train",
+            "--device",
+            "cpu",
+            "--dataset",
+            d,
+            "--algorithm",
+            "dt",
+            "--record",
+            "x",
+        ],
+        &["--record", "qtopt"],
+    );
     assert!(t["main"]["sgd_steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(t["main"]["phases"]["backward_ms"].as_f64().unwrap() > 0.0);
     assert_eq!(t["main"]["conv"], "fast");
