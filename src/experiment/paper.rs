@@ -131,12 +131,12 @@ pub fn claim_block(root: &Path, spec: &str) -> Result<String> {
         "regular" => (
             vec![reg, pso],
             false,
-            "the regulariser's AUGSRC above plain PSO's",
+            "The regulariser's AUGSRC above plain PSO's",
         ),
         "stability" => (
             vec![reg, pso, cem],
             true,
-            "the regulariser's CV the lowest of the three",
+            "The regulariser's CV the lowest of the three",
         ),
         _ => {
             return Err(Error::Other(format!(
