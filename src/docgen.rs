@@ -184,12 +184,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
 /// The datasets of a folder of `dataset stats --record` records, one row each (the paper's
 /// Table 1 columns and the success rate), by name.
 fn datasets_table(dir: &Path) -> Result<String> {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .map_err(|e| Error::io(dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "json"))
-        .collect();
-    files.sort();
+    let files = json_files(dir, "", false)?;
     let mut s = String::from(
         "| dataset | scene | policy | trajectories | transitions | mean steps | success | 95% CI (%) | ended by t_max | manifest CRC-32 |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
@@ -219,18 +214,7 @@ fn datasets_table(dir: &Path) -> Result<String> {
 /// The `bench train --record` records of a folder (`train-*.json`), one row each: the QT-Opt
 /// step by phase and the PyTorch peer's step of the same shapes in the same sitting.
 fn steps_table(dir: &Path) -> Result<String> {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .map(|d| {
-            d.filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.extension().is_some_and(|x| x == "json")
-                        && p.file_name()
-                            .is_some_and(|n| n.to_string_lossy().starts_with("train-"))
-                })
-                .collect()
-        })
-        .unwrap_or_default();
-    files.sort();
+    let files = json_files(dir, "train-", true)?;
     let mut s = String::from(
         "| machine | device | image, batch | grasplab ms/step (median) | searches / forward / backward ms | PyTorch ms/step (median) | grasplab / PyTorch | commit |\n|---|---|---|---|---|---|---|---|\n",
     );
@@ -281,16 +265,7 @@ fn steps_table(dir: &Path) -> Result<String> {
 /// One line per `quickstart --record` record of a folder (`quickstart-*.json`): its wall
 /// time and machine, and the trained policy's success against its data's.
 fn quickstart_lines(dir: &Path) -> Result<String> {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .map_err(|e| Error::io(dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension().is_some_and(|x| x == "json")
-                && p.file_name()
-                    .is_some_and(|n| n.to_string_lossy().starts_with("quickstart-"))
-        })
-        .collect();
-    files.sort();
+    let files = json_files(dir, "quickstart-", false)?;
     let mut s = String::new();
     for f in files {
         let r = read(&f)?;
@@ -336,18 +311,7 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
         "| the paper (its machine; budget not stated) | - | {:.2} ms | {:.2} ms | - | - | - |\n",
         paper.latency.cem_ms_per_action, paper.latency.pso_ms_per_action
     );
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .map(|d| {
-            d.filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.extension().is_some_and(|x| x == "json")
-                        && p.file_name()
-                            .is_some_and(|n| n.to_string_lossy().starts_with("act-"))
-                })
-                .collect()
-        })
-        .unwrap_or_default();
-    files.sort();
+    let files = json_files(dir, "act-", true)?;
     for f in files {
         let r = read(&f)?;
         let ms = |v: &serde_json::Value| v.as_f64().map_or("-".into(), |x| format!("{x:.2} ms"));
@@ -394,12 +358,7 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
 /// one row per run: what was checked, and each run's AUGSRC and final GSR on train and test
 /// objects.
 fn checks_table(dir: &Path) -> Result<String> {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .map_err(|e| Error::io(dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "json"))
-        .collect();
-    files.sort();
+    let files = json_files(dir, "", false)?;
     let mut s = String::new();
     for f in files {
         let r = read(&f)?;
@@ -436,6 +395,26 @@ fn checks_table(dir: &Path) -> Result<String> {
         s += "\n";
     }
     Ok(s)
+}
+
+/// The `.json` files of `dir` whose names start with `prefix`, sorted by name. A missing
+/// folder is an error, or with `missing_ok` no files.
+fn json_files(dir: &Path, prefix: &str, missing_ok: bool) -> Result<Vec<PathBuf>> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(d) => d,
+        Err(_) if missing_ok => return Ok(Vec::new()),
+        Err(e) => return Err(Error::io(dir, e)),
+    };
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension().is_some_and(|x| x == "json")
+                && p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with(prefix))
+        })
+        .collect();
+    files.sort();
+    Ok(files)
 }
 
 fn read(p: &Path) -> Result<serde_json::Value> {

@@ -23,6 +23,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
+/// `v` as pretty JSON in `dir/name`, creating `dir`; written whole or not at all (a
+/// benchmark's or the quickstart's `--record`).
+pub fn write_json_in<T: serde::Serialize>(dir: &Path, name: &str, v: &T) -> Result<()> {
+    ensure_dir(dir)?;
+    let json = serde_json::to_string_pretty(v).map_err(|e| Error::Other(e.to_string()))?;
+    write_atomic(&dir.join(name), format!("{json}\n").as_bytes())
+}
+
 /// Encode an 8-bit RGB (channels = 3) or grey (channels = 1) PNG, atomically.
 pub fn write_png(path: &Path, width: u32, height: u32, channels: u32, data: &[u8]) -> Result<()> {
     let mut bytes = Vec::new();

@@ -151,12 +151,8 @@ pub(super) fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {
     let ctx = context(g)?;
     let v = do_bench_act(&cfg.sim, &cfg.learner(), envs, repeats, &ctx, peer)?;
     if let Some(dir) = record {
-        let name = format!(
-            "act-{}-{}.json",
-            slug(&v.machine.hostname, &v.device),
-            v.resolution
-        );
-        write_record(&dir, &name, &v)?;
+        let name = format!("act-{}-{}.json", v.machine.slug(), v.resolution);
+        crate::io::write_json_in(&dir, &name, &v)?;
     }
     emit(g, &v);
     Ok(())
@@ -222,30 +218,9 @@ pub(super) fn cmd_bench_train(g: &Global, cmd: Cmd) -> Result<()> {
         peer,
     )?;
     if let Some(dir) = record {
-        let name = format!(
-            "train-{}-{}.json",
-            slug(&r.machine.hostname, &r.device),
-            r.resolution
-        );
-        write_record(&dir, &name, &r)?;
+        let name = format!("train-{}-{}.json", r.machine.slug(), r.resolution);
+        crate::io::write_json_in(&dir, &name, &r)?;
     }
     emit(g, &r);
     Ok(())
-}
-
-/// `host` and `device` as lower-case words joined by dashes, for a record's file name.
-fn slug(host: &str, device: &str) -> String {
-    format!("{host}-{device}")
-        .to_ascii_lowercase()
-        .split(|c: char| !c.is_ascii_alphanumeric())
-        .filter(|w| !w.is_empty())
-        .collect::<Vec<_>>()
-        .join("-")
-}
-
-/// `v` as pretty JSON in `dir/name` (written whole or not at all).
-fn write_record<T: serde::Serialize>(dir: &Path, name: &str, v: &T) -> Result<()> {
-    crate::io::ensure_dir(dir)?;
-    let json = serde_json::to_string_pretty(v).map_err(|e| Error::Other(e.to_string()))?;
-    crate::io::write_atomic(&dir.join(name), format!("{json}\n").as_bytes())
 }

@@ -753,10 +753,8 @@ fn cmd_quickstart(g: &Global, cmd: Cmd) -> Result<()> {
     let v = quickstart(&cfg, &out, seed, learner_gpu, ctx, !g.json)?;
     if let Some(dir) = record {
         let r = crate::commands::QuickstartRecord::of(&v, t0.elapsed().as_secs_f64(), seed, device);
-        crate::io::ensure_dir(&dir)?;
-        let path = dir.join(format!("quickstart-{}.json", r.slug()));
-        let json = serde_json::to_string_pretty(&r).map_err(|e| Error::Other(e.to_string()))?;
-        crate::io::write_atomic(&path, format!("{json}\n").as_bytes())?;
+        let name = format!("quickstart-{}.json", r.machine.slug());
+        crate::io::write_json_in(&dir, &name, &r)?;
     }
     emit(g, &v);
     Ok(())

@@ -64,16 +64,6 @@ impl QuickstartRecord {
             trained_gsr_test_objects: last(crate::config::ObjectSet::Test),
         }
     }
-
-    /// The record's file-name part: host and device, lower-case words joined by dashes.
-    pub fn slug(&self) -> String {
-        format!("{}-{}", self.machine.hostname, self.machine.device)
-            .to_ascii_lowercase()
-            .split(|c: char| !c.is_ascii_alphanumeric())
-            .filter(|w| !w.is_empty())
-            .collect::<Vec<_>>()
-            .join("-")
-    }
 }
 
 impl std::fmt::Display for QuickstartReport {

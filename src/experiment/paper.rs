@@ -69,6 +69,16 @@ impl PaperFile {
     }
 }
 
+/// The report of records folder `results/FOLDER` (not written to disk); None before its first
+/// cell has finished.
+fn records_report(root: &Path, folder: &str) -> Result<Option<ExperimentReport>> {
+    let dir = root.join("results").join(folder);
+    if !dir.join("plan.json").exists() {
+        return Ok(None);
+    }
+    report_with(&dir, None, None, false).map(Some)
+}
+
 fn num(v: Option<f64>, digits: usize) -> String {
     v.map_or("?".into(), |x| format!("{x:.digits$}"))
 }
@@ -76,22 +86,14 @@ fn num(v: Option<f64>, digits: usize) -> String {
 /// The `paper:table2:FOLDER` block.
 pub fn table2_block(root: &Path, folder: &str) -> Result<String> {
     let paper = PaperFile::load(root)?;
-    let dir = root.join("results").join(folder);
     let mut s = String::from(
         "AUGSRC and CV (%, the paper's equations 17 and 18) on train objects; ours as mean +- \
          std over the seeds done. `?`: unreadable in the paper's text.\n\n\
          | dataset | variant | paper AUGSRC | our AUGSRC | paper CV | our CV | seeds done |\n\
          |---|---|---|---|---|---|---|\n",
     );
-    let rep = if dir.join("plan.json").exists() {
-        Some(report_with(&dir, None, None, false)?)
-    } else {
-        None
-    };
-    let row = |d: &str, v: &str| {
-        rep.as_ref()
-            .and_then(|r| r.rows.iter().find(|x| x.dataset == d && x.variant == v))
-    };
+    let rep = records_report(root, folder)?;
+    let row = |d: &str, v: &str| rep.as_ref().and_then(|r| r.row(d, v));
     for c in &paper.table2 {
         let ours = row(&c.dataset, &c.variant).filter(|r| r.seeds_done > 0);
         let planned = row(&c.dataset, &c.variant).map_or(0, |r| r.seeds_planned);
@@ -145,16 +147,8 @@ pub fn claim_block(root: &Path, spec: &str) -> Result<String> {
         }
     };
     let holds = |x: &[f64]| x[1..].iter().all(|&y| if cv { x[0] < y } else { x[0] > y });
-    let dir = root.join("results").join(folder);
-    let rep = if dir.join("plan.json").exists() {
-        Some(report_with(&dir, None, None, false)?)
-    } else {
-        None
-    };
-    let row = |d: &str, v: &str| {
-        rep.as_ref()
-            .and_then(|r| r.rows.iter().find(|x| x.dataset == d && x.variant == v))
-    };
+    let rep = records_report(root, folder)?;
+    let row = |d: &str, v: &str| rep.as_ref().and_then(|r| r.row(d, v));
     let mut s = String::new();
     s += "| dataset |";
     for v in &vs {
@@ -277,7 +271,7 @@ fn augsrc_upto(cell: &Path, iterations: u64) -> Option<f64> {
 }
 
 /// Per dataset of `plan`: the AUGSRCs over `iterations` of `variant`'s finished cells in
-/// records folder `dir` (planned at `plan_iterations`).
+/// records folder `dir`.
 fn augsrcs(dir: &Path, plan: &Plan, variant: &str, iterations: u64) -> BTreeMap<String, Vec<f64>> {
     let mut out = BTreeMap::new();
     for d in plan.datasets.keys() {

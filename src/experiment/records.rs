@@ -73,6 +73,16 @@ pub struct Machine {
 }
 
 impl Machine {
+    /// Host and device as lower-case words joined by dashes, for a record's file name.
+    pub fn slug(&self) -> String {
+        format!("{}-{}", self.hostname, self.device)
+            .to_ascii_lowercase()
+            .split(|c: char| !c.is_ascii_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .collect::<Vec<_>>()
+            .join("-")
+    }
+
     pub fn here(device: String) -> Self {
         let cpu = std::fs::read_to_string("/proc/cpuinfo")
             .ok()

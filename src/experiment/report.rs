@@ -63,6 +63,15 @@ pub struct ExperimentReport {
     pub figures: Vec<PathBuf>,
 }
 
+impl ExperimentReport {
+    /// The row of (`dataset`, `variant`), if the plan has it.
+    pub fn row(&self, dataset: &str, variant: &str) -> Option<&ReportRow> {
+        self.rows
+            .iter()
+            .find(|r| r.dataset == dataset && r.variant == variant)
+    }
+}
+
 impl fmt::Display for ExperimentReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(&self.markdown())?;
