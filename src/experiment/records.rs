@@ -73,9 +73,10 @@ pub struct Machine {
 }
 
 impl Machine {
-    /// Host and device as lower-case words joined by dashes, for a record's file name.
+    /// Host, CPU and device as lower-case words joined by dashes, for a record's file name
+    /// (machines of different kinds can share a hostname, so the CPU is part of it).
     pub fn slug(&self) -> String {
-        format!("{}-{}", self.hostname, self.device)
+        format!("{}-{}-{}", self.hostname, self.cpu, self.device)
             .to_ascii_lowercase()
             .split(|c: char| !c.is_ascii_alphanumeric())
             .filter(|w| !w.is_empty())
@@ -293,4 +294,23 @@ pub fn check_records(root: &Path) -> Result<usize> {
         }
     }
     Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Machine;
+
+    #[test]
+    fn slug_names_host_cpu_and_device() {
+        let m = |cpu: &str| Machine {
+            hostname: "vm".into(),
+            cpu: cpu.into(),
+            threads: 2,
+            device: "cpu (flex)".into(),
+        };
+        let intel = m("Intel(R) Xeon(R) Processor");
+        assert_eq!(intel.slug(), "vm-intel-r-xeon-r-processor-cpu-flex");
+        // Two machine kinds with one hostname get two file names.
+        assert_ne!(intel.slug(), m("AMD EPYC").slug());
+    }
 }
