@@ -15,7 +15,7 @@
 //! Every sum runs over one channel in a fixed order, so results do not depend on the thread
 //! count. On other backends [`batch_norm_act_train`] is burn's `batch_norm_train` + relu.
 
-use super::conv::{flex_f32, flex_vec};
+use super::conv::{flex_f32, flex_vec, written};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
@@ -94,20 +94,24 @@ pub fn forward(
         .map(|c| (gamma[c] as f64 / (var[c] as f64 + eps).sqrt()) as f32)
         .collect();
     let bias: Vec<f32> = (0..s.channels).map(|c| beta[c] - mean[c] * a[c]).collect();
-    let mut y = vec![0.0f32; s.len()];
     let img = s.channels * s.spatial;
-    y.par_chunks_mut(img)
-        .zip(x.par_chunks(img))
-        .for_each(|(yi, xi)| {
-            for c in 0..s.channels {
-                let r = c * s.spatial..(c + 1) * s.spatial;
-                let (ac, bc) = (a[c], bias[c]);
-                for (d, &v) in yi[r.clone()].iter_mut().zip(&xi[r]) {
-                    let z = v * ac + bc;
-                    *d = if relu { z.max(0.0) } else { z };
-                }
-            }
-        });
+    // SAFETY: the images cover y, and each image's channels cover it.
+    let y = unsafe {
+        written(s.len(), |y| {
+            y.par_chunks_mut(img)
+                .zip(x.par_chunks(img))
+                .for_each(|(yi, xi)| {
+                    for c in 0..s.channels {
+                        let r = c * s.spatial..(c + 1) * s.spatial;
+                        let (ac, bc) = (a[c], bias[c]);
+                        for (d, &v) in yi[r.clone()].iter_mut().zip(&xi[r]) {
+                            let z = v * ac + bc;
+                            d.write(if relu { z.max(0.0) } else { z });
+                        }
+                    }
+                })
+        })
+    };
     (y, mean, var)
 }
 
@@ -152,24 +156,28 @@ pub fn backward(
         .collect();
     let n = s.n() as f64;
     let img = s.channels * s.spatial;
-    let mut dx = vec![0.0f32; s.len()];
-    dx.par_chunks_mut(img).enumerate().for_each(|(b, dxi)| {
-        for c in 0..s.channels {
-            let (m, iv) = (mean[c], inv[c] as f32);
-            let k = (gamma[c] as f64 * inv[c]) as f32;
-            let mg = (sums[c].0 / n) as f32;
-            let mgx = (sums[c].1 / n) as f32;
-            let base = (b * s.channels + c) * s.spatial;
-            for (j, d) in dxi[c * s.spatial..(c + 1) * s.spatial]
-                .iter_mut()
-                .enumerate()
-            {
-                let i = base + j;
-                let xh = (x[i] - m) * iv;
-                *d = k * (g(i) - mg - xh * mgx);
-            }
-        }
-    });
+    // SAFETY: the images cover dx, and each image's channels cover it.
+    let dx = unsafe {
+        written(s.len(), |dx| {
+            dx.par_chunks_mut(img).enumerate().for_each(|(b, dxi)| {
+                for c in 0..s.channels {
+                    let (m, iv) = (mean[c], inv[c] as f32);
+                    let k = (gamma[c] as f64 * inv[c]) as f32;
+                    let mg = (sums[c].0 / n) as f32;
+                    let mgx = (sums[c].1 / n) as f32;
+                    let base = (b * s.channels + c) * s.spatial;
+                    for (j, d) in dxi[c * s.spatial..(c + 1) * s.spatial]
+                        .iter_mut()
+                        .enumerate()
+                    {
+                        let i = base + j;
+                        let xh = (x[i] - m) * iv;
+                        d.write(k * (g(i) - mg - xh * mgx));
+                    }
+                }
+            })
+        })
+    };
     BnGrads {
         x: dx,
         gamma: sums.iter().map(|p| p.1 as f32).collect(),

@@ -28,6 +28,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Target size of one chunk's im2col matrix, in floats (1 MiB: it stays in a 2 MiB L2 cache
 /// while the gemm streams it). A chunk is `max(1, CHUNK_FLOATS / (CKK Ho Wo))` whole images.
@@ -303,6 +304,20 @@ fn with_scratch<R>(slot: usize, n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R 
     })
 }
 
+/// A vector of `n` floats, every one written by `fill`, with no zeroing pass first: the
+/// kernels' outputs are overwritten whole, and zeroing them cost a memset per output (about
+/// 5% of a QT-Opt step at 32 x 32).
+///
+/// # Safety
+/// `fill` must write every element of the slice it is given.
+pub(crate) unsafe fn written(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    fill(&mut v.spare_capacity_mut()[..n]);
+    // SAFETY: the caller's `fill` initialised all n elements.
+    unsafe { v.set_len(n) };
+    v
+}
+
 /// Forward: x [B, C, H, W], w [O, C, K, K], bias [O] -> y [B, O, Ho, Wo].
 pub fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom) -> Vec<f32> {
     forward_act(x, w, bias, g, false)
@@ -315,19 +330,23 @@ pub fn forward_act(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom, relu: b
     assert_eq!(w.len(), g.cout * g.ckk(), "conv: weight size");
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let nb = g.chunk();
-    let mut y = vec![0.0f32; g.batch * g.img_out()];
-    y.par_chunks_mut(nb * g.img_out())
-        .zip(x.par_chunks(nb * g.img_in()))
-        .for_each(|(yc, xc)| {
-            let imgs = xc.len() / g.img_in();
-            let n = imgs * hw;
-            with_scratch(0, ckk * n, |cols| {
-                with_scratch(1, o * n, |out| {
-                    forward_chunk(xc, w, bias, g, imgs, cols, out, yc, relu);
+    // SAFETY: the chunks cover y, and forward_chunk writes every element of its chunk
+    // (every output channel of every image in it).
+    unsafe {
+        written(g.batch * g.img_out(), |y| {
+            y.par_chunks_mut(nb * g.img_out())
+                .zip(x.par_chunks(nb * g.img_in()))
+                .for_each(|(yc, xc)| {
+                    let imgs = xc.len() / g.img_in();
+                    let n = imgs * hw;
+                    with_scratch(0, ckk * n, |cols| {
+                        with_scratch(1, o * n, |out| {
+                            forward_chunk(xc, w, bias, g, imgs, cols, out, yc, relu);
+                        })
+                    });
                 })
-            });
-        });
-    y
+        })
+    }
 }
 
 /// One chunk of [`forward`]: `cols` [CKK, n] and `out` [O, n] are scratch.
@@ -340,7 +359,7 @@ fn forward_chunk(
     imgs: usize,
     cols: &mut [f32],
     out: &mut [f32],
-    yc: &mut [f32],
+    yc: &mut [MaybeUninit<f32>],
     relu: bool,
 ) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
@@ -365,11 +384,11 @@ fn forward_chunk(
             let dst = &mut yc[j * g.img_out() + oc * hw..j * g.img_out() + (oc + 1) * hw];
             if relu {
                 for (d, s) in dst.iter_mut().zip(src) {
-                    *d = (s + b).max(0.0);
+                    d.write((s + b).max(0.0));
                 }
             } else {
                 for (d, s) in dst.iter_mut().zip(src) {
-                    *d = s + b;
+                    d.write(s + b);
                 }
             }
         }
