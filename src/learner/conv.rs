@@ -223,16 +223,15 @@ fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize, sp
         split_phases(img, g, split);
         split
     };
+    let spans = row_spans(g, wo);
     for c in 0..g.cin {
         let plane = &src_img[c * g.h * g.w..(c + 1) * g.h * g.w];
         for ki in 0..k {
-            for kj in 0..k {
-                let (lo, hi, iw0) = valid_cols(g, kj, wo);
-                // the valid columns read one phase of the row, contiguously
-                let start = phase_offset(g.w, g.stride, iw0 % g.stride) + iw0 / g.stride;
+            for (kj, &(lo, hi, start)) in spans.iter().enumerate() {
                 let row = (c * k + ki) * k + kj;
                 let dst = &mut cols[row * stride + off..row * stride + off + ho * wo];
-                for (oh, line) in dst.chunks_exact_mut(wo).enumerate() {
+                for oh in 0..ho {
+                    let line = &mut dst[oh * wo..(oh + 1) * wo];
                     let ih = (oh * g.stride + ki) as isize - g.pad as isize;
                     if ih < 0 || ih >= g.h as isize || lo == hi {
                         line.fill(0.0);
@@ -251,6 +250,19 @@ fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize, sp
     }
 }
 
+/// Per kernel column kj: the output columns `lo..hi` whose reads fall inside the image, and
+/// where those reads start in a phase-split row. The same for every channel and kernel row,
+/// so computed once per image (their divisions cost more than the copies they steer).
+fn row_spans(g: &Geom, wo: usize) -> Vec<(usize, usize, usize)> {
+    (0..g.k)
+        .map(|kj| {
+            let (lo, hi, iw0) = valid_cols(g, kj, wo);
+            let start = phase_offset(g.w, g.stride, iw0 % g.stride) + iw0 / g.stride;
+            (lo, hi, start)
+        })
+        .collect()
+}
+
 /// Writes into `img` [C, H, W] (overwritten) the image that columns `off .. off + Ho Wo` of
 /// `cols` [CKK, stride] scatter-add to. `split` is scratch of C H W floats.
 fn col2im(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32], split: &mut [f32]) {
@@ -259,18 +271,18 @@ fn col2im(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32], sp
     {
         let acc: &mut [f32] = if unit { &mut *img } else { &mut *split };
         acc.fill(0.0);
+        let spans = row_spans(g, wo);
         for c in 0..g.cin {
             let plane = &mut acc[c * g.h * g.w..(c + 1) * g.h * g.w];
             for ki in 0..k {
-                for kj in 0..k {
-                    let (lo, hi, iw0) = valid_cols(g, kj, wo);
+                for (kj, &(lo, hi, start)) in spans.iter().enumerate() {
                     if lo == hi {
                         continue;
                     }
-                    let start = phase_offset(g.w, g.stride, iw0 % g.stride) + iw0 / g.stride;
                     let row = (c * k + ki) * k + kj;
                     let src = &cols[row * stride + off..row * stride + off + ho * wo];
-                    for (oh, line) in src.chunks_exact(wo).enumerate() {
+                    for oh in 0..ho {
+                        let line = &src[oh * wo..(oh + 1) * wo];
                         let ih = (oh * g.stride + ki) as isize - g.pad as isize;
                         if ih < 0 || ih >= g.h as isize {
                             continue;
