@@ -2553,6 +2553,42 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         &["docs", "generate", "--root", r],
         &["speed", "pso-vs-cem, regular, stability"],
     );
+    // a baselines block says whether the two folders' cells trained on the same data: the
+    // same records against themselves, then against a copy whose cells name another manifest
+    let copy = root.join("results/smoke-other");
+    let cp = Command::new("cp")
+        .args(["-r", recs.to_str().unwrap(), copy.to_str().unwrap()])
+        .status()
+        .unwrap();
+    assert!(cp.success());
+    for s in ["seed0", "seed1"] {
+        let p = copy.join("pso_cql/single").join(s).join("record.json");
+        let t = std::fs::read_to_string(&p).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+        let crc = v["dataset_manifest_crc32"].as_str().unwrap().to_string();
+        std::fs::write(&p, t.replace(&crc, "0badc0de")).unwrap();
+    }
+    std::fs::write(
+        root.join("docs/results.md"),
+        "<!-- generated:paper:baselines:smoke:smoke:pso_cql -->\n<!-- /generated:paper:baselines:smoke:smoke:pso_cql -->\n\
+         <!-- generated:paper:baselines:smoke:smoke-other:pso_cql -->\n<!-- /generated:paper:baselines:smoke:smoke-other:pso_cql -->\n",
+    )
+    .unwrap();
+    ok_json(&["docs", "generate", "--root", r, "--json"]);
+    let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    let (same, other) = doc.split_at(doc.find("smoke-other").unwrap());
+    assert!(
+        same.contains("| yes, `")
+            && same.contains(
+                "on 0 of the 1 datasets where both have finished seeds on the same data."
+            )
+            && other.contains("| **no**: `")
+            && other.contains("`0badc0de`")
+            && other.contains("on 0 of the 0 datasets")
+            && other.contains("1 more not compared"),
+        "{doc}"
+    );
+    std::fs::remove_dir_all(&copy).unwrap();
     // a machine that lost the output folder: the recorded cells are not trained again
     std::fs::remove_dir_all(&out).unwrap();
     let again = ok_json(&[&args[..], &["--json"]].concat());

@@ -11,6 +11,7 @@
 
 #[allow(unused_imports)]
 use super::*;
+use std::collections::BTreeSet;
 
 /// `assets/paper.toml`.
 #[derive(Clone, Debug, Deserialize)]
@@ -287,6 +288,29 @@ fn augsrcs(dir: &Path, plan: &Plan, variant: &str, iterations: u64) -> BTreeMap<
     out
 }
 
+/// Per dataset of `plan`: the dataset manifest CRC-32s named by `variant`'s cell records in
+/// records folder `dir` (one, where every cell trained on the same data).
+fn data_crcs(dir: &Path, plan: &Plan, variant: &str) -> BTreeMap<String, BTreeSet<String>> {
+    let mut out = BTreeMap::new();
+    for d in plan.datasets.keys() {
+        let crcs: BTreeSet<String> = plan
+            .seeds
+            .iter()
+            .filter_map(|s| {
+                let p = dir
+                    .join(variant)
+                    .join(d)
+                    .join(format!("seed{s}/record.json"));
+                let t = std::fs::read_to_string(p).ok()?;
+                let v: serde_json::Value = serde_json::from_str(&t).ok()?;
+                v["dataset_manifest_crc32"].as_str().map(String::from)
+            })
+            .collect();
+        out.insert(d.clone(), crcs);
+    }
+    out
+}
+
 /// The `paper:baselines:BASE:QTOPT:VARIANT` block: every variant of records folder BASE
 /// against QT-Opt variant VARIANT of records folder QTOPT, per dataset of BASE, both as
 /// AUGSRC over BASE's length (the QT-Opt curve cut there), with the paper's claim.
@@ -318,7 +342,7 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             s += &format!("The paper: \"{claim}\"\n\n");
         }
         s += &format!(
-            "| dataset | {} AUGSRC | {qv} AUGSRC over its first {n} iterations | seeds ({}, {qv}) |\n|---|---|---|---|\n",
+            "| dataset | {} AUGSRC | {qv} AUGSRC over its first {n} iterations | seeds ({}, {qv}) | same data (manifest CRC-32) |\n|---|---|---|---|---|\n",
             v.name, v.name
         );
         let b = augsrcs(&bdir, &bplan, &v.name, n);
@@ -326,7 +350,12 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             .as_ref()
             .map(|p| augsrcs(&qdir, p, qv, n))
             .unwrap_or_default();
-        let (mut ahead, mut both) = (0, 0);
+        let bc = data_crcs(&bdir, &bplan, &v.name);
+        let qc = qplan
+            .as_ref()
+            .map(|p| data_crcs(&qdir, p, qv))
+            .unwrap_or_default();
+        let (mut ahead, mut both, mut other_data) = (0, 0, 0);
         for (d, bv) in &b {
             let qv_d = q.get(d).cloned().unwrap_or_default();
             let cell = |x: &[f64]| {
@@ -337,12 +366,32 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
                     pm(m, sd, 1)
                 }
             };
+            let empty = BTreeSet::new();
+            let (bs, qs) = (bc.get(d).unwrap_or(&empty), qc.get(d).unwrap_or(&empty));
+            let list = |x: &BTreeSet<String>| {
+                x.iter()
+                    .map(|c| format!("`{c}`"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            };
+            let same = bs.len() == 1 && bs == qs;
+            let data = if bs.is_empty() || qs.is_empty() {
+                "-".to_string()
+            } else if same {
+                format!("yes, {}", list(bs))
+            } else {
+                format!("**no**: {} against {}", list(bs), list(qs))
+            };
             if !bv.is_empty() && !qv_d.is_empty() {
-                both += 1;
-                ahead += (mean_std(&qv_d).0 > mean_std(bv).0) as usize;
+                if same {
+                    both += 1;
+                    ahead += (mean_std(&qv_d).0 > mean_std(bv).0) as usize;
+                } else {
+                    other_data += 1;
+                }
             }
             s += &format!(
-                "| {d} | {} | {} | {}, {} |\n",
+                "| {d} | {} | {} | {}, {} | {data} |\n",
                 cell(bv),
                 cell(&qv_d),
                 bv.len(),
@@ -350,9 +399,15 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             );
         }
         s += &format!(
-            "\n{qv} ahead of {} on {ahead} of the {both} datasets where both have finished seeds.\n",
+            "\n{qv} ahead of {} on {ahead} of the {both} datasets where both have finished seeds on the same data",
             v.name
         );
+        if other_data > 0 {
+            s += &format!(
+                " ({other_data} more not compared: their cells trained on different data, last column)"
+            );
+        }
+        s += ".\n";
     }
     Ok(s)
 }

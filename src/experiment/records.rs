@@ -280,6 +280,19 @@ pub fn check_records(root: &Path) -> Result<usize> {
                 if m.exists() {
                     let now = crc_of(&m)?;
                     if now != r.dataset_manifest_crc32 {
+                        let here = Machine::here(String::new()).cpu;
+                        if here != r.machine.cpu {
+                            return Err(Error::Mismatch {
+                                path: p,
+                                what: "the dataset manifest's CRC-32",
+                                found: format!(
+                                    "{} (made on {})",
+                                    r.dataset_manifest_crc32, r.machine.cpu
+                                ),
+                                expected: format!("{now} (on {here})"),
+                                hint: "a dataset collected by a learned policy (replay, drqv2) differs between CPU kinds, whose float rounding differs (docs/results.md, the datasets); continue this plan on the kind of machine that made its data, or rerun the cell",
+                            });
+                        }
                         return Err(Error::Mismatch {
                             path: p,
                             what: "the dataset manifest's CRC-32",
