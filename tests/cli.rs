@@ -2602,6 +2602,20 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     let m = std::fs::read_to_string(&mpath).unwrap();
     std::fs::write(&mpath, m.replacen("\"device\"", "\"device\" ", 1)).unwrap();
     fails_with(&args, &["record.json", "manifest", "CRC-32"]);
+    // ... and where the records were made on another CPU, the refusal names both CPUs
+    for s in ["seed0", "seed1"] {
+        for v in ["cem", "pso_cql"] {
+            let p = recs.join(v).join("single").join(s).join("record.json");
+            let mut r: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            r["machine"]["cpu"] = "Another CPU".into();
+            std::fs::write(&p, r.to_string()).unwrap();
+        }
+    }
+    fails_with(
+        &args,
+        &["made on Another CPU", "CPU kinds", "manifest", "CRC-32"],
+    );
 }
 
 /// `--commit-records` commits each record with the docs regenerated from it, so a committed
