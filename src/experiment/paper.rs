@@ -290,7 +290,7 @@ fn augsrcs(dir: &Path, plan: &Plan, variant: &str, iterations: u64) -> BTreeMap<
 
 /// Per dataset of `plan`: the dataset manifest CRC-32s named by `variant`'s cell records in
 /// records folder `dir` (one, where every cell trained on the same data).
-fn data_crcs(dir: &Path, plan: &Plan, variant: &str) -> BTreeMap<String, BTreeSet<String>> {
+fn data_crcs(dir: &Path, plan: &Plan, variant: &str) -> Result<BTreeMap<String, BTreeSet<String>>> {
     let mut out = BTreeMap::new();
     for d in plan.datasets.keys() {
         let crcs: BTreeSet<String> = plan
@@ -301,14 +301,14 @@ fn data_crcs(dir: &Path, plan: &Plan, variant: &str) -> BTreeMap<String, BTreeSe
                     .join(variant)
                     .join(d)
                     .join(format!("seed{s}/record.json"));
-                let t = std::fs::read_to_string(p).ok()?;
-                let v: serde_json::Value = serde_json::from_str(&t).ok()?;
-                v["dataset_manifest_crc32"].as_str().map(String::from)
+                p.exists()
+                    .then(|| crate::learner::run::read_json::<super::records::CellRecord>(&p))
             })
-            .collect();
+            .map(|r| r.map(|r| r.dataset_manifest_crc32))
+            .collect::<Result<_>>()?;
         out.insert(d.clone(), crcs);
     }
-    out
+    Ok(out)
 }
 
 /// The `paper:baselines:BASE:QTOPT:VARIANT` block: every variant of records folder BASE
@@ -350,11 +350,11 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             .as_ref()
             .map(|p| augsrcs(&qdir, p, qv, n))
             .unwrap_or_default();
-        let bc = data_crcs(&bdir, &bplan, &v.name);
-        let qc = qplan
-            .as_ref()
-            .map(|p| data_crcs(&qdir, p, qv))
-            .unwrap_or_default();
+        let bc = data_crcs(&bdir, &bplan, &v.name)?;
+        let qc = match &qplan {
+            Some(p) => data_crcs(&qdir, p, qv)?,
+            None => BTreeMap::new(),
+        };
         let (mut ahead, mut both, mut other_data) = (0, 0, 0);
         for (d, bv) in &b {
             let qv_d = q.get(d).cloned().unwrap_or_default();

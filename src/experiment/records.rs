@@ -281,24 +281,25 @@ pub fn check_records(root: &Path) -> Result<usize> {
                     let now = crc_of(&m)?;
                     if now != r.dataset_manifest_crc32 {
                         let here = Machine::here(String::new()).cpu;
-                        if here != r.machine.cpu {
-                            return Err(Error::Mismatch {
-                                path: p,
-                                what: "the dataset manifest's CRC-32",
-                                found: format!(
-                                    "{} (made on {})",
-                                    r.dataset_manifest_crc32, r.machine.cpu
-                                ),
-                                expected: format!("{now} (on {here})"),
-                                hint: "a dataset collected by a learned policy (replay, drqv2) differs between CPU kinds, whose float rounding differs (docs/results.md, the datasets); continue this plan on the kind of machine that made its data, or rerun the cell",
-                            });
-                        }
+                        let (found, expected, hint) = if here != r.machine.cpu {
+                            (
+                                format!("{} (made on {})", r.dataset_manifest_crc32, r.machine.cpu),
+                                format!("{now} (on {here})"),
+                                "a dataset collected by a learned policy (replay, drqv2) differs between CPU kinds, whose float rounding differs (docs/results.md, the datasets); continue this plan on the kind of machine that made its data, or rerun the cell",
+                            )
+                        } else {
+                            (
+                                r.dataset_manifest_crc32.clone(),
+                                now,
+                                "the dataset was collected again or changed since this cell ran; remake it with the recorded settings (dataset make-all) or rerun the cell",
+                            )
+                        };
                         return Err(Error::Mismatch {
                             path: p,
                             what: "the dataset manifest's CRC-32",
-                            found: r.dataset_manifest_crc32.clone(),
-                            expected: now,
-                            hint: "the dataset was collected again or changed since this cell ran; remake it with the recorded settings (dataset make-all) or rerun the cell",
+                            found,
+                            expected,
+                            hint,
                         });
                     }
                 }
