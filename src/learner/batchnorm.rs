@@ -47,31 +47,126 @@ impl BnShape {
     }
 }
 
+/// Channels whose sums run side by side in one task: each channel's sum is one dependent
+/// chain of f64 adds (4 cycles each), so one channel at a time leaves the adders idle, and
+/// eight independent chains fill them. Every channel's own order is unchanged, so the
+/// results are the same bits as one channel at a time, for any thread count.
+const LANES: usize = 8;
+
+/// The channel groups `c0 .. c0 + len` of [`LANES`] channels (the last one shorter).
+fn groups(channels: usize) -> Vec<(usize, usize)> {
+    (0..channels)
+        .step_by(LANES)
+        .map(|c0| (c0, LANES.min(channels - c0)))
+        .collect()
+}
+
+/// Runs `f::<LANES>` on a full group and `f::<1>` on each channel of a short one.
+fn per_group<T: Send>(
+    channels: usize,
+    full: impl Fn(usize) -> Vec<T> + Sync,
+    one: impl Fn(usize) -> Vec<T> + Sync,
+) -> Vec<T> {
+    groups(channels)
+        .into_par_iter()
+        .map(|(c0, len)| {
+            if len == LANES {
+                full(c0)
+            } else {
+                (c0..c0 + len).flat_map(&one).collect()
+            }
+        })
+        .collect::<Vec<Vec<T>>>()
+        .into_iter()
+        .flatten()
+        .collect()
+}
+
+/// Mean and biased variance of channels `c0 .. c0 + L`: per image a sum over its run, added
+/// to the channel's total, image by image (f64).
+fn stats_group<const L: usize>(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
+    let n = s.n() as f64;
+    let mut sum = [0.0f64; L];
+    for b in 0..s.batch {
+        let runs: [&[f32]; L] = std::array::from_fn(|l| &x[s.run(b, c0 + l)]);
+        let mut part = [0.0f64; L];
+        for j in 0..s.spatial {
+            for l in 0..L {
+                part[l] += runs[l][j] as f64;
+            }
+        }
+        for l in 0..L {
+            sum[l] += part[l];
+        }
+    }
+    let mean: [f64; L] = std::array::from_fn(|l| sum[l] / n);
+    let mut sq = [0.0f64; L];
+    for b in 0..s.batch {
+        let runs: [&[f32]; L] = std::array::from_fn(|l| &x[s.run(b, c0 + l)]);
+        let mut part = [0.0f64; L];
+        for j in 0..s.spatial {
+            for l in 0..L {
+                let d = runs[l][j] as f64 - mean[l];
+                part[l] += d * d;
+            }
+        }
+        for l in 0..L {
+            sq[l] += part[l];
+        }
+    }
+    (0..L)
+        .map(|l| (mean[l] as f32, (sq[l] / n) as f32))
+        .collect()
+}
+
 /// Per-channel mean and biased variance, accumulated in f64.
 fn stats(x: &[f32], s: &BnShape) -> (Vec<f32>, Vec<f32>) {
-    let n = s.n() as f64;
-    let mv: Vec<(f32, f32)> = (0..s.channels)
-        .into_par_iter()
-        .map(|c| {
-            let mut sum = 0.0f64;
-            for b in 0..s.batch {
-                sum += x[s.run(b, c)].iter().map(|&v| v as f64).sum::<f64>();
+    per_group(
+        s.channels,
+        |c0| stats_group::<LANES>(x, s, c0),
+        |c| stats_group::<1>(x, s, c),
+    )
+    .into_iter()
+    .unzip()
+}
+
+/// `dy`, or +0 where the ReLU was off (`relu` and `y <= 0`), without a branch: the mask
+/// follows the sign of the activations, which a branch predictor cannot learn.
+#[inline(always)]
+fn masked(relu: bool, y: f32, dy: f32) -> f32 {
+    let keep = !relu || !(y <= 0.0);
+    f32::from_bits(dy.to_bits() & 0u32.wrapping_sub(keep as u32))
+}
+
+/// (dbeta, dgamma) of channels `c0 .. c0 + L`: sum g and sum g x^ in f64, element by
+/// element in (image, position) order.
+#[allow(clippy::too_many_arguments)]
+fn grad_sums_group<const L: usize>(
+    x: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    mean: &[f32],
+    inv: &[f64],
+    relu: bool,
+    s: &BnShape,
+    c0: usize,
+) -> Vec<(f64, f64)> {
+    let m: [f64; L] = std::array::from_fn(|l| mean[c0 + l] as f64);
+    let iv: [f64; L] = std::array::from_fn(|l| inv[c0 + l]);
+    let (mut sg, mut sgx) = ([0.0f64; L], [0.0f64; L]);
+    for b in 0..s.batch {
+        let xr: [&[f32]; L] = std::array::from_fn(|l| &x[s.run(b, c0 + l)]);
+        let yr: [&[f32]; L] = std::array::from_fn(|l| &y[s.run(b, c0 + l)]);
+        let dr: [&[f32]; L] = std::array::from_fn(|l| &dy[s.run(b, c0 + l)]);
+        for j in 0..s.spatial {
+            for l in 0..L {
+                let gi = masked(relu, yr[l][j], dr[l][j]) as f64;
+                sg[l] += gi;
+                sgx[l] += gi * (xr[l][j] as f64 - m[l]) * iv[l];
             }
-            let mean = sum / n;
-            let mut sq = 0.0f64;
-            for b in 0..s.batch {
-                sq += x[s.run(b, c)]
-                    .iter()
-                    .map(|&v| {
-                        let d = v as f64 - mean;
-                        d * d
-                    })
-                    .sum::<f64>();
-            }
-            (mean as f32, (sq / n) as f32)
-        })
-        .collect();
-    mv.into_iter().unzip()
+        }
+    }
+    (0..L).map(|l| (sg[l], sgx[l])).collect()
 }
 
 /// Forward: x [B, C, S] -> (y, mean [C], var [C]).
@@ -137,23 +232,12 @@ pub fn backward(
 ) -> BnGrads {
     assert!(x.len() == s.len() && y.len() == s.len() && dy.len() == s.len());
     let inv: Vec<f64> = var.iter().map(|&v| 1.0 / (v as f64 + eps).sqrt()).collect();
-    let g = |i: usize| if relu && y[i] <= 0.0 { 0.0 } else { dy[i] };
     // dbeta_c = sum g, dgamma_c = sum g x^
-    let sums: Vec<(f64, f64)> = (0..s.channels)
-        .into_par_iter()
-        .map(|c| {
-            let (m, iv) = (mean[c] as f64, inv[c]);
-            let (mut sg, mut sgx) = (0.0f64, 0.0f64);
-            for b in 0..s.batch {
-                for i in s.run(b, c) {
-                    let gi = g(i) as f64;
-                    sg += gi;
-                    sgx += gi * (x[i] as f64 - m) * iv;
-                }
-            }
-            (sg, sgx)
-        })
-        .collect();
+    let sums: Vec<(f64, f64)> = per_group(
+        s.channels,
+        |c0| grad_sums_group::<LANES>(x, y, dy, mean, &inv, relu, s, c0),
+        |c| grad_sums_group::<1>(x, y, dy, mean, &inv, relu, s, c),
+    );
     let n = s.n() as f64;
     let img = s.channels * s.spatial;
     // SAFETY: the images cover dx, and each image's channels cover it.
@@ -172,7 +256,7 @@ pub fn backward(
                     {
                         let i = base + j;
                         let xh = (x[i] - m) * iv;
-                        d.write(k * (g(i) - mg - xh * mgx));
+                        d.write(k * (masked(relu, y[i], dy[i]) - mg - xh * mgx));
                     }
                 }
             })
@@ -325,5 +409,107 @@ pub fn batch_norm_act_train<const D: usize>(
         output,
         mean: r.mean.detach(),
         variance: r.variance.detach(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One channel at a time, the order the grouped kernels must keep.
+    fn one_at_a_time(
+        x: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        relu: bool,
+        s: &BnShape,
+    ) -> (Vec<f32>, Vec<f32>, Vec<(f64, f64)>) {
+        let n = s.n() as f64;
+        let (mut mean, mut var, mut sums) = (vec![], vec![], vec![]);
+        for c in 0..s.channels {
+            let mut sum = 0.0f64;
+            for b in 0..s.batch {
+                sum += x[s.run(b, c)].iter().map(|&v| v as f64).sum::<f64>();
+            }
+            let m = sum / n;
+            let mut sq = 0.0f64;
+            for b in 0..s.batch {
+                sq += x[s.run(b, c)]
+                    .iter()
+                    .map(|&v| (v as f64 - m) * (v as f64 - m))
+                    .sum::<f64>();
+            }
+            mean.push(m as f32);
+            var.push((sq / n) as f32);
+            let iv = 1.0 / (var[c] as f64 + 1e-5).sqrt();
+            let (mut sg, mut sgx) = (0.0f64, 0.0f64);
+            for b in 0..s.batch {
+                for i in s.run(b, c) {
+                    let gi = if relu && y[i] <= 0.0 { 0.0 } else { dy[i] } as f64;
+                    sg += gi;
+                    sgx += gi * (x[i] as f64 - mean[c] as f64) * iv;
+                }
+            }
+            sums.push((sg, sgx));
+        }
+        (mean, var, sums)
+    }
+
+    #[test]
+    fn grouped_channel_sums_equal_one_channel_at_a_time_bit_for_bit() {
+        // 19 channels: two full groups of eight and three alone; odd spatial and batch
+        for (channels, spatial, batch) in [(19, 7, 5), (8, 16, 3), (3, 1, 2)] {
+            let s = BnShape {
+                batch,
+                channels,
+                spatial,
+            };
+            let f = |i: usize, k: u32| {
+                let h = (i as u32).wrapping_mul(0x9e37_79b9) ^ k;
+                (h.rotate_left(11) % 4001) as f32 / 997.0 - 2.0
+            };
+            let x: Vec<f32> = (0..s.len()).map(|i| f(i, 1)).collect();
+            let dy: Vec<f32> = (0..s.len()).map(|i| f(i, 2)).collect();
+            // y with exact zeros and negative zeros among its signs
+            let y: Vec<f32> = (0..s.len())
+                .map(|i| match i % 7 {
+                    0 => 0.0,
+                    1 => -0.0,
+                    _ => f(i, 3),
+                })
+                .collect();
+            for relu in [false, true] {
+                let (mean, var, sums) = one_at_a_time(&x, &y, &dy, relu, &s);
+                let (m2, v2) = stats(&x, &s);
+                assert_eq!(m2, mean);
+                assert_eq!(v2, var);
+                let inv: Vec<f64> = var
+                    .iter()
+                    .map(|&v| 1.0 / (v as f64 + 1e-5).sqrt())
+                    .collect();
+                let got = per_group(
+                    s.channels,
+                    |c0| grad_sums_group::<LANES>(&x, &y, &dy, &mean, &inv, relu, &s, c0),
+                    |c| grad_sums_group::<1>(&x, &y, &dy, &mean, &inv, relu, &s, c),
+                );
+                let bits = |v: &[(f64, f64)]| {
+                    v.iter()
+                        .map(|p| (p.0.to_bits(), p.1.to_bits()))
+                        .collect::<Vec<_>>()
+                };
+                assert_eq!(bits(&got), bits(&sums), "relu {relu}, {s:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_mask_keeps_dy_where_the_relu_was_on() {
+        assert_eq!(masked(true, 0.5, -3.0), -3.0);
+        assert_eq!(masked(true, 0.0, -3.0).to_bits(), 0.0f32.to_bits());
+        assert_eq!(masked(true, -0.0, 2.0).to_bits(), 0.0f32.to_bits());
+        assert_eq!(masked(true, -1.0, 2.0).to_bits(), 0.0f32.to_bits());
+        assert_eq!(masked(false, -1.0, 2.0), 2.0);
+        // a NaN activation keeps its gradient, as `y <= 0` is false
+        assert_eq!(masked(true, f32::NAN, 2.0), 2.0);
     }
 }

@@ -135,170 +135,184 @@ fn sgemm(
     }
 }
 
-/// The output columns `ow` whose input column `ow * stride + kj - pad` lies inside
-/// `0..w`, as a half-open range, and the input column of the first one.
-fn valid_cols(g: &Geom, kj: usize, wo: usize) -> (usize, usize, usize) {
-    // iw >= 0  <=>  ow * stride >= pad - kj
-    let lo = if g.pad > kj {
-        (g.pad - kj).div_ceil(g.stride)
-    } else {
-        0
-    };
-    // iw <= w - 1  <=>  ow * stride <= w - 1 + pad - kj
-    let hi = if g.w + g.pad > kj {
-        ((g.w - 1 + g.pad - kj) / g.stride + 1).min(wo)
-    } else {
-        0
-    };
-    let lo = lo.min(hi);
-    (lo, hi, (lo * g.stride + kj).saturating_sub(g.pad))
-}
-
 /// Offset of phase `r` inside a row of `w` elements split into `stride` phases (phase r
 /// holds columns r, r + stride, r + 2 stride, ...).
 fn phase_offset(w: usize, stride: usize, r: usize) -> usize {
     (0..r).map(|q| (w - q.min(w)).div_ceil(stride)).sum()
 }
 
-/// `dst` [C, H, W]: every row of `img` [C, H, W] with its columns regrouped by phase
-/// (column mod stride), so that a strided read becomes a contiguous one.
-fn split_phases(img: &[f32], g: &Geom, dst: &mut [f32]) {
-    let w = g.w;
-    for (src, out) in img.chunks_exact(w).zip(dst.chunks_exact_mut(w)) {
-        if g.stride == 2 {
-            // even columns, then odd ones (a deinterleave the compiler vectorises)
-            let (ev, od) = out.split_at_mut(w.div_ceil(2));
-            for ((e, o), p) in ev.iter_mut().zip(od.iter_mut()).zip(src.chunks_exact(2)) {
-                *e = p[0];
-                *o = p[1];
+/// The padded image that im2col reads and col2im accumulates into: per channel, H + 2 pad
+/// rows of W + 2 pad columns (the padding zeros included), each row's columns regrouped by
+/// phase (column mod stride). Every read of a kernel tap is then one contiguous run of Wo
+/// floats, with no bounds to test and no zeros to write per run.
+struct Padded {
+    /// Rows and columns of one padded channel.
+    hp: usize,
+    wp: usize,
+    /// Per kernel column kj: where output column 0's read starts in a split row.
+    start: Vec<usize>,
+}
+
+impl Padded {
+    fn new(g: &Geom) -> Padded {
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let start = (0..g.k)
+            .map(|kj| phase_offset(wp, g.stride, kj % g.stride) + kj / g.stride)
+            .collect();
+        Padded { hp, wp, start }
+    }
+    /// Floats of one padded image (C Hp Wp).
+    fn len(g: &Geom) -> usize {
+        g.cin * (g.h + 2 * g.pad) * (g.w + 2 * g.pad)
+    }
+    /// Where padded column `pc` lies in a split row.
+    fn col(&self, g: &Geom, pc: usize) -> usize {
+        phase_offset(self.wp, g.stride, pc % g.stride) + pc / g.stride
+    }
+}
+
+/// `dst` [C, Hp, Wp] (every element written): `img` [C, H, W] zero-padded, each row split by
+/// phase. `row` is scratch of Wp floats.
+fn pad_split(img: &[f32], g: &Geom, p: &Padded, dst: &mut [f32], row: &mut [f32]) {
+    let (w, wp, s) = (g.w, p.wp, g.stride);
+    for (c, plane) in dst.chunks_exact_mut(p.hp * wp).enumerate() {
+        let (top, rest) = plane.split_at_mut(g.pad * wp);
+        top.fill(0.0);
+        let (mid, bottom) = rest.split_at_mut(g.h * wp);
+        bottom.fill(0.0);
+        for (ih, out) in mid.chunks_exact_mut(wp).enumerate() {
+            let src = &img[(c * g.h + ih) * w..(c * g.h + ih + 1) * w];
+            if s == 1 {
+                out[..g.pad].fill(0.0);
+                out[g.pad..g.pad + w].copy_from_slice(src);
+                out[g.pad + w..].fill(0.0);
+                continue;
             }
-            if w % 2 == 1 {
-                ev[w / 2] = src[w - 1];
-            }
-            continue;
-        }
-        let mut off = 0;
-        for r in 0..g.stride.min(w) {
-            for (d, v) in out[off..].iter_mut().zip(src[r..].iter().step_by(g.stride)) {
-                *d = *v;
-            }
-            off += (w - r).div_ceil(g.stride);
+            row[..g.pad].fill(0.0);
+            row[g.pad..g.pad + w].copy_from_slice(src);
+            row[g.pad + w..wp].fill(0.0);
+            split_row(&row[..wp], s, out);
         }
     }
 }
 
-/// The inverse of [`split_phases`].
-fn merge_phases(split: &[f32], g: &Geom, img: &mut [f32]) {
-    let w = g.w;
-    for (src, out) in split.chunks_exact(w).zip(img.chunks_exact_mut(w)) {
-        if g.stride == 2 {
-            let (ev, od) = src.split_at(w.div_ceil(2));
-            for ((e, o), p) in ev.iter().zip(od).zip(out.chunks_exact_mut(2)) {
-                p[0] = *e;
-                p[1] = *o;
-            }
-            if w % 2 == 1 {
-                out[w - 1] = ev[w / 2];
-            }
-            continue;
+/// `out` = `row` with its columns regrouped by phase.
+fn split_row(row: &[f32], stride: usize, out: &mut [f32]) {
+    let w = row.len();
+    if stride == 2 {
+        // even columns, then odd ones (a deinterleave the compiler vectorises)
+        let (ev, od) = out.split_at_mut(w.div_ceil(2));
+        for ((e, o), q) in ev.iter_mut().zip(od.iter_mut()).zip(row.chunks_exact(2)) {
+            *e = q[0];
+            *o = q[1];
         }
-        let mut off = 0;
-        for r in 0..g.stride.min(w) {
-            for (d, v) in out[r..].iter_mut().step_by(g.stride).zip(&src[off..]) {
-                *d = *v;
+        if w % 2 == 1 {
+            ev[w / 2] = row[w - 1];
+        }
+        return;
+    }
+    let mut off = 0;
+    for r in 0..stride.min(w) {
+        for (d, v) in out[off..].iter_mut().zip(row[r..].iter().step_by(stride)) {
+            *d = *v;
+        }
+        off += (w - r).div_ceil(stride);
+    }
+}
+
+/// Copies `rows` runs of `W` floats: run i from `src[i * src_step..]` to `dst[i * W..]`.
+/// `W` known at compile time makes each run a few vector moves.
+#[inline(always)]
+fn copy_runs<const W: usize>(src: &[f32], src_step: usize, dst: &mut [f32]) {
+    for (i, d) in dst.chunks_exact_mut(W).enumerate() {
+        let d: &mut [f32; W] = d.try_into().unwrap();
+        d.copy_from_slice(&src[i * src_step..i * src_step + W]);
+    }
+}
+
+/// [`copy_runs`] for any run length.
+fn copy_runs_dyn(src: &[f32], src_step: usize, w: usize, dst: &mut [f32]) {
+    match w {
+        4 => copy_runs::<4>(src, src_step, dst),
+        8 => copy_runs::<8>(src, src_step, dst),
+        16 => copy_runs::<16>(src, src_step, dst),
+        32 => copy_runs::<32>(src, src_step, dst),
+        _ => {
+            for (i, d) in dst.chunks_exact_mut(w).enumerate() {
+                d.copy_from_slice(&src[i * src_step..i * src_step + w]);
             }
-            off += (w - r).div_ceil(g.stride);
         }
     }
 }
 
 /// Writes image `img` [C, H, W] as columns `off .. off + Ho Wo` of `cols` [CKK, stride].
 /// Every element of those columns is written (zeros for the padding). `split` is scratch
-/// of C H W floats.
+/// of [`Padded::len`] + W + 2 pad floats.
 fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize, split: &mut [f32]) {
     let (ho, wo, k) = (g.ho(), g.wo(), g.k);
-    let src_img: &[f32] = if g.stride == 1 {
-        img
-    } else {
-        split_phases(img, g, split);
-        split
-    };
-    let spans = row_spans(g, wo);
+    let p = Padded::new(g);
+    let (padded, row) = split.split_at_mut(Padded::len(g));
+    pad_split(img, g, &p, padded, row);
+    let plane_len = p.hp * p.wp;
     for c in 0..g.cin {
-        let plane = &src_img[c * g.h * g.w..(c + 1) * g.h * g.w];
+        let plane = &padded[c * plane_len..(c + 1) * plane_len];
         for ki in 0..k {
-            for (kj, &(lo, hi, start)) in spans.iter().enumerate() {
-                let row = (c * k + ki) * k + kj;
-                let dst = &mut cols[row * stride + off..row * stride + off + ho * wo];
-                for oh in 0..ho {
-                    let line = &mut dst[oh * wo..(oh + 1) * wo];
-                    let ih = (oh * g.stride + ki) as isize - g.pad as isize;
-                    if ih < 0 || ih >= g.h as isize || lo == hi {
-                        line.fill(0.0);
-                        continue;
-                    }
-                    let base = ih as usize * g.w + start;
-                    line[..lo].fill(0.0);
-                    line[hi..].fill(0.0);
-                    // an inline loop: these runs are short (Wo), a memcpy call costs more
-                    for (d, v) in line[lo..hi].iter_mut().zip(&plane[base..base + hi - lo]) {
-                        *d = *v;
-                    }
-                }
+            for (kj, &start) in p.start.iter().enumerate() {
+                let r = (c * k + ki) * k + kj;
+                let dst = &mut cols[r * stride + off..r * stride + off + ho * wo];
+                // output row oh reads padded row oh * stride + ki
+                let first = ki * p.wp + start;
+                copy_runs_dyn(&plane[first..], g.stride * p.wp, wo, dst);
             }
         }
     }
-}
-
-/// Per kernel column kj: the output columns `lo..hi` whose reads fall inside the image, and
-/// where those reads start in a phase-split row. The same for every channel and kernel row,
-/// so computed once per image (their divisions cost more than the copies they steer).
-fn row_spans(g: &Geom, wo: usize) -> Vec<(usize, usize, usize)> {
-    (0..g.k)
-        .map(|kj| {
-            let (lo, hi, iw0) = valid_cols(g, kj, wo);
-            let start = phase_offset(g.w, g.stride, iw0 % g.stride) + iw0 / g.stride;
-            (lo, hi, start)
-        })
-        .collect()
 }
 
 /// Writes into `img` [C, H, W] (overwritten) the image that columns `off .. off + Ho Wo` of
-/// `cols` [CKK, stride] scatter-add to. `split` is scratch of C H W floats.
+/// `cols` [CKK, stride] scatter-add to. Each pixel receives its terms in (channel, kernel
+/// row, kernel column, output row) order, into a zeroed padded copy whose border is then
+/// dropped. `split` is scratch of [`Padded::len`] + W + 2 pad floats.
 fn col2im(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32], split: &mut [f32]) {
     let (ho, wo, k) = (g.ho(), g.wo(), g.k);
-    let unit = g.stride == 1;
-    {
-        let acc: &mut [f32] = if unit { &mut *img } else { &mut *split };
-        acc.fill(0.0);
-        let spans = row_spans(g, wo);
-        for c in 0..g.cin {
-            let plane = &mut acc[c * g.h * g.w..(c + 1) * g.h * g.w];
-            for ki in 0..k {
-                for (kj, &(lo, hi, start)) in spans.iter().enumerate() {
-                    if lo == hi {
-                        continue;
-                    }
-                    let row = (c * k + ki) * k + kj;
-                    let src = &cols[row * stride + off..row * stride + off + ho * wo];
-                    for oh in 0..ho {
-                        let line = &src[oh * wo..(oh + 1) * wo];
-                        let ih = (oh * g.stride + ki) as isize - g.pad as isize;
-                        if ih < 0 || ih >= g.h as isize {
-                            continue;
-                        }
-                        let base = ih as usize * g.w + start;
-                        for (d, v) in plane[base..base + hi - lo].iter_mut().zip(&line[lo..hi]) {
-                            *d += v;
-                        }
+    let p = Padded::new(g);
+    let (acc, _) = split.split_at_mut(Padded::len(g));
+    acc.fill(0.0);
+    let plane_len = p.hp * p.wp;
+    for c in 0..g.cin {
+        let plane = &mut acc[c * plane_len..(c + 1) * plane_len];
+        for ki in 0..k {
+            for (kj, &start) in p.start.iter().enumerate() {
+                let r = (c * k + ki) * k + kj;
+                let src = &cols[r * stride + off..r * stride + off + ho * wo];
+                for (oh, line) in src.chunks_exact(wo).enumerate() {
+                    let base = (oh * g.stride + ki) * p.wp + start;
+                    for (d, v) in plane[base..base + wo].iter_mut().zip(line) {
+                        *d += v;
                     }
                 }
             }
         }
     }
-    if !unit {
-        merge_phases(split, g, img);
+    // the interior, phases merged back
+    let cols_at: Vec<usize> = (0..g.w).map(|iw| p.col(g, iw + g.pad)).collect();
+    for (c, out) in img.chunks_exact_mut(g.h * g.w).enumerate() {
+        let plane = &acc[c * plane_len..(c + 1) * plane_len];
+        for (ih, o) in out.chunks_exact_mut(g.w).enumerate() {
+            let src = &plane[(ih + g.pad) * p.wp..(ih + g.pad + 1) * p.wp];
+            if g.stride == 1 {
+                o.copy_from_slice(&src[g.pad..g.pad + g.w]);
+            } else {
+                for (d, &at) in o.iter_mut().zip(&cols_at) {
+                    *d = src[at];
+                }
+            }
+        }
     }
+}
+
+/// Scratch floats of [`im2col`] and [`col2im`].
+fn split_len(g: &Geom) -> usize {
+    Padded::len(g) + g.w + 2 * g.pad
 }
 
 /// A per-thread scratch buffer of at least `n` floats, reused across calls (no allocation,
@@ -376,7 +390,7 @@ fn forward_chunk(
 ) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
-    with_scratch(2, g.img_in(), |split| {
+    with_scratch(2, split_len(g), |split| {
         for j in 0..imgs {
             im2col(
                 &xc[j * g.img_in()..(j + 1) * g.img_in()],
@@ -491,7 +505,7 @@ fn backward_chunk(
 ) -> (Vec<f32>, Vec<f32>) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
-    with_scratch(2, g.img_in(), |split| {
+    with_scratch(2, split_len(g), |split| {
         for j in 0..imgs {
             let img = b0 + j;
             im2col(
@@ -520,7 +534,7 @@ fn backward_chunk(
     if let Some(dxc) = dxc {
         // dcols [CKK, n] = W^T [CKK, O] @ dY [O, n], into the cols buffer
         sgemm((ckk, n, o), cols, n, w, (1, ckk), dyc, (n, 1));
-        with_scratch(2, g.img_in(), |split| {
+        with_scratch(2, split_len(g), |split| {
             for j in 0..imgs {
                 let dst = &mut dxc[j * g.img_in()..(j + 1) * g.img_in()];
                 col2im(cols, n, j * hw, g, dst, split);
@@ -772,4 +786,113 @@ pub fn conv2d_relu(
 pub fn uses_fast_path(x: &Tensor<4>, w: &Tensor<4>, bias: &Tensor<1>) -> bool {
     let dims = w.dims();
     flex_conv(x, w, bias, 1, dims[2] / 2, false).is_some()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seeded(n: usize, seed: u32) -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| {
+                let h = (i ^ seed).wrapping_mul(0x9e37_79b9).rotate_left(13) ^ seed;
+                (h % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// Odd sides, strides 1-3, paddings 0-2, kernels 1-5.
+    fn geoms() -> Vec<Geom> {
+        let mut v = Vec::new();
+        for &(h, w) in &[(7, 5), (8, 8), (5, 9), (3, 3)] {
+            for k in [1, 3, 5] {
+                for stride in 1..=3 {
+                    for pad in 0..=2 {
+                        let g = Geom {
+                            batch: 1,
+                            cin: 3,
+                            h,
+                            w,
+                            cout: 2,
+                            k,
+                            stride,
+                            pad,
+                        };
+                        if g.valid() {
+                            v.push(g);
+                        }
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    /// The input pixel that column (oh, ow) of kernel tap (ki, kj) reads, if inside.
+    fn tap(g: &Geom, oh: usize, ow: usize, ki: usize, kj: usize) -> Option<(usize, usize)> {
+        let ih = (oh * g.stride + ki) as isize - g.pad as isize;
+        let iw = (ow * g.stride + kj) as isize - g.pad as isize;
+        (ih >= 0 && iw >= 0 && ih < g.h as isize && iw < g.w as isize)
+            .then_some((ih as usize, iw as usize))
+    }
+
+    #[test]
+    fn im2col_writes_exactly_the_definition() {
+        for g in geoms() {
+            let img = seeded(g.img_in(), 3);
+            let (ho, wo, hw) = (g.ho(), g.wo(), g.hw_out());
+            // two images side by side, the second at column offset hw: stride 2 hw + 1
+            let stride = 2 * hw + 1;
+            let mut cols = vec![f32::NAN; g.ckk() * stride];
+            let mut split = vec![f32::NAN; split_len(&g)];
+            im2col(&img, &g, &mut cols, stride, hw, &mut split);
+            for c in 0..g.cin {
+                for ki in 0..g.k {
+                    for kj in 0..g.k {
+                        let r = (c * g.k + ki) * g.k + kj;
+                        for oh in 0..ho {
+                            for ow in 0..wo {
+                                let want = tap(&g, oh, ow, ki, kj)
+                                    .map_or(0.0, |(ih, iw)| img[(c * g.h + ih) * g.w + iw]);
+                                let got = cols[r * stride + hw + oh * wo + ow];
+                                assert_eq!(got.to_bits(), want.to_bits(), "{g:?}");
+                            }
+                        }
+                        // the columns of the other image are left alone
+                        assert!(cols[r * stride..r * stride + hw].iter().all(|v| v.is_nan()));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn col2im_adds_in_the_documented_order_bit_for_bit() {
+        for g in geoms() {
+            let hw = g.hw_out();
+            let stride = hw + 2;
+            let cols = seeded(g.ckk() * stride, 5);
+            let mut img = vec![f32::NAN; g.img_in()];
+            let mut split = vec![f32::NAN; split_len(&g)];
+            col2im(&cols, stride, 1, &g, &mut img, &mut split);
+            let mut want = vec![0.0f32; g.img_in()];
+            for c in 0..g.cin {
+                for ki in 0..g.k {
+                    for kj in 0..g.k {
+                        let r = (c * g.k + ki) * g.k + kj;
+                        for oh in 0..g.ho() {
+                            for ow in 0..g.wo() {
+                                if let Some((ih, iw)) = tap(&g, oh, ow, ki, kj) {
+                                    want[(c * g.h + ih) * g.w + iw] +=
+                                        cols[r * stride + 1 + oh * g.wo() + ow];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&img), bits(&want), "{g:?}");
+        }
+    }
 }

@@ -85,6 +85,11 @@ impl HeadWeights<'_> {
 /// Logits [B K] for `actions` [B, K, 4] given the per-state encodings `enc` [B, H1].
 /// Panics if the shapes disagree (callers check with [`HeadWeights::consistent`]).
 pub fn head_logits(enc: &[f32], actions: &[f32], k: usize, w: &HeadWeights) -> Vec<f32> {
+    head_logits_on(Isa::detect(), enc, actions, k, w)
+}
+
+/// [`head_logits`] with the build `isa` (one the CPU runs).
+fn head_logits_on(isa: Isa, enc: &[f32], actions: &[f32], k: usize, w: &HeadWeights) -> Vec<f32> {
     assert!(w.consistent(), "head_logits: inconsistent weights");
     let (_, h1, _) = w.dims();
     let rows = actions.len() / 4;
@@ -95,22 +100,54 @@ pub fn head_logits(enc: &[f32], actions: &[f32], k: usize, w: &HeadWeights) -> V
     );
     assert_eq!(enc.len(), rows / k * h1, "head_logits: enc not [B, H1]");
     let mut out = vec![0.0f32; rows];
-    let fma = has_fma();
     out.par_chunks_mut(ROWS_PER_TASK)
         .enumerate()
         .for_each(|(t, o)| {
             let r0 = t * ROWS_PER_TASK;
             let a = &actions[r0 * 4..(r0 + o.len()) * 4];
-            run_block(fma, enc, a, r0, k, w, o, None);
+            run_block(isa, enc, a, r0, k, w, o, None);
         });
     out
 }
 
-/// [`block`] through the AVX2 + FMA build where `fma`.
+/// Which build of the block kernels runs. All three compute the same bits: Rust never
+/// reassociates or contracts float arithmetic, every sum is written out in a fixed order and
+/// every `mul_add` is one correctly rounded fused multiply-add, so a wider instruction set
+/// changes only the instructions, not the results (tested in this file).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// Baseline x86-64 / other targets (`mul_add` is the C library's `fmaf`).
+    Plain,
+    /// AVX2 + FMA (8-lane vectors).
+    Avx2,
+    /// AVX-512F (16-lane vectors), with AVX2 + FMA.
+    Avx512,
+}
+
+impl Isa {
+    /// The widest build this CPU runs.
+    pub fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return if std::arch::is_x86_feature_detected!("avx512f") {
+                    Isa::Avx512
+                } else {
+                    Isa::Avx2
+                };
+            }
+        }
+        Isa::Plain
+    }
+}
+
+/// [`block`] through the build `isa` names (which the CPU must run).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn run_block(
-    fma: bool,
+    isa: Isa,
     enc: &[f32],
     a: &[f32],
     r0: usize,
@@ -120,23 +157,15 @@ fn run_block(
     trace: Option<&mut Trace>,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if fma {
-        // SAFETY: the caller checked that the CPU has AVX2 and FMA.
-        unsafe { block_avx2(enc, a, r0, k, w, o, trace) };
-        return;
+    match isa {
+        // SAFETY: `isa` comes from Isa::detect (or a test that checked it), so the CPU has
+        // the features of the build.
+        Isa::Avx512 => return unsafe { block_avx512(enc, a, r0, k, w, o, trace) },
+        Isa::Avx2 => return unsafe { block_avx2(enc, a, r0, k, w, o, trace) },
+        Isa::Plain => {}
     }
-    let _ = fma;
+    let _ = isa;
     block(enc, a, r0, k, w, o, trace);
-}
-
-/// Whether this CPU runs the AVX2 + FMA build.
-fn has_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 /// What the training forward keeps of a block of rows for the backward: each LayerNorm's
@@ -157,6 +186,21 @@ pub struct Trace {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn block_avx2(
+    enc: &[f32],
+    actions: &[f32],
+    r0: usize,
+    k: usize,
+    w: &HeadWeights,
+    out: &mut [f32],
+    trace: Option<&mut Trace>,
+) {
+    block(enc, actions, r0, k, w, out, trace);
+}
+
+/// [`block`] compiled for AVX-512F (and AVX2 + FMA): the same operations on 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn block_avx512(
     enc: &[f32],
     actions: &[f32],
     r0: usize,
@@ -390,10 +434,20 @@ pub fn head_logits_traced(
     k: usize,
     w: &HeadWeights,
 ) -> (Vec<f32>, Vec<Trace>) {
+    head_logits_traced_on(Isa::detect(), enc, actions, k, w)
+}
+
+/// [`head_logits_traced`] with the build `isa`.
+fn head_logits_traced_on(
+    isa: Isa,
+    enc: &[f32],
+    actions: &[f32],
+    k: usize,
+    w: &HeadWeights,
+) -> (Vec<f32>, Vec<Trace>) {
     assert!(w.consistent(), "head_logits: inconsistent weights");
     let rows = actions.len() / 4;
     assert!(k > 0 && rows.is_multiple_of(k) && enc.len() == rows / k * w.dims().1);
-    let fma = has_fma();
     let mut out = vec![0.0f32; rows];
     let traces: Vec<Trace> = out
         .par_chunks_mut(TRAIN_ROWS)
@@ -402,7 +456,7 @@ pub fn head_logits_traced(
             let r0 = t * TRAIN_ROWS;
             let mut tr = Trace::default();
             run_block(
-                fma,
+                isa,
                 enc,
                 &actions[r0 * 4..(r0 + o.len()) * 4],
                 r0,
@@ -513,6 +567,19 @@ pub fn head_backward(
     traces: &[Trace],
     dlogit: &[f32],
 ) -> HeadGrads {
+    head_backward_on(Isa::detect(), enc_len, actions, k, w, traces, dlogit)
+}
+
+/// [`head_backward`] with the build `isa`.
+fn head_backward_on(
+    isa: Isa,
+    enc_len: usize,
+    actions: &[f32],
+    k: usize,
+    w: &HeadWeights,
+    traces: &[Trace],
+    dlogit: &[f32],
+) -> HeadGrads {
     let (f1, h1, h2) = w.dims();
     let rows = actions.len() / 4;
     assert_eq!(dlogit.len(), rows, "head_backward: dlogit size");
@@ -521,7 +588,6 @@ pub fn head_backward(
         rows.div_ceil(TRAIN_ROWS),
         "head_backward: traces"
     );
-    let fma = has_fma();
     // per block: its parameter gradients and d p [n, H1] (d enc before the sum per state)
     let parts: Vec<(HeadGrads, Vec<f32>)> = traces
         .par_iter()
@@ -534,11 +600,13 @@ pub fn head_backward(
             let a = &actions[r0 * 4..(r0 + n) * 4];
             let d = &dlogit[r0..r0 + n];
             #[cfg(target_arch = "x86_64")]
-            if fma {
-                // SAFETY: the CPU has AVX2 and FMA.
-                unsafe { backward_block_avx2(a, w, tr, d, &mut g, &mut dp) };
-                return (g, dp);
+            match isa {
+                // SAFETY: `isa` names a build the CPU runs (see run_block).
+                Isa::Avx512 => unsafe { backward_block_avx512(a, w, tr, d, &mut g, &mut dp) },
+                Isa::Avx2 => unsafe { backward_block_avx2(a, w, tr, d, &mut g, &mut dp) },
+                Isa::Plain => backward_block(a, w, tr, d, &mut g, &mut dp),
             }
+            #[cfg(not(target_arch = "x86_64"))]
             backward_block(a, w, tr, d, &mut g, &mut dp);
             (g, dp)
         })
@@ -613,6 +681,20 @@ fn ln_backward(dh: &mut [f32], hat: &[f32], inv: f32) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn backward_block_avx2(
+    actions: &[f32],
+    w: &HeadWeights,
+    tr: &Trace,
+    dl: &[f32],
+    g: &mut HeadGrads,
+    dp_out: &mut [f32],
+) {
+    backward_block(actions, w, tr, dl, g, dp_out);
+}
+
+/// [`backward_block`] compiled for AVX-512F (and AVX2 + FMA).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn backward_block_avx512(
     actions: &[f32],
     w: &HeadWeights,
     tr: &Trace,
@@ -886,4 +968,80 @@ pub fn fused_head_train(
         OpsKind::UnTracked(prep) => prep.finish(yt),
     };
     Some(Tensor::from_primitive::<Autodiff<Flex>>(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seeded(n: usize, seed: u32) -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| {
+                let h = (i ^ seed).wrapping_mul(0x9e37_79b9).rotate_left(7) ^ seed;
+                (h % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The builds this CPU runs, narrowest first.
+    fn builds() -> Vec<Isa> {
+        match Isa::detect() {
+            Isa::Plain => vec![Isa::Plain],
+            Isa::Avx2 => vec![Isa::Plain, Isa::Avx2],
+            Isa::Avx512 => vec![Isa::Plain, Isa::Avx2, Isa::Avx512],
+        }
+    }
+
+    #[test]
+    fn every_build_of_the_head_computes_the_same_bits() {
+        // awkward sizes: F1 and H1 / H2 not multiples of the 32-column tile or 16 lanes,
+        // rows not a multiple of the row block; ReLU and SiLU
+        for (f1, h1, h2, b, k, silu) in [(33, 64, 64, 3, 50, false), (7, 37, 21, 2, 67, true)] {
+            let v = |n, s| seeded(n, s);
+            let (act_w, act_b, act_g, act_beta) = (v(4 * f1, 1), v(f1, 2), v(f1, 3), v(f1, 4));
+            let (w_sum, ln1_g, ln1_b) = (v(f1 * h1, 5), v(h1, 6), v(h1, 7));
+            let (fc2_w, fc2_b, ln2_g, ln2_b) = (v(h1 * h2, 8), v(h2, 9), v(h2, 10), v(h2, 11));
+            let out_w = v(h2, 12);
+            let w = HeadWeights {
+                act_w: &act_w,
+                act_b: &act_b,
+                act_g: &act_g,
+                act_beta: Some(&act_beta),
+                w_sum: &w_sum,
+                ln1_g: &ln1_g,
+                ln1_b: Some(&ln1_b),
+                fc2_w: &fc2_w,
+                fc2_b: &fc2_b,
+                ln2_g: &ln2_g,
+                ln2_b: Some(&ln2_b),
+                out_w: &out_w,
+                out_b: 0.25,
+                silu,
+            };
+            let enc = v(b * h1, 13);
+            let actions = v(b * k * 4, 14);
+            let dl = v(b * k, 15);
+            let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            let runs: Vec<(Isa, Vec<u32>, Vec<u32>, Vec<Vec<u32>>)> = builds()
+                .into_iter()
+                .map(|isa| {
+                    let plain = head_logits_on(isa, &enc, &actions, k, &w);
+                    let (traced, tr) = head_logits_traced_on(isa, &enc, &actions, k, &w);
+                    let g = head_backward_on(isa, enc.len(), &actions, k, &w, &tr, &dl);
+                    let grads = g.into_array().iter().map(|x| bits(x)).collect();
+                    (isa, bits(&plain), bits(&traced), grads)
+                })
+                .collect();
+            let (_, p0, t0, g0) = &runs[0];
+            assert_eq!(
+                p0, t0,
+                "the traced forward gives the plain forward's logits"
+            );
+            for (isa, p, t, g) in &runs[1..] {
+                assert_eq!(p, p0, "{isa:?} logits");
+                assert_eq!(t, t0, "{isa:?} traced logits");
+                assert_eq!(g, g0, "{isa:?} gradients");
+            }
+        }
+    }
 }
