@@ -165,7 +165,7 @@ fn run_block(
         Isa::Plain => {}
     }
     let _ = isa;
-    block(enc, a, r0, k, w, o, trace);
+    block::<TILE>(enc, a, r0, k, w, o, trace);
 }
 
 /// What the training forward keeps of a block of rows for the backward: each LayerNorm's
@@ -194,10 +194,11 @@ unsafe fn block_avx2(
     out: &mut [f32],
     trace: Option<&mut Trace>,
 ) {
-    block(enc, actions, r0, k, w, out, trace);
+    block::<TILE>(enc, actions, r0, k, w, out, trace);
 }
 
-/// [`block`] compiled for AVX-512F (and AVX2 + FMA): the same operations on 16 lanes.
+/// [`block`] compiled for AVX-512F (and AVX2 + FMA): the same operations on 16 lanes, with
+/// 64-column tiles (eight independent accumulators, as the AVX2 build's 32 columns give).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn block_avx512(
@@ -209,13 +210,14 @@ unsafe fn block_avx512(
     out: &mut [f32],
     trace: Option<&mut Trace>,
 ) {
-    block(enc, actions, r0, k, w, out, trace);
+    block::<TILE_AVX512>(enc, actions, r0, k, w, out, trace);
 }
 
 /// Rows r0 .. r0 + out.len(); `actions` holds just those rows. With `trace`, also keeps
-/// what the backward needs.
+/// what the backward needs. `T`: the columns of [`matmul_acc`]'s register tiles (the results
+/// do not depend on it).
 #[inline(always)]
-fn block(
+fn block<const T: usize>(
     enc: &[f32],
     actions: &[f32],
     r0: usize,
@@ -259,7 +261,7 @@ fn block(
         let b = (r0 + i) / k;
         xr.copy_from_slice(&enc[b * h1..(b + 1) * h1]);
     }
-    matmul_acc(&z, f1, w.w_sum, h1, &mut x);
+    matmul_acc::<T>(&z, f1, w.w_sum, h1, &mut x);
     if let Some(t) = trace.as_deref_mut() {
         t.p.copy_from_slice(&x);
     }
@@ -272,7 +274,7 @@ fn block(
     for xr in x2.chunks_exact_mut(h2) {
         xr.copy_from_slice(w.fc2_b);
     }
-    matmul_acc(&x, h1, w.fc2_w, h2, &mut x2);
+    matmul_acc::<T>(&x, h1, w.fc2_w, h2, &mut x2);
     if let Some(t) = trace.as_deref_mut() {
         t.r.copy_from_slice(&x2);
     }
@@ -293,37 +295,40 @@ fn axpy(y: &mut [f32], s: f32, x: &[f32]) {
     }
 }
 
-/// Columns per register tile of [`matmul_acc`]: four 8-lane vectors.
+/// Columns per register tile of [`matmul_acc`]: four 8-lane vectors (two rows: eight
+/// accumulators, which hide the fused multiply-add's latency).
 const TILE: usize = 32;
+/// The same for the AVX-512 build: four 16-lane vectors.
+const TILE_AVX512: usize = 64;
 
 /// acc [n, m] += a [n, kk] @ w [kk, m], row-major. Every acc[i][j] is updated with
 /// a[i][0] w[0][j], a[i][1] w[1][j], ... in that order (one fused multiply-add each), in the
 /// two-row register tiles and in the remainders alike.
 #[inline(always)]
-fn matmul_acc(a: &[f32], kk: usize, w: &[f32], m: usize, acc: &mut [f32]) {
+fn matmul_acc<const TW: usize>(a: &[f32], kk: usize, w: &[f32], m: usize, acc: &mut [f32]) {
     let n = acc.len() / m;
-    let full = m / TILE * TILE;
+    let full = m / TW * TW;
     let mut i = 0;
     while i + 2 <= n {
         let (a0, a1) = (&a[i * kk..(i + 1) * kk], &a[(i + 1) * kk..(i + 2) * kk]);
         let (r0, r1) = acc[i * m..(i + 2) * m].split_at_mut(m);
         let mut j = 0;
         while j < full {
-            let mut t0 = [0.0f32; TILE];
-            let mut t1 = [0.0f32; TILE];
-            t0.copy_from_slice(&r0[j..j + TILE]);
-            t1.copy_from_slice(&r1[j..j + TILE]);
+            let mut t0 = [0.0f32; TW];
+            let mut t1 = [0.0f32; TW];
+            t0.copy_from_slice(&r0[j..j + TW]);
+            t1.copy_from_slice(&r1[j..j + TW]);
             for c in 0..kk {
-                let wr: &[f32; TILE] = w[c * m + j..c * m + j + TILE].try_into().unwrap();
+                let wr: &[f32; TW] = w[c * m + j..c * m + j + TW].try_into().unwrap();
                 let (s0, s1) = (a0[c], a1[c]);
-                for l in 0..TILE {
+                for l in 0..TW {
                     t0[l] = s0.mul_add(wr[l], t0[l]);
                     t1[l] = s1.mul_add(wr[l], t1[l]);
                 }
             }
-            r0[j..j + TILE].copy_from_slice(&t0);
-            r1[j..j + TILE].copy_from_slice(&t1);
-            j += TILE;
+            r0[j..j + TW].copy_from_slice(&t0);
+            r1[j..j + TW].copy_from_slice(&t1);
+            j += TW;
         }
         if full < m {
             for c in 0..kk {
