@@ -84,6 +84,7 @@ fn per_group<T: Send>(
 
 /// Mean and biased variance of channels `c0 .. c0 + L`: per image a sum over its run, added
 /// to the channel's total, image by image (f64).
+#[allow(clippy::needless_range_loop)] // j steps the L runs in lockstep
 fn stats_group<const L: usize>(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
     let n = s.n() as f64;
     let mut sum = [0.0f64; L];
@@ -134,8 +135,8 @@ fn stats(x: &[f32], s: &BnShape) -> (Vec<f32>, Vec<f32>) {
 /// follows the sign of the activations, which a branch predictor cannot learn.
 #[inline(always)]
 fn masked(relu: bool, y: f32, dy: f32) -> f32 {
-    let keep = !relu || !(y <= 0.0);
-    f32::from_bits(dy.to_bits() & 0u32.wrapping_sub(keep as u32))
+    let off = relu && y <= 0.0;
+    f32::from_bits(dy.to_bits() & 0u32.wrapping_sub(!off as u32))
 }
 
 /// (dbeta, dgamma) of channels `c0 .. c0 + L`: sum g and sum g x^ in f64, element by

@@ -1027,7 +1027,9 @@ mod tests {
             let actions = v(b * k * 4, 14);
             let dl = v(b * k, 15);
             let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-            let runs: Vec<(Isa, Vec<u32>, Vec<u32>, Vec<Vec<u32>>)> = builds()
+            // per build: the plain logits, the traced logits, each gradient's bits
+            type Run = (Isa, Vec<u32>, Vec<u32>, Vec<Vec<u32>>);
+            let runs: Vec<Run> = builds()
                 .into_iter()
                 .map(|isa| {
                     let plain = head_logits_on(isa, &enc, &actions, k, &w);
