@@ -82,39 +82,41 @@ fn per_group<T: Send>(
         .collect()
 }
 
-/// Mean and biased variance of channels `c0 .. c0 + L`: per image a sum over its run, added
-/// to the channel's total, image by image (f64).
+/// Per channel of `c0 .. c0 + L`: the sum over images of each image's sum of `term(l, v)`
+/// over its run (f64, each channel in its own order).
 #[allow(clippy::needless_range_loop)] // j steps the L runs in lockstep
-fn stats_group<const L: usize>(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
-    let n = s.n() as f64;
+#[inline(always)]
+fn run_sums<const L: usize>(
+    x: &[f32],
+    s: &BnShape,
+    c0: usize,
+    term: impl Fn(usize, f32) -> f64,
+) -> [f64; L] {
     let mut sum = [0.0f64; L];
     for b in 0..s.batch {
         let runs: [&[f32]; L] = std::array::from_fn(|l| &x[s.run(b, c0 + l)]);
         let mut part = [0.0f64; L];
         for j in 0..s.spatial {
             for l in 0..L {
-                part[l] += runs[l][j] as f64;
+                part[l] += term(l, runs[l][j]);
             }
         }
         for l in 0..L {
             sum[l] += part[l];
         }
     }
+    sum
+}
+
+/// Mean and biased variance of channels `c0 .. c0 + L`.
+fn stats_group<const L: usize>(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
+    let n = s.n() as f64;
+    let sum = run_sums::<L>(x, s, c0, |_, v| v as f64);
     let mean: [f64; L] = std::array::from_fn(|l| sum[l] / n);
-    let mut sq = [0.0f64; L];
-    for b in 0..s.batch {
-        let runs: [&[f32]; L] = std::array::from_fn(|l| &x[s.run(b, c0 + l)]);
-        let mut part = [0.0f64; L];
-        for j in 0..s.spatial {
-            for l in 0..L {
-                let d = runs[l][j] as f64 - mean[l];
-                part[l] += d * d;
-            }
-        }
-        for l in 0..L {
-            sq[l] += part[l];
-        }
-    }
+    let sq = run_sums::<L>(x, s, c0, |l, v| {
+        let d = v as f64 - mean[l];
+        d * d
+    });
     (0..L)
         .map(|l| (mean[l] as f32, (sq[l] / n) as f32))
         .collect()

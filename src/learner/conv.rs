@@ -151,23 +151,32 @@ struct Padded {
     wp: usize,
     /// Per kernel column kj: where output column 0's read starts in a split row.
     start: Vec<usize>,
+    /// Per image column iw: where it lies in a split padded row.
+    interior: Vec<usize>,
 }
 
 impl Padded {
     fn new(g: &Geom) -> Padded {
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-        let start = (0..g.k)
-            .map(|kj| phase_offset(wp, g.stride, kj % g.stride) + kj / g.stride)
-            .collect();
-        Padded { hp, wp, start }
+        let at = |pc: usize| phase_offset(wp, g.stride, pc % g.stride) + pc / g.stride;
+        Padded {
+            hp,
+            wp,
+            start: (0..g.k).map(at).collect(),
+            interior: (0..g.w).map(|iw| at(iw + g.pad)).collect(),
+        }
+    }
+    /// Floats of one padded channel.
+    fn plane(&self) -> usize {
+        self.hp * self.wp
     }
     /// Floats of one padded image (C Hp Wp).
-    fn len(g: &Geom) -> usize {
-        g.cin * (g.h + 2 * g.pad) * (g.w + 2 * g.pad)
+    fn len(&self, g: &Geom) -> usize {
+        g.cin * self.plane()
     }
-    /// Where padded column `pc` lies in a split row.
-    fn col(&self, g: &Geom, pc: usize) -> usize {
-        phase_offset(self.wp, g.stride, pc % g.stride) + pc / g.stride
+    /// Scratch floats of [`im2col`] and [`col2im`]: the padded image and one padded row.
+    fn scratch(&self, g: &Geom) -> usize {
+        self.len(g) + self.wp
     }
 }
 
@@ -175,7 +184,7 @@ impl Padded {
 /// phase. `row` is scratch of Wp floats.
 fn pad_split(img: &[f32], g: &Geom, p: &Padded, dst: &mut [f32], row: &mut [f32]) {
     let (w, wp, s) = (g.w, p.wp, g.stride);
-    for (c, plane) in dst.chunks_exact_mut(p.hp * wp).enumerate() {
+    for (c, plane) in dst.chunks_exact_mut(p.plane()).enumerate() {
         let (top, rest) = plane.split_at_mut(g.pad * wp);
         top.fill(0.0);
         let (mid, bottom) = rest.split_at_mut(g.h * wp);
@@ -246,14 +255,22 @@ fn copy_runs_dyn(src: &[f32], src_step: usize, w: usize, dst: &mut [f32]) {
 }
 
 /// Writes image `img` [C, H, W] as columns `off .. off + Ho Wo` of `cols` [CKK, stride].
-/// Every element of those columns is written (zeros for the padding). `split` is scratch
-/// of [`Padded::len`] + W + 2 pad floats.
-fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize, split: &mut [f32]) {
+/// Every element of those columns is written (zeros for the padding). `p` is
+/// `Padded::new(g)`, `split` scratch of [`Padded::scratch`] floats.
+#[allow(clippy::too_many_arguments)]
+fn im2col(
+    img: &[f32],
+    g: &Geom,
+    p: &Padded,
+    cols: &mut [f32],
+    stride: usize,
+    off: usize,
+    split: &mut [f32],
+) {
     let (ho, wo, k) = (g.ho(), g.wo(), g.k);
-    let p = Padded::new(g);
-    let (padded, row) = split.split_at_mut(Padded::len(g));
-    pad_split(img, g, &p, padded, row);
-    let plane_len = p.hp * p.wp;
+    let (padded, row) = split.split_at_mut(p.len(g));
+    pad_split(img, g, p, padded, row);
+    let plane_len = p.plane();
     for c in 0..g.cin {
         let plane = &padded[c * plane_len..(c + 1) * plane_len];
         for ki in 0..k {
@@ -271,13 +288,21 @@ fn im2col(img: &[f32], g: &Geom, cols: &mut [f32], stride: usize, off: usize, sp
 /// Writes into `img` [C, H, W] (overwritten) the image that columns `off .. off + Ho Wo` of
 /// `cols` [CKK, stride] scatter-add to. Each pixel receives its terms in (channel, kernel
 /// row, kernel column, output row) order, into a zeroed padded copy whose border is then
-/// dropped. `split` is scratch of [`Padded::len`] + W + 2 pad floats.
-fn col2im(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32], split: &mut [f32]) {
+/// dropped. `p` is `Padded::new(g)`, `split` scratch of [`Padded::scratch`] floats.
+#[allow(clippy::too_many_arguments)]
+fn col2im(
+    cols: &[f32],
+    stride: usize,
+    off: usize,
+    g: &Geom,
+    p: &Padded,
+    img: &mut [f32],
+    split: &mut [f32],
+) {
     let (ho, wo, k) = (g.ho(), g.wo(), g.k);
-    let p = Padded::new(g);
-    let (acc, _) = split.split_at_mut(Padded::len(g));
+    let (acc, _) = split.split_at_mut(p.len(g));
     acc.fill(0.0);
-    let plane_len = p.hp * p.wp;
+    let plane_len = p.plane();
     for c in 0..g.cin {
         let plane = &mut acc[c * plane_len..(c + 1) * plane_len];
         for ki in 0..k {
@@ -294,7 +319,6 @@ fn col2im(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32], sp
         }
     }
     // the interior, phases merged back
-    let cols_at: Vec<usize> = (0..g.w).map(|iw| p.col(g, iw + g.pad)).collect();
     for (c, out) in img.chunks_exact_mut(g.h * g.w).enumerate() {
         let plane = &acc[c * plane_len..(c + 1) * plane_len];
         for (ih, o) in out.chunks_exact_mut(g.w).enumerate() {
@@ -302,17 +326,12 @@ fn col2im(cols: &[f32], stride: usize, off: usize, g: &Geom, img: &mut [f32], sp
             if g.stride == 1 {
                 o.copy_from_slice(&src[g.pad..g.pad + g.w]);
             } else {
-                for (d, &at) in o.iter_mut().zip(&cols_at) {
+                for (d, &at) in o.iter_mut().zip(&p.interior) {
                     *d = src[at];
                 }
             }
         }
     }
-}
-
-/// Scratch floats of [`im2col`] and [`col2im`].
-fn split_len(g: &Geom) -> usize {
-    Padded::len(g) + g.w + 2 * g.pad
 }
 
 /// A per-thread scratch buffer of at least `n` floats, reused across calls (no allocation,
@@ -390,11 +409,13 @@ fn forward_chunk(
 ) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
-    with_scratch(2, split_len(g), |split| {
+    let p = Padded::new(g);
+    with_scratch(2, p.scratch(g), |split| {
         for j in 0..imgs {
             im2col(
                 &xc[j * g.img_in()..(j + 1) * g.img_in()],
                 g,
+                &p,
                 cols,
                 n,
                 j * hw,
@@ -505,12 +526,14 @@ fn backward_chunk(
 ) -> (Vec<f32>, Vec<f32>) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
-    with_scratch(2, split_len(g), |split| {
+    let p = Padded::new(g);
+    with_scratch(2, p.scratch(g), |split| {
         for j in 0..imgs {
             let img = b0 + j;
             im2col(
                 &x[img * g.img_in()..(img + 1) * g.img_in()],
                 g,
+                &p,
                 cols,
                 n,
                 j * hw,
@@ -534,10 +557,10 @@ fn backward_chunk(
     if let Some(dxc) = dxc {
         // dcols [CKK, n] = W^T [CKK, O] @ dY [O, n], into the cols buffer
         sgemm((ckk, n, o), cols, n, w, (1, ckk), dyc, (n, 1));
-        with_scratch(2, split_len(g), |split| {
+        with_scratch(2, p.scratch(g), |split| {
             for j in 0..imgs {
                 let dst = &mut dxc[j * g.img_in()..(j + 1) * g.img_in()];
-                col2im(cols, n, j * hw, g, dst, split);
+                col2im(cols, n, j * hw, g, &p, dst, split);
             }
         });
     }
@@ -792,14 +815,7 @@ pub fn uses_fast_path(x: &Tensor<4>, w: &Tensor<4>, bias: &Tensor<1>) -> bool {
 mod tests {
     use super::*;
 
-    fn seeded(n: usize, seed: u32) -> Vec<f32> {
-        (0..n as u32)
-            .map(|i| {
-                let h = (i ^ seed).wrapping_mul(0x9e37_79b9).rotate_left(13) ^ seed;
-                (h % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::learner::test_values as seeded;
 
     /// Odd sides, strides 1-3, paddings 0-2, kernels 1-5.
     fn geoms() -> Vec<Geom> {
@@ -844,8 +860,9 @@ mod tests {
             // two images side by side, the second at column offset hw: stride 2 hw + 1
             let stride = 2 * hw + 1;
             let mut cols = vec![f32::NAN; g.ckk() * stride];
-            let mut split = vec![f32::NAN; split_len(&g)];
-            im2col(&img, &g, &mut cols, stride, hw, &mut split);
+            let p = Padded::new(&g);
+            let mut split = vec![f32::NAN; p.scratch(&g)];
+            im2col(&img, &g, &p, &mut cols, stride, hw, &mut split);
             for c in 0..g.cin {
                 for ki in 0..g.k {
                     for kj in 0..g.k {
@@ -873,8 +890,9 @@ mod tests {
             let stride = hw + 2;
             let cols = seeded(g.ckk() * stride, 5);
             let mut img = vec![f32::NAN; g.img_in()];
-            let mut split = vec![f32::NAN; split_len(&g)];
-            col2im(&cols, stride, 1, &g, &mut img, &mut split);
+            let p = Padded::new(&g);
+            let mut split = vec![f32::NAN; p.scratch(&g)];
+            col2im(&cols, stride, 1, &g, &p, &mut img, &mut split);
             let mut want = vec![0.0f32; g.img_in()];
             for c in 0..g.cin {
                 for ki in 0..g.k {

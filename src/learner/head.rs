@@ -979,14 +979,7 @@ pub fn fused_head_train(
 mod tests {
     use super::*;
 
-    fn seeded(n: usize, seed: u32) -> Vec<f32> {
-        (0..n as u32)
-            .map(|i| {
-                let h = (i ^ seed).wrapping_mul(0x9e37_79b9).rotate_left(7) ^ seed;
-                (h % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::learner::test_values as seeded;
 
     /// The builds this CPU runs, narrowest first.
     fn builds() -> Vec<Isa> {

@@ -97,3 +97,12 @@ impl Algorithm {
         )))
     }
 }
+
+/// `n` test values in [-1, 1) from the crate's counter-based streams (stream `seed`), for
+/// the kernels' unit tests (the integration tests draw theirs the same way).
+#[cfg(test)]
+pub(crate) fn test_values(n: usize, seed: u32) -> Vec<f32> {
+    (0..n as u32)
+        .map(|i| crate::rng::draw_range(crate::rng::stream_key(7, seed, 3), i, -1.0, 1.0))
+        .collect()
+}
