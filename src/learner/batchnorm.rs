@@ -15,6 +15,7 @@
 //! Every sum runs over one channel in a fixed order, so results do not depend on the thread
 //! count. On other backends [`batch_norm_act_train`] is burn's `batch_norm_train` + relu.
 
+use super::Isa;
 use super::conv::{flex_f32, flex_vec, written};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
@@ -82,9 +83,56 @@ fn per_group<T: Send>(
         .collect()
 }
 
+/// Positions per transposed tile of [`tile`].
+const TILE: usize = 16;
+
+/// `t[j][l] = runs[l][j0 + j]` for j < n (n <= [`TILE`]): the L channels' runs turned into
+/// rows of L lanes, so that the sums after it keep one channel per vector lane (each
+/// channel's chain in its own order) instead of gathering eight strided scalars per
+/// position.
+#[allow(clippy::needless_range_loop)] // l and j index both sides
+#[inline(always)]
+fn tile<const L: usize>(runs: &[&[f32]; L], j0: usize, n: usize) -> [[f32; L]; TILE] {
+    let mut t = [[0.0f32; L]; TILE];
+    for l in 0..L {
+        let r = &runs[l][j0..j0 + n];
+        for j in 0..n {
+            t[j][l] = r[j];
+        }
+    }
+    t
+}
+
+/// [`tile`] of the masked gradient g = [`masked`](relu, y, dy).
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn tile_masked<const L: usize>(
+    y: &[&[f32]; L],
+    dy: &[&[f32]; L],
+    relu: bool,
+    j0: usize,
+    n: usize,
+) -> [[f32; L]; TILE] {
+    let mut t = [[0.0f32; L]; TILE];
+    for l in 0..L {
+        let (yr, dr) = (&y[l][j0..j0 + n], &dy[l][j0..j0 + n]);
+        for j in 0..n {
+            t[j][l] = masked(relu, yr[j], dr[j]);
+        }
+    }
+    t
+}
+
+/// The tiles `j0 .. j0 + n` of a run of `spatial` positions.
+fn tiles(spatial: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..spatial)
+        .step_by(TILE)
+        .map(move |j0| (j0, TILE.min(spatial - j0)))
+}
+
 /// Per channel of `c0 .. c0 + L`: the sum over images of each image's sum of `term(l, v)`
 /// over its run (f64, each channel in its own order).
-#[allow(clippy::needless_range_loop)] // j steps the L runs in lockstep
+#[allow(clippy::needless_range_loop)] // l steps the L lanes in lockstep
 #[inline(always)]
 fn run_sums<const L: usize>(
     x: &[f32],
@@ -96,9 +144,11 @@ fn run_sums<const L: usize>(
     for b in 0..s.batch {
         let runs: [&[f32]; L] = std::array::from_fn(|l| &x[s.run(b, c0 + l)]);
         let mut part = [0.0f64; L];
-        for j in 0..s.spatial {
-            for l in 0..L {
-                part[l] += term(l, runs[l][j]);
+        for (j0, n) in tiles(s.spatial) {
+            for row in &tile(&runs, j0, n)[..n] {
+                for l in 0..L {
+                    part[l] += term(l, row[l]);
+                }
             }
         }
         for l in 0..L {
@@ -109,6 +159,7 @@ fn run_sums<const L: usize>(
 }
 
 /// Mean and biased variance of channels `c0 .. c0 + L`.
+#[inline(always)]
 fn stats_group<const L: usize>(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
     let n = s.n() as f64;
     let sum = run_sums::<L>(x, s, c0, |_, v| v as f64);
@@ -122,11 +173,43 @@ fn stats_group<const L: usize>(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f
         .collect()
 }
 
+/// [`stats_group`] of a full group, in the build `isa` names (which the CPU must run).
+fn stats_full(isa: Isa, x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
+    #[cfg(target_arch = "x86_64")]
+    match isa {
+        // SAFETY: `isa` comes from Isa::detect (or a test that checked it).
+        Isa::Avx512 => return unsafe { stats_avx512(x, s, c0) },
+        Isa::Avx2 => return unsafe { stats_avx2(x, s, c0) },
+        Isa::Plain => {}
+    }
+    let _ = isa;
+    stats_group::<LANES>(x, s, c0)
+}
+
+/// [`stats_group`] compiled for AVX2 (the eight f64 lanes in two vectors).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn stats_avx2(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
+    stats_group::<LANES>(x, s, c0)
+}
+
+/// [`stats_group`] compiled for AVX-512F (the eight f64 lanes in one vector).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn stats_avx512(x: &[f32], s: &BnShape, c0: usize) -> Vec<(f32, f32)> {
+    stats_group::<LANES>(x, s, c0)
+}
+
 /// Per-channel mean and biased variance, accumulated in f64.
 fn stats(x: &[f32], s: &BnShape) -> (Vec<f32>, Vec<f32>) {
+    stats_on(Isa::detect(), x, s)
+}
+
+/// [`stats`] in the build `isa`.
+fn stats_on(isa: Isa, x: &[f32], s: &BnShape) -> (Vec<f32>, Vec<f32>) {
     per_group(
         s.channels,
-        |c0| stats_group::<LANES>(x, s, c0),
+        |c0| stats_full(isa, x, s, c0),
         |c| stats_group::<1>(x, s, c),
     )
     .into_iter()
@@ -141,35 +224,81 @@ fn masked(relu: bool, y: f32, dy: f32) -> f32 {
     f32::from_bits(dy.to_bits() & 0u32.wrapping_sub(!off as u32))
 }
 
+/// What the backward's sums read: x, y (the ReLU mask), dy, the forward's mean and
+/// 1 / sqrt(var + eps) per channel.
+#[derive(Clone, Copy)]
+struct GradIn<'a> {
+    x: &'a [f32],
+    y: &'a [f32],
+    dy: &'a [f32],
+    mean: &'a [f32],
+    inv: &'a [f64],
+    relu: bool,
+    s: &'a BnShape,
+}
+
 /// (dbeta, dgamma) of channels `c0 .. c0 + L`: sum g and sum g x^ in f64, element by
 /// element in (image, position) order.
-#[allow(clippy::too_many_arguments)]
-fn grad_sums_group<const L: usize>(
-    x: &[f32],
-    y: &[f32],
-    dy: &[f32],
-    mean: &[f32],
-    inv: &[f64],
-    relu: bool,
-    s: &BnShape,
-    c0: usize,
-) -> Vec<(f64, f64)> {
-    let m: [f64; L] = std::array::from_fn(|l| mean[c0 + l] as f64);
-    let iv: [f64; L] = std::array::from_fn(|l| inv[c0 + l]);
+#[allow(clippy::needless_range_loop)] // l steps the L lanes in lockstep
+#[inline(always)]
+fn grad_sums_group<const L: usize>(g: GradIn, c0: usize) -> Vec<(f64, f64)> {
+    let s = g.s;
+    let m: [f64; L] = std::array::from_fn(|l| g.mean[c0 + l] as f64);
+    let iv: [f64; L] = std::array::from_fn(|l| g.inv[c0 + l]);
     let (mut sg, mut sgx) = ([0.0f64; L], [0.0f64; L]);
     for b in 0..s.batch {
-        let xr: [&[f32]; L] = std::array::from_fn(|l| &x[s.run(b, c0 + l)]);
-        let yr: [&[f32]; L] = std::array::from_fn(|l| &y[s.run(b, c0 + l)]);
-        let dr: [&[f32]; L] = std::array::from_fn(|l| &dy[s.run(b, c0 + l)]);
-        for j in 0..s.spatial {
-            for l in 0..L {
-                let gi = masked(relu, yr[l][j], dr[l][j]) as f64;
-                sg[l] += gi;
-                sgx[l] += gi * (xr[l][j] as f64 - m[l]) * iv[l];
+        let xr: [&[f32]; L] = std::array::from_fn(|l| &g.x[s.run(b, c0 + l)]);
+        let yr: [&[f32]; L] = std::array::from_fn(|l| &g.y[s.run(b, c0 + l)]);
+        let dr: [&[f32]; L] = std::array::from_fn(|l| &g.dy[s.run(b, c0 + l)]);
+        for (j0, n) in tiles(s.spatial) {
+            let gt = tile_masked(&yr, &dr, g.relu, j0, n);
+            let xt = tile(&xr, j0, n);
+            for (gr, xrow) in gt[..n].iter().zip(&xt[..n]) {
+                for l in 0..L {
+                    let gi = gr[l] as f64;
+                    sg[l] += gi;
+                    sgx[l] += gi * (xrow[l] as f64 - m[l]) * iv[l];
+                }
             }
         }
     }
     (0..L).map(|l| (sg[l], sgx[l])).collect()
+}
+
+/// [`grad_sums_group`] of a full group, in the build `isa` names.
+fn grad_sums_full(isa: Isa, g: GradIn, c0: usize) -> Vec<(f64, f64)> {
+    #[cfg(target_arch = "x86_64")]
+    match isa {
+        // SAFETY: `isa` comes from Isa::detect (or a test that checked it).
+        Isa::Avx512 => return unsafe { grad_sums_avx512(g, c0) },
+        Isa::Avx2 => return unsafe { grad_sums_avx2(g, c0) },
+        Isa::Plain => {}
+    }
+    let _ = isa;
+    grad_sums_group::<LANES>(g, c0)
+}
+
+/// [`grad_sums_group`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn grad_sums_avx2(g: GradIn, c0: usize) -> Vec<(f64, f64)> {
+    grad_sums_group::<LANES>(g, c0)
+}
+
+/// [`grad_sums_group`] compiled for AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn grad_sums_avx512(g: GradIn, c0: usize) -> Vec<(f64, f64)> {
+    grad_sums_group::<LANES>(g, c0)
+}
+
+/// (dbeta, dgamma) per channel, in the build `isa`.
+fn grad_sums(isa: Isa, g: GradIn) -> Vec<(f64, f64)> {
+    per_group(
+        g.s.channels,
+        |c0| grad_sums_full(isa, g, c0),
+        |c| grad_sums_group::<1>(g, c),
+    )
 }
 
 /// Forward: x [B, C, S] -> (y, mean [C], var [C]).
@@ -236,11 +365,16 @@ pub fn backward(
     assert!(x.len() == s.len() && y.len() == s.len() && dy.len() == s.len());
     let inv: Vec<f64> = var.iter().map(|&v| 1.0 / (v as f64 + eps).sqrt()).collect();
     // dbeta_c = sum g, dgamma_c = sum g x^
-    let sums: Vec<(f64, f64)> = per_group(
-        s.channels,
-        |c0| grad_sums_group::<LANES>(x, y, dy, mean, &inv, relu, s, c0),
-        |c| grad_sums_group::<1>(x, y, dy, mean, &inv, relu, s, c),
-    );
+    let g = GradIn {
+        x,
+        y,
+        dy,
+        mean,
+        inv: &inv,
+        relu,
+        s,
+    };
+    let sums = grad_sums(Isa::detect(), g);
     let n = s.n() as f64;
     let img = s.channels * s.spatial;
     // SAFETY: the images cover dx, and each image's channels cover it.
@@ -460,8 +594,9 @@ mod tests {
 
     #[test]
     fn grouped_channel_sums_equal_one_channel_at_a_time_bit_for_bit() {
-        // 19 channels: two full groups of eight and three alone; odd spatial and batch
-        for (channels, spatial, batch) in [(19, 7, 5), (8, 16, 3), (3, 1, 2)] {
+        // 19 channels: two full groups of eight and three alone; odd spatial and batch,
+        // runs shorter than a tile, one tile, and several with a remainder; every build
+        for (channels, spatial, batch) in [(19, 7, 5), (8, 16, 3), (3, 1, 2), (16, 37, 2)] {
             let s = BnShape {
                 batch,
                 channels,
@@ -483,24 +618,32 @@ mod tests {
                 .collect();
             for relu in [false, true] {
                 let (mean, var, sums) = one_at_a_time(&x, &y, &dy, relu, &s);
-                let (m2, v2) = stats(&x, &s);
-                assert_eq!(m2, mean);
-                assert_eq!(v2, var);
                 let inv: Vec<f64> = var
                     .iter()
                     .map(|&v| 1.0 / (v as f64 + 1e-5).sqrt())
                     .collect();
-                let got = per_group(
-                    s.channels,
-                    |c0| grad_sums_group::<LANES>(&x, &y, &dy, &mean, &inv, relu, &s, c0),
-                    |c| grad_sums_group::<1>(&x, &y, &dy, &mean, &inv, relu, &s, c),
-                );
                 let bits = |v: &[(f64, f64)]| {
                     v.iter()
                         .map(|p| (p.0.to_bits(), p.1.to_bits()))
                         .collect::<Vec<_>>()
                 };
-                assert_eq!(bits(&got), bits(&sums), "relu {relu}, {s:?}");
+                let f32_bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                for isa in Isa::runnable() {
+                    let (m2, v2) = stats_on(isa, &x, &s);
+                    assert_eq!(f32_bits(&m2), f32_bits(&mean), "{isa:?}, {s:?}");
+                    assert_eq!(f32_bits(&v2), f32_bits(&var), "{isa:?}, {s:?}");
+                    let g = GradIn {
+                        x: &x,
+                        y: &y,
+                        dy: &dy,
+                        mean: &mean,
+                        inv: &inv,
+                        relu,
+                        s: &s,
+                    };
+                    let got = grad_sums(isa, g);
+                    assert_eq!(bits(&got), bits(&sums), "relu {relu}, {isa:?}, {s:?}");
+                }
             }
         }
     }

@@ -17,6 +17,7 @@
 //! scores do not depend on which batch it is scored in. The results differ from burn's ops
 //! by rounding only (tested to 1e-4 on awkward shapes).
 
+use super::Isa;
 use super::conv::{flex_f32, flex_vec};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
@@ -25,6 +26,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
+use std::cell::RefCell;
 
 /// LayerNorm's epsilon: burn's `LayerNormConfig` default, which the Q-network uses.
 pub const LN_EPS: f32 = 1e-5;
@@ -110,39 +112,6 @@ fn head_logits_on(isa: Isa, enc: &[f32], actions: &[f32], k: usize, w: &HeadWeig
     out
 }
 
-/// Which build of the block kernels runs. All three compute the same bits: Rust never
-/// reassociates or contracts float arithmetic, every sum is written out in a fixed order and
-/// every `mul_add` is one correctly rounded fused multiply-add, so a wider instruction set
-/// changes only the instructions, not the results (tested in this file).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
-    /// Baseline x86-64 / other targets (`mul_add` is the C library's `fmaf`).
-    Plain,
-    /// AVX2 + FMA (8-lane vectors).
-    Avx2,
-    /// AVX-512F (16-lane vectors), with AVX2 + FMA.
-    Avx512,
-}
-
-impl Isa {
-    /// The widest build this CPU runs.
-    pub fn detect() -> Isa {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return if std::arch::is_x86_feature_detected!("avx512f") {
-                    Isa::Avx512
-                } else {
-                    Isa::Avx2
-                };
-            }
-        }
-        Isa::Plain
-    }
-}
-
 /// [`block`] through the build `isa` names (which the CPU must run).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
@@ -165,7 +134,7 @@ fn run_block(
         Isa::Plain => {}
     }
     let _ = isa;
-    block::<TILE>(enc, a, r0, k, w, o, trace);
+    block::<TILE, TILE_ROWS>(enc, a, r0, k, w, o, trace);
 }
 
 /// What the training forward keeps of a block of rows for the backward: each LayerNorm's
@@ -194,7 +163,7 @@ unsafe fn block_avx2(
     out: &mut [f32],
     trace: Option<&mut Trace>,
 ) {
-    block::<TILE>(enc, actions, r0, k, w, out, trace);
+    block::<TILE, TILE_ROWS>(enc, actions, r0, k, w, out, trace);
 }
 
 /// [`block`] compiled for AVX-512F (and AVX2 + FMA): the same operations on 16 lanes, with
@@ -210,14 +179,29 @@ unsafe fn block_avx512(
     out: &mut [f32],
     trace: Option<&mut Trace>,
 ) {
-    block::<TILE_AVX512>(enc, actions, r0, k, w, out, trace);
+    block::<TILE_AVX512, TILE_ROWS_AVX512>(enc, actions, r0, k, w, out, trace);
+}
+
+thread_local! {
+    /// Per thread: a block's scratch z [n, F1], x [n, H1], x2 [n, H2], kept between blocks
+    /// (every element is written before it is read, so a block needs no zeroed memory).
+    static SCRATCH: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
+}
+
+/// `v[..len]`, growing `v` if it is shorter.
+fn scratch(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
+    &mut v[..len]
 }
 
 /// Rows r0 .. r0 + out.len(); `actions` holds just those rows. With `trace`, also keeps
-/// what the backward needs. `T`: the columns of [`matmul_acc`]'s register tiles (the results
-/// do not depend on it).
+/// what the backward needs. `T`: the columns of [`matmul_acc`]'s register tiles; `R`: the
+/// rows that run side by side in the matmuls, the LayerNorm statistics and the output dots
+/// (the results depend on neither).
 #[inline(always)]
-fn block<const T: usize>(
+fn block<const T: usize, const R: usize>(
     enc: &[f32],
     actions: &[f32],
     r0: usize,
@@ -234,57 +218,67 @@ fn block<const T: usize>(
         t.r = vec![0.0; n * h2];
         t.stats = vec![0.0; n * 6];
     }
-    // scratch for the whole block: z [n, F1], x [n, H1], x2 [n, H2]
-    let mut z = vec![0.0f32; n * f1];
-    let mut x = vec![0.0f32; n * h1];
-    let mut x2 = vec![0.0f32; n * h2];
-    // absent LayerNorm betas as zeros, so that the normalisation has no branch
-    let zeros = vec![0.0f32; f1.max(h1).max(h2)];
-    let act_b = w.act_beta.unwrap_or(&zeros[..f1]);
-    let ln1_b = w.ln1_b.unwrap_or(&zeros[..h1]);
-    let ln2_b = w.ln2_b.unwrap_or(&zeros[..h2]);
-    for (i, zr) in z.chunks_exact_mut(f1).enumerate() {
-        zr.copy_from_slice(w.act_b);
-        let a = &actions[i * 4..i * 4 + 4];
-        for (c, &ac) in a.iter().enumerate() {
-            axpy(zr, ac, &w.act_w[c * f1..(c + 1) * f1]);
+    // taken out of the thread-local and put back, not borrowed in a closure: a closure's body
+    // would be compiled without this function's target features
+    let mut bufs = SCRATCH.take();
+    {
+        let [zs, xs, x2s] = &mut bufs;
+        let z = scratch(zs, n * f1);
+        let x = scratch(xs, n * h1);
+        let x2 = scratch(x2s, n * h2);
+        // absent LayerNorm betas as zeros, so that the normalisation has no branch
+        let zeros = vec![0.0f32; f1.max(h1).max(h2)];
+        let act_b = w.act_beta.unwrap_or(&zeros[..f1]);
+        let ln1_b = w.ln1_b.unwrap_or(&zeros[..h1]);
+        let ln2_b = w.ln2_b.unwrap_or(&zeros[..h2]);
+        // the action layer: every u[j] = b_a[j], then + a[c] W_a[c][j] for c = 0..4
+        let wa: [&[f32]; 4] = std::array::from_fn(|c| &w.act_w[c * f1..(c + 1) * f1]);
+        for (zr, a) in z.chunks_exact_mut(f1).zip(actions.chunks_exact(4)) {
+            for (j, u) in zr.iter_mut().enumerate() {
+                let mut v = w.act_b[j];
+                for c in 0..4 {
+                    v = a[c].mul_add(wa[c][j], v);
+                }
+                *u = v;
+            }
         }
         if let Some(t) = trace.as_deref_mut() {
-            t.u[i * f1..(i + 1) * f1].copy_from_slice(zr);
+            t.u.copy_from_slice(z);
         }
-        let st = layer_norm_act(zr, w.act_g, act_b, w.silu);
+        layer_norm_act_rows::<R>(z, f1, w.act_g, act_b, w.silu, |i, st| {
+            if let Some(t) = trace.as_deref_mut() {
+                (t.stats[6 * i], t.stats[6 * i + 1]) = st;
+            }
+        });
+        matmul_acc::<T, R>(z, f1, w.w_sum, h1, |i| &enc[(r0 + i) / k * h1..][..h1], x);
         if let Some(t) = trace.as_deref_mut() {
-            (t.stats[6 * i], t.stats[6 * i + 1]) = st;
+            t.p.copy_from_slice(x);
         }
-    }
-    for (i, xr) in x.chunks_exact_mut(h1).enumerate() {
-        let b = (r0 + i) / k;
-        xr.copy_from_slice(&enc[b * h1..(b + 1) * h1]);
-    }
-    matmul_acc::<T>(&z, f1, w.w_sum, h1, &mut x);
-    if let Some(t) = trace.as_deref_mut() {
-        t.p.copy_from_slice(&x);
-    }
-    for (i, xr) in x.chunks_exact_mut(h1).enumerate() {
-        let st = layer_norm_act(xr, w.ln1_g, ln1_b, w.silu);
+        layer_norm_act_rows::<R>(x, h1, w.ln1_g, ln1_b, w.silu, |i, st| {
+            if let Some(t) = trace.as_deref_mut() {
+                (t.stats[6 * i + 2], t.stats[6 * i + 3]) = st;
+            }
+        });
+        matmul_acc::<T, R>(x, h1, w.fc2_w, h2, |_| w.fc2_b, x2);
         if let Some(t) = trace.as_deref_mut() {
-            (t.stats[6 * i + 2], t.stats[6 * i + 3]) = st;
+            t.r.copy_from_slice(x2);
+        }
+        layer_norm_act_rows::<R>(x2, h2, w.ln2_g, ln2_b, w.silu, |i, st| {
+            if let Some(t) = trace.as_deref_mut() {
+                (t.stats[6 * i + 4], t.stats[6 * i + 5]) = st;
+            }
+        });
+        let full = n / R * R;
+        for (os, rows) in out[..full].chunks_exact_mut(R).zip(x2.chunks_exact(R * h2)) {
+            for (o, d) in os.iter_mut().zip(dots::<R>(rows, h2, w.out_w)) {
+                *o = d + w.out_b;
+            }
+        }
+        for (o, row) in out[full..].iter_mut().zip(x2[full * h2..].chunks_exact(h2)) {
+            *o = dot(row, w.out_w) + w.out_b;
         }
     }
-    for xr in x2.chunks_exact_mut(h2) {
-        xr.copy_from_slice(w.fc2_b);
-    }
-    matmul_acc::<T>(&x, h1, w.fc2_w, h2, &mut x2);
-    if let Some(t) = trace.as_deref_mut() {
-        t.r.copy_from_slice(&x2);
-    }
-    for (i, (o, xr)) in out.iter_mut().zip(x2.chunks_exact_mut(h2)).enumerate() {
-        let st = layer_norm_act(xr, w.ln2_g, ln2_b, w.silu);
-        if let Some(t) = trace.as_deref_mut() {
-            (t.stats[6 * i + 4], t.stats[6 * i + 5]) = st;
-        }
-        *o = dot(xr, w.out_w) + w.out_b;
-    }
+    SCRATCH.set(bufs);
 }
 
 /// y += s * x, element-wise.
@@ -298,76 +292,172 @@ fn axpy(y: &mut [f32], s: f32, x: &[f32]) {
 /// Columns per register tile of [`matmul_acc`]: four 8-lane vectors (two rows: eight
 /// accumulators, which hide the fused multiply-add's latency).
 const TILE: usize = 32;
-/// The same for the AVX-512 build: four 16-lane vectors.
+/// Rows per register tile of the AVX2 and plain builds (2 x 4 vectors of 16 registers).
+const TILE_ROWS: usize = 2;
+/// The same for the AVX-512 build: four 16-lane vectors, four rows (16 accumulators of 32
+/// registers: each column tile of the weights is loaded once for four rows).
 const TILE_AVX512: usize = 64;
+const TILE_ROWS_AVX512: usize = 4;
 
-/// acc [n, m] += a [n, kk] @ w [kk, m], row-major. Every acc[i][j] is updated with
-/// a[i][0] w[0][j], a[i][1] w[1][j], ... in that order (one fused multiply-add each), in the
-/// two-row register tiles and in the remainders alike.
+/// acc [n, m] = init(i) + a [n, kk] @ w [kk, m], row-major, for each row i. Every acc[i][j]
+/// starts at init(i)[j] and is updated with a[i][0] w[0][j], a[i][1] w[1][j], ... in that
+/// order (one fused multiply-add each), in the R-row register tiles and in the remainders
+/// alike.
 #[inline(always)]
-fn matmul_acc<const TW: usize>(a: &[f32], kk: usize, w: &[f32], m: usize, acc: &mut [f32]) {
-    let n = acc.len() / m;
+fn matmul_acc<'a, const TW: usize, const R: usize>(
+    a: &[f32],
+    kk: usize,
+    w: &[f32],
+    m: usize,
+    init: impl Fn(usize) -> &'a [f32],
+    acc: &mut [f32],
+) {
+    let full = acc.len() / m / R * R;
+    let (head, tail) = acc.split_at_mut(full * m);
+    for (q, rows) in head.chunks_exact_mut(R * m).enumerate() {
+        let i0 = q * R;
+        let mut ir: [&[f32]; R] = [&[]; R];
+        for (r, v) in ir.iter_mut().enumerate() {
+            *v = &init(i0 + r)[..m];
+        }
+        matmul_tile::<TW, R>(&a[i0 * kk..(i0 + R) * kk], kk, w, m, ir, rows);
+    }
+    for (r, row) in tail.chunks_exact_mut(m).enumerate() {
+        let i = full + r;
+        matmul_tile::<TW, 1>(&a[i * kk..][..kk], kk, w, m, [&init(i)[..m]], row);
+    }
+}
+
+/// [`matmul_acc`] of R rows (`a` [R, kk], `acc` [R, m]): each column tile's R x TW sums in
+/// registers.
+#[allow(clippy::needless_range_loop)] // r and l index several arrays in lockstep
+#[inline(always)]
+fn matmul_tile<const TW: usize, const R: usize>(
+    a: &[f32],
+    kk: usize,
+    w: &[f32],
+    m: usize,
+    init: [&[f32]; R],
+    acc: &mut [f32],
+) {
     let full = m / TW * TW;
-    let mut i = 0;
-    while i + 2 <= n {
-        let (a0, a1) = (&a[i * kk..(i + 1) * kk], &a[(i + 1) * kk..(i + 2) * kk]);
-        let (r0, r1) = acc[i * m..(i + 2) * m].split_at_mut(m);
-        let mut j = 0;
-        while j < full {
-            let mut t0 = [0.0f32; TW];
-            let mut t1 = [0.0f32; TW];
-            t0.copy_from_slice(&r0[j..j + TW]);
-            t1.copy_from_slice(&r1[j..j + TW]);
-            for c in 0..kk {
-                let wr: &[f32; TW] = w[c * m + j..c * m + j + TW].try_into().unwrap();
-                let (s0, s1) = (a0[c], a1[c]);
+    let mut j = 0;
+    while j < full {
+        // (plain loops, not array::from_fn: its closures are not always inlined, which
+        // would leave the accumulators in memory)
+        let mut t = [[0.0f32; TW]; R];
+        for r in 0..R {
+            t[r].copy_from_slice(&init[r][j..j + TW]);
+        }
+        for c in 0..kk {
+            let wr: &[f32; TW] = w[c * m + j..c * m + j + TW].try_into().unwrap();
+            let mut s = [0.0f32; R];
+            for r in 0..R {
+                s[r] = a[r * kk + c];
+            }
+            for r in 0..R {
                 for l in 0..TW {
-                    t0[l] = s0.mul_add(wr[l], t0[l]);
-                    t1[l] = s1.mul_add(wr[l], t1[l]);
+                    t[r][l] = s[r].mul_add(wr[l], t[r][l]);
                 }
             }
-            r0[j..j + TW].copy_from_slice(&t0);
-            r1[j..j + TW].copy_from_slice(&t1);
-            j += TW;
         }
-        if full < m {
-            for c in 0..kk {
-                axpy(&mut r0[full..], a0[c], &w[c * m + full..(c + 1) * m]);
-                axpy(&mut r1[full..], a1[c], &w[c * m + full..(c + 1) * m]);
+        for r in 0..R {
+            acc[r * m + j..r * m + j + TW].copy_from_slice(&t[r]);
+        }
+        j += TW;
+    }
+    if full < m {
+        for r in 0..R {
+            acc[r * m + full..(r + 1) * m].copy_from_slice(&init[r][full..]);
+        }
+        for c in 0..kk {
+            for r in 0..R {
+                let s = a[r * kk + c];
+                axpy(
+                    &mut acc[r * m + full..(r + 1) * m],
+                    s,
+                    &w[c * m + full..(c + 1) * m],
+                );
             }
         }
-        i += 2;
-    }
-    if i < n {
-        let a0 = &a[i * kk..(i + 1) * kk];
-        let r0 = &mut acc[i * m..(i + 1) * m];
-        for (c, &s) in a0.iter().enumerate() {
-            axpy(r0, s, &w[c * m..(c + 1) * m]);
-        }
     }
 }
 
-/// Sum in 8 interleaved lanes, then the lanes in order: a fixed order that vectorises.
+/// Per row of `x` (R rows of `len`): the sum of `f(row, v)` in 8 interleaved lanes, then the
+/// lanes in order, a fixed order that vectorises; the R rows' lanes run side by side. (Each
+/// row's lanes are copied into a local array and back: indexing `l[r][i]` in place leaves
+/// LLVM's vectoriser with scalar adds.)
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn lane_sums<const R: usize>(x: &[f32], len: usize, f: impl Fn(usize, f32) -> f32) -> [f32; R] {
+    let mut l = [[0.0f32; 8]; R];
+    let chunks = len / 8;
+    for c in 0..chunks {
+        for (r, lr) in l.iter_mut().enumerate() {
+            let v: &[f32; 8] = x[r * len + c * 8..][..8].try_into().unwrap();
+            let mut t = *lr;
+            for i in 0..8 {
+                t[i] += f(r, v[i]);
+            }
+            *lr = t;
+        }
+    }
+    for r in 0..R {
+        for (i, &v) in x[r * len + chunks * 8..(r + 1) * len].iter().enumerate() {
+            l[r][i] += f(r, v);
+        }
+    }
+    tree(&l)
+}
+
+/// Each row's 8 lanes summed in the fixed order ((0 + 1) + (2 + 3)) + ((4 + 5) + (6 + 7)).
+#[inline(always)]
+fn tree<const R: usize>(l: &[[f32; 8]; R]) -> [f32; R] {
+    let mut s = [0.0f32; R];
+    for (s, l) in s.iter_mut().zip(l) {
+        *s = ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]));
+    }
+    s
+}
+
+/// [`lane_sums`] of one row.
 #[inline(always)]
 fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut l = [0.0f32; 8];
-    let mut ch = v.chunks_exact(8);
-    for c in &mut ch {
-        for i in 0..8 {
-            l[i] += f(c[i]);
-        }
-    }
-    for (i, &x) in ch.remainder().iter().enumerate() {
-        l[i] += f(x);
-    }
-    ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]))
+    lane_sums::<1>(v, v.len(), |_, x| f(x))[0]
 }
 
-/// In place: LayerNorm (biased variance, [`LN_EPS`]), the affine map (`b`: beta, or zeros),
-/// then the activation. Branch-free inner loops, so each vectorises. Returns (mean, 1 / std).
+/// In place, per row of `x` (rows of `len`): LayerNorm (biased variance, [`LN_EPS`]), the
+/// affine map (`b`: beta, or zeros), then the activation; `stat(i, (mean, 1 / std))` for
+/// row i. The statistics of R rows run side by side.
 #[inline(always)]
-fn layer_norm_act(x: &mut [f32], g: &[f32], b: &[f32], silu: bool) -> (f32, f32) {
-    let (mean, inv) = ln_stats(x);
+fn layer_norm_act_rows<const R: usize>(
+    x: &mut [f32],
+    len: usize,
+    g: &[f32],
+    b: &[f32],
+    silu: bool,
+    mut stat: impl FnMut(usize, (f32, f32)),
+) {
+    let full = x.len() / len / R * R;
+    let (head, tail) = x.split_at_mut(full * len);
+    for (q, xs) in head.chunks_exact_mut(R * len).enumerate() {
+        let st = ln_stats::<R>(xs, len);
+        for (r, row) in xs.chunks_exact_mut(len).enumerate() {
+            normalise_act(row, st[r], g, b, silu);
+            stat(q * R + r, st[r]);
+        }
+    }
+    for (r, row) in tail.chunks_exact_mut(len).enumerate() {
+        let [st] = ln_stats::<1>(row, len);
+        normalise_act(row, st, g, b, silu);
+        stat(full + r, st);
+    }
+}
+
+/// In place: the normalisation with `(mean, inv)`, the affine map, then the activation.
+/// Branch-free inner loops, so each vectorises.
+#[inline(always)]
+fn normalise_act(x: &mut [f32], (mean, inv): (f32, f32), g: &[f32], b: &[f32], silu: bool) {
     for ((v, &gj), &bj) in x.iter_mut().zip(g).zip(b) {
         *v = (*v - mean) * inv * gj + bj;
     }
@@ -380,16 +470,22 @@ fn layer_norm_act(x: &mut [f32], g: &[f32], b: &[f32], silu: bool) -> (f32, f32)
             *v = v.max(0.0);
         }
     }
-    (mean, inv)
 }
 
-/// LayerNorm's mean and 1 / sqrt(biased variance + eps) of one row.
+/// LayerNorm's mean and 1 / sqrt(biased variance + eps) of each of R rows of `len`.
 #[inline(always)]
-fn ln_stats(x: &[f32]) -> (f32, f32) {
-    let n = x.len() as f32;
-    let mean = lane_sum(x, |v| v) / n;
-    let var = lane_sum(x, |v| (v - mean) * (v - mean)) / n;
-    (mean, 1.0 / (var + LN_EPS).sqrt())
+fn ln_stats<const R: usize>(x: &[f32], len: usize) -> [(f32, f32); R] {
+    let n = len as f32;
+    let mut mean = lane_sums::<R>(x, len, |_, v| v);
+    for m in mean.iter_mut() {
+        *m /= n;
+    }
+    let sq = lane_sums::<R>(x, len, |r, v| (v - mean[r]) * (v - mean[r]));
+    let mut st = [(0.0f32, 0.0f32); R];
+    for r in 0..R {
+        st[r] = (mean[r], 1.0 / (sq[r] / n + LN_EPS).sqrt());
+    }
+    st
 }
 
 #[inline(always)]
@@ -397,21 +493,37 @@ fn silu_of(v: f32) -> f32 {
     v / (1.0 + (-v).exp())
 }
 
-/// The dot product in 8 interleaved lanes (fused multiply-adds), then the lanes in order.
+/// Per row of `a` (R rows of `len`): its dot product with `b` in 8 interleaved lanes (fused
+/// multiply-adds), then the lanes in order; the R rows' lanes run side by side.
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut l = [0.0f32; 8];
-    let mut ca = a.chunks_exact(8);
-    let mut cb = b.chunks_exact(8);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        for i in 0..8 {
-            l[i] = x[i].mul_add(y[i], l[i]);
+fn dots<const R: usize>(a: &[f32], len: usize, b: &[f32]) -> [f32; R] {
+    let mut l = [[0.0f32; 8]; R];
+    let chunks = len / 8;
+    for c in 0..chunks {
+        let y: &[f32; 8] = b[c * 8..][..8].try_into().unwrap();
+        for (r, lr) in l.iter_mut().enumerate() {
+            let x: &[f32; 8] = a[r * len + c * 8..][..8].try_into().unwrap();
+            let mut t = *lr;
+            for i in 0..8 {
+                t[i] = x[i].mul_add(y[i], t[i]);
+            }
+            *lr = t;
         }
     }
-    for (i, (&x, &y)) in ca.remainder().iter().zip(cb.remainder()).enumerate() {
-        l[i] = x.mul_add(y, l[i]);
+    for r in 0..R {
+        let x = &a[r * len + chunks * 8..(r + 1) * len];
+        for (i, (&x, &y)) in x.iter().zip(&b[chunks * 8..len]).enumerate() {
+            l[r][i] = x.mul_add(y, l[r][i]);
+        }
     }
-    ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]))
+    tree(&l)
+}
+
+/// The dot product of `a` and `b` ([`dots`] of one row).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    dots::<1>(a, a.len(), b)[0]
 }
 
 // ------------------------------------------------------------ training: forward and backward
@@ -981,15 +1093,6 @@ mod tests {
 
     use crate::learner::test_values as seeded;
 
-    /// The builds this CPU runs, narrowest first.
-    fn builds() -> Vec<Isa> {
-        match Isa::detect() {
-            Isa::Plain => vec![Isa::Plain],
-            Isa::Avx2 => vec![Isa::Plain, Isa::Avx2],
-            Isa::Avx512 => vec![Isa::Plain, Isa::Avx2, Isa::Avx512],
-        }
-    }
-
     #[test]
     fn every_build_of_the_head_computes_the_same_bits() {
         // awkward sizes: F1 and H1 / H2 not multiples of the 32-column tile or 16 lanes,
@@ -1022,7 +1125,7 @@ mod tests {
             let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             // per build: the plain logits, the traced logits, each gradient's bits
             type Run = (Isa, Vec<u32>, Vec<u32>, Vec<Vec<u32>>);
-            let runs: Vec<Run> = builds()
+            let runs: Vec<Run> = Isa::runnable()
                 .into_iter()
                 .map(|isa| {
                     let plain = head_logits_on(isa, &enc, &actions, k, &w);

@@ -98,6 +98,49 @@ impl Algorithm {
     }
 }
 
+/// Which build of the CPU kernels (the fused head, BatchNorm's sums) runs. All three compute
+/// the same bits: Rust never
+/// reassociates or contracts float arithmetic, every sum is written out in a fixed order and
+/// every `mul_add` is one correctly rounded fused multiply-add, so a wider instruction set
+/// changes only the instructions, not the results (tested in this file).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// Baseline x86-64 / other targets (`mul_add` is the C library's `fmaf`).
+    Plain,
+    /// AVX2 + FMA (8-lane vectors).
+    Avx2,
+    /// AVX-512F (16-lane vectors), with AVX2 + FMA.
+    Avx512,
+}
+
+impl Isa {
+    /// The widest build this CPU runs.
+    pub fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return if std::arch::is_x86_feature_detected!("avx512f") {
+                    Isa::Avx512
+                } else {
+                    Isa::Avx2
+                };
+            }
+        }
+        Isa::Plain
+    }
+
+    /// Every build this CPU runs, narrowest first (the kernels' tests compare them).
+    pub fn runnable() -> Vec<Isa> {
+        match Isa::detect() {
+            Isa::Plain => vec![Isa::Plain],
+            Isa::Avx2 => vec![Isa::Plain, Isa::Avx2],
+            Isa::Avx512 => vec![Isa::Plain, Isa::Avx2, Isa::Avx512],
+        }
+    }
+}
+
 /// `n` test values in [-1, 1) from the crate's counter-based streams (stream `seed`), for
 /// the kernels' unit tests (the integration tests draw theirs the same way).
 #[cfg(test)]
