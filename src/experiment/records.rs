@@ -68,7 +68,13 @@ pub struct CellRecord {
 pub struct Machine {
     pub hostname: String,
     pub cpu: String,
+    /// The CPU threads the machine offers.
     pub threads: usize,
+    /// The threads the worker computed with (its rayon pool: `RAYON_NUM_THREADS`, or all of
+    /// `threads`); a cell's numbers do not depend on it. Absent in records written before
+    /// the key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worker_threads: Option<usize>,
     pub device: String,
 }
 
@@ -101,6 +107,7 @@ impl Machine {
             hostname,
             cpu,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            worker_threads: Some(rayon::current_num_threads()),
             device,
         }
     }
@@ -315,11 +322,28 @@ mod tests {
     use super::Machine;
 
     #[test]
+    fn a_machine_without_worker_threads_reads_as_unknown_and_round_trips() {
+        // records written before `worker_threads` existed
+        let old = r#"{"hostname":"vm","cpu":"AMD EPYC","threads":2,"device":"cpu (flex)"}"#;
+        let m: Machine = serde_json::from_str(old).unwrap();
+        assert_eq!(m.worker_threads, None);
+        assert_eq!(serde_json::to_string(&m).unwrap(), old);
+        let new = Machine {
+            worker_threads: Some(1),
+            ..m
+        };
+        let text = serde_json::to_string(&new).unwrap();
+        assert!(text.contains(r#""worker_threads":1"#), "{text}");
+        assert_eq!(serde_json::from_str::<Machine>(&text).unwrap(), new);
+    }
+
+    #[test]
     fn slug_names_host_cpu_and_device() {
         let m = |cpu: &str| Machine {
             hostname: "vm".into(),
             cpu: cpu.into(),
             threads: 2,
+            worker_threads: Some(1),
             device: "cpu (flex)".into(),
         };
         let intel = m("Intel(R) Xeon(R) Processor");
