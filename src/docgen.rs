@@ -14,10 +14,11 @@
 //! - `experiment:FOLDER`: the report tables of the records folder `results/FOLDER`
 //!   (`experiment run --records results/FOLDER`), as `experiment report` computes them; the
 //!   curves are written beside the records (`results/FOLDER/curves_<dataset>.png`);
-//! - `paper:table2:FOLDER`, `paper:claim:CLAIM:FOLDER` and
-//!   `paper:baselines:BASE:QTOPT:VARIANT`: the paper's figures
+//! - `paper:table2:FOLDER`, `paper:claim:CLAIM:FOLDER`,
+//!   `paper:baselines:BASE:QTOPT:VARIANT` and `paper:headline:FOLDER`: the paper's figures
 //!   (`assets/paper.toml`) beside the records' ([`crate::experiment::table2_block`],
-//!   [`crate::experiment::claim_block`], [`crate::experiment::baselines_block`]);
+//!   [`crate::experiment::claim_block`], [`crate::experiment::baselines_block`],
+//!   [`crate::experiment::headline_block`]);
 //!
 //! `--check` writes nothing and fails, naming each block, where a block differs from what
 //! the records give (CI runs it: a number typed into a block, or a record changed without
@@ -161,6 +162,9 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(spec) = name.strip_prefix("paper:baselines:") {
         return crate::experiment::baselines_block(root, spec);
     }
+    if let Some(folder) = name.strip_prefix("paper:headline:") {
+        return crate::experiment::headline_block(root, folder);
+    }
     if let Some(folder) = name.strip_prefix("steps:") {
         return steps_table(&root.join("results").join(folder));
     }
@@ -177,7 +181,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         return datasets_table(&root.join("results").join(folder));
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
     )))
 }
 

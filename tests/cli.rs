@@ -2468,6 +2468,7 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         assert_eq!(r["dataset_sim_semantics"], 2);
         assert!(r["commit"].as_str().is_some_and(|c| !c.is_empty()), "{r}");
         assert!(r["machine"]["threads"].as_u64().unwrap() >= 1);
+        assert!(r["machine"]["worker_threads"].as_u64().unwrap() >= 1, "{r}");
         assert_eq!(r["train_log_rows"], 4);
         // every evaluation point, and a small folder
         assert_eq!(
@@ -2540,6 +2541,28 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
             && doc.contains(&format!("| yes | {} |", if holds { "yes" } else { "no" }))
             && doc.contains(&format!(
                 "in the paper on 1 of 1 datasets; here on {} of 1 datasets with all seeds",
+                holds as u8
+            )),
+        "{doc}"
+    );
+    // the README's headline: cells done, the regulariser's AUGSRC beside the paper's on the
+    // datasets with every seed, and each claim's count there
+    std::fs::write(
+        root.join("docs/results.md"),
+        "<!-- generated:paper:headline:smoke -->\n<!-- /generated:paper:headline:smoke -->\n",
+    )
+    .unwrap();
+    ok_json(&["docs", "generate", "--root", r, "--json"]);
+    let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    assert!(
+        doc.contains("**4 of 4 cells done**")
+            && doc.contains(&format!(
+                "On the 1 dataset(s) with every seed (single), pso_cql's train-object AUGSRC \
+                 averages **{:.1}** (the paper: 2.0 on the same datasets).",
+                aug("pso_cql")
+            ))
+            && doc.contains(&format!(
+                "PSO's AUGSRC above CEM's: here on {} of 1 such datasets (the paper: 1 of 1).",
                 holds as u8
             )),
         "{doc}"

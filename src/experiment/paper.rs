@@ -4,7 +4,9 @@
 //! - `paper:claim:CLAIM:FOLDER`: one of Table 2's three claims (PSO above CEM, the
 //!   regulariser above plain PSO, the regulariser the most stable), dataset by dataset;
 //! - `paper:baselines:BASELINE_FOLDER:QTOPT_FOLDER:VARIANT`: a baseline plan's variant
-//!   against one QT-Opt variant, both over the baseline plan's length, per dataset.
+//!   against one QT-Opt variant, both over the baseline plan's length, per dataset;
+//! - `paper:headline:FOLDER`: the README's summary of Table 2 (cells done, the claims on the
+//!   datasets with every seed).
 //!
 //! Every figure is computed from the records when the docs are generated; the paper's come
 //! from the assets file.
@@ -116,6 +118,17 @@ pub fn table2_block(root: &Path, folder: &str) -> Result<String> {
     Ok(s)
 }
 
+/// The claims of Table 2 the `paper:claim:` and `paper:headline:` blocks name.
+const CLAIMS: [&str; 3] = ["pso-vs-cem", "regular", "stability"];
+
+/// On how many datasets a claim holds: in the paper (of those it gives both figures for) and
+/// here (of those whose cells have every planned seed).
+struct Tally {
+    what: &'static str,
+    paper: (usize, usize),
+    ours: (usize, usize),
+}
+
 /// The `paper:claim:CLAIM:FOLDER` block: one claim of Table 2, dataset by dataset, the paper's
 /// figures beside ours, and on how many datasets it holds in each (here: datasets whose cells
 /// all have every planned seed). CLAIM: `pso-vs-cem`, `regular` (the regulariser above
@@ -126,6 +139,11 @@ pub fn claim_block(root: &Path, spec: &str) -> Result<String> {
             "generated block `paper:claim:{spec}`: expected CLAIM:FOLDER"
         ))
     })?;
+    claim_table(root, claim, folder).map(|(s, _)| s)
+}
+
+/// [`claim_block`]'s text and its tally.
+fn claim_table(root: &Path, claim: &str, folder: &str) -> Result<(String, Tally)> {
     let paper = PaperFile::load(root)?;
     let pv = &paper.variants;
     let (cem, pso, reg) = (pv.cem.as_str(), pv.pso.as_str(), pv.regular.as_str());
@@ -143,7 +161,8 @@ pub fn claim_block(root: &Path, spec: &str) -> Result<String> {
         ),
         _ => {
             return Err(Error::Other(format!(
-                "generated block `paper:claim:{spec}`: unknown claim `{claim}` (known: pso-vs-cem, regular, stability)"
+                "generated block `paper:claim:{claim}:{folder}`: unknown claim `{claim}` (known: {})",
+                CLAIMS.join(", ")
             )));
         }
     };
@@ -257,6 +276,65 @@ pub fn claim_block(root: &Path, spec: &str) -> Result<String> {
         );
     }
     s += ".\n";
+    let tally = Tally {
+        what,
+        paper: (pa, pn),
+        ours: (oa, on),
+    };
+    Ok((s, tally))
+}
+
+/// The `paper:headline:FOLDER` block (README): how far Table 2's plan has run, how each of
+/// its claims fares on the datasets with every seed, and QT-Opt(PSO)+Regular's AUGSRC there
+/// beside the paper's on the same datasets.
+pub fn headline_block(root: &Path, folder: &str) -> Result<String> {
+    let paper = PaperFile::load(root)?;
+    let Some(rep) = records_report(root, folder)? else {
+        return Ok(format!("No cell of `results/{folder}` has finished yet.\n"));
+    };
+    let done: usize = rep.rows.iter().map(|r| r.seeds_done).sum();
+    let planned: usize = rep.rows.iter().map(|r| r.seeds_planned).sum();
+    let mut s = format!(
+        "Table 2 on this simulator (plan `{folder}`, every number from its records): \
+         **{done} of {planned} cells done**."
+    );
+    let reg = paper.variants.regular.as_str();
+    let complete: Vec<&ReportRow> = rep
+        .rows
+        .iter()
+        .filter(|r| r.variant == reg && r.seeds_done > 0 && r.seeds_done == r.seeds_planned)
+        .collect();
+    if complete.is_empty() {
+        s += &format!(" No dataset has all of {reg}'s seeds yet, so no claim is counted.\n");
+        return Ok(s);
+    }
+    let ours: Vec<f64> = complete.iter().map(|r| r.augsrc_mean).collect();
+    let theirs: Vec<Option<f64>> = complete
+        .iter()
+        .map(|r| paper.cell(&r.dataset, reg).and_then(|c| c.augsrc))
+        .collect();
+    let names: Vec<&str> = complete.iter().map(|r| r.dataset.as_str()).collect();
+    s += &format!(
+        " On the {} dataset(s) with every seed ({}), {reg}'s train-object AUGSRC averages \
+         **{:.1}**",
+        complete.len(),
+        names.join(", "),
+        mean_std(&ours).0
+    );
+    match theirs.iter().copied().collect::<Option<Vec<f64>>>() {
+        Some(t) => s += &format!(" (the paper: {:.1} on the same datasets).", mean_std(&t).0),
+        None => s += " (the paper's figure is unreadable for one of them).",
+    }
+    for c in CLAIMS {
+        let (_, t) = claim_table(root, c, folder)?;
+        if t.ours.1 > 0 {
+            s += &format!(
+                " {}: here on {} of {} such datasets (the paper: {} of {}).",
+                t.what, t.ours.0, t.ours.1, t.paper.0, t.paper.1
+            );
+        }
+    }
+    s += "\n";
     Ok(s)
 }
 
