@@ -73,6 +73,14 @@ const CLOSE: &str = "<!-- /generated:";
 
 /// Every generated block of `root`'s docs, regenerated (or, with `check`, compared).
 pub fn generate(root: &Path, check: bool) -> Result<DocsReport> {
+    // `.` (the CLI's default) as the empty path, so that the reports written beside the
+    // records name `results/...` as `experiment run --commit-records` writes them, not
+    // `./results/...`
+    let root = if root == Path::new(".") {
+        Path::new("")
+    } else {
+        root
+    };
     let mut blocks = Vec::new();
     let mut differ = Vec::new();
     for rel in DOC_FILES {
