@@ -2518,13 +2518,17 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
          [[table2]]\ndataset = \"single\"\nvariant = \"pso_cql\"\naugsrc = 2.0\ncv = 40.0\n",
     )
     .unwrap();
-    std::fs::write(
-        root.join("docs/results.md"),
-        "<!-- generated:paper:claim:pso-vs-cem:smoke -->\n<!-- /generated:paper:claim:pso-vs-cem:smoke -->\n",
-    )
-    .unwrap();
-    ok_json(&["docs", "generate", "--root", r, "--json"]);
-    let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    // docs/results.md as the one generated block `name`, regenerated
+    let generated = |name: &str| {
+        std::fs::write(
+            root.join("docs/results.md"),
+            format!("<!-- generated:{name} -->\n<!-- /generated:{name} -->\n"),
+        )
+        .unwrap();
+        ok_json(&["docs", "generate", "--root", r, "--json"]);
+        std::fs::read_to_string(root.join("docs/results.md")).unwrap()
+    };
+    let doc = generated("paper:claim:pso-vs-cem:smoke");
     let aug = |v: &str| {
         b["rows"]
             .as_array()
@@ -2547,13 +2551,7 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     );
     // the README's headline: cells done, the regulariser's AUGSRC beside the paper's on the
     // datasets with every seed, and each claim's count there
-    std::fs::write(
-        root.join("docs/results.md"),
-        "<!-- generated:paper:headline:smoke -->\n<!-- /generated:paper:headline:smoke -->\n",
-    )
-    .unwrap();
-    ok_json(&["docs", "generate", "--root", r, "--json"]);
-    let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    let doc = generated("paper:headline:smoke");
     assert!(
         doc.contains("**4 of 4 cells done**")
             && doc.contains(&format!(

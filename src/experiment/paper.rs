@@ -139,12 +139,19 @@ pub fn claim_block(root: &Path, spec: &str) -> Result<String> {
             "generated block `paper:claim:{spec}`: expected CLAIM:FOLDER"
         ))
     })?;
-    claim_table(root, claim, folder).map(|(s, _)| s)
+    let paper = PaperFile::load(root)?;
+    let rep = records_report(root, folder)?;
+    claim_table(&paper, rep.as_ref(), claim, folder).map(|(s, _)| s)
 }
 
-/// [`claim_block`]'s text and its tally.
-fn claim_table(root: &Path, claim: &str, folder: &str) -> Result<(String, Tally)> {
-    let paper = PaperFile::load(root)?;
+/// [`claim_block`]'s text and its tally, from the paper's figures and the report of records
+/// folder `folder` (None before its first cell).
+fn claim_table(
+    paper: &PaperFile,
+    rep: Option<&ExperimentReport>,
+    claim: &str,
+    folder: &str,
+) -> Result<(String, Tally)> {
     let pv = &paper.variants;
     let (cem, pso, reg) = (pv.cem.as_str(), pv.pso.as_str(), pv.regular.as_str());
     let (vs, cv, what): (Vec<&str>, bool, &str) = match claim {
@@ -167,8 +174,7 @@ fn claim_table(root: &Path, claim: &str, folder: &str) -> Result<(String, Tally)
         }
     };
     let holds = |x: &[f64]| x[1..].iter().all(|&y| if cv { x[0] < y } else { x[0] > y });
-    let rep = records_report(root, folder)?;
-    let row = |d: &str, v: &str| rep.as_ref().and_then(|r| r.row(d, v));
+    let row = |d: &str, v: &str| rep.and_then(|r| r.row(d, v));
     let mut s = String::new();
     s += "| dataset |";
     for v in &vs {
@@ -252,12 +258,9 @@ fn claim_table(root: &Path, claim: &str, folder: &str) -> Result<(String, Tally)
     };
     s += &format!("\n**{what}**: in the paper on {pa} of {pn} datasets; here {ours}");
     if !cv
-        && rep
-            .as_ref()
-            .is_some_and(|r| r.variants.iter().all(|v| v.runs > 0))
-        && let Some(i) = rep
-            .as_ref()
-            .and_then(|r| r.improvement.iter().find(|i| i.a == vs[0] && i.b == vs[1]))
+        && rep.is_some_and(|r| r.variants.iter().all(|v| v.runs > 0))
+        && let Some(i) =
+            rep.and_then(|r| r.improvement.iter().find(|i| i.a == vs[0] && i.b == vs[1]))
     {
         s += &format!(
             ". Over every finished cell, P({} > {}) in final GSR = {:.2} [{:.2}, {:.2}], \
@@ -326,7 +329,7 @@ pub fn headline_block(root: &Path, folder: &str) -> Result<String> {
         None => s += " (the paper's figure is unreadable for one of them).",
     }
     for c in CLAIMS {
-        let (_, t) = claim_table(root, c, folder)?;
+        let (_, t) = claim_table(&paper, Some(&rep), c, folder)?;
         if t.ours.1 > 0 {
             s += &format!(
                 " {}: here on {} of {} such datasets (the paper: {} of {}).",

@@ -788,7 +788,7 @@ fn ln_backward(dh: &mut [f32], hat: &[f32], inv: f32) {
     for (j, (&d, &h)) in dh.iter().zip(hat).enumerate() {
         l[j % 8] += d * h;
     }
-    let m2 = (((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]))) / n;
+    let m2 = tree(&[l])[0] / n;
     for (d, &h) in dh.iter_mut().zip(hat) {
         *d = inv * (*d - m1 - h * m2);
     }
