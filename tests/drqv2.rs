@@ -48,8 +48,9 @@ fn random_shift_moves_pixels_and_replicates_edges() {
 #[test]
 fn the_flex_shift_copies_exactly_what_the_gather_does() {
     use burn::tensor::Distribution;
-    // odd sides, 3 channels, pads 1..=3, every offset 0..=2 pad somewhere in the batch
-    for (pad, h, w) in [(1, 5, 7), (2, 9, 6), (3, 11, 13)] {
+    // odd sides, 3 channels, pads 1..=3 (one wider than the image), every offset 0..=2 pad
+    // somewhere in the batch
+    for (pad, h, w) in [(1, 5, 7), (2, 9, 6), (3, 11, 13), (3, 4, 2)] {
         let b = 2 * pad + 3;
         let obs = Tensor::<4>::random([b, 3, h, w], Distribution::Default, &dev());
         let shifts: Vec<(usize, usize)> = (0..b)

@@ -77,24 +77,35 @@ fn random_shift_flex(obs: &Tensor<4>, shifts: &[(usize, usize)], pad: usize) -> 
     let x = super::conv::flex_f32(&p)?;
     let [b, c, h, w] = obs.dims();
     let src = x.storage::<f32>();
-    let mut out = vec![0.0f32; b * c * h * w];
-    out.par_chunks_mut(c * h * w)
-        .zip(src.par_chunks(c * h * w))
-        .zip(shifts)
-        .for_each(|((o, s), &(dy, dx))| {
-            // source column of output column j: clamp(j + dx - pad) into 0..w
-            let col = |j: usize| (j + dx).saturating_sub(pad).min(w - 1);
-            for ch in 0..c {
-                for i in 0..h {
-                    let si = (i + dy).saturating_sub(pad).min(h - 1);
-                    let srow = &s[(ch * h + si) * w..(ch * h + si + 1) * w];
-                    let orow = &mut o[(ch * h + i) * w..(ch * h + i + 1) * w];
-                    for (j, v) in orow.iter_mut().enumerate() {
-                        *v = srow[col(j)];
+    // SAFETY: the images cover `out`, and each writes every element of its rows.
+    let out = unsafe {
+        super::conv::written(b * c * h * w, |out| {
+            out.par_chunks_mut(c * h * w)
+                .zip(src.par_chunks(c * h * w))
+                .zip(shifts)
+                .for_each(|((o, s), &(dy, dx))| {
+                    // output column j reads source column clamp(j + dx - pad) into 0..w:
+                    // columns ..a clamp to the first, a..e copy a run, e.. clamp to the last
+                    let a = pad.saturating_sub(dx).min(w);
+                    let e = (w + pad).saturating_sub(dx).clamp(a, w);
+                    for ch in 0..c {
+                        for i in 0..h {
+                            let si = (i + dy).saturating_sub(pad).min(h - 1);
+                            let srow = &s[(ch * h + si) * w..(ch * h + si + 1) * w];
+                            let orow = &mut o[(ch * h + i) * w..(ch * h + i + 1) * w];
+                            let (left, rest) = orow.split_at_mut(a);
+                            let (mid, right) = rest.split_at_mut(e - a);
+                            left.iter_mut().for_each(|v| _ = v.write(srow[0]));
+                            let from = (a + dx).saturating_sub(pad).min(w);
+                            for (v, x) in mid.iter_mut().zip(&srow[from..from + (e - a)]) {
+                                v.write(*x);
+                            }
+                            right.iter_mut().for_each(|v| _ = v.write(srow[w - 1]));
+                        }
                     }
-                }
-            }
-        });
+                })
+        })
+    };
     Some(Tensor::from_primitive::<burn::backend::Flex>(
         super::conv::flex_vec(out, &[b, c, h, w]),
     ))

@@ -191,6 +191,23 @@ fn pad_split(img: &[f32], g: &Geom, p: &Padded, dst: &mut [f32], row: &mut [f32]
         bottom.fill(0.0);
         for (ih, out) in mid.chunks_exact_mut(wp).enumerate() {
             let src = &img[(c * g.h + ih) * w..(c * g.h + ih + 1) * w];
+            if s == 2 && g.pad == 1 && w % 2 == 0 {
+                // the encoder's shape: padded column 2q (even phase, first) holds image
+                // column 2q - 1, padded column 2q + 1 (odd phase) image column 2q; the two
+                // padding columns are the even phase's first and the odd phase's last
+                let (ev, od) = out.split_at_mut(wp / 2);
+                ev[0] = 0.0;
+                od[w / 2] = 0.0;
+                for ((e, o), q) in ev[1..]
+                    .iter_mut()
+                    .zip(od.iter_mut())
+                    .zip(src.chunks_exact(2))
+                {
+                    *o = q[0];
+                    *e = q[1];
+                }
+                continue;
+            }
             if s == 1 {
                 out[..g.pad].fill(0.0);
                 out[g.pad..g.pad + w].copy_from_slice(src);
@@ -285,7 +302,7 @@ fn im2col(
     }
 }
 
-/// Writes into `img` [C, H, W] (overwritten) the image that columns `off .. off + Ho Wo` of
+/// Writes into `img` [C, H, W] (every element) the image that columns `off .. off + Ho Wo` of
 /// `cols` [CKK, stride] scatter-add to. Each pixel receives its terms in (channel, kernel
 /// row, kernel column, output row) order, into a zeroed padded copy whose border is then
 /// dropped. `p` is `Padded::new(g)`, `split` scratch of [`Padded::scratch`] floats.
@@ -296,7 +313,7 @@ fn col2im(
     off: usize,
     g: &Geom,
     p: &Padded,
-    img: &mut [f32],
+    img: &mut [MaybeUninit<f32>],
     split: &mut [f32],
 ) {
     let (ho, wo, k) = (g.ho(), g.wo(), g.k);
@@ -324,10 +341,12 @@ fn col2im(
         for (ih, o) in out.chunks_exact_mut(g.w).enumerate() {
             let src = &plane[(ih + g.pad) * p.wp..(ih + g.pad + 1) * p.wp];
             if g.stride == 1 {
-                o.copy_from_slice(&src[g.pad..g.pad + g.w]);
+                for (d, v) in o.iter_mut().zip(&src[g.pad..g.pad + g.w]) {
+                    d.write(*v);
+                }
             } else {
                 for (d, &at) in o.iter_mut().zip(&p.interior) {
-                    *d = src[at];
+                    d.write(src[at]);
                 }
             }
         }
@@ -464,14 +483,9 @@ pub fn backward(x: &[f32], w: &[f32], dy: &[f32], g: &Geom, need_x: bool) -> Gra
     );
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let nb = g.chunk();
-    let mut dx = if need_x {
-        vec![0.0f32; g.batch * g.img_in()]
-    } else {
-        Vec::new()
-    };
     let chunks = g.batch.div_ceil(nb);
     // One chunk: its partial dW and dbias, and (optionally) its images' dx.
-    let work = |ci: usize, dxc: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
+    let work = |ci: usize, dxc: Option<&mut [MaybeUninit<f32>]>| -> (Vec<f32>, Vec<f32>) {
         let b0 = ci * nb;
         let imgs = nb.min(g.batch - b0);
         let n = imgs * hw;
@@ -481,17 +495,25 @@ pub fn backward(x: &[f32], w: &[f32], dy: &[f32], g: &Geom, need_x: bool) -> Gra
             })
         })
     };
-    let parts: Vec<(Vec<f32>, Vec<f32>)> = if need_x {
-        dx.par_chunks_mut(nb * g.img_in())
-            .enumerate()
-            .map(|(ci, dxc)| work(ci, Some(dxc)))
-            .collect()
-    } else {
-        (0..chunks)
+    let mut parts: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
+    let dx = need_x.then(|| {
+        // SAFETY: the chunks cover dx, and col2im writes every element of each image.
+        unsafe {
+            written(g.batch * g.img_in(), |dx| {
+                parts = dx
+                    .par_chunks_mut(nb * g.img_in())
+                    .enumerate()
+                    .map(|(ci, dxc)| work(ci, Some(dxc)))
+                    .collect();
+            })
+        }
+    });
+    if !need_x {
+        parts = (0..chunks)
             .into_par_iter()
             .map(|ci| work(ci, None))
-            .collect()
-    };
+            .collect();
+    }
     // fixed-order reduction over chunks: the same sums for any thread count
     let mut dw = vec![0.0f32; o * ckk];
     let mut db = vec![0.0f32; o];
@@ -504,7 +526,7 @@ pub fn backward(x: &[f32], w: &[f32], dy: &[f32], g: &Geom, need_x: bool) -> Gra
         }
     }
     Grads {
-        x: need_x.then_some(dx),
+        x: dx,
         w: dw,
         bias: db,
     }
@@ -522,7 +544,7 @@ fn backward_chunk(
     imgs: usize,
     cols: &mut [f32],
     dyc: &mut [f32],
-    dxc: Option<&mut [f32]>,
+    dxc: Option<&mut [MaybeUninit<f32>]>,
 ) -> (Vec<f32>, Vec<f32>) {
     let (hw, ckk, o) = (g.hw_out(), g.ckk(), g.cout);
     let n = imgs * hw;
@@ -817,10 +839,10 @@ mod tests {
 
     use crate::learner::test_values as seeded;
 
-    /// Odd sides, strides 1-3, paddings 0-2, kernels 1-5.
+    /// Odd and even sides, strides 1-3, paddings 0-2, kernels 1-5.
     fn geoms() -> Vec<Geom> {
         let mut v = Vec::new();
-        for &(h, w) in &[(7, 5), (8, 8), (5, 9), (3, 3)] {
+        for &(h, w) in &[(7, 5), (8, 8), (5, 9), (3, 3), (5, 6)] {
             for k in [1, 3, 5] {
                 for stride in 1..=3 {
                     for pad in 0..=2 {
@@ -889,10 +911,12 @@ mod tests {
             let hw = g.hw_out();
             let stride = hw + 2;
             let cols = seeded(g.ckk() * stride, 5);
-            let mut img = vec![f32::NAN; g.img_in()];
+            let mut img = vec![MaybeUninit::new(f32::NAN); g.img_in()];
             let p = Padded::new(&g);
             let mut split = vec![f32::NAN; p.scratch(&g)];
             col2im(&cols, stride, 1, &g, &p, &mut img, &mut split);
+            // SAFETY: initialised (NaN) above, then overwritten
+            let img: Vec<f32> = img.iter().map(|v| unsafe { v.assume_init() }).collect();
             let mut want = vec![0.0f32; g.img_in()];
             for c in 0..g.cin {
                 for ki in 0..g.k {
