@@ -7,6 +7,7 @@ use crate::io::write_atomic;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::mem::MaybeUninit;
 use std::path::{Path, PathBuf};
 
 /// The shard format this build writes. 2: `terminated` and `truncated` beside `done`.
@@ -588,11 +589,15 @@ impl DatasetReader {
         let r = self.resolution as usize;
         let hw = r * r;
         let b = idx.len();
+        // obs and next_obs are written whole below (every image's 4 planes), so they start
+        // uninitialised: zeroing 2 x 4 MiB a batch cost a memset pass per step.
+        let mut obs: Vec<f32> = Vec::with_capacity(b * 4 * hw);
+        let mut next_obs: Vec<f32> = Vec::with_capacity(b * 4 * hw);
         let mut out = Batch {
             size: b,
             resolution: self.resolution,
-            obs: vec![0.0; b * 4 * hw],
-            next_obs: vec![0.0; b * 4 * hw],
+            obs: Vec::new(),
+            next_obs: Vec::new(),
             action: vec![0.0; b * 4],
             reward: vec![0.0; b],
             done: vec![0.0; b],
@@ -600,14 +605,20 @@ impl DatasetReader {
             steps_left: vec![0.0; b],
             outcome: vec![0.0; b],
         };
-        let put = |dst: &mut [f32], rgb: &[u8], depth: &[u8]| {
+        // writes all 4 hw elements of `dst` (3 hw of `rgb` and hw pairs of `depth`)
+        let put = |dst: &mut [MaybeUninit<f32>], rgb: &[u8], depth: &[u8]| {
+            assert!(rgb.len() == 3 * hw && depth.len() == 2 * hw && dst.len() == 4 * hw);
             for (d, &v) in dst[..3 * hw].iter_mut().zip(rgb) {
-                *d = v as f32 / 255.0;
+                d.write(v as f32 / 255.0);
             }
             for (j, d) in dst[3 * hw..4 * hw].iter_mut().enumerate() {
-                *d = u16::from_le_bytes([depth[2 * j], depth[2 * j + 1]]) as f32 / 65535.0;
+                d.write(u16::from_le_bytes([depth[2 * j], depth[2 * j + 1]]) as f32 / 65535.0);
             }
         };
+        let (obs_buf, next_buf) = (
+            &mut obs.spare_capacity_mut()[..b * 4 * hw],
+            &mut next_obs.spare_capacity_mut()[..b * 4 * hw],
+        );
         for (n, &gi) in idx.iter().enumerate() {
             let (s, li) = self.locate(gi);
             let rgb = self.bytes(s, "obs_rgb");
@@ -617,7 +628,7 @@ impl DatasetReader {
                 f32::from_le_bytes([d[4 * k], d[4 * k + 1], d[4 * k + 2], d[4 * k + 3]])
             };
             put(
-                &mut out.obs[n * 4 * hw..(n + 1) * 4 * hw],
+                &mut obs_buf[n * 4 * hw..(n + 1) * 4 * hw],
                 &rgb[li * 3 * hw..(li + 1) * 3 * hw],
                 &depth[li * 2 * hw..(li + 1) * 2 * hw],
             );
@@ -654,7 +665,7 @@ impl DatasetReader {
             out.timestep[n] =
                 i32::from_le_bytes([ts[4 * li], ts[4 * li + 1], ts[4 * li + 2], ts[4 * li + 3]])
                     as f32;
-            let dst = &mut out.next_obs[n * 4 * hw..(n + 1) * 4 * hw];
+            let dst = &mut next_buf[n * 4 * hw..(n + 1) * 4 * hw];
             if done != 0 {
                 let frgb = self.bytes(s, "final_rgb");
                 let fdep = self.bytes(s, "final_depth");
@@ -672,6 +683,14 @@ impl DatasetReader {
                 );
             }
         }
+        // SAFETY: every image n in 0..b wrote its 4 hw elements of both buffers (`put`
+        // writes all of `dst` or panics, and then these lengths are never set).
+        unsafe {
+            obs.set_len(b * 4 * hw);
+            next_obs.set_len(b * 4 * hw);
+        }
+        out.obs = obs;
+        out.next_obs = next_obs;
         out
     }
 
