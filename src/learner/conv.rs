@@ -19,6 +19,7 @@
 //! On any other backend (the wgpu/cubecl path) [`conv2d`] is burn's own `conv2d`.
 //! [`reference`] holds direct-loop versions for the tests.
 
+use super::Isa;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
@@ -183,6 +184,25 @@ impl Padded {
 /// `dst` [C, Hp, Wp] (every element written): `img` [C, H, W] zero-padded, each row split by
 /// phase. `row` is scratch of Wp floats.
 fn pad_split(img: &[f32], g: &Geom, p: &Padded, dst: &mut [f32], row: &mut [f32]) {
+    pad_split_on(Isa::detect(), img, g, p, dst, row)
+}
+
+/// [`pad_split`] with the build `isa`: the AVX-512 build permutes each row of the encoder's
+/// shapes in registers (a row of 8 to 32 floats is one or two `vpermt2ps`), where the
+/// portable loop spent half of im2col's time on per-row overhead. A copy either way.
+fn pad_split_on(isa: Isa, img: &[f32], g: &Geom, p: &Padded, dst: &mut [f32], row: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 && g.stride == 2 && g.pad == 1 {
+        let dst = &mut dst[..p.len(g)];
+        // SAFETY: Avx512 comes from Isa::detect (or a test that checked it).
+        match g.w {
+            8 => return unsafe { pad_split_s2p1_avx512::<8>(img, g.h, dst) },
+            16 => return unsafe { pad_split_s2p1_avx512::<16>(img, g.h, dst) },
+            32 => return unsafe { pad_split_s2p1_avx512::<32>(img, g.h, dst) },
+            _ => {}
+        }
+    }
+    let _ = isa;
     let (w, wp, s) = (g.w, p.wp, g.stride);
     for (c, plane) in dst.chunks_exact_mut(p.plane()).enumerate() {
         let (top, rest) = plane.split_at_mut(g.pad * wp);
@@ -218,6 +238,80 @@ fn pad_split(img: &[f32], g: &Geom, p: &Padded, dst: &mut [f32], row: &mut [f32]
             row[g.pad..g.pad + w].copy_from_slice(src);
             row[g.pad + w..wp].fill(0.0);
             split_row(&row[..wp], s, out);
+        }
+    }
+}
+
+/// [`pad_split`] for stride 2, pad 1 and width `W` (8, 16 or 32): `img` [C, h, W] into
+/// `dst` [C, h + 2, W + 2], exactly its length. A split row is [0, s1, s3, .., s_{W-1}]
+/// (the even phase: padded columns 0, 2, ..) then [s0, s2, .., s_{W-2}, 0] (the odd phase).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pad_split_s2p1_avx512<const W: usize>(img: &[f32], h: usize, dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let wp = W + 2;
+    let planes = img.len() / (h * W);
+    assert!(
+        matches!(W, 8 | 16 | 32) && h > 0,
+        "pad_split: width {W}, height {h}"
+    );
+    assert!(img.len() == planes * h * W && dst.len() == planes * (h + 2) * wp);
+    // vpermt2ps picks lane i from a (index < 16) or b (index - 16); Z: a zero lane of b
+    const Z: i32 = 16;
+    let z = _mm512_setzero_ps();
+    // SAFETY: every load reads inside img's row r of plane c (W floats from (c h + r) W);
+    // every store writes inside dst's plane c ((h + 2) wp floats from c (h + 2) wp): the
+    // masks and offsets below stay within a row of wp floats.
+    unsafe {
+        for c in 0..planes {
+            let plane = dst.as_mut_ptr().add(c * (h + 2) * wp);
+            // the top and bottom padded rows
+            let mut i = 0;
+            while i + 16 <= wp {
+                _mm512_storeu_ps(plane.add(i), z);
+                _mm512_storeu_ps(plane.add((h + 1) * wp + i), z);
+                i += 16;
+            }
+            let tail: __mmask16 = ((1u32 << (wp - i)) - 1) as u16;
+            _mm512_mask_storeu_ps(plane.add(i), tail, z);
+            _mm512_mask_storeu_ps(plane.add((h + 1) * wp + i), tail, z);
+            for r in 0..h {
+                let src = img.as_ptr().add((c * h + r) * W);
+                let out = plane.add((r + 1) * wp);
+                match W {
+                    8 => {
+                        // [0, s1, s3, s5, s7 | s0, s2, s4, s6, 0]
+                        let a = _mm512_maskz_loadu_ps(0xff, src);
+                        let idx = _mm512_setr_epi32(Z, 1, 3, 5, 7, 0, 2, 4, 6, Z, Z, Z, Z, Z, Z, Z);
+                        _mm512_mask_storeu_ps(out, 0x3ff, _mm512_permutex2var_ps(a, idx, z));
+                    }
+                    16 => {
+                        // [0, s1, .., s15 | s0, s2, .., s12] then [s14, 0]
+                        let a = _mm512_loadu_ps(src);
+                        let idx =
+                            _mm512_setr_epi32(Z, 1, 3, 5, 7, 9, 11, 13, 15, 0, 2, 4, 6, 8, 10, 12);
+                        _mm512_storeu_ps(out, _mm512_permutex2var_ps(a, idx, z));
+                        let idx =
+                            _mm512_setr_epi32(14, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z);
+                        _mm512_mask_storeu_ps(out.add(16), 0x3, _mm512_permutex2var_ps(a, idx, z));
+                    }
+                    _ => {
+                        // 0, [s1, s3, .., s31] | [s0, s2, .., s30], 0: a = s0..15, b = s16..31
+                        let a = _mm512_loadu_ps(src);
+                        let b = _mm512_loadu_ps(src.add(16));
+                        let odd = _mm512_setr_epi32(
+                            1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31,
+                        );
+                        let even = _mm512_setr_epi32(
+                            0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30,
+                        );
+                        *out = 0.0;
+                        _mm512_storeu_ps(out.add(1), _mm512_permutex2var_ps(a, odd, b));
+                        _mm512_storeu_ps(out.add(17), _mm512_permutex2var_ps(a, even, b));
+                        *out.add(33) = 0.0;
+                    }
+                }
+            }
         }
     }
 }
@@ -899,6 +993,49 @@ mod tests {
                         }
                         // the columns of the other image are left alone
                         assert!(cols[r * stride..r * stride + hw].iter().all(|v| v.is_nan()));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Every build's padded, phase-split copy against its definition, on the encoder's
+    /// widths (the AVX-512 build's own path) and others, with odd and even heights.
+    #[test]
+    fn pad_split_writes_exactly_the_definition_in_every_build() {
+        for isa in Isa::runnable() {
+            for (h, w) in [(8, 8), (5, 16), (32, 32), (1, 8), (3, 10), (4, 7)] {
+                for (stride, pad) in [(2, 1), (1, 1), (2, 0), (3, 2)] {
+                    let g = Geom {
+                        batch: 1,
+                        cin: 3,
+                        h,
+                        w,
+                        cout: 1,
+                        k: 3,
+                        stride,
+                        pad,
+                    };
+                    let img = seeded(g.img_in(), 7);
+                    let p = Padded::new(&g);
+                    let mut dst = vec![f32::NAN; p.len(&g)];
+                    let mut row = vec![f32::NAN; p.wp];
+                    pad_split_on(isa, &img, &g, &p, &mut dst, &mut row);
+                    for c in 0..g.cin {
+                        for ph in 0..p.hp {
+                            for pc in 0..p.wp {
+                                let at = phase_offset(p.wp, stride, pc % stride) + pc / stride;
+                                let inside =
+                                    (pad..pad + h).contains(&ph) && (pad..pad + w).contains(&pc);
+                                let want = if inside {
+                                    img[(c * h + ph - pad) * w + pc - pad]
+                                } else {
+                                    0.0
+                                };
+                                let got = dst[c * p.plane() + ph * p.wp + at];
+                                assert_eq!(got.to_bits(), want.to_bits(), "{isa:?} {g:?}");
+                            }
+                        }
                     }
                 }
             }
