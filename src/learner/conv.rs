@@ -365,6 +365,39 @@ fn copy_runs_dyn(src: &[f32], src_step: usize, w: usize, dst: &mut [f32]) {
     }
 }
 
+/// Adds `src`'s runs of `W` floats to `plane`: run i to `plane[first + i * step..]`. `W`
+/// known at compile time makes each run a few vector adds; each element still receives
+/// one add per run, in run order.
+#[inline(always)]
+fn add_runs<const W: usize>(src: &[f32], plane: &mut [f32], first: usize, step: usize) {
+    for (i, line) in src.chunks_exact(W).enumerate() {
+        let at = first + i * step;
+        let d: &mut [f32; W] = (&mut plane[at..at + W]).try_into().unwrap();
+        let l: &[f32; W] = line.try_into().unwrap();
+        for (d, l) in d.iter_mut().zip(l) {
+            *d += l;
+        }
+    }
+}
+
+/// [`add_runs`] for any run length `w`.
+fn add_runs_dyn(src: &[f32], w: usize, plane: &mut [f32], first: usize, step: usize) {
+    match w {
+        4 => add_runs::<4>(src, plane, first, step),
+        8 => add_runs::<8>(src, plane, first, step),
+        16 => add_runs::<16>(src, plane, first, step),
+        32 => add_runs::<32>(src, plane, first, step),
+        _ => {
+            for (i, line) in src.chunks_exact(w).enumerate() {
+                let at = first + i * step;
+                for (d, v) in plane[at..at + w].iter_mut().zip(line) {
+                    *d += v;
+                }
+            }
+        }
+    }
+}
+
 /// Writes image `img` [C, H, W] as columns `off .. off + Ho Wo` of `cols` [CKK, stride].
 /// Every element of those columns is written (zeros for the padding). `p` is
 /// `Padded::new(g)`, `split` scratch of [`Padded::scratch`] floats.
@@ -420,12 +453,8 @@ fn col2im(
             for (kj, &start) in p.start.iter().enumerate() {
                 let r = (c * k + ki) * k + kj;
                 let src = &cols[r * stride + off..r * stride + off + ho * wo];
-                for (oh, line) in src.chunks_exact(wo).enumerate() {
-                    let base = (oh * g.stride + ki) * p.wp + start;
-                    for (d, v) in plane[base..base + wo].iter_mut().zip(line) {
-                        *d += v;
-                    }
-                }
+                // output row oh adds into padded row oh * stride + ki
+                add_runs_dyn(src, wo, plane, ki * p.wp + start, g.stride * p.wp);
             }
         }
     }
@@ -434,7 +463,16 @@ fn col2im(
         let plane = &acc[c * plane_len..(c + 1) * plane_len];
         for (ih, o) in out.chunks_exact_mut(g.w).enumerate() {
             let src = &plane[(ih + g.pad) * p.wp..(ih + g.pad + 1) * p.wp];
-            if g.stride == 1 {
+            if g.stride == 2 && g.pad == 1 && g.w % 2 == 0 {
+                // the encoder's shape: image column 2q is padded column 2q + 1 (the odd
+                // phase's q-th), column 2q + 1 is padded column 2q + 2 (the even phase's
+                // (q + 1)-th)
+                let (ev, od) = src.split_at(p.wp / 2);
+                for ((pair, e), d) in o.chunks_exact_mut(2).zip(&ev[1..]).zip(od) {
+                    pair[0].write(*d);
+                    pair[1].write(*e);
+                }
+            } else if g.stride == 1 {
                 for (d, v) in o.iter_mut().zip(&src[g.pad..g.pad + g.w]) {
                     d.write(*v);
                 }
@@ -936,7 +974,7 @@ mod tests {
     /// Odd and even sides, strides 1-3, paddings 0-2, kernels 1-5.
     fn geoms() -> Vec<Geom> {
         let mut v = Vec::new();
-        for &(h, w) in &[(7, 5), (8, 8), (5, 9), (3, 3), (5, 6)] {
+        for &(h, w) in &[(7, 5), (8, 8), (5, 9), (3, 3), (5, 6), (4, 32)] {
             for k in [1, 3, 5] {
                 for stride in 1..=3 {
                     for pad in 0..=2 {
