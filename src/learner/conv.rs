@@ -211,7 +211,7 @@ fn pad_split_on(isa: Isa, img: &[f32], g: &Geom, p: &Padded, dst: &mut [f32], ro
         bottom.fill(0.0);
         for (ih, out) in mid.chunks_exact_mut(wp).enumerate() {
             let src = &img[(c * g.h + ih) * w..(c * g.h + ih + 1) * w];
-            if s == 2 && g.pad == 1 && w % 2 == 0 {
+            if s == 2 && g.pad == 1 && w.is_multiple_of(2) {
                 // the encoder's shape: padded column 2q (even phase, first) holds image
                 // column 2q - 1, padded column 2q + 1 (odd phase) image column 2q; the two
                 // padding columns are the even phase's first and the odd phase's last
@@ -463,7 +463,7 @@ fn col2im(
         let plane = &acc[c * plane_len..(c + 1) * plane_len];
         for (ih, o) in out.chunks_exact_mut(g.w).enumerate() {
             let src = &plane[(ih + g.pad) * p.wp..(ih + g.pad + 1) * p.wp];
-            if g.stride == 2 && g.pad == 1 && g.w % 2 == 0 {
+            if g.stride == 2 && g.pad == 1 && g.w.is_multiple_of(2) {
                 // the encoder's shape: image column 2q is padded column 2q + 1 (the odd
                 // phase's q-th), column 2q + 1 is padded column 2q + 2 (the even phase's
                 // (q + 1)-th)
