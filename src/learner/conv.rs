@@ -627,10 +627,11 @@ pub fn backward(x: &[f32], w: &[f32], dy: &[f32], g: &Geom, need_x: bool) -> Gra
             })
         })
     };
-    let mut parts: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
-    let dx = need_x.then(|| {
+    // per chunk: its partial (dW, dbias)
+    let (dx, parts) = if need_x {
+        let mut parts = Vec::new();
         // SAFETY: the chunks cover dx, and col2im writes every element of each image.
-        unsafe {
+        let dx = unsafe {
             written(g.batch * g.img_in(), |dx| {
                 parts = dx
                     .par_chunks_mut(nb * g.img_in())
@@ -638,14 +639,15 @@ pub fn backward(x: &[f32], w: &[f32], dy: &[f32], g: &Geom, need_x: bool) -> Gra
                     .map(|(ci, dxc)| work(ci, Some(dxc)))
                     .collect();
             })
-        }
-    });
-    if !need_x {
-        parts = (0..chunks)
+        };
+        (Some(dx), parts)
+    } else {
+        let parts = (0..chunks)
             .into_par_iter()
             .map(|ci| work(ci, None))
-            .collect();
-    }
+            .collect::<Vec<_>>();
+        (None, parts)
+    };
     // fixed-order reduction over chunks: the same sums for any thread count
     let mut dw = vec![0.0f32; o * ckk];
     let mut db = vec![0.0f32; o];
