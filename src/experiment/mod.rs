@@ -144,6 +144,18 @@ mod tests {
     }
 
     #[test]
+    fn one_seed_has_a_mean_and_no_spread() {
+        let (m, s) = mean_std(&[2.0, 4.0, 9.0]);
+        assert_eq!(m, 5.0);
+        assert!((s - 13f64.sqrt()).abs() < 1e-12, "{s}");
+        let (m, s) = mean_std(&[48.123]);
+        assert_eq!((m, s.is_nan()), (48.123, true));
+        assert_eq!(pm(m, s, 1), "48.1");
+        let (m, s) = mean_std(&[]);
+        assert!(m.is_nan() && s.is_nan());
+    }
+
+    #[test]
     fn report_cells_without_runs_print_a_dash_not_nan() {
         assert_eq!(pm(f64::NAN, f64::NAN, 1), "-");
         assert_eq!(pm(48.123, f64::NAN, 1), "48.1");

@@ -12,6 +12,8 @@ pub struct ReportRow {
     pub seeds_failed: usize,
     pub seeds_planned: usize,
     pub augsrc_mean: f64,
+    /// The sample std over the seeds done: NaN (`null` in report.json, `NaN` in report.csv)
+    /// below two seeds, as for `cv_std` and `test_augsrc_std`.
     pub augsrc_std: f64,
     pub cv_mean: f64,
     pub cv_std: f64,
@@ -480,7 +482,11 @@ pub fn report_with(
                     .map(|i| mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>()).0)
                     .collect();
                 let stds: Vec<f64> = (0..n)
-                    .map(|i| mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>()).1)
+                    .map(|i| {
+                        // one seed draws no band (its spread is undefined, not zero wide)
+                        let sd = mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>()).1;
+                        if sd.is_finite() { sd } else { 0.0 }
+                    })
                     .collect();
                 let (ms, ss) = (smooth(&means, SMOOTH_WINDOW), smooth(&stds, SMOOTH_WINDOW));
                 let pts = (0..n).map(|i| (curves[0][i].0, ms[i], ss[i])).collect();

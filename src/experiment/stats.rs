@@ -17,6 +17,8 @@ pub fn iqm(v: &[f64]) -> f64 {
     mid.iter().sum::<f64>() / mid.len() as f64
 }
 
+/// (mean, sample std with n - 1). The std of fewer than two values is undefined (NaN), so
+/// a table shows one seed's value as "m", never as "m +- 0.0"; the mean of none is NaN too.
 pub(crate) fn mean_std(v: &[f64]) -> (f64, f64) {
     if v.is_empty() {
         return (f64::NAN, f64::NAN);
@@ -24,7 +26,7 @@ pub(crate) fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
     let m = v.iter().sum::<f64>() / n;
     if v.len() < 2 {
-        return (m, 0.0);
+        return (m, f64::NAN);
     }
     let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0);
     (m, var.sqrt())
