@@ -156,12 +156,27 @@ mod tests {
     }
 
     #[test]
+    fn one_run_per_task_has_no_bootstrap_ci() {
+        let (lo, hi) = iqm_ci(&[vec![0.3], vec![0.8]], 1);
+        assert!(lo.is_nan() && hi.is_nan(), "{lo} {hi}");
+        let (lo, hi) = iqm_ci(&[vec![0.3], vec![0.8, 0.9]], 1);
+        assert!(lo < hi, "{lo} {hi}");
+        let one = [vec![0.9], vec![0.5], vec![]];
+        let other = [vec![0.1], vec![0.6], vec![0.2, 0.3]];
+        assert!(prob_improvement_ci(&one, &other, 3).0.is_nan());
+        let two = [vec![0.9, 0.05], vec![0.5], vec![]];
+        let (lo, hi) = prob_improvement_ci(&two, &other, 3);
+        assert!(lo < hi, "{lo} {hi}");
+    }
+
+    #[test]
     fn report_cells_without_runs_print_a_dash_not_nan() {
         assert_eq!(pm(f64::NAN, f64::NAN, 1), "-");
         assert_eq!(pm(48.123, f64::NAN, 1), "48.1");
         assert_eq!(pm(48.123, 2.06, 1), "48.1 +- 2.1");
         assert_eq!(with_ci(f64::NAN, (f64::NAN, f64::NAN)), "-");
         assert_eq!(with_ci(0.456, (0.3, 0.61)), "0.46 [0.30, 0.61]");
+        assert_eq!(with_ci(0.456, (f64::NAN, f64::NAN)), "0.46");
     }
 
     #[test]

@@ -263,13 +263,11 @@ fn claim_table(
             rep.and_then(|r| r.improvement.iter().find(|i| i.a == vs[0] && i.b == vs[1]))
     {
         s += &format!(
-            ". Over every finished cell, P({} > {}) in final GSR = {:.2} [{:.2}, {:.2}], \
+            ". Over every finished cell, P({} > {}) in final GSR = {}, \
              one-sided permutation p = {:.3}{}",
             vs[0],
             vs[1],
-            i.probability,
-            i.ci95.0,
-            i.ci95.1,
+            with_ci(i.probability, i.ci95),
             i.permutation_p,
             if i.permutation_exact {
                 ""

@@ -183,12 +183,13 @@ pub(crate) fn pm(m: f64, s: f64, digits: usize) -> String {
     }
 }
 
-/// "x [lo, hi]" to two decimals, "-" where x is not finite (no runs).
+/// "x [lo, hi]" to two decimals, "x" where the CI is undefined (one run per task), "-" where
+/// x is not finite (no runs).
 pub(crate) fn with_ci(x: f64, (lo, hi): (f64, f64)) -> String {
-    if x.is_finite() {
-        format!("{x:.2} [{lo:.2}, {hi:.2}]")
-    } else {
-        "-".into()
+    match (x.is_finite(), lo.is_finite() && hi.is_finite()) {
+        (false, _) => "-".into(),
+        (true, false) => format!("{x:.2}"),
+        (true, true) => format!("{x:.2} [{lo:.2}, {hi:.2}]"),
     }
 }
 
@@ -534,7 +535,7 @@ pub fn report_with(
         improvement,
         latency,
         method: format!(
-            "a 95% percentile bootstrap CI ({BOOTSTRAP_RESAMPLES} resamples of the seeds, stratified by dataset for the per-variant rows, seed 17)"
+            "a 95% percentile bootstrap CI ({BOOTSTRAP_RESAMPLES} resamples of the seeds, stratified by dataset for the per-variant rows, seed 17; none where no dataset has two seeds done, since every resample of one seed is that seed)"
         ),
         reeval: spec,
         figures,

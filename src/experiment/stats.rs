@@ -37,11 +37,12 @@ pub const BOOTSTRAP_RESAMPLES: usize = 2000;
 
 /// 95% percentile-bootstrap CI of the IQM over all runs of all tasks, resampling runs with
 /// replacement within each task (rliable's stratified bootstrap). `tasks[j]` holds task j's
-/// run scores. Seeded, so reports are reproducible.
+/// run scores. Seeded, so reports are reproducible. NaN where no task has two runs.
 pub fn iqm_ci(tasks: &[Vec<f64>], seed: u64) -> (f64, f64) {
     use rand::SeedableRng;
     let tasks: Vec<&Vec<f64>> = tasks.iter().filter(|t| !t.is_empty()).collect();
-    if tasks.is_empty() {
+    // with one run per task every resample is the data itself: no CI, not a zero-wide one
+    if tasks.iter().all(|t| t.len() < 2) {
         return (f64::NAN, f64::NAN);
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
@@ -107,9 +108,17 @@ pub fn prob_improvement(x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
 }
 
 /// 95% percentile-bootstrap CI of [`prob_improvement`], resampling each task's runs of X and
-/// of Y with replacement (stratified by task).
+/// of Y with replacement (stratified by task). NaN where no compared task has two runs of
+/// either (every resample would be the data itself).
 pub fn prob_improvement_ci(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> (f64, f64) {
     use rand::SeedableRng;
+    let compared = x
+        .iter()
+        .zip(y)
+        .filter(|(a, b)| !a.is_empty() && !b.is_empty());
+    if compared.clone().all(|(a, b)| a.len() < 2 && b.len() < 2) {
+        return (f64::NAN, f64::NAN);
+    }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut stats = Vec::with_capacity(BOOTSTRAP_RESAMPLES);
     for _ in 0..BOOTSTRAP_RESAMPLES {
