@@ -1187,6 +1187,27 @@ fn experiment_runs_shards_resumes_and_reports() {
         (r["skipped"].as_u64(), r["completed"].as_u64()),
         (Some(4), Some(0))
     );
+    // --datasets selects the named datasets' cells; a name not in the plan is refused
+    let r = run(&["--datasets", "single"]);
+    assert_eq!(
+        (r["cells_selected"].as_u64(), r["skipped"].as_u64()),
+        (Some(4), Some(4))
+    );
+    fails_cleanly(
+        dir.path(),
+        &[
+            "experiment",
+            "run",
+            p,
+            "--out",
+            o,
+            "--device",
+            "cpu",
+            "--datasets",
+            "single,multi_expret",
+        ],
+        &["`datasets`", "\"multi_expret\"", "datasets: single"],
+    );
     // a cell stopped before its summary resumes from its checkpoint
     std::fs::remove_file(out.join("pso_cql/single/seed0/summary.json")).unwrap();
     // while another process trains it (its run lock held), the cell is left to that process:

@@ -433,6 +433,11 @@ pub enum ExperimentCmd {
         /// a dataset side by side from the first cells).
         #[arg(long, value_enum, default_value_t = crate::experiment::CellOrder::Plan)]
         order: crate::experiment::CellOrder,
+        /// Run only these datasets' cells (comma-separated names of the plan's datasets),
+        /// e.g. to repeat on another machine only the datasets whose data differ there; the
+        /// plan itself is unchanged, and its other cells show as not done.
+        #[arg(long, value_name = "NAMES")]
+        datasets: Option<String>,
         /// Write each finished cell's record (summary, every evaluation point, a decimated
         /// training log, provenance) under DIR, e.g. results/<plan>; `experiment report DIR`
         /// reads it like OUT.

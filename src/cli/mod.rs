@@ -364,6 +364,7 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
             out,
             shard,
             order,
+            datasets,
             records,
             commit_records,
         } => {
@@ -372,6 +373,7 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
                 None => (0, 1),
             };
             let p = crate::experiment::Plan::load(&plan)?;
+            let only = datasets.map(|d| p.dataset_subset(&d)).transpose()?;
             let rec = records.map(|dir| crate::experiment::RecordOpts {
                 dir,
                 git_commit: commit_records,
@@ -381,7 +383,16 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
                 crate::experiment::check_records(&r.dir)?;
             }
             let ctx = context(g)?;
-            let r = crate::experiment::run(&p, &out, shard, order, rec.as_ref(), ctx, !g.json)?;
+            let r = crate::experiment::run(
+                &p,
+                &out,
+                shard,
+                order,
+                only.as_ref(),
+                rec.as_ref(),
+                ctx,
+                !g.json,
+            )?;
             emit(g, &r);
             if r.failed.is_empty() {
                 Ok(())

@@ -2,6 +2,7 @@
 
 #[allow(unused_imports)]
 use super::*;
+use std::collections::BTreeSet;
 
 pub(crate) fn default_eval_every() -> u64 {
     200
@@ -163,6 +164,26 @@ impl Plan {
             }
         }
         Ok((f, c))
+    }
+
+    /// The datasets named in `list` (comma-separated), each checked against the plan's:
+    /// `experiment run --datasets` runs only their cells (a subset of the plan, which itself
+    /// does not change).
+    pub fn dataset_subset(&self, list: &str) -> Result<BTreeSet<String>> {
+        let allowed = || {
+            format!(
+                "a comma-separated list of the plan's datasets: {}",
+                self.datasets.keys().cloned().collect::<Vec<_>>().join(", ")
+            )
+        };
+        let mut names = BTreeSet::new();
+        for n in list.split(',').map(str::trim) {
+            if !self.datasets.contains_key(n) {
+                return Err(Error::invalid("datasets", format!("{n:?}"), &allowed()));
+            }
+            names.insert(n.to_string());
+        }
+        Ok(names)
     }
 
     /// Every cell in the plan's order (variants, then datasets by name, then seeds), after

@@ -42,6 +42,8 @@ pub struct RunReport {
     pub out: PathBuf,
     pub shard: String,
     pub cells_in_plan: usize,
+    /// The plan's cells that `--datasets` selects (all of them without it).
+    pub cells_selected: usize,
     pub cells_in_shard: usize,
     /// Already finished before this run.
     pub skipped: usize,
@@ -58,10 +60,15 @@ impl fmt::Display for RunReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "shard {}: {} of {} cells; {} already done, {} completed, {} failed ({:.0} s) -> {}",
+            "shard {}: {} of {} cells{}; {} already done, {} completed, {} failed ({:.0} s) -> {}",
             self.shard,
             self.cells_in_shard,
             self.cells_in_plan,
+            if self.cells_selected < self.cells_in_plan {
+                format!(" ({} selected by --datasets)", self.cells_selected)
+            } else {
+                String::new()
+            },
             self.skipped,
             self.completed,
             self.failed.len(),
@@ -101,11 +108,13 @@ pub(crate) fn claim<T: Serialize>(
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     plan: &Plan,
     out: &Path,
     shard: (u32, u32),
     order: CellOrder,
+    only: Option<&std::collections::BTreeSet<String>>,
     records: Option<&RecordOpts>,
     ctx: Option<Arc<GpuContext>>,
     progress: bool,
@@ -131,6 +140,12 @@ pub fn run(
         .map(|i| plan_order[i].clone())
         .collect::<Vec<_>>()
     };
+    let cells_in_plan = cells.len();
+    // `--datasets`: only those datasets' cells, in the same order, then sharded
+    let cells: Vec<Cell> = cells
+        .into_iter()
+        .filter(|c| only.is_none_or(|o| o.contains(&c.dataset)))
+        .collect();
     ensure_dir(out)?;
     // the resolved plan beside the outputs; a different plan may not reuse the directory
     let pp = out.join("plan.json");
@@ -146,7 +161,8 @@ pub fn run(
         command: "experiment run",
         out: out.to_path_buf(),
         shard: format!("{}/{}", shard.0, shard.1),
-        cells_in_plan: cells.len(),
+        cells_in_plan,
+        cells_selected: cells.len(),
         cells_in_shard: mine.len(),
         skipped: 0,
         completed: 0,
