@@ -324,6 +324,10 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
         paper.latency.cem_ms_per_action, paper.latency.pso_ms_per_action
     );
     let files = json_files(dir, "act-", true)?;
+    // per machine: (CEM, PSO) for one env at the training budget, and the acting search's
+    // (1 env, amortised, budget, envs), for the sentence under the table
+    let mut one_env: Vec<(f64, f64)> = Vec::new();
+    let mut acting: Vec<(f64, f64, u64, u64)> = Vec::new();
     for f in files {
         let r = read(&f)?;
         let ms = |v: &serde_json::Value| v.as_f64().map_or("-".into(), |x| format!("{x:.2} ms"));
@@ -335,6 +339,20 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
                 .unwrap_or_default()
         };
         let (c, p, a) = (row("cem"), row("pso"), &r["acting"]);
+        if let (Some(x), Some(y)) = (
+            c["latency_ms_1_env"].as_f64(),
+            p["latency_ms_1_env"].as_f64(),
+        ) {
+            one_env.push((x, y));
+        }
+        if let (Some(x), Some(y), Some(b), Some(n)) = (
+            a["latency_ms_1_env"].as_f64(),
+            a["amortised_ms_per_action"].as_f64(),
+            a["budget"].as_u64(),
+            a["envs"].as_u64(),
+        ) {
+            acting.push((x, y, b, n));
+        }
         let m = &r["machine"];
         s += &format!(
             "| {} ({} threads), {}, commit `{}` | {} | {} | {} | {} ({} envs, {} candidates) | {} | {} ({} candidates{}) |\n",
@@ -363,7 +381,57 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
             },
         );
     }
+    s += &latency_sentence(
+        (
+            paper.latency.cem_ms_per_action,
+            paper.latency.pso_ms_per_action,
+        ),
+        &one_env,
+        &acting,
+    );
     Ok(s)
+}
+
+/// What the latency table shows, in one sentence: the largest one-env latencies of the
+/// training-budget searches over the machines measured against the paper's, PSO / CEM here
+/// and there, and the acting search's cost.
+fn latency_sentence(
+    (pc, pp): (f64, f64),
+    one_env: &[(f64, f64)],
+    acting: &[(f64, f64, u64, u64)],
+) -> String {
+    if one_env.is_empty() {
+        return "\nNo `bench act` record yet, so nothing is compared.\n".into();
+    }
+    let max = |f: &dyn Fn(&(f64, f64)) -> f64| one_env.iter().map(f).fold(f64::MIN, f64::max);
+    let (mc, mp) = (max(&|v| v.0), max(&|v| v.1));
+    let ratios: Vec<f64> = one_env.iter().map(|(c, p)| p / c).collect();
+    let (rlo, rhi) = (
+        ratios.iter().copied().fold(f64::MAX, f64::min),
+        ratios.iter().copied().fold(f64::MIN, f64::max),
+    );
+    let holds = if mc < pc && mp < pp { "yes" } else { "no" };
+    let mut s = format!(
+        "\n**Both searches within the paper's real-time figures** (holds here: {holds}): for one env at \
+         the training budget, CEM takes at most {mc:.2} ms and PSO at most {mp:.2} ms an action \
+         on the {} machine(s) measured, against the paper's {pc:.2} and {pp:.2} ms; PSO takes \
+         {} CEM's time here (the paper: {:.2}x).",
+        one_env.len(),
+        if (rhi - rlo).abs() < 0.005 {
+            format!("{rlo:.2}x")
+        } else {
+            format!("{rlo:.2}-{rhi:.2}x")
+        },
+        pp / pc
+    );
+    if let Some(&(one, amort, budget, envs)) = acting.iter().max_by(|a, b| a.0.total_cmp(&b.0)) {
+        s += &format!(
+            " The acting search the grid evaluates with ({budget} candidates) costs more: on \
+             the slowest machine {one:.2} ms an action for one env, {amort:.2} ms amortised \
+             over {envs} envs."
+        );
+    }
+    s + "\n"
 }
 
 /// The check records of a folder (`{check, protocol, machine, runs: {NAME: {commit, summary}}}`),
@@ -470,4 +538,35 @@ fn policy_table(dir: &Path) -> Result<String> {
         }
     }
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_latency_sentence_compares_with_the_papers_figures() {
+        let s = latency_sentence(
+            (3.17, 4.66),
+            &[(0.19, 0.32), (0.21, 0.28)],
+            &[(4.0, 3.48, 4096, 256), (5.98, 4.27, 4096, 256)],
+        );
+        assert!(s.contains("holds here: yes"), "{s}");
+        assert!(s.contains("at most 0.21 ms and PSO at most 0.32 ms"), "{s}");
+        assert!(s.contains("on the 2 machine(s)"), "{s}");
+        assert!(
+            s.contains("1.33-1.68x CEM's time here (the paper: 1.47x)"),
+            "{s}"
+        );
+        assert!(
+            s.contains("5.98 ms an action for one env, 4.27 ms amortised"),
+            "{s}"
+        );
+        let slow = latency_sentence((3.17, 4.66), &[(3.5, 4.0)], &[]);
+        assert!(
+            slow.contains("holds here: no") && slow.contains("1.14x"),
+            "{slow}"
+        );
+        assert!(latency_sentence((3.17, 4.66), &[], &[]).contains("No `bench act` record"));
+    }
 }
