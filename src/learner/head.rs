@@ -134,7 +134,7 @@ fn run_block(
         Isa::Plain => {}
     }
     let _ = isa;
-    block::<TILE, TILE_ROWS>(enc, a, r0, k, w, o, trace);
+    block::<TILE, TILE_ROWS, false>(enc, a, r0, k, w, o, trace);
 }
 
 /// What the training forward keeps of a block of rows for the backward: each LayerNorm's
@@ -163,7 +163,7 @@ unsafe fn block_avx2(
     out: &mut [f32],
     trace: Option<&mut Trace>,
 ) {
-    block::<TILE, TILE_ROWS>(enc, actions, r0, k, w, out, trace);
+    block::<TILE, TILE_ROWS, true>(enc, actions, r0, k, w, out, trace);
 }
 
 /// [`block`] compiled for AVX-512F (and AVX2 + FMA): the same operations on 16 lanes, with
@@ -179,7 +179,7 @@ unsafe fn block_avx512(
     out: &mut [f32],
     trace: Option<&mut Trace>,
 ) {
-    block::<TILE_AVX512, TILE_ROWS_AVX512>(enc, actions, r0, k, w, out, trace);
+    block::<TILE_AVX512, TILE_ROWS_AVX512, true>(enc, actions, r0, k, w, out, trace);
 }
 
 thread_local! {
@@ -198,10 +198,11 @@ fn scratch(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
 
 /// Rows r0 .. r0 + out.len(); `actions` holds just those rows. With `trace`, also keeps
 /// what the backward needs. `T`: the columns of [`matmul_acc`]'s register tiles; `R`: the
-/// rows that run side by side in the matmuls, the LayerNorm statistics and the output dots
-/// (the results depend on neither).
+/// rows that run side by side in the matmuls, the LayerNorm statistics and the output dots;
+/// `S`: the LayerNorm statistics and the output dots in AVX2 vectors (`simd`; only the
+/// builds compiled with AVX2 + FMA set it). The results depend on none of them.
 #[inline(always)]
-fn block<const T: usize, const R: usize>(
+fn block<const T: usize, const R: usize, const S: bool>(
     enc: &[f32],
     actions: &[f32],
     r0: usize,
@@ -245,7 +246,7 @@ fn block<const T: usize, const R: usize>(
         if let Some(t) = trace.as_deref_mut() {
             t.u.copy_from_slice(z);
         }
-        layer_norm_act_rows::<R>(z, f1, w.act_g, act_b, w.silu, |i, st| {
+        layer_norm_act_rows::<R, S>(z, f1, w.act_g, act_b, w.silu, |i, st| {
             if let Some(t) = trace.as_deref_mut() {
                 (t.stats[6 * i], t.stats[6 * i + 1]) = st;
             }
@@ -254,7 +255,7 @@ fn block<const T: usize, const R: usize>(
         if let Some(t) = trace.as_deref_mut() {
             t.p.copy_from_slice(x);
         }
-        layer_norm_act_rows::<R>(x, h1, w.ln1_g, ln1_b, w.silu, |i, st| {
+        layer_norm_act_rows::<R, S>(x, h1, w.ln1_g, ln1_b, w.silu, |i, st| {
             if let Some(t) = trace.as_deref_mut() {
                 (t.stats[6 * i + 2], t.stats[6 * i + 3]) = st;
             }
@@ -263,14 +264,14 @@ fn block<const T: usize, const R: usize>(
         if let Some(t) = trace.as_deref_mut() {
             t.r.copy_from_slice(x2);
         }
-        layer_norm_act_rows::<R>(x2, h2, w.ln2_g, ln2_b, w.silu, |i, st| {
+        layer_norm_act_rows::<R, S>(x2, h2, w.ln2_g, ln2_b, w.silu, |i, st| {
             if let Some(t) = trace.as_deref_mut() {
                 (t.stats[6 * i + 4], t.stats[6 * i + 5]) = st;
             }
         });
         let full = n / R * R;
         for (os, rows) in out[..full].chunks_exact_mut(R).zip(x2.chunks_exact(R * h2)) {
-            for (o, d) in os.iter_mut().zip(dots::<R>(rows, h2, w.out_w)) {
+            for (o, d) in os.iter_mut().zip(dots_on::<R, S>(rows, h2, w.out_w)) {
                 *o = d + w.out_b;
             }
         }
@@ -341,6 +342,10 @@ fn matmul_tile<const TW: usize, const R: usize>(
     acc: &mut [f32],
 ) {
     let full = m / TW * TW;
+    // the bounds of the inner loop's reads, checked once: each bounds check is a branch, and
+    // branches share an execution port with the fused multiply-adds
+    assert!(a.len() >= R * kk && w.len() >= kk * m);
+    let (ap, wp) = (a.as_ptr(), w.as_ptr());
     let mut j = 0;
     while j < full {
         // (plain loops, not array::from_fn: its closures are not always inlined, which
@@ -350,10 +355,12 @@ fn matmul_tile<const TW: usize, const R: usize>(
             t[r].copy_from_slice(&init[r][j..j + TW]);
         }
         for c in 0..kk {
-            let wr: &[f32; TW] = w[c * m + j..c * m + j + TW].try_into().unwrap();
+            // SAFETY: c < kk and j + TW <= full <= m, so c * m + j + TW <= kk * m <= w.len()
+            let wr: &[f32; TW] = unsafe { &*wp.add(c * m + j).cast::<[f32; TW]>() };
             let mut s = [0.0f32; R];
             for r in 0..R {
-                s[r] = a[r * kk + c];
+                // SAFETY: r < R and c < kk, so r * kk + c < R * kk <= a.len()
+                s[r] = unsafe { *ap.add(r * kk + c) };
             }
             for r in 0..R {
                 for l in 0..TW {
@@ -428,9 +435,10 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
 
 /// In place, per row of `x` (rows of `len`): LayerNorm (biased variance, [`LN_EPS`]), the
 /// affine map (`b`: beta, or zeros), then the activation; `stat(i, (mean, 1 / std))` for
-/// row i. The statistics of R rows run side by side.
+/// row i. The statistics of R rows run side by side; with `S`, those of `simd::ROWS` rows
+/// in AVX2 vectors (the same bits).
 #[inline(always)]
-fn layer_norm_act_rows<const R: usize>(
+fn layer_norm_act_rows<const R: usize, const S: bool>(
     x: &mut [f32],
     len: usize,
     g: &[f32],
@@ -438,6 +446,20 @@ fn layer_norm_act_rows<const R: usize>(
     silu: bool,
     mut stat: impl FnMut(usize, (f32, f32)),
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if S {
+        const G: usize = simd::ROWS;
+        for (q, xs) in x.chunks_mut(G * len).enumerate() {
+            // SAFETY: S is set only by the builds compiled with AVX2 + FMA, which run only on
+            // CPUs that have them (Isa::detect)
+            let st = unsafe { simd::ln_stats_rows(xs, len) };
+            for (r, row) in xs.chunks_exact_mut(len).enumerate() {
+                normalise_act(row, st[r], g, b, silu);
+                stat(q * G + r, st[r]);
+            }
+        }
+        return;
+    }
     let full = x.len() / len / R * R;
     let (head, tail) = x.split_at_mut(full * len);
     for (q, xs) in head.chunks_exact_mut(R * len).enumerate() {
@@ -458,16 +480,14 @@ fn layer_norm_act_rows<const R: usize>(
 /// Branch-free inner loops, so each vectorises.
 #[inline(always)]
 fn normalise_act(x: &mut [f32], (mean, inv): (f32, f32), g: &[f32], b: &[f32], silu: bool) {
-    for ((v, &gj), &bj) in x.iter_mut().zip(g).zip(b) {
-        *v = (*v - mean) * inv * gj + bj;
-    }
+    // one pass: the activation of each normalised value as it is made
     if silu {
-        for v in x.iter_mut() {
-            *v = silu_of(*v);
+        for ((v, &gj), &bj) in x.iter_mut().zip(g).zip(b) {
+            *v = silu_of((*v - mean) * inv * gj + bj);
         }
     } else {
-        for v in x.iter_mut() {
-            *v = v.max(0.0);
+        for ((v, &gj), &bj) in x.iter_mut().zip(g).zip(b) {
+            *v = ((*v - mean) * inv * gj + bj).max(0.0);
         }
     }
 }
@@ -524,6 +544,170 @@ fn dots<const R: usize>(a: &[f32], len: usize, b: &[f32]) -> [f32; R] {
 #[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     dots::<1>(a, a.len(), b)[0]
+}
+
+/// [`dots`], in AVX2 vectors with `S` (the same bits).
+#[inline(always)]
+fn dots_on<const R: usize, const S: bool>(a: &[f32], len: usize, b: &[f32]) -> [f32; R] {
+    #[cfg(target_arch = "x86_64")]
+    if S {
+        // SAFETY: as in layer_norm_act_rows
+        return unsafe { simd::dots::<R>(a, len, b) };
+    }
+    dots::<R>(a, len, b)
+}
+
+/// The AVX2 forms of [`lane_sums`]' and [`dots`]' reductions: the same adds (and fused
+/// multiply-adds) on the same lanes in the same order, each row's 8 lanes one `__m256`, and
+/// the R rows' fixed lane trees ((0 + 1) + (2 + 3)) + ((4 + 5) + (6 + 7)) side by side with
+/// horizontal adds (IEEE addition is commutative, so `hadd`'s operand order gives the same
+/// bits). Division and square root are correctly rounded in vectors as in scalars, so the
+/// statistics are bit-identical to the portable code's; a test checks every build against it.
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use super::LN_EPS;
+    use std::arch::x86_64::*;
+
+    /// Rows whose LayerNorm statistics run side by side: eight independent chains of adds
+    /// per pass, so that the rows' latencies overlap, in half of AVX2's 16 registers.
+    pub(super) const ROWS: usize = 8;
+
+    /// [`ln_stats`] of up to [`ROWS`] whole rows of `len`: one group of eight, else fours,
+    /// then single rows.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub(super) fn ln_stats_rows(x: &[f32], len: usize) -> [(f32, f32); ROWS] {
+        let rows = x.len() / len;
+        assert!(rows <= ROWS && x.len() == rows * len);
+        if rows == ROWS {
+            return ln_stats::<ROWS, 2>(x, len);
+        }
+        let mut st = [(0.0f32, 0.0f32); ROWS];
+        let full = rows / 4 * 4;
+        for (q, x4) in x[..full * len].chunks_exact(4 * len).enumerate() {
+            st[q * 4..q * 4 + 4].copy_from_slice(&ln_stats::<4, 1>(x4, len));
+        }
+        for r in full..rows {
+            st[r] = ln_stats::<1, 1>(&x[r * len..(r + 1) * len], len)[0];
+        }
+        st
+    }
+
+    /// The R rows' lane trees, four rows at a time: lane r % 4 of vector r / 4 is row r's sum.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn trees<const R: usize, const Q: usize>(l: &[__m256; R]) -> [__m128; Q] {
+        let z = _mm256_setzero_ps();
+        let at = |r: usize| if r < R { l[r] } else { z };
+        std::array::from_fn(|q| {
+            let h = _mm256_hadd_ps(
+                _mm256_hadd_ps(at(4 * q), at(4 * q + 1)),
+                _mm256_hadd_ps(at(4 * q + 2), at(4 * q + 3)),
+            );
+            _mm_add_ps(_mm256_castps256_ps128(h), _mm256_extractf128_ps::<1>(h))
+        })
+    }
+
+    /// The R values of Q = ceil(R / 4) vectors.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn lanes<const R: usize, const Q: usize>(v: &[__m128; Q]) -> [f32; R] {
+        let mut o = [[0.0f32; 4]; Q];
+        for (o, v) in o.iter_mut().zip(v) {
+            // SAFETY: `o` holds 4 floats
+            unsafe { _mm_storeu_ps(o.as_mut_ptr(), *v) };
+        }
+        std::array::from_fn(|r| o[r / 4][r % 4])
+    }
+
+    /// `l[r]` with `f(i, x[i])` added to lane i for the `rem` trailing elements `x` of a row.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn add_tail(l: __m256, x: &[f32], f: impl Fn(f32, f32) -> f32) -> __m256 {
+        let mut a = [0.0f32; 8];
+        // SAFETY: `a` holds 8 floats
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), l) };
+        for (i, &v) in x.iter().enumerate() {
+            a[i] = f(a[i], v);
+        }
+        // SAFETY: as above
+        unsafe { _mm256_loadu_ps(a.as_ptr()) }
+    }
+
+    /// [`super::ln_stats`] of R rows of `len` (`x` holds exactly R rows; Q = ceil(R / 4)):
+    /// R independent chains of adds per pass, so the rows' latencies overlap.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn ln_stats<const R: usize, const Q: usize>(x: &[f32], len: usize) -> [(f32, f32); R] {
+        assert!(x.len() == R * len && Q * 4 >= R);
+        let chunks = len / 8;
+        let nv = _mm_set1_ps(len as f32);
+        let mut l = [_mm256_setzero_ps(); R];
+        for c in 0..chunks {
+            for (r, lr) in l.iter_mut().enumerate() {
+                // SAFETY: r * len + c * 8 + 8 <= (r + 1) * len <= x.len()
+                let v = unsafe { _mm256_loadu_ps(x.as_ptr().add(r * len + c * 8)) };
+                *lr = _mm256_add_ps(*lr, v);
+            }
+        }
+        for (r, lr) in l.iter_mut().enumerate() {
+            *lr = add_tail(*lr, &x[r * len + chunks * 8..(r + 1) * len], |a, v| a + v);
+        }
+        let mean_v: [__m128; Q] = trees::<R, Q>(&l).map(|t| _mm_div_ps(t, nv));
+        let mean: [f32; R] = lanes::<R, Q>(&mean_v);
+        let mut l = [_mm256_setzero_ps(); R];
+        let mv: [__m256; R] = std::array::from_fn(|r| _mm256_set1_ps(mean[r]));
+        for c in 0..chunks {
+            for (r, lr) in l.iter_mut().enumerate() {
+                // SAFETY: as above
+                let v = unsafe { _mm256_loadu_ps(x.as_ptr().add(r * len + c * 8)) };
+                let d = _mm256_sub_ps(v, mv[r]);
+                *lr = _mm256_add_ps(*lr, _mm256_mul_ps(d, d));
+            }
+        }
+        for (r, lr) in l.iter_mut().enumerate() {
+            let m = mean[r];
+            *lr = add_tail(*lr, &x[r * len + chunks * 8..(r + 1) * len], |a, v| {
+                a + (v - m) * (v - m)
+            });
+        }
+        let (one, eps) = (_mm_set1_ps(1.0), _mm_set1_ps(LN_EPS));
+        let inv_v: [__m128; Q] = trees::<R, Q>(&l)
+            .map(|t| _mm_div_ps(one, _mm_sqrt_ps(_mm_add_ps(_mm_div_ps(t, nv), eps))));
+        let inv: [f32; R] = lanes::<R, Q>(&inv_v);
+        std::array::from_fn(|r| (mean[r], inv[r]))
+    }
+
+    /// [`super::dots`] of R rows of `a` (each of `len`) with `b`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub(super) fn dots<const R: usize>(a: &[f32], len: usize, b: &[f32]) -> [f32; R] {
+        assert!(a.len() >= R * len && b.len() >= len && R <= 4);
+        let chunks = len / 8;
+        let mut l = [_mm256_setzero_ps(); R];
+        for c in 0..chunks {
+            // SAFETY: c * 8 + 8 <= len <= b.len()
+            let y = unsafe { _mm256_loadu_ps(b.as_ptr().add(c * 8)) };
+            for (r, lr) in l.iter_mut().enumerate() {
+                // SAFETY: r * len + c * 8 + 8 <= (r + 1) * len <= a.len()
+                let x = unsafe { _mm256_loadu_ps(a.as_ptr().add(r * len + c * 8)) };
+                *lr = _mm256_fmadd_ps(x, y, *lr);
+            }
+        }
+        let tail = &b[chunks * 8..len];
+        for (r, lr) in l.iter_mut().enumerate() {
+            let xs = &a[r * len + chunks * 8..(r + 1) * len];
+            let mut acc = [0.0f32; 8];
+            // SAFETY: `acc` holds 8 floats
+            unsafe { _mm256_storeu_ps(acc.as_mut_ptr(), *lr) };
+            for (i, (&x, &y)) in xs.iter().zip(tail).enumerate() {
+                acc[i] = x.mul_add(y, acc[i]);
+            }
+            // SAFETY: as above
+            *lr = unsafe { _mm256_loadu_ps(acc.as_ptr()) };
+        }
+        lanes::<R, 1>(&trees::<R, 1>(&l))
+    }
 }
 
 // ------------------------------------------------------------ training: forward and backward
