@@ -170,6 +170,19 @@ mod tests {
     }
 
     #[test]
+    fn improvements_put_the_later_variant_first_and_a_lower_cv_scores_higher() {
+        let text = "iterations = 4\nseeds = [0, 1]\n[datasets]\nd = \"x\"\n[[variants]]\nname = \"a\"\nconfig = \"c.toml\"\n[[variants]]\nname = \"b\"\nconfig = \"c.toml\"\n";
+        let plan: Plan = toml::from_str(text).unwrap();
+        // the report's CV scores are negated: b's CVs (20, 25) below a's (40, 50) score higher
+        let neg_cv = vec![vec![vec![-40.0, -50.0]], vec![vec![-20.0, -25.0]]];
+        let l = improvements(&plan, &neg_cv);
+        assert_eq!((l.len(), l[0].a.as_str(), l[0].b.as_str()), (1, "b", "a"));
+        assert_eq!(l[0].probability, 1.0);
+        // the observed split is the most extreme of the C(4, 2) = 6 relabellings
+        assert!((l[0].permutation_p - 1.0 / 6.0).abs() < 1e-12 && l[0].permutation_exact);
+    }
+
+    #[test]
     fn report_cells_without_runs_print_a_dash_not_nan() {
         assert_eq!(pm(f64::NAN, f64::NAN, 1), "-");
         assert_eq!(pm(48.123, f64::NAN, 1), "48.1");

@@ -257,24 +257,40 @@ fn claim_table(
         format!("on {oa} of {on} datasets with all seeds")
     };
     s += &format!("\n**{what}**: in the paper on {pa} of {pn} datasets; here {ours}");
-    if !cv
-        && rep.is_some_and(|r| r.variants.iter().all(|v| v.runs > 0))
-        && let Some(i) =
-            rep.and_then(|r| r.improvement.iter().find(|i| i.a == vs[0] && i.b == vs[1]))
-    {
-        s += &format!(
-            ". Over every finished cell, P({} > {}) in final GSR = {}, \
-             one-sided permutation p = {:.3}{}",
-            vs[0],
-            vs[1],
-            with_ci(i.probability, i.ci95),
-            i.permutation_p,
-            if i.permutation_exact {
-                ""
-            } else {
-                " (Monte Carlo)"
+    // the test behind the claim, on the claim's own metric (and final GSR beside AUGSRC)
+    if let Some(r) = rep.filter(|r| r.variants.iter().all(|v| v.runs > 0)) {
+        let find =
+            |l: &[Improvement], b: &str| l.iter().find(|i| i.a == vs[0] && i.b == b).cloned();
+        let test = |i: &Improvement| {
+            format!(
+                "{}, one-sided permutation p = {:.3}{}",
+                with_ci(i.probability, i.ci95),
+                i.permutation_p,
+                if i.permutation_exact {
+                    ""
+                } else {
+                    " (Monte Carlo)"
+                }
+            )
+        };
+        let mut parts = Vec::new();
+        if cv {
+            for b in &vs[1..] {
+                if let Some(i) = find(&r.improvement_cv, b) {
+                    parts.push(format!("P({}'s CV < {b}'s) = {}", vs[0], test(&i)));
+                }
             }
-        );
+        } else {
+            if let Some(i) = find(&r.improvement_augsrc, vs[1]) {
+                parts.push(format!("P({} > {}) in AUGSRC = {}", vs[0], vs[1], test(&i)));
+            }
+            if let Some(i) = find(&r.improvement, vs[1]) {
+                parts.push(format!("in final GSR = {}", test(&i)));
+            }
+        }
+        if !parts.is_empty() {
+            s += &format!(". Over every finished cell, {}", parts.join("; "));
+        }
     }
     s += ".\n";
     let tally = Tally {

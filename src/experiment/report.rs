@@ -32,14 +32,16 @@ pub struct VariantRow {
     pub final_gsr_ci95: (f64, f64),
 }
 
-/// P(variant a's final GSR > variant b's) over the datasets, with its CI.
+/// P(variant a's score > variant b's) over the datasets, with its CI: final GSR in
+/// [`ExperimentReport::improvement`], AUGSRC in `improvement_augsrc`, and the CV's negative
+/// (a's CV below b's) in `improvement_cv`.
 #[derive(Clone, Debug, Serialize)]
 pub struct Improvement {
     pub a: String,
     pub b: String,
     pub probability: f64,
     pub ci95: (f64, f64),
-    /// One-sided stratified permutation test of a's final GSR above b's ([`permutation_p`]).
+    /// One-sided stratified permutation test of a's score above b's ([`permutation_p`]).
     pub permutation_p: f64,
     /// Whether `permutation_p` enumerates every relabelling (else a Monte Carlo estimate).
     pub permutation_exact: bool,
@@ -55,6 +57,12 @@ pub struct ExperimentReport {
     /// Every pair of variants, the plan's later variant first (the paper's ordering puts its
     /// method last: P(PSO+Regular > the others)).
     pub improvement: Vec<Improvement>,
+    /// The same pairs on train-object AUGSRC, the metric of the paper's Table 2 claims.
+    pub improvement_augsrc: Vec<Improvement>,
+    /// The same pairs on the train-object CV, lower being better: P(a's CV < b's), and the
+    /// permutation test of a's CV below b's. Cells whose CV is undefined (a curve of zeros)
+    /// are left out.
+    pub improvement_cv: Vec<Improvement>,
     /// `bench act` on this machine (`report --latency`): per-action latency of CEM and PSO.
     pub latency: Option<serde_json::Value>,
     /// How the CIs were computed.
@@ -171,6 +179,26 @@ impl ExperimentReport {
         }
         s
     }
+}
+
+/// Every pair of variants (the plan's later variant first) on the scores `per[variant]
+/// [dataset][seed]`, higher better: P(a > b) with its CI and the permutation test.
+pub(crate) fn improvements(plan: &Plan, per: &[Vec<Vec<f64>>]) -> Vec<Improvement> {
+    let mut out = Vec::new();
+    for j in (0..plan.variants.len()).rev() {
+        for i in (0..j).rev() {
+            let (p, exact) = permutation_p(&per[j], &per[i], 17);
+            out.push(Improvement {
+                a: plan.variants[j].name.clone(),
+                b: plan.variants[i].name.clone(),
+                probability: prob_improvement(&per[j], &per[i]),
+                ci95: prob_improvement_ci(&per[j], &per[i], 17),
+                permutation_p: p,
+                permutation_exact: exact,
+            });
+        }
+    }
+    out
 }
 
 /// "m +- s" in the report's tables, "-" where no seed finished (m is not finite), "m" where
@@ -427,9 +455,10 @@ pub fn report_with(
     let mut figures = Vec::new();
     let mut by_dataset: BTreeMap<String, Vec<Series>> = BTreeMap::new();
     let mut per_variant: Vec<Vec<Vec<f64>>> = Vec::new(); // [variant][dataset][seed]
+    let (mut per_variant_aug, mut per_variant_neg_cv) = (Vec::new(), Vec::new()); // the same
     let reeval_iters = reeval_iterations(dir, &plan, spec.as_ref());
     for v in &plan.variants {
-        let mut tasks = Vec::new();
+        let (mut tasks, mut aug_tasks, mut cv_tasks) = (Vec::new(), Vec::new(), Vec::new());
         for d in plan.datasets.keys() {
             let (mut aug, mut cvs, mut fin, mut taug) = (vec![], vec![], vec![], vec![]);
             let (mut failed, mut curves) = (0, Vec::new());
@@ -497,6 +526,13 @@ pub fn report_with(
                     .push((format!("{} ({} seeds)", v.name, curves.len()), pts));
             }
             tasks.push(fin);
+            aug_tasks.push(aug);
+            cv_tasks.push(
+                cvs.iter()
+                    .filter(|c| c.is_finite())
+                    .map(|c| -c)
+                    .collect::<Vec<_>>(),
+            );
         }
         variants.push(VariantRow {
             variant: v.name.clone(),
@@ -505,20 +541,12 @@ pub fn report_with(
             final_gsr_ci95: iqm_ci(&tasks, 17),
         });
         per_variant.push(tasks);
+        per_variant_aug.push(aug_tasks);
+        per_variant_neg_cv.push(cv_tasks);
     }
-    let mut improvement = Vec::new();
-    for j in (0..plan.variants.len()).rev() {
-        for i in (0..j).rev() {
-            improvement.push(Improvement {
-                a: plan.variants[j].name.clone(),
-                b: plan.variants[i].name.clone(),
-                probability: prob_improvement(&per_variant[j], &per_variant[i]),
-                ci95: prob_improvement_ci(&per_variant[j], &per_variant[i], 17),
-                permutation_p: permutation_p(&per_variant[j], &per_variant[i], 17).0,
-                permutation_exact: permutation_p(&per_variant[j], &per_variant[i], 17).1,
-            });
-        }
-    }
+    let improvement = improvements(&plan, &per_variant);
+    let improvement_augsrc = improvements(&plan, &per_variant_aug);
+    let improvement_cv = improvements(&plan, &per_variant_neg_cv);
     for (d, series) in &by_dataset {
         let p = dir.join(format!("curves{suffix}_{d}.png"));
         if write {
@@ -533,6 +561,8 @@ pub fn report_with(
         rows,
         variants,
         improvement,
+        improvement_augsrc,
+        improvement_cv,
         latency,
         method: format!(
             "a 95% percentile bootstrap CI ({BOOTSTRAP_RESAMPLES} resamples of the seeds, stratified by dataset for the per-variant rows, seed 17; none where no dataset has two seeds done, since every resample of one seed is that seed)"
