@@ -259,8 +259,10 @@ fn claim_table(
     s += &format!("\n**{what}**: in the paper on {pa} of {pn} datasets; here {ours}");
     // the test behind the claim, on the claim's own metric (and final GSR beside AUGSRC)
     if let Some(r) = rep.filter(|r| r.variants.iter().all(|v| v.runs > 0)) {
-        let find =
-            |l: &[Improvement], b: &str| l.iter().find(|i| i.a == vs[0] && i.b == b).cloned();
+        fn pair<'a>(l: &'a [Improvement], a: &str, b: &str) -> Option<&'a Improvement> {
+            l.iter().find(|i| i.a == a && i.b == b)
+        }
+        let find = |l, b| pair(l, vs[0], b);
         let test = |i: &Improvement| {
             format!(
                 "{}, one-sided permutation p = {:.3}{}",
@@ -277,15 +279,15 @@ fn claim_table(
         if cv {
             for b in &vs[1..] {
                 if let Some(i) = find(&r.improvement_cv, b) {
-                    parts.push(format!("P({}'s CV < {b}'s) = {}", vs[0], test(&i)));
+                    parts.push(format!("P({}'s CV < {b}'s) = {}", vs[0], test(i)));
                 }
             }
         } else {
             if let Some(i) = find(&r.improvement_augsrc, vs[1]) {
-                parts.push(format!("P({} > {}) in AUGSRC = {}", vs[0], vs[1], test(&i)));
+                parts.push(format!("P({} > {}) in AUGSRC = {}", vs[0], vs[1], test(i)));
             }
             if let Some(i) = find(&r.improvement, vs[1]) {
-                parts.push(format!("in final GSR = {}", test(&i)));
+                parts.push(format!("in final GSR = {}", test(i)));
             }
         }
         if !parts.is_empty() {

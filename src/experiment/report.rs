@@ -455,7 +455,8 @@ pub fn report_with(
     let mut figures = Vec::new();
     let mut by_dataset: BTreeMap<String, Vec<Series>> = BTreeMap::new();
     let mut per_variant: Vec<Vec<Vec<f64>>> = Vec::new(); // [variant][dataset][seed]
-    let (mut per_variant_aug, mut per_variant_neg_cv) = (Vec::new(), Vec::new()); // the same
+    // AUGSRC and the negated CV, indexed as per_variant
+    let (mut per_variant_aug, mut per_variant_neg_cv) = (Vec::new(), Vec::new());
     let reeval_iters = reeval_iterations(dir, &plan, spec.as_ref());
     for v in &plan.variants {
         let (mut tasks, mut aug_tasks, mut cv_tasks) = (Vec::new(), Vec::new(), Vec::new());

@@ -112,11 +112,12 @@ pub fn prob_improvement(x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
 /// either (every resample would be the data itself).
 pub fn prob_improvement_ci(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> (f64, f64) {
     use rand::SeedableRng;
-    let compared = x
+    let one_run_each = x
         .iter()
         .zip(y)
-        .filter(|(a, b)| !a.is_empty() && !b.is_empty());
-    if compared.clone().all(|(a, b)| a.len() < 2 && b.len() < 2) {
+        .filter(|(a, b)| !a.is_empty() && !b.is_empty())
+        .all(|(a, b)| a.len() < 2 && b.len() < 2);
+    if one_run_each {
         return (f64::NAN, f64::NAN);
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);

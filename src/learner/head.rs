@@ -620,15 +620,17 @@ mod simd {
         std::array::from_fn(|r| o[r / 4][r % 4])
     }
 
-    /// `l[r]` with `f(i, x[i])` added to lane i for the `rem` trailing elements `x` of a row.
+    /// `l` with lane i replaced by `f(i, lane i, x[i])` for each of a row's trailing
+    /// elements `x` (fewer than 8): the scalar remainder of a lane sum, in the lanes it
+    /// belongs to.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    fn add_tail(l: __m256, x: &[f32], f: impl Fn(f32, f32) -> f32) -> __m256 {
+    fn add_tail(l: __m256, x: &[f32], f: impl Fn(usize, f32, f32) -> f32) -> __m256 {
         let mut a = [0.0f32; 8];
         // SAFETY: `a` holds 8 floats
         unsafe { _mm256_storeu_ps(a.as_mut_ptr(), l) };
         for (i, &v) in x.iter().enumerate() {
-            a[i] = f(a[i], v);
+            a[i] = f(i, a[i], v);
         }
         // SAFETY: as above
         unsafe { _mm256_loadu_ps(a.as_ptr()) }
@@ -651,7 +653,9 @@ mod simd {
             }
         }
         for (r, lr) in l.iter_mut().enumerate() {
-            *lr = add_tail(*lr, &x[r * len + chunks * 8..(r + 1) * len], |a, v| a + v);
+            *lr = add_tail(*lr, &x[r * len + chunks * 8..(r + 1) * len], |_, a, v| {
+                a + v
+            });
         }
         let mean_v: [__m128; Q] = trees::<R, Q>(&l).map(|t| _mm_div_ps(t, nv));
         let mean: [f32; R] = lanes::<R, Q>(&mean_v);
@@ -667,7 +671,7 @@ mod simd {
         }
         for (r, lr) in l.iter_mut().enumerate() {
             let m = mean[r];
-            *lr = add_tail(*lr, &x[r * len + chunks * 8..(r + 1) * len], |a, v| {
+            *lr = add_tail(*lr, &x[r * len + chunks * 8..(r + 1) * len], |_, a, v| {
                 a + (v - m) * (v - m)
             });
         }
@@ -697,14 +701,7 @@ mod simd {
         let tail = &b[chunks * 8..len];
         for (r, lr) in l.iter_mut().enumerate() {
             let xs = &a[r * len + chunks * 8..(r + 1) * len];
-            let mut acc = [0.0f32; 8];
-            // SAFETY: `acc` holds 8 floats
-            unsafe { _mm256_storeu_ps(acc.as_mut_ptr(), *lr) };
-            for (i, (&x, &y)) in xs.iter().zip(tail).enumerate() {
-                acc[i] = x.mul_add(y, acc[i]);
-            }
-            // SAFETY: as above
-            *lr = unsafe { _mm256_loadu_ps(acc.as_ptr()) };
+            *lr = add_tail(*lr, xs, |i, acc, x| x.mul_add(tail[i], acc));
         }
         lanes::<R, 1>(&trees::<R, 1>(&l))
     }
