@@ -2451,6 +2451,13 @@ fn the_docs_generated_blocks_match_the_committed_records() {
     );
 }
 
+/// The CPU a cell record names.
+fn r_cpu(record: &Path) -> String {
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(record).unwrap()).unwrap();
+    r["machine"]["cpu"].as_str().unwrap().to_string()
+}
+
 #[test]
 fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     let (dir, ds) = tiny_dataset(30);
@@ -2510,8 +2517,14 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         )
         .unwrap()
     };
-    let a = strip(ok_json(&["experiment", "report", o, "--json"]), &out);
-    let b = strip(ok_json(&["experiment", "report", rs, "--json"]), &recs);
+    let mut a = strip(ok_json(&["experiment", "report", o, "--json"]), &out);
+    let mut b = strip(ok_json(&["experiment", "report", rs, "--json"]), &recs);
+    // but for the machines, which only the records name: all four cells ran here
+    let cpu = r_cpu(&recs.join("cem/single/seed0/record.json"));
+    assert_eq!(a["machines"], serde_json::json!([]));
+    assert_eq!(b["machines"], serde_json::json!([{"cpu": cpu, "cells": 4}]));
+    a["machines"] = serde_json::Value::Null;
+    b["machines"] = serde_json::Value::Null;
     assert_eq!(a, b);
     // a docs block over the records folder
     std::fs::create_dir_all(root.join("docs")).unwrap();
@@ -2525,6 +2538,10 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     let doc = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
     assert!(
         doc.contains("| cem | single | 2/0/2 |") && doc.contains("curves_single.png"),
+        "{doc}"
+    );
+    assert!(
+        doc.contains(&format!("Where the cells ran (their records): 4 on {cpu}.")),
         "{doc}"
     );
     ok_json(&["docs", "generate", "--check", "--root", r, "--json"]);
@@ -2631,6 +2648,21 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         "{doc}"
     );
     std::fs::remove_dir_all(&copy).unwrap();
+    // a folder finished on two kinds of CPU names both, each with its cells
+    for s in ["seed0", "seed1"] {
+        let p = recs.join("cem/single").join(s).join("record.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v["machine"]["cpu"] = "Another CPU".into();
+        std::fs::write(&p, v.to_string()).unwrap();
+    }
+    let mixed = ok_json(&["experiment", "report", rs, "--json"]);
+    let mut want = vec![
+        serde_json::json!({"cpu": "Another CPU", "cells": 2}),
+        serde_json::json!({"cpu": cpu, "cells": 2}),
+    ];
+    want.sort_by_key(|m| m["cpu"].as_str().unwrap().to_string());
+    assert_eq!(mixed["machines"], serde_json::Value::Array(want), "{mixed}");
     // a machine that lost the output folder: the recorded cells are not trained again
     std::fs::remove_dir_all(&out).unwrap();
     let again = ok_json(&[&args[..], &["--json"]].concat());

@@ -47,6 +47,13 @@ pub struct Improvement {
     pub permutation_exact: bool,
 }
 
+/// How many of a report's finished cells ran on one CPU.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MachineCells {
+    pub cpu: String,
+    pub cells: usize,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct ExperimentReport {
     pub command: &'static str,
@@ -67,6 +74,11 @@ pub struct ExperimentReport {
     pub latency: Option<serde_json::Value>,
     /// How the CIs were computed.
     pub method: String,
+    /// The CPUs the finished cells ran on, as their records name them (`record.json`'s
+    /// `machine.cpu`), with how many cells each; empty where the folder holds no records.
+    /// Float rounding follows the CPU's vector instructions, so a plan finished on two
+    /// kinds of CPU says so.
+    pub machines: Vec<MachineCells>,
     /// The re-evaluation whose curves these are (`report --reeval`); none: the training
     /// curves.
     pub reeval: Option<ReevalSpec>,
@@ -96,6 +108,14 @@ impl ExperimentReport {
              final GSR as IQM with {}.\n\n",
             self.iterations, self.method
         );
+        if !self.machines.is_empty() {
+            let each: Vec<String> = self
+                .machines
+                .iter()
+                .map(|m| format!("{} on {}", m.cells, m.cpu))
+                .collect();
+            s += &format!("Where the cells ran (their records): {}.\n\n", each.join(", "));
+        }
         if let Some(r) = &self.reeval {
             s += &format!(
                 "Curves of `experiment reeval --tag {}`: the kept checkpoints evaluated again on \
@@ -458,6 +478,7 @@ pub fn report_with(
     // AUGSRC and the negated CV, indexed as per_variant
     let (mut per_variant_aug, mut per_variant_neg_cv) = (Vec::new(), Vec::new());
     let reeval_iters = reeval_iterations(dir, &plan, spec.as_ref());
+    let mut machines: BTreeMap<String, usize> = BTreeMap::new();
     for v in &plan.variants {
         let (mut tasks, mut aug_tasks, mut cv_tasks) = (Vec::new(), Vec::new(), Vec::new());
         for d in plan.datasets.keys() {
@@ -478,6 +499,12 @@ pub fn report_with(
                 else {
                     continue;
                 };
+                if let Ok(r) =
+                    crate::learner::run::read_json::<serde_json::Value>(&cd.join("record.json"))
+                {
+                    let cpu = r["machine"]["cpu"].as_str().unwrap_or("unknown");
+                    *machines.entry(cpu.to_string()).or_default() += 1;
+                }
                 if let Some(g) = s.train.final_gsr {
                     aug.push(s.train.augsrc);
                     cvs.push(s.train.cv);
@@ -568,6 +595,10 @@ pub fn report_with(
         method: format!(
             "a 95% percentile bootstrap CI ({BOOTSTRAP_RESAMPLES} resamples of the seeds, stratified by dataset for the per-variant rows, seed 17; none where no dataset has two seeds done, since every resample of one seed is that seed)"
         ),
+        machines: machines
+            .into_iter()
+            .map(|(cpu, cells)| MachineCells { cpu, cells })
+            .collect(),
         reeval: spec,
         figures,
     };

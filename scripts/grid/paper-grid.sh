@@ -1,0 +1,164 @@
+#!/usr/bin/env bash
+# The paper's grid (configs/experiments/paper-table2.toml, paper-fig9-dt.toml and
+# paper-fig8-drqv2.toml) on one machine, as background workers that commit each cell's
+# record as it finishes and resume from checkpoints after a stop.
+#
+#   scripts/grid/paper-grid.sh setup [--learned]  # freeze the release binary, make the datasets
+#   scripts/grid/paper-grid.sh start [WORKERS]    # WORKERS (default 2) workers, one core each
+#   scripts/grid/paper-grid.sh status             # workers, running cells, records so far
+#   scripts/grid/paper-grid.sh stop
+#
+# Run from anywhere; it works in the repository root. State (the frozen binary, its commit,
+# the workers' logs) is in $GRID_DIR (default /var/tmp/grasplab-grid), outside the checkout,
+# so a rebuild of the working tree does not change what the workers run.
+#
+# Which cells run where. The learned-policy datasets (replay, drqv2) come out of an online
+# DrQ-v2 run whose float rounding depends on the CPU's vector instructions, so each kind of
+# CPU makes its own (docs/results.md, the datasets); the behaviour-policy ones (random,
+# expert, mixed) are byte-identical on every kind. Each record names its dataset manifest's
+# CRC-32 and `experiment run` refuses data that differ from a plan's records. So every plan
+# runs with `--datasets` set to the plan's datasets that exist under data32/ here: `setup`
+# makes the behaviour-policy datasets, and with `--learned` also the two online DrQ-v2 runs
+# and the learned-policy datasets (several hours; only worth it on the kind of CPU whose
+# collection a plan's records name). Figure 8 is run into the records folder of this CPU
+# kind's collection: results/paper-fig8-drqv2 (AVX2) or results/paper-fig8-drqv2-x86_64-avx512.
+#
+# A worker is `experiment run --order seed --shard K/WORKERS` over each plan in turn, at
+# nice 19 with RAYON_NUM_THREADS=1; it reads the frozen commit before each plan
+# (GRASPLAB_COMMIT), so replacing $GRID_DIR/grasplab and $GRID_DIR/commit (copy, then mv)
+# reaches a worker at its next plan, or at once after `stop` + `start` (a cell resumes from
+# its last checkpoint, every 1,000 iterations).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+GRID_DIR=${GRID_DIR:-/var/tmp/grasplab-grid}
+export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-/var/tmp/grasplab-target}
+DATA=data32
+
+die() {
+  echo "paper-grid: $*" >&2
+  exit 1
+}
+
+# The kind of CPU, as the collections are named.
+cpu_kind() {
+  if grep -qw avx512f /proc/cpuinfo; then echo x86_64-avx512; else echo x86_64-avx2; fi
+}
+
+# The plan's dataset names whose directory (as the plan names it) holds a manifest here.
+present_datasets() {
+  local plan=$1
+  sed -n '/^\[datasets\]/,/^\[/p' "$plan" | grep -E '^[a-z_0-9]+ *= *"' |
+    while IFS='=' read -r name dir; do
+      name=$(echo "$name" | tr -d ' ')
+      dir=$(echo "$dir" | tr -d ' "')
+      if [ -f "$dir/manifest.json" ]; then echo "$name"; fi
+    done | paste -sd, -
+}
+
+# plan file, out folder, records folder for each stage, in the order a worker runs them
+stages() {
+  echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2"
+  echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt"
+  if [ "$(cpu_kind)" = x86_64-avx512 ]; then
+    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512"
+  else
+    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2 results/paper-fig8-drqv2"
+  fi
+}
+
+setup() {
+  local learned=0
+  [ "${1:-}" = "--learned" ] && learned=1
+  if [ -n "$(git status --porcelain -- src shaders Cargo.toml Cargo.lock)" ]; then
+    die "the working tree's code differs from its commit; a record names the commit, so commit first"
+  fi
+  cargo build --release --bin grasplab
+  mkdir -p "$GRID_DIR"
+  cp "$CARGO_TARGET_DIR/release/grasplab" "$GRID_DIR/grasplab.tmp"
+  mv "$GRID_DIR/grasplab.tmp" "$GRID_DIR/grasplab"
+  git rev-parse HEAD > "$GRID_DIR/commit.tmp"
+  mv "$GRID_DIR/commit.tmp" "$GRID_DIR/commit"
+  local bin=$GRID_DIR/grasplab
+  local extra=()
+  if [ $learned = 1 ]; then
+    # the commands of paper-table2.toml's header
+    for scene in single multi; do
+      local iters=7000
+      [ $scene = multi ] && iters=7500
+      if [ ! -f runs/drq_$scene/summary.json ]; then
+        "$bin" --device cpu --config configs/drqv2_online.toml drqv2 train --scene $scene \
+          --iterations $iters --out runs/drq_$scene --resume
+      fi
+    done
+    extra=(--drqv2-single runs/drq_single --drqv2-multi runs/drq_multi)
+  fi
+  "$bin" --device cpu dataset make-all --out $DATA --resolution 32 --action-frame gripper "${extra[@]}"
+  # each dataset's manifest CRC-32 against the recorded collections (results/datasets32*)
+  python3 - "$DATA" <<'PY'
+import glob, json, os, sys, zlib
+known = {}
+for f in glob.glob("results/datasets32*/*.json"):
+    known.setdefault(json.load(open(f))["manifest_crc32"], []).append(f)
+for m in sorted(glob.glob(os.path.join(sys.argv[1], "*", "manifest.json"))):
+    crc = "%08x" % zlib.crc32(open(m, "rb").read())
+    print(f"{os.path.dirname(m)}: manifest CRC-32 {crc}, as in {', '.join(known.get(crc, ['no recorded collection']))}")
+PY
+  echo "paper-grid: binary of $(cat "$GRID_DIR/commit") in $GRID_DIR; CPU kind $(cpu_kind)"
+}
+
+worker() {
+  local k=$1 n=$2 log=$GRID_DIR/shard$1.log
+  stages | while read -r plan out rec; do
+    local ds
+    ds=$(present_datasets "$plan")
+    if [ -z "$ds" ]; then
+      echo "[$(date -u +%FT%TZ)] $plan: none of its datasets is here; skipped" >> "$log"
+      continue
+    fi
+    echo "[$(date -u +%FT%TZ)] $plan --datasets $ds (shard $k/$n, $(cat "$GRID_DIR/commit"))" >> "$log"
+    GRASPLAB_COMMIT=$(cat "$GRID_DIR/commit") RAYON_NUM_THREADS=1 nice -n 19 \
+      "$GRID_DIR/grasplab" --device cpu experiment run "$plan" --out "$out" --records "$rec" \
+      --commit-records --order seed --shard "$k/$n" --datasets "$ds" >> "$log" 2>&1 ||
+      echo "[$(date -u +%FT%TZ)] $plan: exit $?" >> "$log"
+  done
+  echo "[$(date -u +%FT%TZ)] worker $k/$n: every stage done" >> "$log"
+}
+
+start() {
+  local n=${1:-2}
+  [ -x "$GRID_DIR/grasplab" ] || die "no frozen binary in $GRID_DIR: run setup first"
+  if pgrep -f "$GRID_DIR/grasplab" >/dev/null; then die "workers are running already (status)"; fi
+  for ((k = 0; k < n; k++)); do
+    nohup setsid "$0" worker "$k" "$n" > /dev/null 2>&1 < /dev/null &
+  done
+  sleep 1
+  echo "paper-grid: $n workers; logs $GRID_DIR/shard*.log"
+}
+
+status() {
+  echo "CPU kind: $(cpu_kind); binary of $(cat "$GRID_DIR/commit" 2>/dev/null || echo none)"
+  pgrep -af "$GRID_DIR/grasplab" | sed 's/^/  /' || echo "  no worker running"
+  for f in "$GRID_DIR"/shard*.log; do
+    [ -f "$f" ] || continue
+    echo "$f:"
+    grep -E '^\[' "$f" | tail -n 2 | sed 's/^/  /'
+  done
+  for rec in results/paper-table2 results/paper-fig9-dt results/paper-fig8-drqv2 \
+    results/paper-fig8-drqv2-x86_64-avx512; do
+    echo "$rec: $(find "$rec" -name record.json 2>/dev/null | wc -l) records"
+  done
+}
+
+stop() {
+  pkill -f "paper-grid.sh worker" || true
+  pkill -f "$GRID_DIR/grasplab" || true
+}
+
+case "${1:-}" in
+  setup) shift; setup "$@" ;;
+  start) shift; start "$@" ;;
+  worker) shift; worker "$@" ;;
+  status) status ;;
+  stop) stop ;;
+  *) sed -n '2,10p' "$0"; exit 2 ;;
+esac
