@@ -1146,6 +1146,44 @@ fn experiment_cells_run_seed_first_with_order_seed() {
     );
 }
 
+/// A machine without some of a plan's datasets (a learned-policy dataset made on another kind
+/// of CPU) runs the cells of the ones it has with `--datasets`; without it, it is refused,
+/// naming the missing dataset, and nothing runs.
+#[test]
+fn experiment_subset_needs_only_its_own_datasets() {
+    let (dir, ds) = tiny_dataset(30);
+    let plan = smoke_plan(dir.path(), &ds);
+    let text = std::fs::read_to_string(&plan).unwrap().replace(
+        "[datasets]\n",
+        "[datasets]\nlearned = \"nowhere/learned\"\n",
+    );
+    std::fs::write(&plan, text).unwrap();
+    let out = dir.path().join("exp");
+    let (p, o) = (plan.to_str().unwrap(), out.to_str().unwrap());
+    let args = ["experiment", "run", p, "--out", o, "--device", "cpu"];
+    fails_with(&args, &["learned", "nowhere/learned"]);
+    assert!(!out.join("cem").exists(), "nothing ran");
+    let r = ok_json(
+        &[
+            &args[..],
+            &["--datasets", "single", "--shard", "1/2", "--json"],
+        ]
+        .concat(),
+    );
+    // 2 variants x 2 datasets x 2 seeds; the single dataset's 4, of which shard 1/2 has 2
+    assert_eq!(
+        (
+            r["cells_in_plan"].as_u64(),
+            r["cells_selected"].as_u64(),
+            r["completed"].as_u64()
+        ),
+        (Some(8), Some(4), Some(2)),
+        "{r}"
+    );
+    assert!(out.join("cem/single/seed1/summary.json").exists());
+    assert!(!out.join("cem/learned").exists());
+}
+
 #[test]
 fn experiment_runs_shards_resumes_and_reports() {
     let (dir, ds) = tiny_dataset(30);

@@ -107,7 +107,7 @@ PY
 }
 
 worker() {
-  local k=$1 n=$2 log=$GRID_DIR/shard$1.log
+  local k=$1 n=$2 log=$GRID_DIR/shard$1.log rc
   stages | while read -r plan out rec; do
     local ds
     ds=$(present_datasets "$plan")
@@ -118,8 +118,9 @@ worker() {
     echo "[$(date -u +%FT%TZ)] $plan --datasets $ds (shard $k/$n, $(cat "$GRID_DIR/commit"))" >> "$log"
     GRASPLAB_COMMIT=$(cat "$GRID_DIR/commit") RAYON_NUM_THREADS=1 nice -n 19 \
       "$GRID_DIR/grasplab" --device cpu experiment run "$plan" --out "$out" --records "$rec" \
-      --commit-records --order seed --shard "$k/$n" --datasets "$ds" >> "$log" 2>&1 ||
-      echo "[$(date -u +%FT%TZ)] $plan: exit $?" >> "$log"
+      --commit-records --order seed --shard "$k/$n" --datasets "$ds" >> "$log" 2>&1 &&
+      rc=0 || rc=$?
+    echo "[$(date -u +%FT%TZ)] $plan: exit $rc" >> "$log"
   done
   echo "[$(date -u +%FT%TZ)] worker $k/$n: every stage done" >> "$log"
 }

@@ -189,6 +189,14 @@ impl Plan {
     /// Every cell in the plan's order (variants, then datasets by name, then seeds), after
     /// checking the whole plan: nothing runs if any part is wrong.
     pub fn cells(&self) -> Result<Vec<Cell>> {
+        self.cells_for(None)
+    }
+
+    /// [`Plan::cells`], opening only the datasets in `only` (all with `None`): a run of a
+    /// subset (`experiment run --datasets`) needs only its own datasets on the machine, so a
+    /// machine without a plan's learned-policy data can run its other cells. Every cell is
+    /// still returned, so the cell order and the shards do not depend on the subset.
+    pub fn cells_for(&self, only: Option<&BTreeSet<String>>) -> Result<Vec<Cell>> {
         crate::config::check_range_u(
             "iterations",
             self.iterations.min(u32::MAX as u64) as u32,
@@ -225,8 +233,10 @@ impl Plan {
                     "names of letters, digits, '_', '-', '.'",
                 ));
             }
-            DatasetReader::open(dir)
-                .map_err(|e| Error::Plan(format!("dataset {name} ({}): {e}", dir.display())))?;
+            if only.is_none_or(|o| o.contains(name)) {
+                DatasetReader::open(dir)
+                    .map_err(|e| Error::Plan(format!("dataset {name} ({}): {e}", dir.display())))?;
+            }
         }
         let mut cells = Vec::new();
         for v in &self.variants {

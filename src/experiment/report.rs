@@ -114,7 +114,10 @@ impl ExperimentReport {
                 .iter()
                 .map(|m| format!("{} on {}", m.cells, m.cpu))
                 .collect();
-            s += &format!("Where the cells ran (their records): {}.\n\n", each.join(", "));
+            s += &format!(
+                "Where the cells ran (their records): {}.\n\n",
+                each.join(", ")
+            );
         }
         if let Some(r) = &self.reeval {
             s += &format!(

@@ -129,7 +129,7 @@ pub fn run(
     };
     let t0 = std::time::Instant::now();
     let cells = {
-        let plan_order = plan.cells()?;
+        let plan_order = plan.cells_for(only)?;
         cell_order(
             order,
             plan.variants.len(),
