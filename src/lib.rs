@@ -54,7 +54,7 @@ pub use error::{Error, Result};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// Keep freed memory mapped (mimalloc's purge delay set to "never"), so that buffers freed
-/// at the end of one SGD step are reused by the next one without page faults. Called by the
+/// at the end of one SGD step are reused by the next one without page faults. Called by each
 /// learner; a no-op without the `mimalloc` feature. Idempotent.
 pub fn retain_freed_memory() {
     #[cfg(feature = "mimalloc")]

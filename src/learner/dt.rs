@@ -374,6 +374,7 @@ pub struct Dt {
 impl Dt {
     pub fn new(cfg: DtConfig, resolution: usize, t_max: usize, dev: &Device) -> Result<Self> {
         cfg.validate()?;
+        crate::retain_freed_memory();
         // drawn on the host and loaded onto the device: the same seed, the same network
         let _init = super::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         let host = Device::flex();

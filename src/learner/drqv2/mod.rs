@@ -363,6 +363,7 @@ impl DrqV2 {
     /// autodiff device).
     pub fn new(cfg: DrqV2Config, resolution: usize, dev: &Device) -> Result<Self> {
         cfg.validate()?;
+        crate::retain_freed_memory();
         if resolution < 17 {
             return Err(Error::invalid(
                 "sim.resolution",
