@@ -72,6 +72,11 @@ setup() {
   if [ -n "$(git status --porcelain -- src shaders Cargo.toml Cargo.lock)" ]; then
     die "the working tree's code differs from its commit; a record names the commit, so commit first"
   fi
+  # Rebuild the crate whatever its fingerprint says: a target folder shared with another
+  # checkout at another path (a CI clone) can hold that checkout's build, which cargo then
+  # takes as fresh here when its sources are newer than ours, and the frozen binary would
+  # not be the commit it is labelled with.
+  touch src/lib.rs src/main.rs
   cargo build --release --bin grasplab
   mkdir -p "$GRID_DIR"
   cp "$CARGO_TARGET_DIR/release/grasplab" "$GRID_DIR/grasplab.tmp"

@@ -383,16 +383,8 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
                 crate::experiment::check_records(&r.dir)?;
             }
             let ctx = context(g)?;
-            let r = crate::experiment::run(
-                &p,
-                &out,
-                shard,
-                order,
-                only.as_ref(),
-                rec.as_ref(),
-                ctx,
-                !g.json,
-            )?;
+            let sel = crate::experiment::Selection { order, only, shard };
+            let r = crate::experiment::run(&p, &out, &sel, rec.as_ref(), ctx, !g.json)?;
             emit(g, &r);
             if r.failed.is_empty() {
                 Ok(())

@@ -85,7 +85,6 @@ impl fmt::Display for RunReport {
     }
 }
 
-/// `experiment run`: every cell of this shard, in order.
 /// Write `what` (pretty JSON) to `file` unless it is there already; a `file` holding
 /// something else is refused (`Error::Occupied` on `owner`), so one directory or tag keeps
 /// one set of settings.
@@ -108,17 +107,28 @@ pub(crate) fn claim<T: Serialize>(
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Which of a plan's cells one `experiment run` trains: the plan's cells in `order`, those
+/// of the datasets in `only`, then every `shard.1`-th of those from the `shard.0`-th.
+#[derive(Clone, Debug)]
+pub struct Selection {
+    pub order: CellOrder,
+    /// Only these datasets' cells (`--datasets`); every dataset's with `None`.
+    pub only: Option<std::collections::BTreeSet<String>>,
+    /// (k, n), 0 <= k < n (`--shard k/n`).
+    pub shard: (u32, u32),
+}
+
+/// `experiment run`: every cell of the selection, in order; finished ones are skipped,
+/// unfinished ones resume.
 pub fn run(
     plan: &Plan,
     out: &Path,
-    shard: (u32, u32),
-    order: CellOrder,
-    only: Option<&std::collections::BTreeSet<String>>,
+    sel: &Selection,
     records: Option<&RecordOpts>,
     ctx: Option<Arc<GpuContext>>,
     progress: bool,
 ) -> Result<RunReport> {
+    let (shard, order, only) = (sel.shard, sel.order, sel.only.as_ref());
     let device = crate::learner::run::device_name(&ctx);
     // a cell's record, as it finishes (or was found finished without one)
     let record = |c: &Cell| -> Result<()> {
