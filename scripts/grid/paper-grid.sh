@@ -29,7 +29,8 @@
 # reaches a worker at its next plan, or at once after `stop` + `start` (a cell resumes from
 # its last checkpoint, every 1,000 iterations).
 set -euo pipefail
-cd "$(dirname "$0")/../.."
+SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
+cd "$(dirname "$SELF")/../.."
 GRID_DIR=${GRID_DIR:-/var/tmp/grasplab-grid}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-/var/tmp/grasplab-target}
 DATA=data32
@@ -135,7 +136,7 @@ start() {
   [ -x "$GRID_DIR/grasplab" ] || die "no frozen binary in $GRID_DIR: run setup first"
   if pgrep -f "$GRID_DIR/grasplab" >/dev/null; then die "workers are running already (status)"; fi
   for ((k = 0; k < n; k++)); do
-    nohup setsid "$0" worker "$k" "$n" > /dev/null 2>&1 < /dev/null &
+    nohup setsid "$SELF" worker "$k" "$n" > /dev/null 2>&1 < /dev/null &
   done
   sleep 1
   echo "paper-grid: $n workers; logs $GRID_DIR/shard*.log"
@@ -166,5 +167,5 @@ case "${1:-}" in
   worker) shift; worker "$@" ;;
   status) status ;;
   stop) stop ;;
-  *) sed -n '2,10p' "$0"; exit 2 ;;
+  *) sed -n '2,10p' "$SELF"; exit 2 ;;
 esac
