@@ -187,16 +187,12 @@ impl Plan {
     }
 
     /// Every cell in the plan's order (variants, then datasets by name, then seeds), after
-    /// checking the whole plan: nothing runs if any part is wrong.
-    pub fn cells(&self) -> Result<Vec<Cell>> {
-        self.cells_for(None)
-    }
-
-    /// [`Plan::cells`], opening only the datasets in `only` (all with `None`): a run of a
-    /// subset (`experiment run --datasets`) needs only its own datasets on the machine, so a
-    /// machine without a plan's learned-policy data can run its other cells. Every cell is
-    /// still returned, so the cell order and the shards do not depend on the subset.
-    pub fn cells_for(&self, only: Option<&BTreeSet<String>>) -> Result<Vec<Cell>> {
+    /// checking the whole plan: nothing runs if any part is wrong. Only the datasets in
+    /// `only` (all with `None`) are opened: a run of a subset (`experiment run --datasets`)
+    /// needs only its own datasets on the machine, so a machine without a plan's
+    /// learned-policy data can run its other cells. Every cell is still returned, so the
+    /// cell order and the shards do not depend on the subset.
+    pub fn cells(&self, only: Option<&BTreeSet<String>>) -> Result<Vec<Cell>> {
         crate::config::check_range_u(
             "iterations",
             self.iterations.min(u32::MAX as u64) as u32,

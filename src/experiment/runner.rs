@@ -139,7 +139,7 @@ pub fn run(
     };
     let t0 = std::time::Instant::now();
     let cells = {
-        let plan_order = plan.cells_for(only)?;
+        let plan_order = plan.cells(only)?;
         cell_order(
             order,
             plan.variants.len(),
