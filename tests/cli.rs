@@ -1184,6 +1184,61 @@ fn experiment_subset_needs_only_its_own_datasets() {
     assert!(!out.join("cem/learned").exists());
 }
 
+/// A run checks the records of its selected datasets only: another dataset's data may be
+/// another collection here (a learned-policy dataset made on another kind of CPU) without
+/// stopping the selected cells, while a run that reads those data is refused.
+#[test]
+fn a_subset_run_checks_only_its_own_datasets_records() {
+    let (dir, ds) = tiny_dataset(30);
+    let other = dir.path().join("other");
+    let cp = Command::new("cp")
+        .args(["-r", ds.to_str().unwrap(), other.to_str().unwrap()])
+        .status()
+        .unwrap();
+    assert!(cp.success());
+    let plan = smoke_plan(dir.path(), &ds);
+    let text = std::fs::read_to_string(&plan).unwrap().replace(
+        "[datasets]\n",
+        &format!("[datasets]\nother = \"{}\"\n", other.display()),
+    );
+    std::fs::write(&plan, text).unwrap();
+    let (out, recs) = (dir.path().join("exp"), dir.path().join("records"));
+    let (p, o, rs) = (
+        plan.to_str().unwrap(),
+        out.to_str().unwrap(),
+        recs.to_str().unwrap(),
+    );
+    let args = [
+        "experiment",
+        "run",
+        p,
+        "--out",
+        o,
+        "--device",
+        "cpu",
+        "--records",
+        rs,
+        "--shard",
+        "0/2",
+    ];
+    let r = ok_json(&[&args[..], &["--datasets", "other", "--json"]].concat());
+    assert_eq!(r["completed"], 2, "{r}");
+    // the other dataset is made again differently: its records no longer match it
+    let mpath = other.join("manifest.json");
+    let m = std::fs::read_to_string(&mpath).unwrap();
+    std::fs::write(&mpath, m.replacen("\"device\"", "\"device\" ", 1)).unwrap();
+    for extra in [&["--datasets", "other"][..], &[]] {
+        fails_with(
+            &[&args[..], extra].concat(),
+            &["other", "record.json", "manifest", "CRC-32"],
+        );
+    }
+    assert!(!out.join("cem/single").exists(), "nothing ran");
+    let r = ok_json(&[&args[..], &["--datasets", "single", "--json"]].concat());
+    assert_eq!(r["completed"], 2, "{r}");
+    assert!(recs.join("cem/single/seed0/record.json").exists());
+}
+
 #[test]
 fn experiment_runs_shards_resumes_and_reports() {
     let (dir, ds) = tiny_dataset(30);
@@ -2055,6 +2110,41 @@ fn every_shipped_config_and_plan_loads_and_validates() {
         plans >= 6 && configs >= 9,
         "{plans} plans, {configs} configs"
     );
+}
+
+/// The plans that stand beside Table 2 compare with its cells, so they must be its cells'
+/// settings: paper-fig8-qtopt.toml's variant is Table 2's qtopt_pso_cql but for the length
+/// (the seeds and evaluation too), and every dataset of the companion plans is Table 2's
+/// dataset at Table 2's path.
+#[test]
+fn the_companion_plans_use_table_2s_settings_and_data() {
+    use grasplab::experiment::Plan;
+    let load = |name: &str| Plan::load(&Path::new("configs/experiments").join(name)).unwrap();
+    let (t2, f8q) = (load("paper-table2.toml"), load("paper-fig8-qtopt.toml"));
+    assert_eq!(
+        (f8q.seeds.clone(), f8q.eval_every, f8q.eval_episodes),
+        (t2.seeds.clone(), t2.eval_every, t2.eval_episodes)
+    );
+    let variant = |p: &Plan| {
+        let v = p
+            .variants
+            .iter()
+            .find(|v| v.name == "qtopt_pso_cql")
+            .unwrap();
+        let (mut f, _) = p.variant_config(v, 100).unwrap();
+        f.train.iterations = 0;
+        f
+    };
+    assert_eq!(variant(&f8q), variant(&t2));
+    for p in [
+        f8q,
+        load("paper-fig8-drqv2.toml"),
+        load("paper-fig9-dt.toml"),
+    ] {
+        for (name, dir) in &p.datasets {
+            assert_eq!(t2.datasets.get(name), Some(dir), "{name}");
+        }
+    }
 }
 
 /// Every file under `dir` with its bytes: a bad command must leave this unchanged.

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The paper's grid (configs/experiments/paper-table2.toml, paper-fig9-dt.toml and
-# paper-fig8-drqv2.toml) on one machine, as background workers that commit each cell's
+# The paper's grid (configs/experiments/paper-table2.toml, paper-fig9-dt.toml,
+# paper-fig8-drqv2.toml and paper-fig8-qtopt.toml) on one machine, as background workers that commit each cell's
 # record as it finishes and resume from checkpoints after a stop.
 #
 #   scripts/grid/paper-grid.sh setup [--learned]  # freeze the release binary, make the datasets
 #   scripts/grid/paper-grid.sh start [WORKERS]    # WORKERS (default 2) workers, one core each
-#   scripts/grid/paper-grid.sh status             # workers, running cells, records so far
+#   scripts/grid/paper-grid.sh status             # workers, running cells, records, usable data
 #   scripts/grid/paper-grid.sh stop
 #
 # Run from anywhere; it works in the repository root. State (the frozen binary, its commit,
@@ -16,12 +16,14 @@
 # DrQ-v2 run whose float rounding depends on the CPU's vector instructions, so each kind of
 # CPU makes its own (docs/results.md, the datasets); the behaviour-policy ones (random,
 # expert, mixed) are byte-identical on every kind. Each record names its dataset manifest's
-# CRC-32 and `experiment run` refuses data that differ from a plan's records. So every plan
-# runs with `--datasets` set to the plan's datasets that exist under data32/ here: `setup`
-# makes the behaviour-policy datasets, and with `--learned` also the two online DrQ-v2 runs
-# and the learned-policy datasets (several hours; only worth it on the kind of CPU whose
-# collection a plan's records name). Figure 8 is run into the records folder of this CPU
-# kind's collection: results/paper-fig8-drqv2 (AVX2) or results/paper-fig8-drqv2-x86_64-avx512.
+# CRC-32 and `experiment run` refuses data that differ from the records it reads. So each
+# stage runs with `--datasets` set to the plan's datasets that are under data32/ here with
+# the data its records name (usable_datasets): `setup` makes the behaviour-policy datasets,
+# and with `--learned` also the two online DrQ-v2 runs and this kind's learned-policy
+# datasets. On the AVX-512 kind those are Table 2's and Figure 9's data; on the AVX2 kind,
+# Figure 8's (results/paper-fig8-drqv2) and paper-fig8-qtopt.toml's, and Table 2 and
+# Figure 9 leave them out. Figure 8 is run into the records folder of this CPU kind's
+# collection: results/paper-fig8-drqv2 (AVX2) or results/paper-fig8-drqv2-x86_64-avx512.
 #
 # A worker is `experiment run --order seed --shard K/WORKERS` over each plan in turn, at
 # nice 19 with RAYON_NUM_THREADS=1; it reads the frozen commit before each plan
@@ -45,25 +47,52 @@ cpu_kind() {
   if grep -qw avx512f /proc/cpuinfo; then echo x86_64-avx512; else echo x86_64-avx2; fi
 }
 
-# The plan's dataset names whose directory (as the plan names it) holds a manifest here.
-present_datasets() {
-  local plan=$1
-  sed -n '/^\[datasets\]/,/^\[/p' "$plan" | grep -E '^[a-z_0-9]+ *= *"' |
-    while IFS='=' read -r name dir; do
-      name=$(echo "$name" | tr -d ' ')
-      dir=$(echo "$dir" | tr -d ' "')
-      if [ -f "$dir/manifest.json" ]; then echo "$name"; fi
-    done | paste -sd, -
+# The plan's dataset names (comma-separated) that a stage can train on here: the directory
+# the plan names holds a manifest, and its CRC-32 is the one every record of that dataset in
+# the given records folders names (a dataset without records yet is usable). A learned-policy
+# dataset of another CPU kind's collection is left out, so it neither trains a cell against
+# the wrong data nor stops the stage (`experiment run` refuses data that differ from the
+# records it reads).
+usable_datasets() {
+  python3 - "$@" <<'PY'
+import glob, json, os, re, sys, zlib
+plan, refs = sys.argv[1], sys.argv[2:]
+text = open(plan).read()
+table = re.search(r"^\[datasets\]\n(.*?)(?=^\[|\Z)", text, re.S | re.M).group(1)
+out = []
+for name, d in re.findall(r'^([a-z_0-9]+)\s*=\s*"([^"]+)"', table, re.M):
+    m = os.path.join(d, "manifest.json")
+    if not os.path.isfile(m):
+        continue
+    crc = "%08x" % zlib.crc32(open(m, "rb").read())
+    recorded = {
+        json.load(open(r))["dataset_manifest_crc32"]
+        for ref in refs
+        for r in glob.glob(os.path.join(ref, "*", name, "*", "record.json"))
+    }
+    if recorded <= {crc}:
+        out.append(name)
+    else:
+        print(f"paper-grid: {plan}: {name} left out: its data here ({crc}) are not the records' "
+              f"({', '.join(sorted(recorded))}, in {' '.join(refs)})", file=sys.stderr)
+print(",".join(out))
+PY
 }
 
-# plan file, out folder, records folder for each stage, in the order a worker runs them
+# Each stage, in the order a worker runs it: plan file, out folder, records folder, and the
+# records folders whose data it must train on (its own, and for Figure 9 Table 2's, since its
+# DT cells stand beside Table 2's QT-Opt cells). Figure 8 is run into the records folder of
+# this CPU kind's collection; on AVX2 machines QT-Opt(PSO)+Regular at Figure 8's length on
+# Figure 8's collection (paper-fig8-qtopt.toml) follows, which on an AVX-512 machine Table 2's
+# own cells give.
 stages() {
-  echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2"
-  echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt"
+  echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2"
+  echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2"
   if [ "$(cpu_kind)" = x86_64-avx512 ]; then
-    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512"
+    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512"
   else
-    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2 results/paper-fig8-drqv2"
+    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2 results/paper-fig8-drqv2 results/paper-fig8-drqv2"
+    echo "configs/experiments/paper-fig8-qtopt.toml exp/paper-fig8-qtopt results/paper-fig8-qtopt results/paper-fig8-qtopt,results/paper-fig8-drqv2"
   fi
 }
 
@@ -114,11 +143,12 @@ PY
 
 worker() {
   local k=$1 n=$2 log=$GRID_DIR/shard$1.log rc
-  stages | while read -r plan out rec; do
+  stages | while read -r plan out rec refs; do
     local ds
-    ds=$(present_datasets "$plan")
+    # shellcheck disable=SC2086 # refs: comma-separated folders, one argument each
+    ds=$(usable_datasets "$plan" ${refs//,/ } 2>> "$log")
     if [ -z "$ds" ]; then
-      echo "[$(date -u +%FT%TZ)] $plan: none of its datasets is here; skipped" >> "$log"
+      echo "[$(date -u +%FT%TZ)] $plan: none of its datasets is here with its records' data; skipped" >> "$log"
       continue
     fi
     echo "[$(date -u +%FT%TZ)] $plan --datasets $ds (shard $k/$n, $(cat "$GRID_DIR/commit"))" >> "$log"
@@ -151,8 +181,12 @@ status() {
     grep -E '^\[' "$f" | tail -n 2 | sed 's/^/  /'
   done
   for rec in results/paper-table2 results/paper-fig9-dt results/paper-fig8-drqv2 \
-    results/paper-fig8-drqv2-x86_64-avx512; do
+    results/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-qtopt; do
     echo "$rec: $(find "$rec" -name record.json 2>/dev/null | wc -l) records"
+  done
+  stages | while read -r plan _ _ refs; do
+    # shellcheck disable=SC2086
+    echo "$plan trains here on: $(usable_datasets "$plan" ${refs//,/ } 2>&1 | paste -sd' ' -)"
   done
 }
 

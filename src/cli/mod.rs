@@ -380,7 +380,7 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
                 before_commit: Some(regenerate_docs),
             });
             if let Some(r) = rec.as_ref().filter(|r| r.dir.is_dir()) {
-                crate::experiment::check_records(&r.dir)?;
+                crate::experiment::check_records(&r.dir, only.as_ref())?;
             }
             let ctx = context(g)?;
             let sel = crate::experiment::Selection { order, only, shard };

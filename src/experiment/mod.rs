@@ -89,6 +89,15 @@ mod permutation_tests {
         // five datasets exceed the exact budget (20^5 = 3.2e6): Monte Carlo, near 0
         let (p, exact) = permutation_p(&vec![x[0].clone(); 5], &vec![y[0].clone(); 5], 3);
         assert!(!exact && p < 0.001, "{p}");
+        // printed: no p reads as 0.000
+        assert_eq!(
+            format_p(p, exact),
+            format!("<= {p:.1e} (Monte Carlo: none of 20000 draws reached it)")
+        );
+        assert_eq!(format_p(1.0 / 46_656.0, true), "2.1e-5");
+        assert_eq!(format_p(0.05, true), "0.050");
+        assert_eq!(format_p(0.0123, false), "0.012 (Monte Carlo)");
+        assert_eq!(format_p(f64::NAN, true), "-");
     }
 }
 

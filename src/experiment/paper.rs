@@ -265,14 +265,9 @@ fn claim_table(
         let find = |l, b| pair(l, vs[0], b);
         let test = |i: &Improvement| {
             format!(
-                "{}, one-sided permutation p = {:.3}{}",
+                "{}, one-sided permutation p = {}",
                 with_ci(i.probability, i.ci95),
-                i.permutation_p,
-                if i.permutation_exact {
-                    ""
-                } else {
-                    " (Monte Carlo)"
-                }
+                format_p(i.permutation_p, i.permutation_exact)
             )
         };
         let mut parts = Vec::new();

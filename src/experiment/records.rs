@@ -270,7 +270,13 @@ fn commit_files(files: &[PathBuf], message: &str) {
 
 /// Check a records folder's provenance before it is reported or resumed: every record's
 /// dataset manifest must still have the CRC it was trained on (where the dataset is here).
-pub fn check_records(root: &Path) -> Result<usize> {
+/// With `only` (a run's `--datasets`), only those datasets' records: the others' data are
+/// not read by the run, and may here be another collection (a learned-policy dataset made on
+/// another kind of CPU) without touching the selected cells.
+pub fn check_records(
+    root: &Path,
+    only: Option<&std::collections::BTreeSet<String>>,
+) -> Result<usize> {
     let mut n = 0;
     let mut stack = vec![root.to_path_buf()];
     while let Some(d) = stack.pop() {
@@ -283,6 +289,9 @@ pub fn check_records(root: &Path) -> Result<usize> {
                 stack.push(p);
             } else if p.file_name().is_some_and(|n| n == "record.json") {
                 let r: CellRecord = crate::learner::run::read_json(&p)?;
+                if only.is_some_and(|o| !o.contains(&r.dataset)) {
+                    continue;
+                }
                 let m = r.dataset_dir.join("manifest.json");
                 if m.exists() {
                     let now = crc_of(&m)?;

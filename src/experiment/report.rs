@@ -158,12 +158,11 @@ impl ExperimentReport {
             s += "\n| X | Y | P(X > Y), final GSR [95% CI] | one-sided permutation p |\n|---|---|---|---|\n";
             for i in &self.improvement {
                 s += &format!(
-                    "| {} | {} | {} | {:.4}{} |\n",
+                    "| {} | {} | {} | {} |\n",
                     i.a,
                     i.b,
                     with_ci(i.probability, i.ci95),
-                    i.permutation_p,
-                    if i.permutation_exact { "" } else { " (MC)" }
+                    format_p(i.permutation_p, i.permutation_exact)
                 );
             }
             s += "\nP(X > Y)'s CI resamples each dataset's seeds; with 3 seeds it reads [1.00, 1.00] \

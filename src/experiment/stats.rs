@@ -130,6 +130,23 @@ pub fn prob_improvement_ci(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> (f64, f
     percentile_ci95(stats)
 }
 
+/// A permutation p-value as the tables print it: three decimals down to 0.001, two
+/// significant figures below (an exact p of 1/46,656 prints `2.1e-5`, not `0.000`); a Monte
+/// Carlo estimate at its floor 1 / (1 + draws), where no draw reached the statistic, prints
+/// as a bound. `-` where there is no test (NaN).
+pub fn format_p(p: f64, exact: bool) -> String {
+    let floor = 1.0 / (1 + PERMUTATION_DRAWS) as f64;
+    if !p.is_finite() {
+        "-".into()
+    } else if !exact && p <= floor * (1.0 + 1e-9) {
+        format!("<= {p:.1e} (Monte Carlo: none of {PERMUTATION_DRAWS} draws reached it)")
+    } else if p >= 0.001 {
+        format!("{p:.3}{}", if exact { "" } else { " (Monte Carlo)" })
+    } else {
+        format!("{p:.1e}{}", if exact { "" } else { " (Monte Carlo)" })
+    }
+}
+
 /// Permutations drawn by [`permutation_p`] where the exact count would exceed
 /// [`PERMUTATION_EXACT_MAX`].
 pub const PERMUTATION_DRAWS: usize = 20_000;
