@@ -82,17 +82,20 @@ PY
 # Each stage, in the order a worker runs it: plan file, out folder, records folder, and the
 # records folders whose data it must train on (its own, and for Figure 9 Table 2's, since its
 # DT cells stand beside Table 2's QT-Opt cells). Figure 8 is run into the records folder of
-# this CPU kind's collection; on AVX2 machines QT-Opt(PSO)+Regular at Figure 8's length on
-# Figure 8's collection (paper-fig8-qtopt.toml) follows, which on an AVX-512 machine Table 2's
-# own cells give.
+# this CPU kind's collection. On AVX2 machines QT-Opt(PSO)+Regular at Figure 8's length on
+# Figure 8's collection (paper-fig8-qtopt.toml; on an AVX-512 machine Table 2's own cells
+# give that comparison) goes first: it is the one stage only this kind can run, while the
+# cells the AVX2 kind can run of the others (random datasets) run on any kind.
 stages() {
+  if [ "$(cpu_kind)" != x86_64-avx512 ]; then
+    echo "configs/experiments/paper-fig8-qtopt.toml exp/paper-fig8-qtopt results/paper-fig8-qtopt results/paper-fig8-qtopt,results/paper-fig8-drqv2"
+  fi
   echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2"
   echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2"
   if [ "$(cpu_kind)" = x86_64-avx512 ]; then
     echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512"
   else
     echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2 results/paper-fig8-drqv2 results/paper-fig8-drqv2"
-    echo "configs/experiments/paper-fig8-qtopt.toml exp/paper-fig8-qtopt results/paper-fig8-qtopt results/paper-fig8-qtopt,results/paper-fig8-drqv2"
   fi
 }
 
