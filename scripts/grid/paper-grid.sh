@@ -189,7 +189,9 @@ status() {
   done
   stages | while read -r plan _ _ refs; do
     # shellcheck disable=SC2086
-    echo "$plan trains here on: $(usable_datasets "$plan" ${refs//,/ } 2>&1 | paste -sd' ' -)"
+    echo "$plan trains here on: $(usable_datasets "$plan" ${refs//,/ } 2>/dev/null)"
+    # shellcheck disable=SC2086
+    usable_datasets "$plan" ${refs//,/ } 2>&1 >/dev/null | sed "s|^paper-grid: $plan: |  |"
   done
 }
 
