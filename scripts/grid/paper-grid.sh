@@ -79,23 +79,37 @@ print(",".join(out))
 PY
 }
 
-# Each stage, in the order a worker runs it: plan file, out folder, records folder, and the
+# Each stage, in the order a worker runs it: plan file, out folder, records folder, the
 # records folders whose data it must train on (its own, and for Figure 9 Table 2's, since its
-# DT cells stand beside Table 2's QT-Opt cells). Figure 8 is run into the records folder of
-# this CPU kind's collection. On AVX2 machines QT-Opt(PSO)+Regular at Figure 8's length on
-# Figure 8's collection (paper-fig8-qtopt.toml; on an AVX-512 machine Table 2's own cells
-# give that comparison) goes first: it is the one stage only this kind can run, while the
-# cells the AVX2 kind can run of the others (random datasets) run on any kind.
+# DT cells stand beside Table 2's QT-Opt cells), and which of the plan's datasets it runs
+# (`learned`: the learned-policy ones, replay and drqv2; `all`). Figure 8 is run into the
+# records folder of this CPU kind's collection. Each kind runs first the cells only it can
+# run. On AVX2 machines that is QT-Opt(PSO)+Regular at Figure 8's length on Figure 8's
+# collection (paper-fig8-qtopt.toml; on an AVX-512 machine Table 2's own cells give that
+# comparison); on AVX-512 machines, Table 2's and Figure 9's learned-policy cells. The random
+# datasets' cells run on any kind, so they come after.
 stages() {
-  if [ "$(cpu_kind)" != x86_64-avx512 ]; then
-    echo "configs/experiments/paper-fig8-qtopt.toml exp/paper-fig8-qtopt results/paper-fig8-qtopt results/paper-fig8-qtopt,results/paper-fig8-drqv2"
-  fi
-  echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2"
-  echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2"
   if [ "$(cpu_kind)" = x86_64-avx512 ]; then
-    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512"
+    echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2 learned"
+    echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2 learned"
   else
-    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2 results/paper-fig8-drqv2 results/paper-fig8-drqv2"
+    echo "configs/experiments/paper-fig8-qtopt.toml exp/paper-fig8-qtopt results/paper-fig8-qtopt results/paper-fig8-qtopt,results/paper-fig8-drqv2 all"
+  fi
+  echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2 all"
+  echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2 all"
+  if [ "$(cpu_kind)" = x86_64-avx512 ]; then
+    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512 all"
+  else
+    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2 results/paper-fig8-drqv2 results/paper-fig8-drqv2 all"
+  fi
+}
+
+# The comma-separated dataset names of $1 that stage filter $2 keeps.
+select_datasets() {
+  if [ "$2" = learned ]; then
+    tr ',' '\n' <<< "$1" | grep -E '_(replay|drqv2)$' | paste -sd, - || true
+  else
+    echo "$1"
   fi
 }
 
@@ -146,10 +160,10 @@ PY
 
 worker() {
   local k=$1 n=$2 log=$GRID_DIR/shard$1.log rc
-  stages | while read -r plan out rec refs; do
+  stages | while read -r plan out rec refs filter; do
     local ds
     # shellcheck disable=SC2086 # refs: comma-separated folders, one argument each
-    ds=$(usable_datasets "$plan" ${refs//,/ } 2>> "$log")
+    ds=$(select_datasets "$(usable_datasets "$plan" ${refs//,/ } 2>> "$log")" "$filter")
     if [ -z "$ds" ]; then
       echo "[$(date -u +%FT%TZ)] $plan: none of its datasets is here with its records' data; skipped" >> "$log"
       continue
@@ -187,9 +201,9 @@ status() {
     results/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-qtopt; do
     echo "$rec: $(find "$rec" -name record.json 2>/dev/null | wc -l) records"
   done
-  stages | while read -r plan _ _ refs; do
+  stages | while read -r plan _ _ refs filter; do
     # shellcheck disable=SC2086
-    echo "$plan trains here on: $(usable_datasets "$plan" ${refs//,/ } 2>/dev/null)"
+    echo "$plan ($filter) trains here on: $(select_datasets "$(usable_datasets "$plan" ${refs//,/ } 2>/dev/null)" "$filter")"
     # shellcheck disable=SC2086
     usable_datasets "$plan" ${refs//,/ } 2>&1 >/dev/null | sed "s|^paper-grid: $plan: |  |"
   done
