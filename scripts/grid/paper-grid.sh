@@ -89,19 +89,20 @@ PY
 # comparison); on AVX-512 machines, Table 2's and Figure 9's learned-policy cells. The random
 # datasets' cells run on any kind, so they come after.
 stages() {
+  local t2 f9 f8
+  t2="configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2"
+  f9="configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2"
   if [ "$(cpu_kind)" = x86_64-avx512 ]; then
-    echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2 learned"
-    echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2 learned"
+    echo "$t2 learned"
+    echo "$f9 learned"
+    f8=paper-fig8-drqv2-x86_64-avx512
   else
     echo "configs/experiments/paper-fig8-qtopt.toml exp/paper-fig8-qtopt results/paper-fig8-qtopt results/paper-fig8-qtopt,results/paper-fig8-drqv2 all"
+    f8=paper-fig8-drqv2
   fi
-  echo "configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2 all"
-  echo "configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2 all"
-  if [ "$(cpu_kind)" = x86_64-avx512 ]; then
-    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512 results/paper-fig8-drqv2-x86_64-avx512 all"
-  else
-    echo "configs/experiments/paper-fig8-drqv2.toml exp/paper-fig8-drqv2 results/paper-fig8-drqv2 results/paper-fig8-drqv2 all"
-  fi
+  echo "$t2 all"
+  echo "$f9 all"
+  echo "configs/experiments/paper-fig8-drqv2.toml exp/$f8 results/$f8 results/$f8 all"
 }
 
 # The comma-separated dataset names of $1 that stage filter $2 keeps.
@@ -165,7 +166,7 @@ worker() {
     # shellcheck disable=SC2086 # refs: comma-separated folders, one argument each
     ds=$(select_datasets "$(usable_datasets "$plan" ${refs//,/ } 2>> "$log")" "$filter")
     if [ -z "$ds" ]; then
-      echo "[$(date -u +%FT%TZ)] $plan: none of its datasets is here with its records' data; skipped" >> "$log"
+      echo "[$(date -u +%FT%TZ)] $plan ($filter): none of its datasets is here with its records' data; skipped" >> "$log"
       continue
     fi
     echo "[$(date -u +%FT%TZ)] $plan --datasets $ds (shard $k/$n, $(cat "$GRID_DIR/commit"))" >> "$log"
