@@ -646,9 +646,48 @@ pub fn replay_outcome(
     episode: u32,
     actions: &[[f32; 4]],
 ) -> crate::sim::StepInfo {
-    use crate::sim::{EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup, model};
+    replay(sim, seed, env, episode, actions, None)
+}
+
+/// Episode `episode` of global env `env` re-simulated from its actions on the CPU
+/// reference, frames and rewards as an online run's replay buffer records them (each frame
+/// rendered before its step, the final one after the last): a replay-buffer dataset's
+/// trajectory remade from its action log.
+pub fn resimulate(
+    sim: &crate::config::SimConfig,
+    seed: u64,
+    env: u32,
+    episode: u32,
+    actions: &[[f32; 4]],
+) -> OwnedTrajectory {
+    let mut t = OwnedTrajectory {
+        rgb: Vec::new(),
+        depth: Vec::new(),
+        actions: actions.to_vec(),
+        rewards: Vec::with_capacity(actions.len()),
+        success: false,
+        truncated: false,
+    };
+    let info = replay(sim, seed, env, episode, actions, Some(&mut t));
+    t.success = info.success != 0;
+    t.truncated = info.truncated != 0;
+    t
+}
+
+/// [`replay_outcome`], and with `record` each frame (packed as a dataset stores it) and
+/// reward into it.
+fn replay(
+    sim: &crate::config::SimConfig,
+    seed: u64,
+    env: u32,
+    episode: u32,
+    actions: &[[f32; 4]],
+    mut record: Option<&mut OwnedTrajectory>,
+) -> crate::sim::StepInfo {
+    use crate::sim::{EnvState, OBJ_SLOTS, Object, PolicyKind, SimSetup, camera, model};
     let setup = SimSetup::new(sim.clone(), PolicyKind::Random, seed);
     let p = setup.params(1);
+    let hw = (sim.resolution * sim.resolution) as usize;
     let mut st = EnvState::default();
     let mut objs = vec![Object::default(); OBJ_SLOTS];
     model::reset_env(
@@ -660,9 +699,23 @@ pub fn replay_outcome(
         &mut objs,
     );
     let objs = &objs[..p.n_objects as usize];
+    let mut frame = vec![0.0f32; 4 * hw];
+    let mut shoot = |st: &EnvState, rec: &mut Option<&mut OwnedTrajectory>| {
+        if let Some(r) = rec.as_deref_mut() {
+            camera::render_env(&p, st, objs, &mut frame);
+            let (rgb, depth) = pack_cpu(&frame, 1, hw);
+            r.rgb.extend(rgb);
+            r.depth.extend(depth);
+        }
+    };
+    shoot(&st, &mut record);
     let mut info = crate::sim::StepInfo::default();
     for a in actions {
         info = model::step_env(&p, env, &mut st, objs, *a);
+        if let Some(r) = record.as_deref_mut() {
+            r.rewards.push(info.reward);
+        }
+        shoot(&st, &mut record);
     }
     info
 }

@@ -6,6 +6,8 @@
 //! - [`sim`]: the simulator (model, CPU reference, WGSL path);
 //! - [`rng`]: counter-based random streams keyed by (seed, env, episode, draw);
 //! - [`config`]: the simulator's typed config;
+//! - [`collect`], [`dataset`]: datasets, written and read; [`action_log`]: a dataset as its
+//!   episodes' keys and actions, from which it re-simulates anywhere;
 //! - [`settings`]: the one config file every command reads;
 //! - [`bench`]: throughput measurements; [`io`]: atomic output files; [`tensorboard`]:
 //!   event files;
@@ -16,6 +18,7 @@
 //! and its I/O only: `learner`, `settings`, `commands`, `experiment`, `cli`, `interop`,
 //! `plot` and `docgen` need burn.
 
+pub mod action_log;
 pub mod bench;
 #[cfg(feature = "learner")]
 pub mod cli;

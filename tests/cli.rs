@@ -1761,6 +1761,111 @@ fn drqv2_online_export_collect_and_offline_smoke() {
         m.contains("\"policy\": \"drqv2\"") && m.contains("learned_checkpoint"),
         "{m}"
     );
+    // each learned dataset's action log re-simulates it byte for byte, whatever the envs
+    for (name, data) in [("replay", &replay), ("expert", &expert)] {
+        let log = dir.join(format!("{name}.actions.safetensors"));
+        let l = ok_json(&[
+            "dataset",
+            "log-actions",
+            data.to_str().unwrap(),
+            "--out",
+            log.to_str().unwrap(),
+            "--json",
+        ]);
+        let manifest = std::fs::read(data.join("manifest.json")).unwrap();
+        let crc = format!("{:08x}", crc32fast::hash(&manifest));
+        assert_eq!(l["manifest_crc32"], crc.as_str(), "{l}");
+        // 16 bytes a step, 12 a trajectory, the manifest and the safetensors header
+        let (t, k) = (
+            l["transitions"].as_u64().unwrap(),
+            l["trajectories"].as_u64().unwrap(),
+        );
+        let bytes = l["bytes"].as_u64().unwrap();
+        assert!(
+            bytes > 16 * t + 12 * k + manifest.len() as u64
+                && bytes < 16 * t + 12 * k + manifest.len() as u64 + 1024,
+            "{l}"
+        );
+        let again = dir.join(format!("{name}_rebuilt"));
+        let b = ok_json(&[
+            "dataset",
+            "rebuild",
+            log.to_str().unwrap(),
+            "--out",
+            again.to_str().unwrap(),
+            "--envs",
+            "5",
+            "--json",
+        ]);
+        assert_eq!(b["manifest_crc32"], crc.as_str(), "{b}");
+        assert_eq!(
+            std::fs::read(again.join("manifest.json")).unwrap(),
+            manifest
+        );
+        let files: Vec<_> = std::fs::read_dir(data)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .filter(|f| f.starts_with("shard-") || f.ends_with(".json"))
+            .collect();
+        assert!(files.len() >= 3, "{files:?}");
+        for f in files {
+            assert_eq!(
+                std::fs::read(data.join(&f)).unwrap(),
+                std::fs::read(again.join(&f)).unwrap(),
+                "{name}: {f}"
+            );
+        }
+        // a folder in the way is refused without --force, replaced with it
+        fails_with(
+            &[
+                "dataset",
+                "rebuild",
+                log.to_str().unwrap(),
+                "--out",
+                again.to_str().unwrap(),
+            ],
+            &["--force"],
+        );
+        ok_json(&[
+            "dataset",
+            "rebuild",
+            log.to_str().unwrap(),
+            "--out",
+            again.to_str().unwrap(),
+            "--force",
+            "--json",
+        ]);
+        // one action off by one ulp re-simulates to other data: refused, nothing left
+        let mut bad = grasplab::action_log::ActionLog::load(&log).unwrap();
+        bad.action[0][0] = f32::from_bits(bad.action[0][0].to_bits() ^ 1);
+        let bad_log = dir.join(format!("{name}.bad.safetensors"));
+        bad.save(&bad_log).unwrap();
+        let bad_out = dir.join(format!("{name}_bad"));
+        fails_with(
+            &[
+                "dataset",
+                "rebuild",
+                bad_log.to_str().unwrap(),
+                "--out",
+                bad_out.to_str().unwrap(),
+            ],
+            &["differs from the logged one", "manifest CRC-32"],
+        );
+        assert!(!bad_out.exists() && !dir.join(format!("{name}_bad.rebuild")).exists());
+    }
+    // a replay-buffer dataset's keys come from its run; another run's buffer is refused
+    fails_with(
+        &[
+            "dataset",
+            "log-actions",
+            replay.to_str().unwrap(),
+            "--run",
+            dir.join("no_run").to_str().unwrap(),
+            "--out",
+            dir.join("x.safetensors").to_str().unwrap(),
+        ],
+        &["no_run"],
+    );
     // make-all adds the replay and the actor's datasets to the six
     let all = dir.join("all");
     let m = ok_json(&[

@@ -4,6 +4,7 @@
 # record as it finishes and resume from checkpoints after a stop.
 #
 #   scripts/grid/paper-grid.sh setup [--learned]  # freeze the release binary, make the datasets
+#                                                 # (--learned: this kind's own, by online runs)
 #   scripts/grid/paper-grid.sh start [WORKERS]    # WORKERS (default 2) workers, one core each
 #   scripts/grid/paper-grid.sh status             # workers, running cells, records, usable data
 #   scripts/grid/paper-grid.sh stop
@@ -14,16 +15,19 @@
 #
 # Which cells run where. The learned-policy datasets (replay, drqv2) come out of an online
 # DrQ-v2 run whose float rounding depends on the CPU's vector instructions, so each kind of
-# CPU makes its own (docs/results.md, the datasets); the behaviour-policy ones (random,
+# CPU collects its own (docs/results.md, the datasets); the behaviour-policy ones (random,
 # expert, mixed) are byte-identical on every kind. Each record names its dataset manifest's
 # CRC-32 and `experiment run` refuses data that differ from the records it reads. So each
 # stage runs with `--datasets` set to the plan's datasets that are under data32/ here with
-# the data its records name (usable_datasets): `setup` makes the behaviour-policy datasets,
-# and with `--learned` also the two online DrQ-v2 runs and this kind's learned-policy
-# datasets. On the AVX-512 kind those are Table 2's and Figure 9's data; on the AVX2 kind,
-# Figure 8's (results/paper-fig8-drqv2) and paper-fig8-qtopt.toml's, and Table 2 and
-# Figure 9 leave them out. Figure 8 is run into the records folder of this CPU kind's
-# collection: results/paper-fig8-drqv2 (AVX2) or results/paper-fig8-drqv2-x86_64-avx512.
+# the data its records name (usable_datasets). `setup` makes the behaviour-policy datasets
+# and remakes the learned-policy ones Table 2's records name from their committed action
+# logs (from_logs: a log is each trajectory's episode key and actions, from which the
+# simulator re-simulates the dataset bit for bit on any kind). `setup --learned` also runs
+# the two online DrQ-v2 runs and collects this kind's own learned-policy datasets, and
+# commits their action logs (log_learned). The stages follow the collection data32/ holds:
+# on the AVX-512 one, Table 2's and Figure 9's data, the learned-policy cells run first;
+# Figure 8 is run into the records folder of that collection: results/paper-fig8-drqv2
+# (AVX2) or results/paper-fig8-drqv2-x86_64-avx512.
 #
 # A worker is `experiment run --order seed --shard K/WORKERS` over each plan in turn, at
 # nice 19 with RAYON_NUM_THREADS=1; it reads the frozen commit before each plan
@@ -45,6 +49,43 @@ die() {
 # The kind of CPU, as the collections are named.
 cpu_kind() {
   if grep -qw avx512f /proc/cpuinfo; then echo x86_64-avx512; else echo x86_64-avx2; fi
+}
+
+# The learned-policy datasets, whose actions follow the CPU that trained their policy.
+LEARNED="single_replay single_drqv2 multi_replay multi_drqv2"
+
+# The records folder of this CPU kind's collection of the datasets (results/datasets32 is
+# the AVX2 one).
+kind_folder() {
+  if [ "$(cpu_kind)" = x86_64-avx512 ]; then echo results/datasets32-x86_64-avx512; else echo results/datasets32; fi
+}
+
+# CRC-32 of a file, as the records write it.
+crc_of() {
+  python3 -c 'import sys, zlib; print("%08x" % zlib.crc32(open(sys.argv[1], "rb").read()))' "$1"
+}
+
+# The manifest CRC-32 a dataset record (results/datasets32*/<name>.json) names.
+recorded_crc() {
+  python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["manifest_crc32"])' "$1"
+}
+
+# Which kind's collection of the learned-policy datasets data32/ holds: the kind whose
+# record of single_replay names its manifest's CRC-32, else this CPU's kind. A collection
+# rebuilt from another kind's action logs is that kind's collection.
+collection() {
+  local m=$DATA/single_replay/manifest.json crc
+  if [ -f "$m" ]; then
+    crc=$(crc_of "$m")
+    if [ "$crc" = "$(recorded_crc results/datasets32-x86_64-avx512/single_replay.json)" ]; then
+      echo x86_64-avx512
+      return
+    elif [ "$crc" = "$(recorded_crc results/datasets32/single_replay.json)" ]; then
+      echo x86_64-avx2
+      return
+    fi
+  fi
+  cpu_kind
 }
 
 # The plan's dataset names (comma-separated) that a stage can train on here: the directory
@@ -92,7 +133,7 @@ stages() {
   local t2 f9 f8
   t2="configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2"
   f9="configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2"
-  if [ "$(cpu_kind)" = x86_64-avx512 ]; then
+  if [ "$(collection)" = x86_64-avx512 ]; then
     echo "$t2 learned"
     echo "$f9 learned"
     f8=paper-fig8-drqv2-x86_64-avx512
@@ -146,6 +187,8 @@ setup() {
     extra=(--drqv2-single runs/drq_single --drqv2-multi runs/drq_multi)
   fi
   "$bin" --device cpu dataset make-all --out $DATA --resolution 32 --action-frame gripper "${extra[@]}"
+  if [ $learned = 1 ]; then log_learned "$bin"; fi
+  from_logs "$bin"
   # each dataset's manifest CRC-32 against the recorded collections (results/datasets32*)
   python3 - "$DATA" <<'PY'
 import glob, json, os, sys, zlib
@@ -157,6 +200,56 @@ for m in sorted(glob.glob(os.path.join(sys.argv[1], "*", "manifest.json"))):
     print(f"{os.path.dirname(m)}: manifest CRC-32 {crc}, as in {', '.join(known.get(crc, ['no recorded collection']))}")
 PY
   echo "paper-grid: binary of $(cat "$GRID_DIR/commit") in $GRID_DIR; CPU kind $(cpu_kind)"
+}
+
+# The action logs (`dataset log-actions`) of this kind's learned-policy datasets, next to
+# their records in kind_folder, committed: with them any machine remakes the datasets
+# (from_logs). Only data whose manifest is the kind's record is logged.
+log_learned() {
+  local bin=$1 folder name logs=()
+  folder=$(kind_folder)
+  for name in $LEARNED; do
+    [ -f "$DATA/$name/manifest.json" ] && [ -f "$folder/$name.json" ] || continue
+    if [ "$(crc_of "$DATA/$name/manifest.json")" != "$(recorded_crc "$folder/$name.json")" ]; then
+      echo "paper-grid: $DATA/$name is not the data of $folder/$name.json; not logged" >&2
+      continue
+    fi
+    [ -f "$folder/$name.actions.safetensors" ] && continue
+    "$bin" dataset log-actions "$DATA/$name" --out "$folder/$name.actions.safetensors"
+    logs+=("$folder/$name.actions.safetensors")
+  done
+  if [ ${#logs[@]} -gt 0 ]; then
+    git add -- "${logs[@]}"
+    git commit -q -m "results: the action logs of the $(cpu_kind) collection's learned-policy datasets, from which dataset rebuild remakes them on any machine" -- "${logs[@]}"
+  fi
+}
+
+# Each committed action log (results/datasets32*/<name>.actions.safetensors) is rebuilt
+# here (`dataset rebuild`, which checks that the bits are the logged ones): into data32/
+# where Table 2's records name its data and data32/ holds other data, else into a scratch
+# folder, as the check that this machine's simulator computes every logged episode's bits.
+from_logs() {
+  local bin=$1 log name want need have
+  for log in results/datasets32*/*.actions.safetensors; do
+    [ -f "$log" ] || continue
+    name=$(basename "$log" .actions.safetensors)
+    want=$(recorded_crc "$(dirname "$log")/$name.json")
+    need=$(python3 - "$name" <<'PY'
+import glob, json, sys
+print(" ".join(sorted({json.load(open(r))["dataset_manifest_crc32"]
+                       for r in glob.glob(f"results/paper-table2/*/{sys.argv[1]}/*/record.json")})))
+PY
+)
+    have=none
+    [ -f "$DATA/$name/manifest.json" ] && have=$(crc_of "$DATA/$name/manifest.json")
+    if [ "$need" = "$want" ] && [ "$have" != "$want" ]; then
+      echo "paper-grid: $DATA/$name ($have) rebuilt from $log ($want, the data of Table 2's records)"
+      "$bin" dataset rebuild "$log" --out "$DATA/$name" --force
+    else
+      "$bin" dataset rebuild "$log" --out "$GRID_DIR/check/$name" --force
+      rm -rf "$GRID_DIR/check"
+    fi
+  done
 }
 
 worker() {

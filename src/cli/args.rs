@@ -395,6 +395,33 @@ pub enum DatasetCmd {
         #[arg(long)]
         drqv2_multi: Option<PathBuf>,
     },
+    /// The dataset's action log: each trajectory's (env, episode) key and actions, with its
+    /// manifest (16 bytes a transition), from which `dataset rebuild` re-simulates it bit for
+    /// bit on any machine. A learned policy's actions depend on the CPU that trained it;
+    /// its dataset's log does not.
+    LogActions {
+        dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// A replay-buffer dataset: the online DrQ-v2 run it was exported from, for its
+        /// trajectories' keys (default: the checkpoint its spec names).
+        #[arg(long)]
+        run: Option<PathBuf>,
+    },
+    /// Re-simulate a dataset from its action log (`dataset log-actions`) on the CPU
+    /// reference into OUT, and check that it is the logged dataset byte for byte (its
+    /// manifest, every shard's CRC-32 with it); nothing is left in OUT when it is not.
+    Rebuild {
+        log: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Envs simulated side by side (the bytes do not depend on it).
+        #[arg(long, default_value_t = 4096)]
+        envs: u32,
+        /// Replace OUT if it exists (only once the rebuilt dataset is checked).
+        #[arg(long)]
+        force: bool,
+    },
     /// Join the parts of a `--shard k/n` collection into one dataset.
     Merge {
         out: PathBuf,

@@ -486,6 +486,23 @@ fn cmd_dataset(g: &Global, cmd: Cmd) -> Result<()> {
             emit(g, &v);
             Ok(())
         }
+        DatasetCmd::LogActions { dir, out, run } => {
+            let v = crate::commands::do_log_actions(&dir, &out, run.as_deref())?;
+            emit(g, &v);
+            Ok(())
+        }
+        DatasetCmd::Rebuild {
+            log,
+            out,
+            envs,
+            force,
+        } => {
+            check_range_u("envs", envs, 1, 1 << 20)?;
+            let l = crate::action_log::ActionLog::load(&log)?;
+            let v = crate::action_log::rebuild(&l, &out, envs, force, !g.json)?;
+            emit(g, &v);
+            Ok(())
+        }
         DatasetCmd::Merge { out, parts, force } => {
             let m = merge(&out, &parts, force)?;
             let human = format!(

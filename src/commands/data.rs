@@ -408,3 +408,110 @@ pub fn write_dataset_record(r: &DatasetReader, s: &Stats, folder: &Path) -> Resu
     )?;
     Ok(p)
 }
+
+/// What `dataset log-actions` wrote.
+#[derive(Clone, Debug, Serialize)]
+pub struct LoggedActions {
+    pub command: &'static str,
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    pub trajectories: usize,
+    pub transitions: usize,
+    pub bytes: u64,
+    /// CRC-32 of the dataset's `manifest.json`, which the log holds and a rebuild must give.
+    pub manifest_crc32: String,
+}
+
+impl std::fmt::Display for LoggedActions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "logged {} trajectories ({} transitions, {} bytes) of {} (manifest CRC-32 {}) -> {}",
+            self.trajectories,
+            self.transitions,
+            self.bytes,
+            self.dataset.display(),
+            self.manifest_crc32,
+            self.out.display()
+        )
+    }
+}
+
+/// `dataset log-actions`: the action log ([`crate::action_log`]) of the dataset in `dir`
+/// into `out`. A replay-buffer dataset takes its trajectories' (env, episode) keys from the
+/// online run it was exported from (`run`, by default the checkpoint its spec names), whose
+/// trajectories must carry the dataset's actions bit for bit.
+pub fn do_log_actions(dir: &Path, out: &Path, run: Option<&Path>) -> Result<LoggedActions> {
+    use crate::action_log::ActionLog;
+    let m = crate::dataset::Manifest::load(dir)?;
+    let keys = if m.device == "replay" {
+        let run = match run {
+            Some(r) => r.to_path_buf(),
+            None => m
+                .spec
+                .learned_checkpoint
+                .as_ref()
+                .map(PathBuf::from)
+                .ok_or_else(|| {
+                    Error::Other(format!(
+                        "{}: a replay-buffer dataset without the run it came from; give --run",
+                        dir.display()
+                    ))
+                })?,
+        };
+        // an export holds the buffer's first trajectories (all it held, or `--first` of
+        // them when it never dropped one)
+        let mut held = crate::learner::drqv2::replay_keys(&run)?;
+        if (held.len() as u64) < m.trajectories {
+            return Err(Error::Other(format!(
+                "{}: {} trajectories, but {}'s buffer holds {}: the dataset was not exported from this run",
+                dir.display(),
+                m.trajectories,
+                run.display(),
+                held.len()
+            )));
+        }
+        held.truncate(m.trajectories as usize);
+        let log = ActionLog::from_dataset(dir, Some(held.iter().map(|h| h.0).collect()))?;
+        let mut at = 0usize;
+        for (k, (key, actions)) in held.iter().enumerate() {
+            let n = log.len[k] as usize;
+            let same = n == actions.len()
+                && log.action[at..at + n]
+                    .iter()
+                    .zip(actions)
+                    .all(|(a, b)| bytemuck::bytes_of(a) == bytemuck::bytes_of(b));
+            if !same {
+                return Err(Error::Other(format!(
+                    "{}: its trajectory {k} is not trajectory (env {}, episode {}) of {}'s buffer: \
+                     the dataset was not exported from this run",
+                    dir.display(),
+                    key.0,
+                    key.1,
+                    run.display()
+                )));
+            }
+            at += n;
+        }
+        Some(log)
+    } else {
+        None
+    };
+    let log = match keys {
+        Some(l) => l,
+        None => ActionLog::from_dataset(dir, None)?,
+    };
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        ensure_dir(parent)?;
+    }
+    log.save(out)?;
+    Ok(LoggedActions {
+        command: "dataset log-actions",
+        dataset: dir.to_path_buf(),
+        out: out.to_path_buf(),
+        trajectories: log.env.len(),
+        transitions: log.action.len(),
+        bytes: std::fs::metadata(out).map_err(|e| Error::io(out, e))?.len(),
+        manifest_crc32: format!("{:08x}", crc32fast::hash(log.manifest_text.as_bytes())),
+    })
+}

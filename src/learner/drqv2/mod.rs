@@ -23,7 +23,9 @@
 mod nets;
 mod online;
 pub use nets::{Actor, Critic, EncCritic, Encoder, encoder_side};
-pub use online::{DrqState, LogRow, OnlineRun, export_replay, first_trajectories, train_online};
+pub use online::{
+    DrqState, LogRow, OnlineRun, export_replay, first_trajectories, replay_keys, train_online,
+};
 
 use super::augment::{random_shift, shifts};
 use super::eval::{sim_obs, step_with};

@@ -679,16 +679,10 @@ pub fn first_trajectories<T>(mut held: Vec<T>, added: u64, n: u64, run: &Path) -
     Ok(held)
 }
 
-/// `grasplab drqv2 export-replay`: the finished trajectories of an online run's replay
-/// buffer (its latest checkpoint) as an ordinary dataset, `policy = "drqv2-replay"`, the
-/// run named in `learned_checkpoint` (the paper's "replay" datasets): every trajectory it
-/// holds, or with `first` the first that many it ever received (see [`first_trajectories`]).
-pub fn export_replay(
-    run: &Path,
-    opts: &CollectOpts,
-    shard_trajectories: u32,
-    first: Option<u64>,
-) -> Result<Manifest> {
+/// The run's state, its checkpoint folder and the finished trajectories [`export_replay`]
+/// writes: every one its latest checkpoint's buffer holds, or with `first` the first that
+/// many it ever received.
+fn exported(run: &Path, first: Option<u64>) -> Result<(DrqState, PathBuf, Vec<Trajectory>)> {
     let dir = checkpoint_dir(run);
     let sp = dir.join("state.json");
     let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
@@ -702,6 +696,34 @@ pub fn export_replay(
         Some(n) => first_trajectories(fin, added, n, run)?,
         None => fin,
     };
+    Ok((st, dir, fin))
+}
+
+/// A trajectory's (env, episode) key and its actions.
+pub type KeyedActions = ((u32, u32), Vec<[f32; 4]>);
+
+/// The key and the actions of each finished trajectory the latest checkpoint of `run`
+/// holds, in the order [`export_replay`] writes them: what the action log
+/// ([`crate::action_log`]) of a dataset it exported needs beyond the dataset itself.
+pub fn replay_keys(run: &Path) -> Result<Vec<KeyedActions>> {
+    let (_, _, fin) = exported(run, None)?;
+    Ok(fin
+        .into_iter()
+        .map(|t| ((t.env, t.episode), t.actions))
+        .collect())
+}
+
+/// `grasplab drqv2 export-replay`: the finished trajectories of an online run's replay
+/// buffer (its latest checkpoint) as an ordinary dataset, `policy = "drqv2-replay"`, the
+/// run named in `learned_checkpoint` (the paper's "replay" datasets): every trajectory it
+/// holds, or with `first` the first that many it ever received (see [`first_trajectories`]).
+pub fn export_replay(
+    run: &Path,
+    opts: &CollectOpts,
+    shard_trajectories: u32,
+    first: Option<u64>,
+) -> Result<Manifest> {
+    let (st, dir, fin) = exported(run, first)?;
     // the buffer keeps no step infos: each trajectory is replayed from its actions on the
     // CPU reference for its `truncated` flag, and must replay to the outcome it recorded
     let trajs = fin
