@@ -220,7 +220,9 @@ log_learned() {
   done
   if [ ${#logs[@]} -gt 0 ]; then
     git add -- "${logs[@]}"
-    git commit -q -m "results: the action logs of the $(cpu_kind) collection's learned-policy datasets, from which dataset rebuild remakes them on any machine" -- "${logs[@]}"
+    # a log is a function of its dataset: one committed before is the same file
+    git diff --cached --quiet -- "${logs[@]}" ||
+      git commit -q -m "results: the action logs of the $(cpu_kind) collection's learned-policy datasets, from which dataset rebuild remakes them on any machine" -- "${logs[@]}"
   fi
 }
 
