@@ -286,7 +286,7 @@ start() {
 }
 
 status() {
-  echo "CPU kind: $(cpu_kind); binary of $(cat "$GRID_DIR/commit" 2>/dev/null || echo none)"
+  echo "CPU kind: $(cpu_kind); binary of $(cat "$GRID_DIR/commit" 2>/dev/null || echo none); learned-policy data in $DATA: the $(collection) collection"
   pgrep -af "$GRID_DIR/grasplab" | sed 's/^/  /' || echo "  no worker running"
   for f in "$GRID_DIR"/shard*.log; do
     [ -f "$f" ] || continue
