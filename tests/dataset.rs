@@ -424,3 +424,32 @@ fn format_v2_keeps_terminated_and_truncated_apart_and_v1_still_loads() {
         .to_string();
     assert!(e.contains("different dataset"), "{e}");
 }
+
+/// The committed action logs of learned-policy datasets rebuild byte for byte into the
+/// manifests their records name: this machine's simulator computes every logged episode's
+/// bits as the one that collected them did. One log of each origin and scene: a replay
+/// buffer's single-scene episodes (any (env, episode) keys) and a trained actor's
+/// multi-scene collection (episode 0 of env k). On a CPU of another kind than the
+/// collection's this is the cross-kind check the logs rest on.
+#[test]
+fn committed_action_logs_rebuild_to_their_records() {
+    use grasplab::action_log::{ActionLog, rebuild};
+    for name in ["single_replay", "multi_drqv2"] {
+        let folder = Path::new("results/datasets32");
+        let rec: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(folder.join(format!("{name}.json"))).unwrap(),
+        )
+        .unwrap();
+        let want = rec["manifest_crc32"].as_str().unwrap();
+        let log = ActionLog::load(&folder.join(format!("{name}.actions.safetensors"))).unwrap();
+        assert_eq!(log.env.len(), 20_000, "{name}");
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join(name);
+        let r = rebuild(&log, &out, 4096, false, false).unwrap();
+        assert_eq!(r.manifest_crc32, want, "{name}");
+        let crc = crc32fast::hash(&std::fs::read(out.join("manifest.json")).unwrap());
+        assert_eq!(format!("{crc:08x}"), want, "{name}");
+        // the shards the manifest names are the ones written
+        Manifest::load(&out).unwrap().verify(&out).unwrap();
+    }
+}
