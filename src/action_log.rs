@@ -327,8 +327,8 @@ impl std::fmt::Display for Rebuilt {
 
 /// Re-simulate the dataset of `log` on the CPU reference into `out`, and check that its
 /// `manifest.json` (every shard's CRC-32 with it) is the logged one byte for byte. It is
-/// made in `<out>.rebuild` and renamed into place only when it is; an `out` that exists is
-/// refused, or with `force` replaced.
+/// made in `<out>.rebuild` beside it and renamed into place only when it is; an `out` that
+/// exists is refused, or with `force` replaced.
 pub fn rebuild(
     log: &ActionLog,
     out: &Path,
@@ -353,7 +353,14 @@ pub fn rebuild(
             m.part
         )));
     }
-    let tmp = PathBuf::from(format!("{}.rebuild", out.display()));
+    // beside `out`, not inside it (`out` may be written with a trailing slash)
+    let name = out.file_name().ok_or_else(|| {
+        Error::Other(format!(
+            "{}: rebuild into a named folder, e.g. data32/single_replay",
+            out.display()
+        ))
+    })?;
+    let tmp = out.with_file_name(format!("{}.rebuild", name.to_string_lossy()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     }

@@ -1815,7 +1815,8 @@ fn drqv2_online_export_collect_and_offline_smoke() {
                 "{name}: {f}"
             );
         }
-        // a folder in the way is refused without --force, replaced with it
+        // a folder in the way is refused without --force, replaced with it (written with a
+        // trailing slash too: the rebuild is made beside it, not inside)
         fails_with(
             &[
                 "dataset",
@@ -1826,15 +1827,21 @@ fn drqv2_online_export_collect_and_offline_smoke() {
             ],
             &["--force"],
         );
+        let slash = format!("{}/", again.display());
         ok_json(&[
             "dataset",
             "rebuild",
             log.to_str().unwrap(),
             "--out",
-            again.to_str().unwrap(),
+            &slash,
             "--force",
             "--json",
         ]);
+        assert_eq!(
+            std::fs::read(again.join("manifest.json")).unwrap(),
+            manifest
+        );
+        assert!(!dir.join(format!("{name}_rebuilt.rebuild")).exists());
         // one action off by one ulp re-simulates to other data: refused, nothing left
         let mut bad = grasplab::action_log::ActionLog::load(&log).unwrap();
         bad.action[0][0] = f32::from_bits(bad.action[0][0].to_bits() ^ 1);
