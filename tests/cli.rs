@@ -1860,7 +1860,7 @@ fn drqv2_online_export_collect_and_offline_smoke() {
         );
         assert!(!bad_out.exists() && !dir.join(format!("{name}_bad.rebuild")).exists());
     }
-    // a replay-buffer dataset's keys come from its run; another run's buffer is refused
+    // a replay-buffer dataset's keys come from its run: a run that is not there is named
     fails_with(
         &[
             "dataset",
@@ -1873,6 +1873,32 @@ fn drqv2_online_export_collect_and_offline_smoke() {
         ],
         &["no_run"],
     );
+    // what is not an action log is refused by name: a dataset shard, a cut-off log
+    let shard = replay.join("shard-00000.safetensors");
+    fails_with(
+        &[
+            "dataset",
+            "rebuild",
+            shard.to_str().unwrap(),
+            "--out",
+            dir.join("r1").to_str().unwrap(),
+        ],
+        &["shard-00000.safetensors", "not an action log"],
+    );
+    let log = std::fs::read(dir.join("replay.actions.safetensors")).unwrap();
+    let cut = dir.join("cut.safetensors");
+    std::fs::write(&cut, &log[..log.len() / 2]).unwrap();
+    fails_with(
+        &[
+            "dataset",
+            "rebuild",
+            cut.to_str().unwrap(),
+            "--out",
+            dir.join("r2").to_str().unwrap(),
+        ],
+        &["cut.safetensors", "not a safetensors action log"],
+    );
+    assert!(!dir.join("r1").exists() && !dir.join("r2").exists());
     // make-all adds the replay and the actor's datasets to the six
     let all = dir.join("all");
     let m = ok_json(&[
