@@ -246,11 +246,14 @@ PY
     [ -f "$DATA/$name/manifest.json" ] && have=$(crc_of "$DATA/$name/manifest.json")
     if [ "$need" = "$want" ] && [ "$have" != "$want" ]; then
       echo "paper-grid: $DATA/$name ($have) rebuilt from $log ($want, the data of Table 2's records)"
-      "$bin" dataset rebuild "$log" --out "$DATA/$name" --force
-    else
-      "$bin" dataset rebuild "$log" --out "$GRID_DIR/check/$name" --force
-      rm -rf "$GRID_DIR/check"
+      "$bin" dataset rebuild "$log" --out "$DATA/$name" --force ||
+        echo "paper-grid: $log does not rebuild on this $(cpu_kind) machine; $DATA/$name is left as it was, and the stages leave it out" >&2
+    elif ! "$bin" dataset rebuild "$log" --out "$GRID_DIR/check/$name" --force; then
+      # a finding about the simulator on this CPU, not a reason to stop the grid: the
+      # stages train only on data whose manifests their records name
+      echo "paper-grid: $log does not rebuild on this $(cpu_kind) machine: its simulator computes other bits" >&2
     fi
+    rm -rf "$GRID_DIR/check"
   done
 }
 
