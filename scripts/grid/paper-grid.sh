@@ -130,20 +130,23 @@ PY
 # comparison); on AVX-512 machines, Table 2's and Figure 9's learned-policy cells. The random
 # datasets' cells run on any kind, so they come after.
 stages() {
-  local t2 f9 f8
+  local t2 f9 f8 f8_filter=all
   t2="configs/experiments/paper-table2.toml exp/paper-table2 results/paper-table2 results/paper-table2"
   f9="configs/experiments/paper-fig9-dt.toml exp/paper-fig9-dt results/paper-fig9-dt results/paper-fig9-dt,results/paper-table2"
   if [ "$(collection)" = x86_64-avx512 ]; then
     echo "$t2 learned"
     echo "$f9 learned"
     f8=paper-fig8-drqv2-x86_64-avx512
+    # the random datasets are byte-identical on both kinds, so results/paper-fig8-drqv2's
+    # random cells already compare the same data (docs/results.md, Figure 8)
+    f8_filter=learned
   else
     echo "configs/experiments/paper-fig8-qtopt.toml exp/paper-fig8-qtopt results/paper-fig8-qtopt results/paper-fig8-qtopt,results/paper-fig8-drqv2 all"
     f8=paper-fig8-drqv2
   fi
   echo "$t2 all"
   echo "$f9 all"
-  echo "configs/experiments/paper-fig8-drqv2.toml exp/$f8 results/$f8 results/$f8 all"
+  echo "configs/experiments/paper-fig8-drqv2.toml exp/$f8 results/$f8 results/$f8 $f8_filter"
 }
 
 # The comma-separated dataset names of $1 that stage filter $2 keeps.
