@@ -232,10 +232,32 @@ fn eval_env_base() -> u32 {
     EVAL_ENV_BASE
 }
 
+/// Re-simulate a dataset from its action log (`grasplab dataset log-actions`; the learned-
+/// policy datasets' logs are committed under results/datasets32*/) into `out` on the CPU
+/// reference, accepted only if its manifest is the logged one byte for byte. Returns what
+/// `grasplab dataset rebuild --json` prints, as JSON text.
+#[pyfunction]
+#[pyo3(signature = (log, out, force=false))]
+fn rebuild_dataset(
+    py: Python<'_>,
+    log: std::path::PathBuf,
+    out: std::path::PathBuf,
+    force: bool,
+) -> PyResult<String> {
+    let r = py
+        .detach(|| {
+            let l = grasplab::action_log::ActionLog::load(&log)?;
+            grasplab::action_log::rebuild(&l, &out, 4096, force, false)
+        })
+        .map_err(py_err)?;
+    Ok(serde_json::to_string(&r).expect("json"))
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Sim>()?;
     m.add_function(wrap_pyfunction!(eval_env_base, m)?)?;
+    m.add_function(wrap_pyfunction!(rebuild_dataset, m)?)?;
     m.add("VERSION", env!("CARGO_PKG_VERSION"))?;
     m.add("COMMIT", env!("GRASPLAB_BUILD_COMMIT"))?;
     Ok(())

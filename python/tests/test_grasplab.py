@@ -10,6 +10,7 @@ import os
 import pathlib
 import subprocess
 import time
+import zlib
 
 import gymnasium as gym
 import numpy as np
@@ -194,3 +195,28 @@ def test_exported_weights_give_grasplabs_q_values_in_numpy(tmp_path):
     info = json.loads((out / "run.json").read_text())
     assert info["grasplab_version"] == grasplab.__version__
     assert len(info["dataset_manifest_crc32"]) == 8 and info["commit"]
+
+
+@pytest.mark.skipif("GRASPLAB_BIN" not in os.environ, reason="needs the grasplab binary")
+def test_a_dataset_rebuilds_from_its_action_log_byte_for_byte(tmp_path):
+    """``grasplab dataset log-actions`` keeps each trajectory's key and actions; the package
+    re-simulates the dataset from them with the same bytes, refuses a folder in the way
+    unless forced, and names a log that is not there."""
+    collect(tmp_path, 7, 3)
+    data, log = tmp_path / "d", tmp_path / "d.actions.safetensors"
+    subprocess.run([os.environ["GRASPLAB_BIN"], "dataset", "log-actions", str(data),
+                    "--out", str(log)], check=True, capture_output=True)
+    out = tmp_path / "again"
+    r = grasplab.rebuild_dataset(log, out)
+    manifest = (data / "manifest.json").read_bytes()
+    assert r["trajectories"] == 7
+    assert r["manifest_crc32"] == "%08x" % zlib.crc32(manifest)
+    assert (out / "manifest.json").read_bytes() == manifest
+    for s in json.loads(manifest)["shards"]:
+        assert (out / s["file"]).read_bytes() == (data / s["file"]).read_bytes()
+    with pytest.raises(RuntimeError, match="--force"):
+        grasplab.rebuild_dataset(log, out)
+    assert grasplab.rebuild_dataset(log, out, force=True)["manifest_crc32"] == r["manifest_crc32"]
+    with pytest.raises(RuntimeError, match="nothing.safetensors"):
+        grasplab.rebuild_dataset(tmp_path / "nothing.safetensors", tmp_path / "x")
+    assert not (tmp_path / "x").exists()

@@ -26,7 +26,9 @@ scenes, the ones ``grasplab eval --seed`` and every learner's evaluation use.
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -36,7 +38,8 @@ from gymnasium.vector.utils import batch_space
 
 from . import _native
 
-__all__ = ["GraspVectorEnv", "GraspEnv", "make_vec", "make", "eval_vec", "evaluate"]
+__all__ = ["GraspVectorEnv", "GraspEnv", "make_vec", "make", "eval_vec", "evaluate",
+           "rebuild_dataset"]
 __version__ = _native.VERSION
 
 try:  # Gymnasium >= 1.1 names the autoreset modes
@@ -222,3 +225,18 @@ def evaluate(policy: Callable[[dict[str, np.ndarray]], np.ndarray], episodes: in
         "ci95": (max(0.0, centre - half), min(1.0, centre + half)),
         "mean_length": float(length.mean()),
     }
+
+
+def rebuild_dataset(log: str | os.PathLike, out: str | os.PathLike,
+                    force: bool = False) -> dict[str, Any]:
+    """Remake a grasplab dataset in ``out`` from its action log (each trajectory's episode
+    key and actions; ``grasplab dataset log-actions``), e.g. one of the paper's replay or
+    DrQ-v2 datasets from ``results/datasets32*/<name>.actions.safetensors``. The simulator
+    re-simulates every episode, and the result is accepted only if its manifest is the
+    logged one byte for byte (else RuntimeError, and nothing is left in ``out``). An
+    existing ``out`` is refused unless ``force``. Returns the trajectory and transition
+    counts, the manifest's CRC-32 and the seconds taken."""
+    r = json.loads(_native.rebuild_dataset(os.fspath(log), os.fspath(out), force))
+    del r["command"]
+    return r
+
