@@ -53,12 +53,30 @@ enum Origin {
     Replay,
 }
 
+/// Whether the dataset of `m` was exported from an online run's replay buffer, whose
+/// trajectories' keys only that run knows (`write_dataset` labels it device "replay").
+pub fn is_replay_export(m: &Manifest) -> bool {
+    m.device == "replay"
+}
+
 fn origin(m: &Manifest) -> Origin {
-    if m.device == "replay" {
+    if is_replay_export(m) {
         Origin::Replay
     } else {
         Origin::Collected
     }
+}
+
+/// Actions [T, 4] from their flat f32s.
+fn quads(flat: &[f32]) -> Vec<[f32; 4]> {
+    flat.chunks_exact(4)
+        .map(|c| [c[0], c[1], c[2], c[3]])
+        .collect()
+}
+
+/// A text's CRC-32 as the records write it.
+fn crc_hex(text: &str) -> String {
+    format!("{:08x}", crc32fast::hash(text.as_bytes()))
 }
 
 fn bad(path: &Path, message: impl Into<String>) -> Error {
@@ -109,10 +127,7 @@ impl ActionLog {
             ));
         }
         let (flat, _) = r.actions_rewards();
-        let action: Vec<[f32; 4]> = flat
-            .chunks_exact(4)
-            .map(|c| [c[0], c[1], c[2], c[3]])
-            .collect();
+        let action = quads(&flat);
         let log = ActionLog {
             manifest_text,
             manifest: r.manifest.clone(),
@@ -243,32 +258,36 @@ impl ActionLog {
             env: u32s("env")?,
             episode: u32s("episode")?,
             len: u32s("len")?,
-            action: flat
-                .chunks_exact(4)
-                .map(|c| [c[0], c[1], c[2], c[3]])
-                .collect(),
+            action: quads(&flat),
         };
         log.check(path)?;
         Ok(log)
     }
 
-    /// Start of each trajectory's actions.
-    fn starts(&self) -> Vec<usize> {
-        let mut s = Vec::with_capacity(self.len.len());
-        let mut at = 0usize;
-        for &l in &self.len {
-            s.push(at);
-            at += l as usize;
-        }
-        s
+    /// Each trajectory's actions, in order.
+    pub fn trajectories(&self) -> Vec<&[[f32; 4]]> {
+        let mut rest = &self.action[..];
+        self.len
+            .iter()
+            .map(|&l| {
+                let (t, r) = rest.split_at(l as usize);
+                rest = r;
+                t
+            })
+            .collect()
+    }
+
+    /// CRC-32 of the dataset's `manifest.json`, the one a rebuild must give.
+    pub fn manifest_crc32(&self) -> String {
+        crc_hex(&self.manifest_text)
     }
 }
 
 /// The logged actions as an [`ActionSource`]: env g takes trajectory g's action at step t
 /// (and, once its trajectory has ended, a no-op the finished env ignores).
 struct Logged<'a> {
-    log: &'a ActionLog,
-    starts: Vec<usize>,
+    /// Trajectory g's actions.
+    trajs: Vec<&'a [[f32; 4]]>,
     name: String,
     origin: Option<String>,
 }
@@ -286,12 +305,10 @@ impl ActionSource for Logged<'_> {
         let base = sim.params().env_base as usize;
         let a: Vec<[f32; 4]> = (0..sim.num_envs() as usize)
             .map(|e| {
-                let k = base + e;
-                if (t as usize) < self.log.len[k] as usize {
-                    self.log.action[self.starts[k] + t as usize]
-                } else {
-                    [0.0; 4]
-                }
+                self.trajs[base + e]
+                    .get(t as usize)
+                    .copied()
+                    .unwrap_or([0.0; 4])
             })
             .collect();
         sim.step(&a);
@@ -337,6 +354,8 @@ pub fn rebuild(
     progress: bool,
 ) -> Result<Rebuilt> {
     let t0 = std::time::Instant::now();
+    // the fields are public: a log built in code is held to what `load` checks
+    log.check(out)?;
     if out.exists() && !force {
         return Err(Error::Occupied {
             path: out.to_path_buf(),
@@ -380,12 +399,11 @@ pub fn rebuild(
         let mp = tmp.join(MANIFEST);
         let text = std::fs::read_to_string(&mp).map_err(|e| Error::io(&mp, e))?;
         if text != log.manifest_text {
-            let crc = |s: &str| format!("{:08x}", crc32fast::hash(s.as_bytes()));
             return Err(Error::Other(format!(
                 "the re-simulated dataset differs from the logged one (manifest CRC-32 {} against {}): \
                  this build's simulator does not compute the logged episodes' bits",
-                crc(&text),
-                crc(&log.manifest_text)
+                crc_hex(&text),
+                log.manifest_crc32()
             )));
         }
         Ok(got)
@@ -406,16 +424,23 @@ pub fn rebuild(
         out: out.to_path_buf(),
         trajectories: got.trajectories,
         transitions: got.transitions,
-        manifest_crc32: format!("{:08x}", crc32fast::hash(log.manifest_text.as_bytes())),
+        manifest_crc32: log.manifest_crc32(),
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
 
 fn make(log: &ActionLog, opts: &CollectOpts, progress: bool) -> Result<Manifest> {
     let spec = &log.manifest.spec;
-    let starts = log.starts();
+    let trajs = log.trajectories();
     match origin(&log.manifest) {
         Origin::Collected => {
+            if spec.trajectories != log.env.len() as u64 {
+                return Err(Error::Other(format!(
+                    "the log holds {} trajectories, its collection {}",
+                    log.env.len(),
+                    spec.trajectories
+                )));
+            }
             if let Some(k) =
                 (0..log.env.len()).find(|&k| log.env[k] != k as u32 || log.episode[k] != 0)
             {
@@ -438,8 +463,7 @@ fn make(log: &ActionLog, opts: &CollectOpts, progress: bool) -> Result<Manifest>
                 seed: spec.seed,
             };
             let source = Logged {
-                log,
-                starts,
+                trajs,
                 name: spec.policy.clone(),
                 origin: spec.learned_checkpoint.clone(),
             };
@@ -448,10 +472,10 @@ fn make(log: &ActionLog, opts: &CollectOpts, progress: bool) -> Result<Manifest>
         Origin::Replay => {
             let pb = crate::io::progress_bar(log.env.len() as u64, "trajectories", progress);
             use rayon::prelude::*;
-            let trajs: Vec<OwnedTrajectory> = (0..log.env.len())
+            let trajs: Vec<OwnedTrajectory> = trajs
                 .into_par_iter()
-                .map(|k| {
-                    let a = &log.action[starts[k]..starts[k] + log.len[k] as usize];
+                .enumerate()
+                .map(|(k, a)| {
                     pb.inc(1);
                     crate::collect::resimulate(&spec.sim, spec.seed, log.env[k], log.episode[k], a)
                 })

@@ -442,9 +442,9 @@ impl std::fmt::Display for LoggedActions {
 /// online run it was exported from (`run`, by default the checkpoint its spec names), whose
 /// trajectories must carry the dataset's actions bit for bit.
 pub fn do_log_actions(dir: &Path, out: &Path, run: Option<&Path>) -> Result<LoggedActions> {
-    use crate::action_log::ActionLog;
+    use crate::action_log::{ActionLog, is_replay_export};
     let m = crate::dataset::Manifest::load(dir)?;
-    let keys = if m.device == "replay" {
+    let log = if is_replay_export(&m) {
         let run = match run {
             Some(r) => r.to_path_buf(),
             None => m
@@ -473,11 +473,9 @@ pub fn do_log_actions(dir: &Path, out: &Path, run: Option<&Path>) -> Result<Logg
         }
         held.truncate(m.trajectories as usize);
         let log = ActionLog::from_dataset(dir, Some(held.iter().map(|h| h.0).collect()))?;
-        let mut at = 0usize;
-        for (k, (key, actions)) in held.iter().enumerate() {
-            let n = log.len[k] as usize;
-            let same = n == actions.len()
-                && log.action[at..at + n]
+        for (k, ((key, actions), logged)) in held.iter().zip(log.trajectories()).enumerate() {
+            let same = logged.len() == actions.len()
+                && logged
                     .iter()
                     .zip(actions)
                     .all(|(a, b)| bytemuck::bytes_of(a) == bytemuck::bytes_of(b));
@@ -491,15 +489,10 @@ pub fn do_log_actions(dir: &Path, out: &Path, run: Option<&Path>) -> Result<Logg
                     run.display()
                 )));
             }
-            at += n;
         }
-        Some(log)
+        log
     } else {
-        None
-    };
-    let log = match keys {
-        Some(l) => l,
-        None => ActionLog::from_dataset(dir, None)?,
+        ActionLog::from_dataset(dir, None)?
     };
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         ensure_dir(parent)?;
@@ -512,6 +505,6 @@ pub fn do_log_actions(dir: &Path, out: &Path, run: Option<&Path>) -> Result<Logg
         trajectories: log.env.len(),
         transitions: log.action.len(),
         bytes: std::fs::metadata(out).map_err(|e| Error::io(out, e))?.len(),
-        manifest_crc32: format!("{:08x}", crc32fast::hash(log.manifest_text.as_bytes())),
+        manifest_crc32: log.manifest_crc32(),
     })
 }
