@@ -761,6 +761,110 @@ fn train_eval_bench_and_pso_grid_smoke() {
         "--json",
     ]);
     assert_eq!(g["rows"].as_array().unwrap().len(), 18);
+    // CEM's and PSO's picks against the best found, in the training and the acting search;
+    // acting with each in the simulator; the record is the report
+    let sq_record = dir.path().join("sq").join("sq.json");
+    let sq_args = |states: &str, population: &str, more: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "search-quality",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--dataset",
+            d,
+            "--states",
+            states,
+            "--reference-population",
+            population,
+            "--reference-iterations",
+            "2",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        v.extend(more.iter().map(|s| s.to_string()));
+        v
+    };
+    fn strs(v: &[String]) -> Vec<&str> {
+        v.iter().map(|s| s.as_str()).collect()
+    }
+    let a = sq_args(
+        "5",
+        "8",
+        &[
+            "--episodes",
+            "3",
+            "--record",
+            sq_record.to_str().unwrap(),
+            "--json",
+        ],
+    );
+    let sq = ok_json(&strs(&a));
+    let rows = sq["rows"].as_array().unwrap();
+    let kinds: Vec<(&str, &str)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["search"].as_str().unwrap(),
+                r["maximizer"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            ("training", "cem"),
+            ("training", "pso"),
+            ("acting", "cem"),
+            ("acting", "pso")
+        ]
+    );
+    for row in rows {
+        let (q, gap, near) = (
+            row["mean_q"].as_f64().unwrap(),
+            row["mean_gap"].as_f64().unwrap(),
+            row["near_best"].as_f64().unwrap(),
+        );
+        assert!(
+            (0.0..=1.0).contains(&q) && gap >= 0.0 && (0.0..=1.0).contains(&near),
+            "{row}"
+        );
+        assert_eq!(
+            row["evaluations"].as_u64().unwrap(),
+            row["population"].as_u64().unwrap() * row["iterations"].as_u64().unwrap()
+        );
+        // only the acting searches act in the simulator
+        let acting = row["search"] == "acting";
+        assert_eq!(row.get("gsr").is_some(), acting, "{row}");
+        if acting {
+            assert_eq!(row["gsr"]["episodes"], 3);
+        }
+    }
+    let vs = sq["versus"].as_array().unwrap();
+    assert_eq!(vs.len(), 2);
+    for v in vs {
+        let (above, below) = (
+            v["pso_above_cem"].as_f64().unwrap(),
+            v["cem_above_pso"].as_f64().unwrap(),
+        );
+        assert!(above >= 0.0 && below >= 0.0 && above + below <= 1.0, "{v}");
+        assert_eq!(v["reference_evaluations"], 16);
+    }
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&sq_record).unwrap()).unwrap();
+    assert_eq!(rec, sq);
+    fails_with(&strs(&sq_args("0", "8", &[])), &["--states", "1..=4096"]);
+    fails_with(
+        &strs(&sq_args("5", "1", &[])),
+        &["--reference-population", "2..=4096"],
+    );
+    let txt = dir.path().join("sq.txt");
+    fails_with(
+        &strs(&sq_args("5", "8", &["--record", txt.to_str().unwrap()])),
+        &["--record", "a .json file"],
+    );
+    assert!(!txt.exists());
     // diagnostics: calibration on the training data (flagged), three actions scored per state
     let out = dir.path().join("diag");
     let o = out.to_str().unwrap();

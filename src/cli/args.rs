@@ -230,6 +230,35 @@ pub enum Cmd {
         #[arg(long, default_value_t = 0)]
         episodes: u32,
     },
+    /// CEM's and PSO's picks on one trained network, at the training and the acting budget,
+    /// against the best Q any search found (the optimisation the paper credits PSO with,
+    /// apart from learning); optionally the success rate of acting with each.
+    SearchQuality {
+        /// A QT-Opt run directory or checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Dataset whose transitions give the states (the training data is the natural one).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Transitions sampled from the dataset, 1..=4096.
+        #[arg(long, default_value_t = 256)]
+        states: usize,
+        /// Seed of the sample and of the searches' random streams.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The reference searches (both maximisers, no dz prior): population, 2..=4096.
+        #[arg(long, default_value_t = 2048)]
+        reference_population: usize,
+        /// The reference searches' iterations, 1..=64.
+        #[arg(long, default_value_t = 16)]
+        reference_iterations: usize,
+        /// Train-object episodes of acting with each maximiser (0: none), 0..=65536.
+        #[arg(long, default_value_t = 0)]
+        episodes: u32,
+        /// Also write the report as a record to this JSON file (results/search-quality/).
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
     /// The DrQ-v2 baseline (paper Figure 5): online training on the batched simulator.
     Drqv2 {
         #[command(subcommand)]

@@ -133,6 +133,51 @@ pub(super) fn cmd_pso_grid(g: &Global, cmd: Cmd) -> Result<()> {
     Ok(())
 }
 
+pub(super) fn cmd_search_quality(g: &Global, cmd: Cmd) -> Result<()> {
+    let Cmd::SearchQuality {
+        checkpoint,
+        dataset,
+        states,
+        seed,
+        reference_population,
+        reference_iterations,
+        episodes,
+        record,
+    } = cmd
+    else {
+        return Err(misrouted());
+    };
+    if let Some(r) = &record
+        && r.extension().is_none_or(|e| e != "json")
+    {
+        return Err(crate::error::Error::Other(format!(
+            "--record {}: a record is a .json file",
+            r.display()
+        )));
+    }
+    let ctx = context(g)?;
+    let v = do_search_quality(
+        &checkpoint,
+        &dataset,
+        states,
+        seed,
+        (reference_population, reference_iterations),
+        episodes,
+        &ctx,
+    )?;
+    if let Some(r) = record {
+        let dir = r.parent().filter(|p| !p.as_os_str().is_empty());
+        let name = r.file_name().map(|n| n.to_string_lossy().to_string());
+        crate::io::write_json_in(
+            dir.unwrap_or(std::path::Path::new(".")),
+            name.as_deref().unwrap_or("search-quality.json"),
+            &v,
+        )?;
+    }
+    emit(g, &v);
+    Ok(())
+}
+
 pub(super) fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {
     let Cmd::Bench {
         what:

@@ -225,6 +225,7 @@ pub fn run(cli: Cli) -> Result<()> {
         c @ Cmd::Heatmap { .. } => cmd_heatmap(g, c),
         c @ Cmd::ExportWeights { .. } => cmd_export_weights(g, c),
         c @ Cmd::PsoGrid { .. } => cmd_pso_grid(g, c),
+        c @ Cmd::SearchQuality { .. } => cmd_search_quality(g, c),
         c @ Cmd::Bench {
             what: BenchCmd::Act { .. },
         } => cmd_bench_act(g, c),

@@ -460,6 +460,62 @@ pub fn do_pso_grid(
     })
 }
 
+/// `search-quality`: CEM's and PSO's picks on one trained network against the best found
+/// ([`crate::learner::search_quality`]), at `states` transitions sampled from `dataset`
+/// (seed `seed`), with the reference searches at `reference` (population, iterations); with
+/// `episodes` > 0 each acting maximiser also runs that many train-object episodes.
+pub fn do_search_quality(
+    ckpt: &Path,
+    dataset: &Path,
+    states: usize,
+    seed: u64,
+    reference: (usize, usize),
+    episodes: u32,
+    ctx: &Option<Arc<GpuContext>>,
+) -> Result<crate::learner::search_quality::SearchQuality> {
+    use crate::learner::search_quality::{Success, measure};
+    let u = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+    crate::config::check_range_u("--states", u(states), 1, 4096)?;
+    crate::config::check_range_u("--reference-population", u(reference.0), 2, 4096)?;
+    crate::config::check_range_u("--reference-iterations", u(reference.1), 1, 64)?;
+    crate::config::check_range_u("--episodes", episodes, 0, 65_536)?;
+    let data = DatasetReader::open(dataset)?;
+    let sim = data.sim.clone();
+    let dev = burn_device(ctx)?;
+    let (mut q, dir) = load_checkpoint(ckpt, &sim, &dev)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let b = data.sample(states, &mut rng).into_tensors(&dev);
+    let (mut rows, versus, acting) = measure(&q, &b, seed, reference)?;
+    if episodes > 0 {
+        for (row, m) in rows.iter_mut().filter(|r| r.search == "acting").zip(acting) {
+            q.act_maxi = m;
+            let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx, None)?;
+            row.gsr = Some(Success {
+                episodes: p.episodes,
+                successes: p.successes,
+                gsr: p.gsr,
+                ci95: p.ci95,
+            });
+        }
+    }
+    let manifest = dataset.join("manifest.json");
+    Ok(crate::learner::search_quality::SearchQuality {
+        command: "search-quality".into(),
+        checkpoint: dir,
+        iteration: q.iteration,
+        trained_with: q.file.train.maximizer,
+        cql_alpha: q.file.train.cql_alpha,
+        dataset: dataset.to_path_buf(),
+        dataset_manifest_crc32: crate::dataset::crc32_file(&manifest)?.0,
+        states,
+        seed,
+        rows,
+        versus,
+        machine: crate::experiment::Machine::here(device_name(ctx)),
+        commit: crate::io::git_commit(),
+    })
+}
+
 /// What `heatmap` wrote.
 #[derive(Debug, Serialize)]
 pub struct HeatmapReport {

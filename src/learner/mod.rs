@@ -19,6 +19,7 @@ pub mod qnet;
 pub mod qtopt;
 pub mod replay;
 pub mod run;
+pub mod search_quality;
 pub mod transfer;
 
 /// Held while a learner seeds burn's device RNG and initialises its networks: the RNG is
