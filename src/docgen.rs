@@ -188,8 +188,11 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(folder) = name.strip_prefix("datasets:") {
         return datasets_table(&root.join("results").join(folder));
     }
+    if let Some(folder) = name.strip_prefix("search-quality:") {
+        return search_quality_table(&root.join("results").join(folder));
+    }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
     )))
 }
 
@@ -473,6 +476,88 @@ fn checks_table(dir: &Path) -> Result<String> {
             );
         }
         s += "\n";
+    }
+    Ok(s)
+}
+
+/// The `search-quality` records of a folder ([`crate::learner::search_quality`]): how
+/// close each maximiser's pick comes to the best Q found, per network and search, then PSO's
+/// picks against CEM's state by state.
+fn search_quality_table(dir: &Path) -> Result<String> {
+    use crate::learner::search_quality::{NEAR, SearchQuality};
+    let mut recs = Vec::new();
+    for f in json_files(dir, "", false)? {
+        let r: SearchQuality = serde_json::from_value(read(&f)?)
+            .map_err(|e| Error::Other(format!("{}: {e}", f.display())))?;
+        let stem = f.file_stem().map(|s| s.to_string_lossy().to_string());
+        recs.push((stem.unwrap_or_default(), r));
+    }
+    let Some((_, first)) = recs.first() else {
+        return Ok(format!("No record in `{}` yet.\n", dir.display()));
+    };
+    let mut s = format!(
+        "{} transitions sampled from each network's training data (seed {}); the reference: \
+         CEM and PSO at {} evaluations per state each, no dz prior; acting success over {} \
+         train-object episodes per maximiser. Q as probabilities, sigmoid(logit), the mirror \
+         average's mean logit where the policy acts with it. Machine: {} ({} thread(s)), \
+         commit `{}`.\n\n\
+         | network | search | maximiser | candidates | dz prior | mean Q of the pick | gap to the best found | within {NEAR} of it | acting GSR [95% CI] |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+        first.states,
+        first.seed,
+        first.versus.first().map_or(0, |v| v.reference_evaluations),
+        first
+            .rows
+            .iter()
+            .find_map(|r| r.gsr.as_ref().map(|g| g.episodes))
+            .unwrap_or(0),
+        first.machine.cpu,
+        first
+            .machine
+            .worker_threads
+            .unwrap_or(first.machine.threads),
+        first.commit.chars().take(10).collect::<String>(),
+    );
+    for (name, r) in &recs {
+        for row in &r.rows {
+            s += &format!(
+                "| {name} | {} | {:?} | {} x {} | {} | {:.3} | {:.4} | {:.0}% | {} |\n",
+                row.search,
+                row.maximizer,
+                row.population,
+                row.iterations,
+                row.dz_prior,
+                row.mean_q,
+                row.mean_gap,
+                100.0 * row.near_best,
+                row.gsr.as_ref().map_or("-".into(), |g| format!(
+                    "{:.3} [{:.3}, {:.3}]",
+                    g.gsr, g.ci95.0, g.ci95.1
+                )),
+            );
+        }
+    }
+    s += "\n| network | search | PSO's pick above CEM's | below | mean Q, PSO - CEM | picks apart (action box [-1, 1]^4) | best found, mean Q |\n|---|---|---|---|---|---|---|\n";
+    for (name, r) in &recs {
+        for v in &r.versus {
+            s += &format!(
+                "| {name} | {} | {:.0}% | {:.0}% | {:+.4} | {:.3} | {:.3} |\n",
+                v.search,
+                100.0 * v.pso_above_cem,
+                100.0 * v.cem_above_pso,
+                v.mean_q_difference,
+                v.mean_action_distance,
+                v.best_mean_q,
+            );
+        }
+    }
+    let other: Vec<String> = recs
+        .iter()
+        .filter(|(_, r)| r.commit != first.commit || r.machine.cpu != first.machine.cpu)
+        .map(|(n, r)| format!("{n}: {} on {}", &r.commit, r.machine.cpu))
+        .collect();
+    if !other.is_empty() {
+        s += &format!("\nOther commits or machines: {}.\n", other.join("; "));
     }
     Ok(s)
 }

@@ -854,6 +854,24 @@ fn train_eval_bench_and_pso_grid_smoke() {
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&sq_record).unwrap()).unwrap();
     assert_eq!(rec, sq);
+    // acting with the maximiser it trained with plays the run's own final evaluation point
+    // again (its seed, its episodes, its [act] search)
+    let log = std::fs::read_to_string(run.join("eval_log.jsonl")).unwrap();
+    let last: serde_json::Value = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .rfind(|p| p["objects"] == "train")
+        .unwrap();
+    assert_eq!(
+        (&last["iteration"], &last["episodes"]),
+        (&6.into(), &3.into())
+    );
+    let own = rows
+        .iter()
+        .find(|r| r["search"] == "acting" && r["maximizer"] == sq["trained_with"])
+        .unwrap();
+    assert_eq!(own["gsr"]["successes"], last["successes"]);
+    assert_eq!(own["gsr"]["mean_length"], last["mean_length"]);
     fails_with(&strs(&sq_args("0", "8", &[])), &["--states", "1..=4096"]);
     fails_with(
         &strs(&sq_args("5", "1", &[])),

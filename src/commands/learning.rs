@@ -487,14 +487,18 @@ pub fn do_search_quality(
     let b = data.sample(states, &mut rng).into_tensors(&dev);
     let (mut rows, versus, acting) = measure(&q, &b, seed, reference)?;
     if episodes > 0 {
+        // the in-training evaluations' seed: the first `train.eval_episodes` episodes are
+        // the scenes of the run's own evaluation points
+        let eval_seed = q.file.train.seed;
         for (row, m) in rows.iter_mut().filter(|r| r.search == "acting").zip(acting) {
             q.act_maxi = m;
-            let p = eval_point(&q, &sim, ObjectSet::Train, episodes, 0, ctx, None)?;
+            let p = eval_point(&q, &sim, ObjectSet::Train, episodes, eval_seed, ctx, None)?;
             row.gsr = Some(Success {
                 episodes: p.episodes,
                 successes: p.successes,
                 gsr: p.gsr,
                 ci95: p.ci95,
+                mean_length: p.mean_length,
             });
         }
     }

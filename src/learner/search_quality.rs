@@ -15,7 +15,9 @@
 //! - **acting**: the greedy policy's search. The `[act]` budget and scoring (mirror average
 //!   included) on the policy network at the sampled states s, for each maximiser. The CEM
 //!   search has no dz prior; PSO keeps the checkpoint's `act.dz_down_fraction`. With
-//!   `--episodes`, each maximiser also acts in the simulator on train objects. Its success
+//!   `--episodes`, each maximiser also acts in the simulator on train objects (the seed of
+//!   the run's own evaluations, so its first `train.eval_episodes` episodes are the scenes of
+//!   every evaluation point of its training). Its success
 //!   rate then comes from the same network, so the table separates what the maximiser does
 //!   when acting from what it did to training.
 //!
@@ -73,6 +75,8 @@ pub struct Success {
     pub gsr: f64,
     /// Wilson 95% interval.
     pub ci95: (f64, f64),
+    /// Mean steps an episode.
+    pub mean_length: f64,
 }
 
 /// PSO's pick against CEM's at equal budget, per state, in one search.
