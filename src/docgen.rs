@@ -551,6 +551,61 @@ fn search_quality_table(dir: &Path) -> Result<String> {
             );
         }
     }
+    // the spread of PSO - CEM over the networks, per search, and of acting's GSR
+    let range = |v: &[f64], fmt: &dyn Fn(f64) -> String| match (
+        v.iter().copied().reduce(f64::min),
+        v.iter().copied().reduce(f64::max),
+    ) {
+        (Some(a), Some(b)) => format!("{} to {}", fmt(a), fmt(b)),
+        _ => "-".into(),
+    };
+    let q4 = |x: f64| format!("{x:+.4}");
+    let mut said = Vec::new();
+    for search in ["training", "acting"] {
+        let d: Vec<f64> = recs
+            .iter()
+            .flat_map(|(_, r)| r.versus.iter().filter(|v| v.search == search))
+            .map(|v| v.mean_q_difference)
+            .collect();
+        let g: Vec<f64> = recs
+            .iter()
+            .flat_map(|(_, r)| r.rows.iter().filter(|x| x.search == search))
+            .map(|x| x.mean_gap)
+            .collect();
+        said.push(format!(
+            "in the {search} search PSO's mean Q minus CEM's is {} (both maximisers' gaps to \
+             the best found: {})",
+            range(&d, &q4),
+            range(&g, &|x| format!("{x:.4}"))
+        ));
+    }
+    let (mut dg, mut overlap, mut nets) = (Vec::new(), 0, 0);
+    for (_, r) in &recs {
+        let acting = |k: crate::learner::maximizer::MaximizerKind| {
+            r.rows
+                .iter()
+                .find(|x| x.search == "acting" && x.maximizer == k)
+                .and_then(|x| x.gsr.clone())
+        };
+        use crate::learner::maximizer::MaximizerKind::{Cem, Pso};
+        if let (Some(c), Some(p)) = (acting(Cem), acting(Pso)) {
+            nets += 1;
+            dg.push(p.gsr - c.gsr);
+            overlap += usize::from(p.ci95.0 <= c.ci95.1 && c.ci95.0 <= p.ci95.1);
+        }
+    }
+    if nets > 0 {
+        said.push(format!(
+            "acting with PSO instead of CEM changes the GSR by {}, the two 95% intervals \
+             overlapping on {overlap} of {nets} networks",
+            range(&dg, &|x| format!("{x:+.3}"))
+        ));
+    }
+    s += &format!(
+        "\nOver these {} networks: {}.\n",
+        recs.len(),
+        said.join("; ")
+    );
     let other: Vec<String> = recs
         .iter()
         .filter(|(_, r)| r.commit != first.commit || r.machine.cpu != first.machine.cpu)
@@ -653,5 +708,60 @@ mod tests {
             "{slow}"
         );
         assert!(latency_sentence((3.17, 4.66), &[], &[]).contains("No `bench act` record"));
+    }
+
+    #[test]
+    fn the_search_quality_table_states_the_spread_over_its_networks() {
+        use crate::learner::maximizer::MaximizerKind;
+        use crate::learner::search_quality::SearchQuality;
+        let dir = tempfile::tempdir().unwrap();
+        assert!(
+            search_quality_table(dir.path())
+                .unwrap()
+                .starts_with("No record")
+        );
+        let base: SearchQuality = serde_json::from_str(include_str!(
+            "../results/search-quality/single_random-seed102-qtopt_cem.json"
+        ))
+        .unwrap();
+        // two networks: acting with PSO 0.10 above CEM, then 0.20 below (intervals apart)
+        for (name, d, (c, p)) in [("a", 0.01, (0.5, 0.6)), ("b", -0.02, (0.7, 0.5))] {
+            let mut r = base.clone();
+            for v in &mut r.versus {
+                v.mean_q_difference = if v.search == "acting" { d } else { 2.0 * d };
+            }
+            for row in &mut r.rows {
+                if let Some(g) = &mut row.gsr {
+                    g.gsr = if row.search == "acting" && row.maximizer == MaximizerKind::Pso {
+                        p
+                    } else {
+                        c
+                    };
+                    g.ci95 = (g.gsr - 0.04, g.gsr + 0.04);
+                }
+            }
+            crate::io::write_json_in(dir.path(), &format!("{name}.json"), &r).unwrap();
+        }
+        let s = search_quality_table(dir.path()).unwrap();
+        assert_eq!(
+            s.lines().filter(|l| l.starts_with("| a |")).count(),
+            6,
+            "{s}"
+        );
+        assert!(s.contains("Over these 2 networks"), "{s}");
+        assert!(
+            s.contains("in the training search PSO's mean Q minus CEM's is -0.0400 to +0.0200"),
+            "{s}"
+        );
+        assert!(
+            s.contains("in the acting search PSO's mean Q minus CEM's is -0.0200 to +0.0100"),
+            "{s}"
+        );
+        assert!(
+            s.contains(
+                "changes the GSR by -0.200 to +0.100, the two 95% intervals overlapping on 0 of 2"
+            ),
+            "{s}"
+        );
     }
 }
