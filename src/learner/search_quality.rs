@@ -235,7 +235,7 @@ pub fn gaps(f: &Found, best: &[f32]) -> (f64, f64, f64) {
 pub fn versus(search: &str, pso: &Found, cem: &Found, best: &[f32], reference: usize) -> Versus {
     let n = pso.value.len().max(1) as f64;
     let (mut above, mut below, mut diff, mut dist, mut top) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    for i in 0..pso.value.len() {
+    for (i, &top_i) in best.iter().enumerate().take(pso.value.len()) {
         let (p, c) = (pso.value[i], cem.value[i]);
         above += f64::from(u8::from(p > c));
         below += f64::from(u8::from(p < c));
@@ -244,7 +244,7 @@ pub fn versus(search: &str, pso: &Found, cem: &Found, best: &[f32], reference: u
             .map(|k| (pso.action[i][k] - cem.action[i][k]).powi(2))
             .sum();
         dist += f64::from(d2.sqrt());
-        top += prob(best[i]);
+        top += prob(top_i);
     }
     Versus {
         search: search.into(),
