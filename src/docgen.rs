@@ -188,11 +188,14 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(folder) = name.strip_prefix("datasets:") {
         return datasets_table(&root.join("results").join(folder));
     }
+    if let Some(folder) = name.strip_prefix("regenerated:") {
+        return regenerated_table(&root.join("results").join(folder));
+    }
     if let Some(folder) = name.strip_prefix("search-quality:") {
         return search_quality_table(&root.join("results").join(folder));
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, regenerated:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
     )))
 }
 
@@ -480,6 +483,63 @@ fn checks_table(dir: &Path) -> Result<String> {
     Ok(s)
 }
 
+/// The `experiment compare-records` records of a folder: each regenerated cell against
+/// its committed record.
+fn regenerated_table(dir: &Path) -> Result<String> {
+    use crate::experiment::RecordsComparison;
+    let mut s = String::new();
+    for f in json_files(dir, "", false)? {
+        let r: RecordsComparison = serde_json::from_value(read(&f)?)
+            .map_err(|e| Error::Other(format!("{}: {e}", f.display())))?;
+        let name = f.file_name().map(|n| n.to_string_lossy().to_string());
+        s += &format!(
+            "**{}** (`{}`): {} of {} cells identical to their records in `{}`.\n\n\
+             | cell | evaluation points equal | training-log rows equal | summary | plan, config, data | run again (commit, CPU) | record (commit, CPU) |\n\
+             |---|---|---|---|---|---|---|\n",
+            name.as_deref().unwrap_or("?").trim_end_matches(".json"),
+            f.strip_prefix(dir.parent().and_then(Path::parent).unwrap_or(dir))
+                .unwrap_or(&f)
+                .display(),
+            r.identical,
+            r.compared,
+            r.old.display(),
+        );
+        let same = |b: bool| if b { "equal" } else { "**differs**" };
+        for c in &r.cells {
+            if c.missing {
+                s += &format!("| {} | no record | - | - | - | - | - |\n", c.cell);
+                continue;
+            }
+            s += &format!(
+                "| {} | {} of {} | {} of {} | {} | {} | `{}`, {} | `{}`, {} |\n",
+                c.cell,
+                c.eval_points_equal,
+                c.eval_points,
+                c.train_rows_equal,
+                c.train_rows,
+                same(c.summary_equal),
+                same(c.provenance_equal),
+                c.new_commit.chars().take(10).collect::<String>(),
+                c.new_cpu,
+                c.old_commit.chars().take(10).collect::<String>(),
+                c.old_cpu,
+            );
+        }
+        for c in r
+            .cells
+            .iter()
+            .filter_map(|c| c.first_difference.as_ref().map(|d| (c, d)))
+        {
+            s += &format!("\n{}: the first difference is {}.\n", c.0.cell, c.1);
+        }
+        s += "\n";
+    }
+    if s.is_empty() {
+        s = format!("No record in `{}` yet.\n", dir.display());
+    }
+    Ok(s)
+}
+
 /// The `search-quality` records of a folder ([`crate::learner::search_quality`]): how
 /// close each maximiser's pick comes to the best Q found, per network and search, then PSO's
 /// picks against CEM's state by state.
@@ -708,6 +768,54 @@ mod tests {
             "{slow}"
         );
         assert!(latency_sentence((3.17, 4.66), &[], &[]).contains("No `bench act` record"));
+    }
+
+    #[test]
+    fn the_regenerated_table_shows_each_cell_against_its_record() {
+        use crate::experiment::{CellComparison, RecordsComparison};
+        let dir = tempfile::tempdir().unwrap();
+        let regen = dir.path().join("results").join("regenerated");
+        let cell = |name: &str, equal: usize, missing: bool| CellComparison {
+            cell: name.into(),
+            missing,
+            eval_points: 122,
+            eval_points_equal: equal,
+            train_rows: 200,
+            train_rows_equal: 200,
+            summary_equal: equal == 122,
+            provenance_equal: true,
+            first_difference: (equal < 122).then(|| "evaluation point 7".to_string()),
+            identical: equal == 122 && !missing,
+            new_commit: "0123456789abcdef".into(),
+            old_commit: "fedcba9876543210".into(),
+            new_cpu: "AMD EPYC".into(),
+            old_cpu: "AMD EPYC".into(),
+        };
+        let r = RecordsComparison {
+            command: "experiment compare-records".into(),
+            new: "results/regenerated/p".into(),
+            old: "results/p".into(),
+            cells: vec![
+                cell("v/d/seed1", 122, false),
+                cell("v/d/seed2", 7, false),
+                cell("v/d/seed3", 0, true),
+            ],
+            compared: 2,
+            identical: 1,
+        };
+        crate::io::write_json_file(&regen.join("p.json"), &r).unwrap();
+        let s = regenerated_table(&regen).unwrap();
+        assert!(s.starts_with("**p** (`results/regenerated/p.json`): 1 of 2 cells identical to their records in `results/p`."), "{s}");
+        assert!(s.contains("| v/d/seed1 | 122 of 122 | 200 of 200 | equal | equal | `0123456789`, AMD EPYC | `fedcba9876`, AMD EPYC |"), "{s}");
+        assert!(
+            s.contains("| v/d/seed2 | 7 of 122 | 200 of 200 | **differs** |"),
+            "{s}"
+        );
+        assert!(s.contains("| v/d/seed3 | no record |"), "{s}");
+        assert!(
+            s.contains("v/d/seed2: the first difference is evaluation point 7."),
+            "{s}"
+        );
     }
 
     #[test]

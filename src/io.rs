@@ -31,6 +31,29 @@ pub fn write_json_in<T: serde::Serialize>(dir: &Path, name: &str, v: &T) -> Resu
     write_atomic(&dir.join(name), format!("{json}\n").as_bytes())
 }
 
+/// A `--record FILE` path: refused unless it names a .json file (checked before any work).
+pub fn check_record_path(p: &Path) -> Result<()> {
+    if p.extension().is_some_and(|e| e == "json") && p.file_name().is_some() {
+        Ok(())
+    } else {
+        Err(Error::Other(format!(
+            "--record {}: a record is a .json file",
+            p.display()
+        )))
+    }
+}
+
+/// `v` as pretty JSON in the file `p` (its folder made), atomically.
+pub fn write_json_file<T: serde::Serialize>(p: &Path, v: &T) -> Result<()> {
+    let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
+    let name = p.file_name().map(|n| n.to_string_lossy().to_string());
+    write_json_in(
+        dir.unwrap_or(Path::new(".")),
+        name.as_deref().unwrap_or("record.json"),
+        v,
+    )
+}
+
 /// Encode an 8-bit RGB (channels = 3) or grey (channels = 1) PNG, atomically.
 pub fn write_png(path: &Path, width: u32, height: u32, channels: u32, data: &[u8]) -> Result<()> {
     let mut bytes = Vec::new();

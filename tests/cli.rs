@@ -3263,3 +3263,128 @@ fn the_pre_registered_table2_variants_differ_only_in_the_maximiser_and_the_cql_k
             .dz_down_mean
     );
 }
+
+/// Cells run again with their records' plan, data and seeds reproduce the records bit for
+/// bit here (the same CPU), also at another thread count; `experiment compare-records` names
+/// the first difference of a record that does not match, and a cell its records lack.
+#[test]
+fn cells_run_again_reproduce_their_records() {
+    let (dir, ds) = tiny_dataset(30);
+    let plan = smoke_plan(dir.path(), &ds);
+    let run = |name: &str, threads: &str| {
+        let (out, recs) = (
+            dir.path().join(format!("exp_{name}")),
+            dir.path().join(format!("rec_{name}")),
+        );
+        let o = Command::new(env!("CARGO_BIN_EXE_grasplab"))
+            .args(["experiment", "run", plan.to_str().unwrap(), "--out"])
+            .arg(&out)
+            .args(["--device", "cpu", "--shard", "0/2", "--records"])
+            .arg(&recs)
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        recs
+    };
+    let (a, b) = (run("a", "2"), run("b", "1"));
+    let compare = |new: &Path, old: &Path, more: &[&str]| {
+        let (n, o) = (new.to_str().unwrap(), old.to_str().unwrap());
+        let mut args = vec!["experiment", "compare-records", n, "--against", o, "--json"];
+        args.extend_from_slice(more);
+        ok_json(&args)
+    };
+    let rec = dir.path().join("regen").join("smoke.json");
+    let c = compare(&b, &a, &["--record", rec.to_str().unwrap()]);
+    assert_eq!(
+        (&c["compared"], &c["identical"]),
+        (&2.into(), &2.into()),
+        "{c}"
+    );
+    for cell in c["cells"].as_array().unwrap() {
+        assert!(cell["eval_points"].as_u64().unwrap() >= 3, "{cell}");
+        assert!(cell["train_rows"].as_u64().unwrap() >= 4, "{cell}");
+        assert!(cell.get("first_difference").is_none(), "{cell}");
+    }
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&rec).unwrap()).unwrap();
+    assert_eq!(saved, c);
+    // one success more at one evaluation point: that point is named
+    let cell = c["cells"][0]["cell"].as_str().unwrap().to_string();
+    let log = b.join(&cell).join("eval_log.jsonl");
+    let text = std::fs::read_to_string(&log).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let mut p: serde_json::Value = serde_json::from_str(&lines[1]).unwrap();
+    p["successes"] = (p["successes"].as_u64().unwrap() + 1).into();
+    lines[1] = p.to_string();
+    std::fs::write(&log, lines.join("\n") + "\n").unwrap();
+    let c = compare(&b, &a, &[]);
+    assert_eq!(
+        (&c["compared"], &c["identical"]),
+        (&2.into(), &1.into()),
+        "{c}"
+    );
+    let d = c["cells"][0]["first_difference"].as_str().unwrap();
+    assert!(d.starts_with("evaluation point 1 (iteration"), "{d}");
+    assert_eq!(
+        c["cells"][0]["eval_points_equal"].as_u64().unwrap() + 1,
+        c["cells"][0]["eval_points"].as_u64().unwrap()
+    );
+    // a cell the old records lack
+    std::fs::remove_dir_all(a.join(&cell)).unwrap();
+    let c = compare(&b, &a, &[]);
+    assert_eq!(c["cells"][0]["missing"], true, "{c}");
+    assert_eq!(
+        (&c["compared"], &c["identical"]),
+        (&1.into(), &1.into()),
+        "{c}"
+    );
+    // refusals, by name
+    let (bs, nowhere) = (b.to_str().unwrap(), dir.path().join("nowhere"));
+    fails_with(
+        &[
+            "experiment",
+            "compare-records",
+            bs,
+            "--against",
+            nowhere.to_str().unwrap(),
+        ],
+        &["--against", "no such records folder"],
+    );
+    fails_with(
+        &[
+            "experiment",
+            "compare-records",
+            nowhere.to_str().unwrap(),
+            "--against",
+            bs,
+        ],
+        &["nowhere"],
+    );
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    fails_with(
+        &[
+            "experiment",
+            "compare-records",
+            empty.to_str().unwrap(),
+            "--against",
+            bs,
+        ],
+        &["no cell record (record.json)"],
+    );
+    let txt = dir.path().join("c.txt");
+    fails_with(
+        &[
+            "experiment",
+            "compare-records",
+            bs,
+            "--against",
+            bs,
+            "--record",
+            txt.to_str().unwrap(),
+        ],
+        &["--record", "a .json file"],
+    );
+    assert!(!txt.exists());
+}

@@ -531,6 +531,17 @@ pub enum ExperimentCmd {
         #[command(flatten)]
         search: SearchFlags,
     },
+    /// Compare the cell records under NEW (cells run again: `experiment run PLAN --records
+    /// NEW ...`) with the committed records of the same cells under --against: every
+    /// evaluation point, the training log and the summary, wall times left out.
+    CompareRecords {
+        new: PathBuf,
+        #[arg(long)]
+        against: PathBuf,
+        /// Also write the comparison as a record to this JSON file (results/regenerated/).
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]

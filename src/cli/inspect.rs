@@ -147,13 +147,8 @@ pub(super) fn cmd_search_quality(g: &Global, cmd: Cmd) -> Result<()> {
     else {
         return Err(misrouted());
     };
-    if let Some(r) = &record
-        && r.extension().is_none_or(|e| e != "json")
-    {
-        return Err(crate::error::Error::Other(format!(
-            "--record {}: a record is a .json file",
-            r.display()
-        )));
+    if let Some(r) = &record {
+        crate::io::check_record_path(r)?;
     }
     let ctx = context(g)?;
     let v = do_search_quality(
@@ -166,13 +161,7 @@ pub(super) fn cmd_search_quality(g: &Global, cmd: Cmd) -> Result<()> {
         &ctx,
     )?;
     if let Some(r) = record {
-        let dir = r.parent().filter(|p| !p.as_os_str().is_empty());
-        let name = r.file_name().map(|n| n.to_string_lossy().to_string());
-        crate::io::write_json_in(
-            dir.unwrap_or(std::path::Path::new(".")),
-            name.as_deref().unwrap_or("search-quality.json"),
-            &v,
-        )?;
+        crate::io::write_json_file(&r, &v)?;
     }
     emit(g, &v);
     Ok(())

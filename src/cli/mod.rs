@@ -412,6 +412,21 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
             emit(g, &r);
             Ok(())
         }
+        ExperimentCmd::CompareRecords {
+            new,
+            against,
+            record,
+        } => {
+            if let Some(r) = &record {
+                crate::io::check_record_path(r)?;
+            }
+            let r = crate::experiment::compare_records(&new, &against)?;
+            if let Some(f) = record {
+                crate::io::write_json_file(&f, &r)?;
+            }
+            emit(g, &r);
+            Ok(())
+        }
         ExperimentCmd::Report {
             dir,
             latency,
