@@ -188,6 +188,9 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(folder) = name.strip_prefix("datasets:") {
         return datasets_table(&root.join("results").join(folder));
     }
+    if let Some(folder) = name.strip_prefix("heatmaps:") {
+        return heatmaps_block(root, &root.join("results").join(folder));
+    }
     if let Some(folder) = name.strip_prefix("regenerated:") {
         return regenerated_table(&root.join("results").join(folder));
     }
@@ -195,7 +198,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         return search_quality_table(&root.join("results").join(folder));
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, regenerated:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, regenerated:FOLDER, heatmaps:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
     )))
 }
 
@@ -479,6 +482,50 @@ fn checks_table(dir: &Path) -> Result<String> {
             );
         }
         s += "\n";
+    }
+    Ok(s)
+}
+
+/// The `heatmap --record` records of a folder, each with its picture.
+fn heatmaps_block(root: &Path, dir: &Path) -> Result<String> {
+    use crate::commands::HeatmapReport;
+    let mut s = String::new();
+    for f in json_files(dir, "", false)? {
+        let r: HeatmapReport = serde_json::from_value(read(&f)?)
+            .map_err(|e| Error::Other(format!("{}: {e}", f.display())))?;
+        let name = f
+            .file_stem()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
+        let png = r.out.strip_prefix(root).unwrap_or(&r.out);
+        if !root.join(png).exists() {
+            return Err(Error::Other(format!(
+                "{}: its picture {} is missing",
+                f.display(),
+                png.display()
+            )));
+        }
+        let steps: Vec<String> = r.steps.iter().map(|k| (k + 1).to_string()).collect();
+        s += &format!(
+            "**{name}**: `{}` (iteration {}) on trajectory {} of `{}` (manifest `{}`), steps {}; \
+             Q over (dx, dy) at dz = {}, dphi = {}, from {:.3} to {:.3}; commit `{}`.\n\n\
+             ![{name}]({})\n\n",
+            r.checkpoint.display(),
+            r.iteration,
+            r.trajectory,
+            r.dataset.display(),
+            r.dataset_manifest_crc32,
+            steps.join(", "),
+            r.dz,
+            r.dphi,
+            r.q_min,
+            r.q_max,
+            r.commit.chars().take(10).collect::<String>(),
+            Path::new("..").join(png).display(),
+        );
+    }
+    if s.is_empty() {
+        s = format!("No record in `{}` yet.\n", dir.display());
     }
     Ok(s)
 }

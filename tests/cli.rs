@@ -1159,9 +1159,34 @@ fn train_eval_bench_and_pso_grid_smoke() {
         "0,1",
         "--grid",
         "5",
+        "--record",
+        dir.path().join("hm_rec").join("hm.json").to_str().unwrap(),
         "--json",
     ]);
     assert_eq!(h["steps"], serde_json::json!([0, 1]));
+    // its record: the report, with the network and the trajectory it drew
+    let rec: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("hm_rec").join("hm.json")).unwrap(),
+    )
+    .unwrap();
+    // (the f32 Q bounds print in their shortest form in the record, widened on stdout)
+    for (k, v) in h.as_object().unwrap() {
+        match v.as_f64() {
+            Some(x) if k.starts_with("q_") => {
+                assert_eq!(rec[k].as_f64().map(|y| y as f32), Some(x as f32), "{k}")
+            }
+            _ => assert_eq!(&rec[k], v, "{k}"),
+        }
+    }
+    assert_eq!((&h["dz"], &h["dphi"]), (&(-1.0).into(), &0.0.into()));
+    assert!(h["iteration"].as_u64().unwrap() > 0, "{h}");
+    assert!(h["checkpoint"].as_str().unwrap().ends_with("latest"), "{h}");
+    let crc = format!(
+        "{:08x}",
+        crc32fast::hash(&std::fs::read(ds.join("manifest.json")).unwrap())
+    );
+    assert_eq!(h["dataset_manifest_crc32"], crc.as_str());
+    assert!(h["trajectory"].as_u64().is_some(), "{h}");
     let (lo, hi) = (h["q_min"].as_f64().unwrap(), h["q_max"].as_f64().unwrap());
     assert!(0.0 <= lo && lo <= hi && hi <= 1.0, "Q range [{lo}, {hi}]");
     assert!(std::fs::metadata(&hm).unwrap().len() > 1000, "a PNG");

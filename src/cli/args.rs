@@ -216,6 +216,10 @@ pub enum Cmd {
         dz: f32,
         #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
         dphi: f32,
+        /// Also write the report as a record to this JSON file (results/heatmaps/, beside
+        /// the PNG).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// Grid search of PSO settings on a trained network: mean Q reached on dataset states.
     PsoGrid {

@@ -93,12 +93,19 @@ pub(super) fn cmd_heatmap(g: &Global, cmd: Cmd) -> Result<()> {
         grid,
         dz,
         dphi,
+        record,
     } = cmd
     else {
         return Err(misrouted());
     };
+    if let Some(r) = &record {
+        crate::io::check_record_path(r)?;
+    }
     let ctx = context(g)?;
     let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
+    if let Some(f) = record {
+        crate::io::write_json_file(&f, &r)?;
+    }
     emit(g, &r);
     Ok(())
 }

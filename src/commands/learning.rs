@@ -520,16 +520,28 @@ pub fn do_search_quality(
     })
 }
 
-/// What `heatmap` wrote.
-#[derive(Debug, Serialize)]
+/// What `heatmap` wrote (also its record, with `--record`).
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct HeatmapReport {
-    pub command: &'static str,
+    pub command: String,
     pub out: std::path::PathBuf,
+    pub checkpoint: std::path::PathBuf,
+    /// The checkpoint's training iteration.
+    pub iteration: u64,
+    pub dataset: std::path::PathBuf,
+    pub dataset_manifest_crc32: String,
+    /// The trajectory drawn: its index in the dataset's first shard (the first with every
+    /// asked-for step).
+    pub trajectory: usize,
     /// The trajectory steps drawn (0-based), those of `steps` the trajectory has.
     pub steps: Vec<usize>,
     pub grid: usize,
+    /// The fixed dz and dphi of the grid over (dx, dy).
+    pub dz: f32,
+    pub dphi: f32,
     pub q_min: f32,
     pub q_max: f32,
+    pub commit: String,
 }
 
 impl std::fmt::Display for HeatmapReport {
@@ -570,8 +582,8 @@ pub fn do_heatmap(
     let data = DatasetReader::open(dataset)?;
     let sim = data.sim.clone();
     let dev = burn_device(ctx)?;
-    let (q, _) = load_checkpoint(checkpoint, &sim, &dev)?;
-    let (frames, ts, used) = trajectory_states(&data, steps, sim.t_max as f32)?;
+    let (q, dir) = load_checkpoint(checkpoint, &sim, &dev)?;
+    let (frames, ts, used, trajectory) = trajectory_states(&data, steps, sim.t_max as f32)?;
     let res = sim.resolution as usize;
     let n = used.len();
     let ft = Tensor::<4>::from_data(TensorData::new(frames.clone(), [n, 4, res, res]), &dev);
@@ -584,12 +596,20 @@ pub fn do_heatmap(
     let png = output_png(out)?;
     draw(&png, &frames, res, &qv, grid, &labels, sim.action_frame)?;
     Ok(HeatmapReport {
-        command: "heatmap",
+        command: "heatmap".into(),
         out: png,
+        checkpoint: dir,
+        iteration: q.iteration,
+        dataset: dataset.to_path_buf(),
+        dataset_manifest_crc32: crate::dataset::crc32_file(&dataset.join("manifest.json"))?.0,
+        trajectory,
         steps: used,
         grid,
+        dz,
+        dphi,
         q_min: qv.iter().cloned().fold(f32::MAX, f32::min),
         q_max: qv.iter().cloned().fold(f32::MIN, f32::max),
+        commit: crate::io::git_commit(),
     })
 }
 

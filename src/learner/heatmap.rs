@@ -184,7 +184,7 @@ pub fn trajectory_states(
     data: &DatasetReader,
     steps: &[usize],
     t_max: f32,
-) -> Result<(Vec<f32>, Vec<f32>, Vec<usize>)> {
+) -> Result<(Vec<f32>, Vec<f32>, Vec<usize>, usize)> {
     let res = data.resolution as usize;
     let per = 4 * res * res;
     let want = steps.iter().copied().max().unwrap_or(0) + 1;
@@ -223,5 +223,5 @@ pub fn trajectory_states(
         ts.push(s as f32 / t_max);
         used.push(s);
     }
-    Ok((frames, ts, used))
+    Ok((frames, ts, used, pick))
 }
