@@ -506,9 +506,14 @@ fn heatmaps_block(root: &Path, dir: &Path) -> Result<String> {
             )));
         }
         let steps: Vec<String> = r.steps.iter().map(|k| (k + 1).to_string()).collect();
+        let at: Vec<String> =
+            r.dz.iter()
+                .zip(&r.dphi)
+                .map(|(z, p)| format!("({z:.2}, {p:.2})"))
+                .collect();
         s += &format!(
             "**{name}**: `{}` (iteration {}) on trajectory {} of `{}` (manifest `{}`), steps {}; \
-             Q over (dx, dy) at dz = {}, dphi = {}, from {:.3} to {:.3}; commit `{}`.\n\n\
+             Q over (dx, dy) at (dz, dphi) {} {}, from {:.3} to {:.3}; commit `{}`.\n\n\
              ![{name}]({})\n\n",
             r.checkpoint.display(),
             r.iteration,
@@ -516,8 +521,12 @@ fn heatmaps_block(root: &Path, dir: &Path) -> Result<String> {
             r.dataset.display(),
             r.dataset_manifest_crc32,
             steps.join(", "),
-            r.dz,
-            r.dphi,
+            at.join(", "),
+            if r.greedy.is_some() {
+                "(each step's greedy action)"
+            } else {
+                "(fixed)"
+            },
             r.q_min,
             r.q_max,
             r.commit.chars().take(10).collect::<String>(),

@@ -1178,7 +1178,14 @@ fn train_eval_bench_and_pso_grid_smoke() {
             _ => assert_eq!(&rec[k], v, "{k}"),
         }
     }
-    assert_eq!((&h["dz"], &h["dphi"]), (&(-1.0).into(), &0.0.into()));
+    assert_eq!(
+        (&h["dz"], &h["dphi"]),
+        (
+            &serde_json::json!([-1.0, -1.0]),
+            &serde_json::json!([0.0, 0.0])
+        )
+    );
+    assert!(h.get("greedy").is_none(), "{h}");
     assert!(h["iteration"].as_u64().unwrap() > 0, "{h}");
     assert!(h["checkpoint"].as_str().unwrap().ends_with("latest"), "{h}");
     let crc = format!(
@@ -1191,6 +1198,42 @@ fn train_eval_bench_and_pso_grid_smoke() {
     assert!(0.0 <= lo && lo <= hi && hi <= 1.0, "Q range [{lo}, {hi}]");
     assert!(std::fs::metadata(&hm).unwrap().len() > 1000, "a PNG");
     assert_eq!(h["out"], hm.to_str().unwrap());
+    // each step drawn at the dz and dphi of its greedy action
+    let hg = dir.path().join("hm_greedy.png");
+    let greedy_args = |more: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "heatmap",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            r,
+            "--dataset",
+            d,
+            "--out",
+            hg.to_str().unwrap(),
+            "--steps",
+            "0,1",
+            "--grid",
+            "5",
+            "--at-greedy",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        v.extend(more.iter().map(|s| s.to_string()));
+        v
+    };
+    let g = ok_json(&strs(&greedy_args(&["--json"])));
+    let acts = g["greedy"].as_array().unwrap();
+    assert_eq!(acts.len(), 2, "{g}");
+    for (i, a) in acts.iter().enumerate() {
+        assert_eq!(g["dz"][i], a[2], "{g}");
+        assert_eq!(g["dphi"][i], a[3], "{g}");
+        assert!((-1.0..=1.0).contains(&a[2].as_f64().unwrap()), "{g}");
+    }
+    assert!(hg.exists());
+    let clash = greedy_args(&["--dz", "0.5"]);
+    fails_with(&strs(&clash), &["--at-greedy", "--dz"]);
     // a directory: heatmap.png inside it
     let hd = dir.path().join("hm_dir");
     let h = ok_json(&[

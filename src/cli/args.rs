@@ -216,6 +216,10 @@ pub enum Cmd {
         dz: f32,
         #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
         dphi: f32,
+        /// Draw each step at the dz and dphi of the greedy action there (the checkpoint's
+        /// `[act]` search) instead of --dz / --dphi: Q around what the policy does.
+        #[arg(long, conflicts_with_all = ["dz", "dphi"])]
+        at_greedy: bool,
         /// Also write the report as a record to this JSON file (results/heatmaps/, beside
         /// the PNG).
         #[arg(long)]

@@ -93,6 +93,7 @@ pub(super) fn cmd_heatmap(g: &Global, cmd: Cmd) -> Result<()> {
         grid,
         dz,
         dphi,
+        at_greedy,
         record,
     } = cmd
     else {
@@ -102,7 +103,19 @@ pub(super) fn cmd_heatmap(g: &Global, cmd: Cmd) -> Result<()> {
         crate::io::check_record_path(r)?;
     }
     let ctx = context(g)?;
-    let r = do_heatmap(&checkpoint, &dataset, &out, &steps, grid, (dz, dphi), &ctx)?;
+    let r = do_heatmap(
+        &checkpoint,
+        &dataset,
+        &out,
+        &steps,
+        grid,
+        if at_greedy {
+            HeatmapSlice::Greedy
+        } else {
+            HeatmapSlice::Fixed { dz, dphi }
+        },
+        &ctx,
+    )?;
     if let Some(f) = record {
         crate::io::write_json_file(&f, &r)?;
     }

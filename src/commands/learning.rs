@@ -536,9 +536,13 @@ pub struct HeatmapReport {
     /// The trajectory steps drawn (0-based), those of `steps` the trajectory has.
     pub steps: Vec<usize>,
     pub grid: usize,
-    /// The fixed dz and dphi of the grid over (dx, dy).
-    pub dz: f32,
-    pub dphi: f32,
+    /// Each step's fixed dz and dphi of its grid over (dx, dy).
+    pub dz: Vec<f32>,
+    pub dphi: Vec<f32>,
+    /// With `--at-greedy`: each step's greedy action (the checkpoint's `[act]` search), whose
+    /// dz and dphi its grid is drawn at.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub greedy: Option<Vec<[f32; 4]>>,
     pub q_min: f32,
     pub q_max: f32,
     pub commit: String,
@@ -557,6 +561,14 @@ impl std::fmt::Display for HeatmapReport {
     }
 }
 
+/// Where a heatmap cuts the action space: at fixed (dz, dphi), or at each state's greedy
+/// action's (dz, dphi).
+#[derive(Clone, Copy, Debug)]
+pub enum HeatmapSlice {
+    Fixed { dz: f32, dphi: f32 },
+    Greedy,
+}
+
 /// Q-value heatmaps over (dx, dy) at fixed (dz, dphi) for `steps` of the first dataset
 /// trajectory (paper Figs. 10-11), drawn into the PNG `out`.
 pub fn do_heatmap(
@@ -565,7 +577,7 @@ pub fn do_heatmap(
     out: &Path,
     steps: &[usize],
     grid: usize,
-    (dz, dphi): (f32, f32),
+    slice: HeatmapSlice,
     ctx: &Option<Arc<GpuContext>>,
 ) -> Result<HeatmapReport> {
     use crate::learner::heatmap::{draw, output_png, q_grid, trajectory_states};
@@ -574,6 +586,10 @@ pub fn do_heatmap(
     if steps.is_empty() || steps.len() > 8 {
         return Err(Error::invalid("steps", steps.len(), "1..=8 steps"));
     }
+    let (dz, dphi) = match slice {
+        HeatmapSlice::Fixed { dz, dphi } => (dz, dphi),
+        HeatmapSlice::Greedy => (0.0, 0.0),
+    };
     for (k, v) in [("dz", dz), ("dphi", dphi)] {
         if !(-1.0..=1.0).contains(&v) {
             return Err(Error::invalid(k, v, "[-1, 1]"));
@@ -583,15 +599,43 @@ pub fn do_heatmap(
     let sim = data.sim.clone();
     let dev = burn_device(ctx)?;
     let (q, dir) = load_checkpoint(checkpoint, &sim, &dev)?;
-    let (frames, ts, used, trajectory) = trajectory_states(&data, steps, sim.t_max as f32)?;
+    let picked = trajectory_states(&data, steps, sim.t_max as f32)?;
+    let (frames, ts, used, trajectory) = (picked.frames, picked.t, picked.steps, picked.trajectory);
     let res = sim.resolution as usize;
     let n = used.len();
     let ft = Tensor::<4>::from_data(TensorData::new(frames.clone(), [n, 4, res, res]), &dev);
     let tt = Tensor::<1>::from_data(TensorData::new(ts, [n]), &dev);
-    let qv = q_grid(&q.policy_net(), ft, tt, grid, dz, dphi, &dev)?; // [n, grid, grid]
+    let net = q.policy_net();
+    // each step's (dz, dphi): the given ones, or the greedy action's at that state
+    let greedy: Option<Vec<[f32; 4]>> = if matches!(slice, HeatmapSlice::Greedy) {
+        let s = Scorer::new(&net, ft.clone(), tt.clone(), q.file.act.mirror_average);
+        let ids: Vec<u32> = (0..n as u32).collect();
+        let a = q.act_maxi.search(0, &ids, &dev, |x| s.score(x)).action; // [n, 4]
+        let v = a
+            .reshape([n * 4])
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Other(format!("{e:?}")))?;
+        Some(
+            v.chunks_exact(4)
+                .map(|c| [c[0], c[1], c[2], c[3]])
+                .collect(),
+        )
+    } else {
+        None
+    };
+    let slices: Vec<(f32, f32)> = match &greedy {
+        Some(g) => g.iter().map(|a| (a[2], a[3])).collect(),
+        None => vec![(dz, dphi); n],
+    };
+    let qv = q_grid(&net, ft, tt, grid, &slices, &dev)?; // [n, grid, grid]
     let labels: Vec<String> = used
         .iter()
-        .map(|s| format!("step {} (dz = {dz}, dphi = {dphi})", s + 1))
+        .zip(&slices)
+        .map(|(s, (z, p))| match &greedy {
+            Some(_) => format!("step {} (greedy dz = {z:.2}, dphi = {p:.2})", s + 1),
+            None => format!("step {} (dz = {z}, dphi = {p})", s + 1),
+        })
         .collect();
     let png = output_png(out)?;
     draw(&png, &frames, res, &qv, grid, &labels, sim.action_frame)?;
@@ -605,8 +649,9 @@ pub fn do_heatmap(
         trajectory,
         steps: used,
         grid,
-        dz,
-        dphi,
+        dz: slices.iter().map(|s| s.0).collect(),
+        dphi: slices.iter().map(|s| s.1).collect(),
+        greedy,
         q_min: qv.iter().cloned().fold(f32::MAX, f32::min),
         q_max: qv.iter().cloned().fold(f32::MIN, f32::max),
         commit: crate::io::git_commit(),

@@ -1,6 +1,6 @@
 //! Q-value heatmaps (paper Figures 10-11): for chosen states of a dataset trajectory, Q over
-//! a grid of (dx, dy) with dz and dphi fixed, scored in one batched head forward, drawn
-//! beside the wrist-camera image.
+//! a grid of (dx, dy) with dz and dphi fixed per state (given, or the greedy action's), scored
+//! in one batched head forward, drawn beside the wrist-camera image.
 
 use super::qnet::QNet;
 use crate::dataset::DatasetReader;
@@ -10,30 +10,33 @@ use burn::tensor::{Device, Tensor, TensorData};
 use std::path::Path;
 
 /// Q [S, G, G] (row = dy from +1 down to -1, column = dx from -1 to +1) for the frames
-/// `frames` [S, 4, H, W] at normalised timesteps `t` [S].
+/// `frames` [S, 4, H, W] at normalised timesteps `t` [S], state s at `slices[s]` = (dz, dphi).
 pub fn q_grid(
     net: &QNet,
     frames: Tensor<4>,
     t: Tensor<1>,
     grid: usize,
-    dz: f32,
-    dphi: f32,
+    slices: &[(f32, f32)],
     dev: &Device,
 ) -> Result<Vec<f32>> {
     let [s, _, _, _] = frames.dims();
-    let mut acts = Vec::with_capacity(grid * grid * 4);
-    for r in 0..grid {
-        for c in 0..grid {
-            let dx = -1.0 + 2.0 * c as f32 / (grid - 1) as f32;
-            let dy = 1.0 - 2.0 * r as f32 / (grid - 1) as f32;
-            acts.extend_from_slice(&[dx, dy, dz, dphi]);
+    if slices.len() != s {
+        return Err(Error::Other(format!(
+            "{} (dz, dphi) slices for {s} states",
+            slices.len()
+        )));
+    }
+    let mut acts = Vec::with_capacity(s * grid * grid * 4);
+    for &(dz, dphi) in slices {
+        for r in 0..grid {
+            for c in 0..grid {
+                let dx = -1.0 + 2.0 * c as f32 / (grid - 1) as f32;
+                let dy = 1.0 - 2.0 * r as f32 / (grid - 1) as f32;
+                acts.extend_from_slice(&[dx, dy, dz, dphi]);
+            }
         }
     }
-    let a = Tensor::<3>::from_data(TensorData::new(acts, [1, grid * grid, 4]), dev).expand([
-        s,
-        grid * grid,
-        4,
-    ]);
+    let a = Tensor::<3>::from_data(TensorData::new(acts, [s, grid * grid, 4]), dev);
     let enc = net.encode(frames, t); // [S, H1]
     sigmoid(net.head(enc, a)) // [S, G*G]
         .into_data()
@@ -178,13 +181,25 @@ pub fn draw(
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
+/// The states [`trajectory_states`] picked.
+pub struct TrajectoryStates {
+    /// [S, 4, H, W] flattened.
+    pub frames: Vec<f32>,
+    /// [S] normalised timesteps.
+    pub t: Vec<f32>,
+    /// The steps drawn (0-based).
+    pub steps: Vec<usize>,
+    /// The trajectory's index in the first shard.
+    pub trajectory: usize,
+}
+
 /// Frames and normalised timesteps of the first trajectory of shard 0 longer than the
 /// largest requested step (or the longest one), at `steps`.
 pub fn trajectory_states(
     data: &DatasetReader,
     steps: &[usize],
     t_max: f32,
-) -> Result<(Vec<f32>, Vec<f32>, Vec<usize>, usize)> {
+) -> Result<TrajectoryStates> {
     let res = data.resolution as usize;
     let per = 4 * res * res;
     let want = steps.iter().copied().max().unwrap_or(0) + 1;
@@ -223,5 +238,10 @@ pub fn trajectory_states(
         ts.push(s as f32 / t_max);
         used.push(s);
     }
-    Ok((frames, ts, used, pick))
+    Ok(TrajectoryStates {
+        frames,
+        t: ts,
+        steps: used,
+        trajectory: pick,
+    })
 }
