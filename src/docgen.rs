@@ -615,8 +615,7 @@ fn search_quality_table(dir: &Path) -> Result<String> {
         "{} transitions sampled from each network's training data (seed {}); the reference: \
          CEM and PSO at {} evaluations per state each, no dz prior; acting success over {} \
          train-object episodes per maximiser. Q as probabilities, sigmoid(logit), the mirror \
-         average's mean logit where the policy acts with it. Machine: {} ({} thread(s)), \
-         commit `{}`.\n\n\
+         average's mean logit where the policy acts with it. Machines: {}; commits {}.\n\n\
          | network | search | maximiser | candidates | dz prior | mean Q of the pick | gap to the best found | within {NEAR} of it | acting GSR [95% CI] |\n\
          |---|---|---|---|---|---|---|---|---|\n",
         first.states,
@@ -627,12 +626,15 @@ fn search_quality_table(dir: &Path) -> Result<String> {
             .iter()
             .find_map(|r| r.gsr.as_ref().map(|g| g.episodes))
             .unwrap_or(0),
-        first.machine.cpu,
-        first
-            .machine
-            .worker_threads
-            .unwrap_or(first.machine.threads),
-        first.commit.chars().take(10).collect::<String>(),
+        distinct(recs.iter().map(|(_, r)| format!(
+            "{} ({} thread(s))",
+            r.machine.cpu,
+            r.machine.worker_threads.unwrap_or(r.machine.threads)
+        ))),
+        distinct(
+            recs.iter()
+                .map(|(_, r)| format!("`{}`", r.commit.chars().take(10).collect::<String>()))
+        ),
     );
     for (name, r) in &recs {
         for row in &r.rows {
@@ -722,15 +724,18 @@ fn search_quality_table(dir: &Path) -> Result<String> {
         recs.len(),
         said.join("; ")
     );
-    let other: Vec<String> = recs
-        .iter()
-        .filter(|(_, r)| r.commit != first.commit || r.machine.cpu != first.machine.cpu)
-        .map(|(n, r)| format!("{n}: {} on {}", &r.commit, r.machine.cpu))
-        .collect();
-    if !other.is_empty() {
-        s += &format!("\nOther commits or machines: {}.\n", other.join("; "));
-    }
     Ok(s)
+}
+
+/// The distinct values of `it`, in first-seen order, joined by commas.
+fn distinct(it: impl Iterator<Item = String>) -> String {
+    let mut seen: Vec<String> = Vec::new();
+    for v in it {
+        if !seen.contains(&v) {
+            seen.push(v);
+        }
+    }
+    seen.join(", ")
 }
 
 /// The `.json` files of `dir` whose names start with `prefix`, sorted by name. A missing
