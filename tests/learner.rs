@@ -24,6 +24,28 @@ fn dev() -> Device {
     Device::flex()
 }
 
+/// burn draws every random value from the device's one RNG. A learner draws its initial
+/// weights under `INIT_LOCK`, so this test's own draws take that lock too: tests run side by
+/// side in this binary, and a draw in between would change another test's initial weights
+/// (the determinism checks below compare two learners built from the same seed).
+fn random<const D: usize>(shape: [usize; D], dist: Distribution, d: &Device) -> Tensor<D> {
+    let _g = grasplab::learner::INIT_LOCK
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    Tensor::random(shape, dist, d)
+}
+
+/// A network made by `make` with every parameter drawn now, under `INIT_LOCK` (burn draws
+/// them lazily, at first use, otherwise: see [`random`]).
+fn locked<M: Module>(make: impl FnOnce() -> M) -> M {
+    let _g = grasplab::learner::INIT_LOCK
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let m = make();
+    grasplab::learner::qtopt::init_params(&m);
+    m
+}
+
 fn vec1(t: Tensor<1>) -> Vec<f32> {
     t.into_data().try_into_vec::<f32>().unwrap()
 }
@@ -38,11 +60,11 @@ fn spatial_head_scores_candidates_as_single_forwards_and_trains() {
         spatial_channels: 6,
         ..Default::default()
     };
-    let net = cfg.init(24, &ad);
+    let net = locked(|| cfg.init(24, &ad));
     let (b, k) = (3, 5);
-    let obs = Tensor::<4>::random([b, 4, 24, 24], Distribution::Default, &ad);
+    let obs = random::<4>([b, 4, 24, 24], Distribution::Default, &ad);
     let t = Tensor::<1>::from_data(TensorData::new(vec![0.0, 0.3, 0.6], [b]), &ad);
-    let cands = Tensor::<3>::random([b, k, 4], Distribution::Uniform(-1.0, 1.0), &ad);
+    let cands = random::<3>([b, k, 4], Distribution::Uniform(-1.0, 1.0), &ad);
     let enc = net.encode(obs.clone(), t.clone());
     assert_eq!(enc.dims(), [b, 3 * 3 * 6], "h w S per state");
     let batched = vec1(
@@ -100,11 +122,11 @@ fn the_fused_head_matches_burns_ops_on_awkward_shapes() {
     ] {
         let cfg = head_cfg(widths, hidden, act);
         let d = dev();
-        let net = cfg.init(20, &d);
-        let obs = Tensor::<4>::random([b, 4, 20, 20], Distribution::Default, &d);
-        let t = Tensor::<1>::random([b], Distribution::Default, &d);
+        let net = locked(|| cfg.init(20, &d));
+        let obs = random::<4>([b, 4, 20, 20], Distribution::Default, &d);
+        let t = random::<1>([b], Distribution::Default, &d);
         let enc = net.encode(obs, t);
-        let acts = Tensor::<3>::random([b, k, 4], Distribution::Uniform(-1.0, 1.0), &d);
+        let acts = random::<3>([b, k, 4], Distribution::Uniform(-1.0, 1.0), &d);
         let fused = vec2(net.head(enc.clone(), acts.clone()));
         let ops = vec2(net.head_ops(enc.clone(), acts.clone()));
         assert_eq!(fused.len(), b * k);
@@ -136,10 +158,10 @@ fn the_acting_search_picks_the_same_actions_with_the_fused_head() {
     // (at most 2 of 48 states) a different pick whose Q under burn's ops is within 1e-4 of
     // the ops search's best.
     let d = dev();
-    let net = QNetConfig::default().init(32, &d);
+    let net = locked(|| QNetConfig::default().init(32, &d));
     let n = 48;
-    let obs = Tensor::<4>::random([n, 4, 32, 32], Distribution::Default, &d);
-    let t = Tensor::<1>::random([n], Distribution::Uniform(0.0, 1.0), &d);
+    let obs = random::<4>([n, 4, 32, 32], Distribution::Default, &d);
+    let t = random::<1>([n], Distribution::Uniform(0.0, 1.0), &d);
     let enc = net.encode(obs, t);
     let ids: Vec<u32> = (0..n as u32).collect();
     let cfg = PsoConfig {
@@ -185,11 +207,11 @@ fn the_fused_training_head_has_burns_gradients() {
         let cfg = head_cfg(widths, hidden, act);
         let d = dev();
         let ad = d.clone().autodiff();
-        let net = cfg.init(20, &ad);
-        let obs = Tensor::<4>::random([b, 4, 20, 20], Distribution::Default, &d);
-        let t = Tensor::<1>::random([b], Distribution::Default, &d);
-        let acts = Tensor::<3>::random([b, k, 4], Distribution::Uniform(-1.0, 1.0), &d);
-        let r = Tensor::<2>::random([b, k], Distribution::Uniform(-1.0, 1.0), &d);
+        let net = locked(|| cfg.init(20, &ad));
+        let obs = random::<4>([b, 4, 20, 20], Distribution::Default, &d);
+        let t = random::<1>([b], Distribution::Default, &d);
+        let acts = random::<3>([b, k, 4], Distribution::Uniform(-1.0, 1.0), &d);
+        let r = random::<2>([b, k], Distribution::Uniform(-1.0, 1.0), &d);
         let step = |fused: bool| {
             let enc = net.encode(obs.clone(), t.clone());
             let y = if fused {
@@ -251,10 +273,10 @@ fn vec2(t: Tensor<2>) -> Vec<f32> {
 fn qnet_shapes_gradients_and_split_identity() {
     let d = dev();
     let ad = d.clone().autodiff();
-    let net = QNetConfig::default().init(24, &ad);
-    let obs = Tensor::<4>::random([5, 4, 24, 24], Distribution::Default, &ad);
+    let net = locked(|| QNetConfig::default().init(24, &ad));
+    let obs = random::<4>([5, 4, 24, 24], Distribution::Default, &ad);
     let t = Tensor::<1>::from_data(TensorData::new(vec![0.0, 0.2, 0.4, 0.6, 0.8], [5]), &ad);
-    let a = Tensor::<2>::random([5, 4], Distribution::Uniform(-1.0, 1.0), &ad);
+    let a = random::<2>([5, 4], Distribution::Uniform(-1.0, 1.0), &ad);
     let l = net.forward(obs.clone(), t.clone(), a.clone());
     assert_eq!(l.dims(), [5]);
     // the split head equals the plain broadcast-add network
@@ -268,7 +290,7 @@ fn qnet_shapes_gradients_and_split_identity() {
     }
     // K candidates per state from one encoding
     let enc = net.encode(obs, t);
-    let cands = Tensor::<3>::random([5, 7, 4], Distribution::Uniform(-1.0, 1.0), &ad);
+    let cands = random::<3>([5, 7, 4], Distribution::Uniform(-1.0, 1.0), &ad);
     assert_eq!(net.head(enc, cands).dims(), [5, 7]);
     // gradients reach the conv trunk and the action branch
     let grads = sigmoid(l).sum().backward();
@@ -277,11 +299,13 @@ fn qnet_shapes_gradients_and_split_identity() {
     // RGB-D variant and the feature-map side
     assert_eq!(QNetConfig::feature_side(64), 8);
     assert_eq!(QNetConfig::feature_side(17), 3);
-    let rgbd = QNetConfig {
-        channels: grasplab::learner::qnet::Channels::Rgbd,
-        ..Default::default()
-    }
-    .init(16, &d);
+    let rgbd = locked(|| {
+        QNetConfig {
+            channels: grasplab::learner::qnet::Channels::Rgbd,
+            ..Default::default()
+        }
+        .init(16, &d)
+    });
     let o = Tensor::<4>::zeros([2, 4, 16, 16], &d);
     assert_eq!(
         rgbd.forward(o, Tensor::zeros([2], &d), Tensor::zeros([2, 4], &d))
@@ -296,8 +320,8 @@ fn recalibrated_batchnorm_equals_the_training_forward_on_that_batch() {
     // statistics) on the same batch; and it differs from the untouched running statistics
     let d = dev();
     let ad = d.clone().autodiff();
-    let net = QNetConfig::default().init(16, &ad);
-    let obs = Tensor::<4>::random([12, 4, 16, 16], Distribution::Default, &d);
+    let net = locked(|| QNetConfig::default().init(16, &ad));
+    let obs = random::<4>([12, 4, 16, 16], Distribution::Default, &d);
     let t = Tensor::<1>::zeros([12], &d);
     let train = vec1(
         net.features(obs.clone().to_device(&ad), t.clone().to_device(&ad))
@@ -813,8 +837,8 @@ fn cql_on_terminal_false_averages_the_term_over_non_final_transitions_only() {
         sb.cql_gap
     );
     // the refactor: the batch mean of the per-state term is the term
-    let s = Tensor::<2>::random([5, 3], Distribution::Default, &d);
-    let l = Tensor::<1>::random([5], Distribution::Default, &d);
+    let s = random::<2>([5, 3], Distribution::Default, &d);
+    let l = random::<1>([5], Distribution::Default, &d);
     for form in [
         CqlForm::Logits,
         CqlForm::WithData,
@@ -1194,7 +1218,7 @@ fn clipped_double_q_takes_the_minimum_and_its_lagged_net_is_copied_and_saved() {
     assert_eq!(sa.target, sb.target);
     assert_eq!(sa.loss, sb.loss);
     // a lagged net that differs can only lower the targets
-    a.target2 = Some(a.file.qnet.init(16, &d));
+    a.target2 = Some(locked(|| a.file.qnet.init(16, &d)));
     let (sa, sb) = (a.step(&batch), b.step(&batch));
     assert!(sa.target < sb.target, "{} vs {}", sa.target, sb.target);
     // after iteration 3 the lagged net is a copy of the target
@@ -1444,17 +1468,19 @@ fn mirror_average_scores_are_mirror_invariant_and_average_the_four_views() {
     use grasplab::learner::eval::{mirror_encode, mirror_mean_logits};
     use grasplab::learner::qtopt::{check_mirror_frame, mirror_action, mirror_pixel};
     let d = dev();
-    d.seed(5);
     let (n, p, r) = (5usize, 7usize, 12usize);
-    let net = QNetConfig {
-        conv_widths: [8, 8, 8],
-        hidden: [16, 16],
-        ..Default::default()
-    }
-    .init(r, &d);
-    let obs = Tensor::<4>::random([n, 4, r, r], Distribution::Default, &d);
+    let net = locked(|| {
+        d.seed(5);
+        QNetConfig {
+            conv_widths: [8, 8, 8],
+            hidden: [16, 16],
+            ..Default::default()
+        }
+        .init(r, &d)
+    });
+    let obs = random::<4>([n, 4, r, r], Distribution::Default, &d);
     let t = Tensor::<1>::from_data(TensorData::new(vec![0.0f32, 0.2, 0.4, 0.6, 0.8], [n]), &d);
-    let x = Tensor::<3>::random([n, p, 4], Distribution::Uniform(-1.0, 1.0), &d);
+    let x = random::<3>([n, p, 4], Distribution::Uniform(-1.0, 1.0), &d);
     let ov = obs.clone().into_data().try_to_vec::<f32>().unwrap();
     let xv = x.clone().into_data().try_to_vec::<f32>().unwrap();
     let mirrored = |code: u8| {
