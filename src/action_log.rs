@@ -68,7 +68,7 @@ fn origin(m: &Manifest) -> Origin {
 }
 
 /// Actions [T, 4] from their flat f32s.
-fn quads(flat: &[f32]) -> Vec<[f32; 4]> {
+pub fn quads(flat: &[f32]) -> Vec<[f32; 4]> {
     flat.chunks_exact(4)
         .map(|c| [c[0], c[1], c[2], c[3]])
         .collect()

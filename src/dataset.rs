@@ -230,6 +230,12 @@ pub struct Manifest {
     pub device: String,
 }
 
+/// CRC-32 of a dataset's `manifest.json` (which holds every shard's CRC): the dataset's
+/// identity in records.
+pub fn manifest_crc32(dataset_dir: &Path) -> Result<String> {
+    crc32_file(&dataset_dir.join("manifest.json")).map(|(crc, _)| crc)
+}
+
 pub fn crc32_file(path: &Path) -> Result<(String, u64)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     Ok((

@@ -491,8 +491,7 @@ fn heatmaps_block(root: &Path, dir: &Path) -> Result<String> {
     use crate::commands::HeatmapReport;
     let mut s = String::new();
     for f in json_files(dir, "", false)? {
-        let r: HeatmapReport = serde_json::from_value(read(&f)?)
-            .map_err(|e| Error::Other(format!("{}: {e}", f.display())))?;
+        let r: HeatmapReport = crate::learner::run::read_json(&f)?;
         let name = f
             .file_stem()
             .map(|n| n.to_string_lossy().to_string())
@@ -545,8 +544,7 @@ fn regenerated_table(dir: &Path) -> Result<String> {
     use crate::experiment::RecordsComparison;
     let mut s = String::new();
     for f in json_files(dir, "", false)? {
-        let r: RecordsComparison = serde_json::from_value(read(&f)?)
-            .map_err(|e| Error::Other(format!("{}: {e}", f.display())))?;
+        let r: RecordsComparison = crate::learner::run::read_json(&f)?;
         let name = f.file_name().map(|n| n.to_string_lossy().to_string());
         s += &format!(
             "**{}** (`{}`): {} of {} cells identical to their records in `{}`.\n\n\
@@ -603,8 +601,7 @@ fn search_quality_table(dir: &Path) -> Result<String> {
     use crate::learner::search_quality::{NEAR, SearchQuality};
     let mut recs = Vec::new();
     for f in json_files(dir, "", false)? {
-        let r: SearchQuality = serde_json::from_value(read(&f)?)
-            .map_err(|e| Error::Other(format!("{}: {e}", f.display())))?;
+        let r: SearchQuality = crate::learner::run::read_json(&f)?;
         let stem = f.file_stem().map(|s| s.to_string_lossy().to_string());
         recs.push((stem.unwrap_or_default(), r));
     }

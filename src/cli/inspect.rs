@@ -99,28 +99,22 @@ pub(super) fn cmd_heatmap(g: &Global, cmd: Cmd) -> Result<()> {
     else {
         return Err(misrouted());
     };
-    if let Some(r) = &record {
-        crate::io::check_record_path(r)?;
-    }
-    let ctx = context(g)?;
-    let r = do_heatmap(
-        &checkpoint,
-        &dataset,
-        &out,
-        &steps,
-        grid,
-        if at_greedy {
-            HeatmapSlice::Greedy
-        } else {
-            HeatmapSlice::Fixed { dz, dphi }
-        },
-        &ctx,
-    )?;
-    if let Some(f) = record {
-        crate::io::write_json_file(&f, &r)?;
-    }
-    emit(g, &r);
-    Ok(())
+    let slice = if at_greedy {
+        HeatmapSlice::Greedy
+    } else {
+        HeatmapSlice::Fixed { dz, dphi }
+    };
+    emit_recorded(g, record.as_deref(), || {
+        do_heatmap(
+            &checkpoint,
+            &dataset,
+            &out,
+            &steps,
+            grid,
+            slice,
+            &context(g)?,
+        )
+    })
 }
 
 pub(super) fn cmd_export_weights(g: &Global, cmd: Cmd) -> Result<()> {
@@ -167,24 +161,17 @@ pub(super) fn cmd_search_quality(g: &Global, cmd: Cmd) -> Result<()> {
     else {
         return Err(misrouted());
     };
-    if let Some(r) = &record {
-        crate::io::check_record_path(r)?;
-    }
-    let ctx = context(g)?;
-    let v = do_search_quality(
-        &checkpoint,
-        &dataset,
-        states,
-        seed,
-        (reference_population, reference_iterations),
-        episodes,
-        &ctx,
-    )?;
-    if let Some(r) = record {
-        crate::io::write_json_file(&r, &v)?;
-    }
-    emit(g, &v);
-    Ok(())
+    emit_recorded(g, record.as_deref(), || {
+        do_search_quality(
+            &checkpoint,
+            &dataset,
+            states,
+            seed,
+            (reference_population, reference_iterations),
+            episodes,
+            &context(g)?,
+        )
+    })
 }
 
 pub(super) fn cmd_bench_act(g: &Global, cmd: Cmd) -> Result<()> {

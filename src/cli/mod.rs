@@ -73,6 +73,24 @@ fn emit<R: serde::Serialize + std::fmt::Display>(g: &Global, r: &R) {
     let _ = writeln!(std::io::stdout(), "{text}");
 }
 
+/// [`emit`] the report `work` makes, and with `--record F.json` (checked before the work)
+/// also write it to that file as a record.
+fn emit_recorded<R: serde::Serialize + std::fmt::Display>(
+    g: &Global,
+    record: Option<&std::path::Path>,
+    work: impl FnOnce() -> Result<R>,
+) -> Result<()> {
+    if let Some(r) = record {
+        crate::io::check_record_path(r)?;
+    }
+    let v = work()?;
+    if let Some(f) = record {
+        crate::io::write_json_file(f, &v)?;
+    }
+    emit(g, &v);
+    Ok(())
+}
+
 /// A report whose human form is composed at the call site; its JSON is `value`'s.
 #[derive(serde::Serialize)]
 #[serde(transparent)]
@@ -416,17 +434,9 @@ fn cmd_experiment(g: &Global, cmd: Cmd) -> Result<()> {
             new,
             against,
             record,
-        } => {
-            if let Some(r) = &record {
-                crate::io::check_record_path(r)?;
-            }
-            let r = crate::experiment::compare_records(&new, &against)?;
-            if let Some(f) = record {
-                crate::io::write_json_file(&f, &r)?;
-            }
-            emit(g, &r);
-            Ok(())
-        }
+        } => emit_recorded(g, record.as_deref(), || {
+            crate::experiment::compare_records(&new, &against)
+        }),
         ExperimentCmd::Report {
             dir,
             latency,

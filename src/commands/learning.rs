@@ -502,7 +502,6 @@ pub fn do_search_quality(
             });
         }
     }
-    let manifest = dataset.join("manifest.json");
     Ok(crate::learner::search_quality::SearchQuality {
         command: "search-quality".into(),
         checkpoint: dir,
@@ -510,7 +509,7 @@ pub fn do_search_quality(
         trained_with: q.file.train.maximizer,
         cql_alpha: q.file.train.cql_alpha,
         dataset: dataset.to_path_buf(),
-        dataset_manifest_crc32: crate::dataset::crc32_file(&manifest)?.0,
+        dataset_manifest_crc32: crate::dataset::manifest_crc32(dataset)?,
         states,
         seed,
         rows,
@@ -586,13 +585,11 @@ pub fn do_heatmap(
     if steps.is_empty() || steps.len() > 8 {
         return Err(Error::invalid("steps", steps.len(), "1..=8 steps"));
     }
-    let (dz, dphi) = match slice {
-        HeatmapSlice::Fixed { dz, dphi } => (dz, dphi),
-        HeatmapSlice::Greedy => (0.0, 0.0),
-    };
-    for (k, v) in [("dz", dz), ("dphi", dphi)] {
-        if !(-1.0..=1.0).contains(&v) {
-            return Err(Error::invalid(k, v, "[-1, 1]"));
+    if let HeatmapSlice::Fixed { dz, dphi } = slice {
+        for (k, v) in [("dz", dz), ("dphi", dphi)] {
+            if !(-1.0..=1.0).contains(&v) {
+                return Err(Error::invalid(k, v, "[-1, 1]"));
+            }
         }
     }
     let data = DatasetReader::open(dataset)?;
@@ -607,26 +604,21 @@ pub fn do_heatmap(
     let tt = Tensor::<1>::from_data(TensorData::new(ts, [n]), &dev);
     let net = q.policy_net();
     // each step's (dz, dphi): the given ones, or the greedy action's at that state
-    let greedy: Option<Vec<[f32; 4]>> = if matches!(slice, HeatmapSlice::Greedy) {
-        let s = Scorer::new(&net, ft.clone(), tt.clone(), q.file.act.mirror_average);
-        let ids: Vec<u32> = (0..n as u32).collect();
-        let a = q.act_maxi.search(0, &ids, &dev, |x| s.score(x)).action; // [n, 4]
-        let v = a
-            .reshape([n * 4])
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| Error::Other(format!("{e:?}")))?;
-        Some(
-            v.chunks_exact(4)
-                .map(|c| [c[0], c[1], c[2], c[3]])
-                .collect(),
-        )
-    } else {
-        None
-    };
-    let slices: Vec<(f32, f32)> = match &greedy {
-        Some(g) => g.iter().map(|a| (a[2], a[3])).collect(),
-        None => vec![(dz, dphi); n],
+    let (greedy, slices) = match slice {
+        HeatmapSlice::Fixed { dz, dphi } => (None, vec![(dz, dphi); n]),
+        HeatmapSlice::Greedy => {
+            let s = Scorer::new(&net, ft.clone(), tt.clone(), q.file.act.mirror_average);
+            let ids: Vec<u32> = (0..n as u32).collect();
+            let a = q.act_maxi.search(0, &ids, &dev, |x| s.score(x)).action; // [n, 4]
+            let g = crate::action_log::quads(
+                &a.reshape([n * 4])
+                    .into_data()
+                    .try_into_vec::<f32>()
+                    .map_err(|e| Error::Other(format!("{e:?}")))?,
+            );
+            let at: Vec<(f32, f32)> = g.iter().map(|a| (a[2], a[3])).collect();
+            (Some(g), at)
+        }
     };
     let qv = q_grid(&net, ft, tt, grid, &slices, &dev)?; // [n, grid, grid]
     let labels: Vec<String> = used
@@ -645,7 +637,7 @@ pub fn do_heatmap(
         checkpoint: dir,
         iteration: q.iteration,
         dataset: dataset.to_path_buf(),
-        dataset_manifest_crc32: crate::dataset::crc32_file(&dataset.join("manifest.json"))?.0,
+        dataset_manifest_crc32: crate::dataset::manifest_crc32(dataset)?,
         trajectory,
         steps: used,
         grid,

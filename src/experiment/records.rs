@@ -182,7 +182,6 @@ pub fn write_record(
         write_atomic(&dir.join("train_log.csv"), kept.as_bytes())?;
         files.push(dir.join("train_log.csv"));
     }
-    let manifest = c.dataset_dir.join("manifest.json");
     let semantics = crate::dataset::Manifest::load(&c.dataset_dir)
         .map(|m| m.spec.sim_semantics)
         .unwrap_or(0);
@@ -197,7 +196,7 @@ pub fn write_record(
         config_crc32: crc_of(&rd.config()).unwrap_or_else(|_| "none".into()),
         commit: crate::io::git_commit(),
         dataset_dir: c.dataset_dir.clone(),
-        dataset_manifest_crc32: crc_of(&manifest)?,
+        dataset_manifest_crc32: crate::dataset::manifest_crc32(&c.dataset_dir)?,
         dataset_sim_semantics: semantics,
         machine: Machine::here(device.to_string()),
         train_log_rows: rows,
@@ -268,16 +267,9 @@ fn commit_files(files: &[PathBuf], message: &str) {
     }
 }
 
-/// Check a records folder's provenance before it is reported or resumed: every record's
-/// dataset manifest must still have the CRC it was trained on (where the dataset is here).
-/// With `only` (a run's `--datasets`), only those datasets' records: the others' data are
-/// not read by the run, and may here be another collection (a learned-policy dataset made on
-/// another kind of CPU) without touching the selected cells.
-pub fn check_records(
-    root: &Path,
-    only: Option<&std::collections::BTreeSet<String>>,
-) -> Result<usize> {
-    let mut n = 0;
+/// The cell records (`record.json`) anywhere under `root`, sorted by path.
+pub fn record_files(root: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
     let mut stack = vec![root.to_path_buf()];
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d)
@@ -288,40 +280,56 @@ pub fn check_records(
             if p.is_dir() {
                 stack.push(p);
             } else if p.file_name().is_some_and(|n| n == "record.json") {
-                let r: CellRecord = crate::learner::run::read_json(&p)?;
-                if only.is_some_and(|o| !o.contains(&r.dataset)) {
-                    continue;
-                }
-                let m = r.dataset_dir.join("manifest.json");
-                if m.exists() {
-                    let now = crc_of(&m)?;
-                    if now != r.dataset_manifest_crc32 {
-                        let here = Machine::here(String::new()).cpu;
-                        let (found, expected, hint) = if here != r.machine.cpu {
-                            (
-                                format!("{} (made on {})", r.dataset_manifest_crc32, r.machine.cpu),
-                                format!("{now} (on {here})"),
-                                "a dataset collected by a learned policy (replay, drqv2) differs between CPU kinds, whose float rounding differs (docs/results.md, the datasets); continue this plan on the kind of machine that made its data, or rerun the cell",
-                            )
-                        } else {
-                            (
-                                r.dataset_manifest_crc32.clone(),
-                                now,
-                                "the dataset was collected again or changed since this cell ran; remake it with the recorded settings (dataset make-all) or rerun the cell",
-                            )
-                        };
-                        return Err(Error::Mismatch {
-                            path: p,
-                            what: "the dataset manifest's CRC-32",
-                            found,
-                            expected,
-                            hint,
-                        });
-                    }
-                }
-                n += 1;
+                out.push(p);
             }
         }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Check a records folder's provenance before it is reported or resumed: every record's
+/// dataset manifest must still have the CRC it was trained on (where the dataset is here).
+/// With `only` (a run's `--datasets`), only those datasets' records: the others' data are
+/// not read by the run, and may here be another collection (a learned-policy dataset made on
+/// another kind of CPU) without touching the selected cells.
+pub fn check_records(
+    root: &Path,
+    only: Option<&std::collections::BTreeSet<String>>,
+) -> Result<usize> {
+    let mut n = 0;
+    for p in record_files(root)? {
+        let r: CellRecord = crate::learner::run::read_json(&p)?;
+        if only.is_some_and(|o| !o.contains(&r.dataset)) {
+            continue;
+        }
+        if r.dataset_dir.join("manifest.json").exists() {
+            let now = crate::dataset::manifest_crc32(&r.dataset_dir)?;
+            if now != r.dataset_manifest_crc32 {
+                let here = Machine::here(String::new()).cpu;
+                let (found, expected, hint) = if here != r.machine.cpu {
+                    (
+                        format!("{} (made on {})", r.dataset_manifest_crc32, r.machine.cpu),
+                        format!("{now} (on {here})"),
+                        "a dataset collected by a learned policy (replay, drqv2) differs between CPU kinds, whose float rounding differs (docs/results.md, the datasets); continue this plan on the kind of machine that made its data, or rerun the cell",
+                    )
+                } else {
+                    (
+                        r.dataset_manifest_crc32.clone(),
+                        now,
+                        "the dataset was collected again or changed since this cell ran; remake it with the recorded settings (dataset make-all) or rerun the cell",
+                    )
+                };
+                return Err(Error::Mismatch {
+                    path: p,
+                    what: "the dataset manifest's CRC-32",
+                    found,
+                    expected,
+                    hint,
+                });
+            }
+        }
+        n += 1;
     }
     Ok(n)
 }

@@ -111,27 +111,6 @@ fn read_text(p: &Path) -> Result<String> {
     std::fs::read_to_string(p).map_err(|e| Error::io(p, e))
 }
 
-/// The record.json files under `root`, sorted.
-fn records_under(root: &Path) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d)
-            .map_err(|e| Error::io(&d, e))?
-            .flatten()
-        {
-            let p = e.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if p.file_name().is_some_and(|n| n == "record.json") {
-                out.push(p);
-            }
-        }
-    }
-    out.sort();
-    Ok(out)
-}
-
 /// An evaluation log's points without their wall time.
 fn eval_points(text: &str, path: &Path) -> Result<Vec<serde_json::Value>> {
     text.lines()
@@ -303,7 +282,7 @@ pub fn compare_records(new: &Path, old: &Path) -> Result<RecordsComparison> {
             old.display()
         )));
     }
-    let files = records_under(new)?;
+    let files = super::records::record_files(new)?;
     if files.is_empty() {
         return Err(Error::Other(format!(
             "{}: no cell record (record.json) under it; write them with `experiment run --records`",

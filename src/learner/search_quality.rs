@@ -191,8 +191,9 @@ pub fn search_states(
                 .map_err(|e| Error::Other(format!("{e:?}")))
         };
         value.extend(host(s.value)?);
-        let a = host(s.action.reshape([r.len() * 4]))?;
-        action.extend(a.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]));
+        action.extend(crate::action_log::quads(&host(
+            s.action.reshape([r.len() * 4]),
+        )?));
     }
     Ok(Found {
         value,
