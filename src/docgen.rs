@@ -232,6 +232,15 @@ fn datasets_table(dir: &Path) -> Result<String> {
     Ok(s)
 }
 
+/// A record's `machine` as [`crate::experiment::Machine::cpu_label`] writes it (model name
+/// and kind), for the records read as plain JSON.
+fn cpu_of(m: &serde_json::Value) -> String {
+    serde_json::from_value::<crate::experiment::Machine>(m.clone()).map_or_else(
+        |_| m["cpu"].as_str().unwrap_or("?").to_string(),
+        |m| m.cpu_label(),
+    )
+}
+
 /// The `bench train --record` records of a folder (`train-*.json`), one row each: the QT-Opt
 /// step by phase and the PyTorch peer's step of the same shapes in the same sitting.
 fn steps_table(dir: &Path) -> Result<String> {
@@ -248,7 +257,7 @@ fn steps_table(dir: &Path) -> Result<String> {
         let peer = &r["peer"]["result"];
         s += &format!(
             "| {} ({} threads) | {} | {} x {}, {} | {:.1} ({:.1}) | {:.1} / {:.1} / {:.1} | {} | {} | `{}` |\n",
-            m["cpu"].as_str().unwrap_or("?"),
+            cpu_of(m),
             m["threads"],
             r["device"].as_str().unwrap_or("?"),
             r["resolution"],
@@ -300,7 +309,7 @@ fn quickstart_lines(dir: &Path) -> Result<String> {
              objects ({} on held-out test objects) from data that succeed {:.1}% of the time \
              ({} trajectories, {} iterations, seed {}).\n",
             r["seconds"].as_f64().unwrap_or(f64::NAN),
-            m["cpu"].as_str().unwrap_or("?"),
+            cpu_of(m),
             m["threads"],
             m["device"].as_str().unwrap_or("?"),
             r["commit"]
@@ -365,7 +374,7 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
         let m = &r["machine"];
         s += &format!(
             "| {} ({} threads), {}, commit `{}` | {} | {} | {} | {} ({} envs, {} candidates) | {} | {} ({} candidates{}) |\n",
-            m["cpu"].as_str().unwrap_or("?"),
+            cpu_of(m),
             m["threads"],
             r["device"].as_str().unwrap_or("?"),
             r["commit"]
@@ -624,8 +633,8 @@ fn search_quality_table(dir: &Path) -> Result<String> {
             .find_map(|r| r.gsr.as_ref().map(|g| g.episodes))
             .unwrap_or(0),
         distinct(recs.iter().map(|(_, r)| format!(
-            "{} ({} thread(s))",
-            r.machine.cpu,
+            "{}, {} thread(s)",
+            r.machine.cpu_label(),
             r.machine.worker_threads.unwrap_or(r.machine.threads)
         ))),
         distinct(

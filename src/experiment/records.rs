@@ -75,14 +75,49 @@ pub struct Machine {
     /// the key.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub worker_threads: Option<usize>,
+    /// The kind of CPU as the float kernels see it ([`cpu_kind`]: `x86_64-avx512`,
+    /// `x86_64-avx2`, ...): gemm and the flex backend pick their vector kernels at run time,
+    /// so a cell's bits follow this, not the model name (one "AMD EPYC" can be either kind).
+    /// Absent in records written before the key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_kind: Option<String>,
     pub device: String,
 }
 
+/// This CPU's kind as the float kernels dispatch on it, named as the dataset collections
+/// are (`results/datasets32-x86_64-avx512`; `scripts/grid/paper-grid.sh`'s `cpu_kind`):
+/// `x86_64-avx512` where AVX-512F is there, `x86_64-avx2` where AVX2 and FMA are, else the
+/// architecture.
+pub fn cpu_kind() -> String {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "x86_64-avx512".into();
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return "x86_64-avx2".into();
+        }
+    }
+    std::env::consts::ARCH.to_string()
+}
+
 impl Machine {
-    /// Host, CPU and device as lower-case words joined by dashes, for a record's file name
-    /// (machines of different kinds can share a hostname, so the CPU is part of it).
+    /// The CPU as people read it: its model name, with its kind where the record has one
+    /// ("AMD EPYC (x86_64-avx512)"; "AMD EPYC (kind not recorded)" in older records).
+    pub fn cpu_label(&self) -> String {
+        match &self.cpu_kind {
+            Some(k) => format!("{} ({k})", self.cpu),
+            None => format!("{} (kind not recorded)", self.cpu),
+        }
+    }
+
+    /// Host, CPU, its kind and device as lower-case words joined by dashes, for a record's
+    /// file name (machines of different kinds can share a hostname and a model name, so the
+    /// CPU and its kind are part of it).
     pub fn slug(&self) -> String {
-        format!("{}-{}-{}", self.hostname, self.cpu, self.device)
+        let kind = self.cpu_kind.as_deref().unwrap_or("");
+        format!("{}-{}-{kind}-{}", self.hostname, self.cpu, self.device)
             .to_ascii_lowercase()
             .split(|c: char| !c.is_ascii_alphanumeric())
             .filter(|w| !w.is_empty())
@@ -108,6 +143,7 @@ impl Machine {
             cpu,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             worker_threads: Some(rayon::current_num_threads()),
+            cpu_kind: Some(cpu_kind()),
             device,
         }
     }
@@ -306,10 +342,19 @@ pub fn check_records(
         if r.dataset_dir.join("manifest.json").exists() {
             let now = crate::dataset::manifest_crc32(&r.dataset_dir)?;
             if now != r.dataset_manifest_crc32 {
-                let here = Machine::here(String::new()).cpu;
-                let (found, expected, hint) = if here != r.machine.cpu {
+                let here = Machine::here(String::new());
+                let other_kind = match &r.machine.cpu_kind {
+                    Some(k) => *k != cpu_kind(),
+                    None => here.cpu != r.machine.cpu,
+                };
+                let here = here.cpu_label();
+                let (found, expected, hint) = if other_kind {
                     (
-                        format!("{} (made on {})", r.dataset_manifest_crc32, r.machine.cpu),
+                        format!(
+                            "{} (made on {})",
+                            r.dataset_manifest_crc32,
+                            r.machine.cpu_label()
+                        ),
                         format!("{now} (on {here})"),
                         "a dataset collected by a learned policy (replay, drqv2) differs between CPU kinds, whose float rounding differs (docs/results.md, the datasets); continue this plan on the kind of machine that made its data, or rerun the cell",
                     )
@@ -356,16 +401,51 @@ mod tests {
 
     #[test]
     fn slug_names_host_cpu_and_device() {
-        let m = |cpu: &str| Machine {
+        let m = |cpu: &str, kind: Option<&str>| Machine {
             hostname: "vm".into(),
             cpu: cpu.into(),
             threads: 2,
             worker_threads: Some(1),
+            cpu_kind: kind.map(Into::into),
             device: "cpu (flex)".into(),
         };
-        let intel = m("Intel(R) Xeon(R) Processor");
+        // a record without a kind keeps the name it always had
+        let intel = m("Intel(R) Xeon(R) Processor", None);
         assert_eq!(intel.slug(), "vm-intel-r-xeon-r-processor-cpu-flex");
+        assert_eq!(
+            intel.cpu_label(),
+            "Intel(R) Xeon(R) Processor (kind not recorded)"
+        );
         // Two machine kinds with one hostname get two file names.
-        assert_ne!(intel.slug(), m("AMD EPYC").slug());
+        assert_ne!(intel.slug(), m("AMD EPYC", None).slug());
+        // so do two kinds with one hostname and one model name
+        let (avx2, avx512) = (
+            m("AMD EPYC", Some("x86_64-avx2")),
+            m("AMD EPYC", Some("x86_64-avx512")),
+        );
+        assert_eq!(avx512.slug(), "vm-amd-epyc-x86-64-avx512-cpu-flex");
+        assert_ne!(avx2.slug(), avx512.slug());
+        assert_eq!(avx512.cpu_label(), "AMD EPYC (x86_64-avx512)");
+    }
+
+    #[test]
+    fn this_machine_has_a_kind_and_records_it() {
+        let k = super::cpu_kind();
+        if cfg!(target_arch = "x86_64") {
+            let want = if std::arch::is_x86_feature_detected!("avx512f") {
+                "x86_64-avx512"
+            } else if std::arch::is_x86_feature_detected!("avx2") {
+                "x86_64-avx2"
+            } else {
+                "x86_64"
+            };
+            assert_eq!(k, want);
+        } else {
+            assert_eq!(k, std::env::consts::ARCH);
+        }
+        let here = Machine::here("cpu (flex)".into());
+        assert_eq!(here.cpu_kind.as_deref(), Some(k.as_str()));
+        let text = serde_json::to_string(&here).unwrap();
+        assert!(text.contains(&format!(r#""cpu_kind":"{k}""#)), "{text}");
     }
 }

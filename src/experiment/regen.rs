@@ -175,7 +175,7 @@ fn compare_cell(cell: &str, new_dir: &Path, old_dir: &Path) -> Result<CellCompar
         identical: false,
         new_commit: n.commit.clone(),
         old_commit: String::new(),
-        new_cpu: n.machine.cpu.clone(),
+        new_cpu: n.machine.cpu_label(),
         old_cpu: String::new(),
     };
     if c.missing {
@@ -183,7 +183,7 @@ fn compare_cell(cell: &str, new_dir: &Path, old_dir: &Path) -> Result<CellCompar
     }
     let o = rec(old_dir)?;
     c.old_commit = o.commit.clone();
-    c.old_cpu = o.machine.cpu.clone();
+    c.old_cpu = o.machine.cpu_label();
     let mut first = |what: String| {
         if c.first_difference.is_none() {
             c.first_difference = Some(what);

@@ -502,10 +502,9 @@ pub fn report_with(
                     continue;
                 };
                 if let Ok(r) =
-                    crate::learner::run::read_json::<serde_json::Value>(&cd.join("record.json"))
+                    crate::learner::run::read_json::<super::CellRecord>(&cd.join("record.json"))
                 {
-                    let cpu = r["machine"]["cpu"].as_str().unwrap_or("unknown");
-                    *machines.entry(cpu.to_string()).or_default() += 1;
+                    *machines.entry(r.machine.cpu_label()).or_default() += 1;
                 }
                 if let Some(g) = s.train.final_gsr {
                     aug.push(s.train.augsrc);
