@@ -8,6 +8,7 @@
 #   scripts/grid/paper-grid.sh start [WORKERS]    # WORKERS (default 2) workers, one core each
 #   scripts/grid/paper-grid.sh status             # workers, running cells, records, usable data
 #   scripts/grid/paper-grid.sh stop
+#   scripts/grid/paper-grid.sh collection-record [COMMIT]  # the record setup --learned writes
 #
 # Run from anywhere; it works in the repository root. State (the frozen binary, its commit,
 # the workers' logs) is in $GRID_DIR (default /var/tmp/grasplab-grid), outside the checkout,
@@ -190,7 +191,10 @@ setup() {
     extra=(--drqv2-single runs/drq_single --drqv2-multi runs/drq_multi)
   fi
   "$bin" --device cpu dataset make-all --out $DATA --resolution 32 --action-frame gripper "${extra[@]}"
-  if [ $learned = 1 ]; then log_learned "$bin"; fi
+  if [ $learned = 1 ]; then
+    log_learned "$bin"
+    collection_record "$(cat "$GRID_DIR/commit")"
+  fi
   from_logs "$bin"
   # each dataset's manifest CRC-32 against the recorded collections (results/datasets32*)
   python3 - "$DATA" <<'PY'
@@ -227,6 +231,49 @@ log_learned() {
     git diff --cached --quiet -- "${logs[@]}" ||
       git commit -q -m "results: the action logs of the $(cpu_kind) collection's learned-policy datasets, from which dataset rebuild remakes them on any machine" -- "${logs[@]}"
   fi
+}
+
+# What `setup --learned` made on this machine, as a record committed under
+# results/collections/: the machine (model, family and model numbers, kind), the commit of
+# the binary, each online DrQ-v2 run's config CRC-32, summary and evaluation points, and each
+# learned-policy dataset's manifest CRC-32 beside the one its kind's collection record names
+# (kind_folder). A second machine of a kind whose CRC-32s equal the record's shows that the
+# kind, not the vendor or the model, fixes the bits (docs/results.md, the datasets).
+collection_record() {
+  local commit=$1 out
+  mkdir -p results/collections
+  out=$(python3 - "$commit" "$(cpu_kind)" "$(kind_folder)" "$DATA" $LEARNED <<'PY'
+import json, os, re, sys, zlib
+commit, kind, folder, data, names = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5:]
+info = open("/proc/cpuinfo").read()
+field = lambda k: re.search(rf"^{k}\s*: (.*)$", info, re.M).group(1).strip()
+crc = lambda p: "%08x" % zlib.crc32(open(p, "rb").read())
+host = open("/etc/hostname").read().strip()
+machine = {"hostname": host, "cpu": field("model name"), "cpu_family": int(field("cpu family")),
+           "cpu_model": int(field("model")), "cpu_kind": kind, "threads": os.cpu_count()}
+runs = {}
+for r in ("drq_single", "drq_multi"):
+    d = os.path.join("runs", r)
+    runs[r] = {"config_crc32": crc(os.path.join(d, "config.toml")),
+               "summary": json.load(open(os.path.join(d, "summary.json"))),
+               "evaluations": [json.loads(l) for l in open(os.path.join(d, "eval_log.jsonl")) if l.strip()]}
+datasets = {}
+for n in names:
+    m, rec = os.path.join(data, n, "manifest.json"), os.path.join(folder, n + ".json")
+    datasets[n] = {"manifest_crc32": crc(m) if os.path.isfile(m) else None,
+                   "recorded": json.load(open(rec))["manifest_crc32"] if os.path.isfile(rec) else None}
+slug = "-".join(w for w in re.split(r"[^a-z0-9]+", f"{kind}-{machine['cpu']}-f{machine['cpu_family']}m{machine['cpu_model']}".lower()) if w)
+path = f"results/collections/{slug}.json"
+json.dump({"format": "grasplab/collection-record/1", "collection": folder, "commit": commit,
+           "machine": machine, "online_runs": runs, "datasets": datasets},
+          open(path, "w"), indent=1)
+print(path)
+PY
+)
+  git add -- "$out"
+  git diff --cached --quiet -- "$out" ||
+    git commit -q -m "results: what setup --learned made on a $(cpu_kind) machine ($out): its online runs and its learned-policy datasets' CRC-32s against the collection's records" -- "$out"
+  echo "paper-grid: $out"
 }
 
 # Each committed action log (results/datasets32*/<name>.actions.safetensors) is rebuilt
@@ -321,6 +368,7 @@ case "${1:-}" in
   start) shift; start "$@" ;;
   worker) shift; worker "$@" ;;
   status) status ;;
+  collection-record) shift; collection_record "${1:-$(cat "$GRID_DIR/commit")}" ;;
   stop) stop ;;
-  *) sed -n '2,10p' "$SELF"; exit 2 ;;
+  *) sed -n '2,11p' "$SELF"; exit 2 ;;
 esac
