@@ -26,7 +26,8 @@
 
 use crate::error::{Error, Result};
 use crate::io::write_atomic;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Markdown files that may hold generated blocks, relative to the repository root.
@@ -194,11 +195,14 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(folder) = name.strip_prefix("regenerated:") {
         return regenerated_table(&root.join("results").join(folder));
     }
+    if let Some(folder) = name.strip_prefix("collections:") {
+        return collections_block(&root.join("results").join(folder));
+    }
     if let Some(folder) = name.strip_prefix("search-quality:") {
         return search_quality_table(&root.join("results").join(folder));
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, checks:FOLDER, regenerated:FOLDER, heatmaps:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, collections:FOLDER, checks:FOLDER, regenerated:FOLDER, heatmaps:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
     )))
 }
 
@@ -256,7 +260,7 @@ fn steps_table(dir: &Path) -> Result<String> {
         let x = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
         let peer = &r["peer"]["result"];
         s += &format!(
-            "| {} ({} threads) | {} | {} x {}, {} | {:.1} ({:.1}) | {:.1} / {:.1} / {:.1} | {} | {} | `{}` |\n",
+            "| {}, {} threads | {} | {} x {}, {} | {:.1} ({:.1}) | {:.1} / {:.1} / {:.1} | {} | {} | `{}` |\n",
             cpu_of(m),
             m["threads"],
             r["device"].as_str().unwrap_or("?"),
@@ -305,7 +309,7 @@ fn quickstart_lines(dir: &Path) -> Result<String> {
         };
         let m = &r["machine"];
         s += &format!(
-            "- {:.0} s on {} ({} threads), {}, commit `{}`: the trained policy reached {} on train \
+            "- {:.0} s on {}, {} threads, {}, commit `{}`: the trained policy reached {} on train \
              objects ({} on held-out test objects) from data that succeed {:.1}% of the time \
              ({} trajectories, {} iterations, seed {}).\n",
             r["seconds"].as_f64().unwrap_or(f64::NAN),
@@ -373,7 +377,7 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
         }
         let m = &r["machine"];
         s += &format!(
-            "| {} ({} threads), {}, commit `{}` | {} | {} | {} | {} ({} envs, {} candidates) | {} | {} ({} candidates{}) |\n",
+            "| {}, {} threads, {}, commit `{}` | {} | {} | {} | {} ({} envs, {} candidates) | {} | {} ({} candidates{}) |\n",
             cpu_of(m),
             m["threads"],
             r["device"].as_str().unwrap_or("?"),
@@ -543,6 +547,107 @@ fn heatmaps_block(root: &Path, dir: &Path) -> Result<String> {
     }
     if s.is_empty() {
         s = format!("No record in `{}` yet.\n", dir.display());
+    }
+    Ok(s)
+}
+
+/// A collection record (`scripts/grid/paper-grid.sh setup --learned`): the learned-policy
+/// datasets one machine made, against the records of the collection of its CPU kind.
+#[derive(Deserialize)]
+struct CollectionRecord {
+    collection: String,
+    commit: String,
+    machine: CollectionMachine,
+    online_runs: BTreeMap<String, OnlineRun>,
+    datasets: BTreeMap<String, CollectedDataset>,
+}
+
+#[derive(Deserialize)]
+struct CollectionMachine {
+    cpu: String,
+    cpu_family: u32,
+    cpu_model: u32,
+    cpu_kind: String,
+    threads: usize,
+}
+
+#[derive(Deserialize)]
+struct OnlineRun {
+    config_crc32: String,
+    summary: crate::learner::harness::TrainSummary,
+}
+
+#[derive(Deserialize)]
+struct CollectedDataset {
+    /// None: not made (no manifest).
+    manifest_crc32: Option<String>,
+    /// The collection's record of it; None: the collection has none.
+    recorded: Option<String>,
+}
+
+/// The collection records of a folder: per machine, its online runs, and each dataset's
+/// manifest CRC-32 against the collection's record, with a sentence of how many are equal.
+fn collections_block(dir: &Path) -> Result<String> {
+    let mut s = String::new();
+    for f in json_files(dir, "", false)? {
+        let r: CollectionRecord = crate::learner::run::read_json(&f)?;
+        let m = &r.machine;
+        let equal = r
+            .datasets
+            .values()
+            .filter(|d| d.manifest_crc32.is_some() && d.manifest_crc32 == d.recorded)
+            .count();
+        s += &format!(
+            "**{}** (`results/{}/{}`): `setup --learned` on {} ({}; CPU family {}, model {}), {} threads, binary of `{}`. \
+             {equal} of its {} learned-policy datasets have the manifest CRC-32s of `{}`'s records{}.\n\n\
+             | online run | config CRC-32 | iterations | train final GSR | test final GSR | ms / iteration |\n\
+             |---|---|---|---|---|---|\n",
+            f.file_stem()
+                .map_or(String::new(), |n| n.to_string_lossy().to_string()),
+            dir.file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().to_string()),
+            f.file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().to_string()),
+            m.cpu,
+            m.cpu_kind,
+            m.cpu_family,
+            m.cpu_model,
+            m.threads,
+            r.commit.chars().take(10).collect::<String>(),
+            r.datasets.len(),
+            r.collection,
+            if equal == r.datasets.len() {
+                ": the collection made again, bit for bit"
+            } else {
+                ""
+            },
+        );
+        let g = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.2}"));
+        for (name, run) in &r.online_runs {
+            s += &format!(
+                "| {name} | `{}` | {} | {} | {} | {:.1} |\n",
+                run.config_crc32,
+                run.summary.iterations,
+                g(run.summary.train.final_gsr),
+                g(run.summary.test.final_gsr),
+                run.summary.ms_per_iteration,
+            );
+        }
+        s += "\n| dataset | manifest CRC-32 made here | the collection's record | same |\n|---|---|---|---|\n";
+        let c = |x: &Option<String>| x.as_ref().map_or("-".into(), |x| format!("`{x}`"));
+        for (name, d) in &r.datasets {
+            let same = d.manifest_crc32.is_some() && d.manifest_crc32 == d.recorded;
+            s += &format!(
+                "| {name} | {} | {} | {} |\n",
+                c(&d.manifest_crc32),
+                c(&d.recorded),
+                if same { "yes" } else { "no" }
+            );
+        }
+        s += "\n";
+    }
+    if s.is_empty() {
+        s = format!("No collection record in `{}` yet.\n", dir.display());
     }
     Ok(s)
 }
@@ -835,6 +940,53 @@ mod tests {
             "{slow}"
         );
         assert!(latency_sentence((3.17, 4.66), &[], &[]).contains("No `bench act` record"));
+    }
+
+    #[test]
+    fn the_collections_block_counts_the_datasets_equal_to_their_records() {
+        let dir = tempfile::tempdir().unwrap();
+        let folder = dir.path().join("results").join("collections");
+        std::fs::create_dir_all(&folder).unwrap();
+        let curve = |g: f64| serde_json::json!({"points": 2, "augsrc": 40.0, "cv": 10.0, "final_gsr": g, "best_gsr": g, "best_iteration": 7000});
+        let rec = |second: &str| {
+            serde_json::json!({
+                "format": "grasplab/collection-record/1",
+                "collection": "results/datasets32-x86_64-avx512",
+                "commit": "0123456789abcdef",
+                "machine": {"hostname": "vm", "cpu": "AMD EPYC", "cpu_family": 26, "cpu_model": 2, "cpu_kind": "x86_64-avx512", "threads": 2},
+                "online_runs": {"drq_single": {"config_crc32": "b6326382", "evaluations": [], "summary": {
+                    "command": "drqv2 train", "out": "runs/drq_single", "iterations": 7000,
+                    "train": curve(0.96), "test": curve(0.79), "ms_per_iteration": 59.55, "device": "cpu (flex)"}}},
+                "datasets": {
+                    "single_replay": {"manifest_crc32": "7359101e", "recorded": "7359101e"},
+                    "multi_drqv2": {"manifest_crc32": second, "recorded": "b3aac858"}
+                }
+            })
+        };
+        std::fs::write(folder.join("a.json"), rec("b3aac858").to_string()).unwrap();
+        let s = content(dir.path(), "collections:collections", true).unwrap();
+        assert!(
+            s.contains("on AMD EPYC (x86_64-avx512; CPU family 26, model 2), 2 threads, binary of `0123456789`. 2 of its 2 learned-policy datasets have the manifest CRC-32s of `results/datasets32-x86_64-avx512`'s records: the collection made again, bit for bit."),
+            "{s}"
+        );
+        assert!(
+            s.contains("| drq_single | `b6326382` | 7000 | 0.96 | 0.79 | 59.5 |"),
+            "{s}"
+        );
+        assert!(
+            s.contains("| multi_drqv2 | `b3aac858` | `b3aac858` | yes |"),
+            "{s}"
+        );
+        std::fs::write(folder.join("a.json"), rec("00000000").to_string()).unwrap();
+        let s = content(dir.path(), "collections:collections", true).unwrap();
+        assert!(
+            s.contains("1 of its 2 learned-policy datasets have") && !s.contains("bit for bit"),
+            "{s}"
+        );
+        assert!(
+            s.contains("| multi_drqv2 | `00000000` | `b3aac858` | no |"),
+            "{s}"
+        );
     }
 
     #[test]

@@ -2907,11 +2907,17 @@ fn the_docs_generated_blocks_match_the_committed_records() {
     );
 }
 
-/// The CPU a cell record names.
+/// The CPU a cell record names, with its kind (`Machine::cpu_label`), which a new record
+/// always has.
 fn r_cpu(record: &Path) -> String {
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(record).unwrap()).unwrap();
-    r["machine"]["cpu"].as_str().unwrap().to_string()
+    let m = &r["machine"];
+    format!(
+        "{} ({})",
+        m["cpu"].as_str().unwrap(),
+        m["cpu_kind"].as_str().unwrap()
+    )
 }
 
 #[test]
@@ -3110,11 +3116,12 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         let mut v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
         v["machine"]["cpu"] = "Another CPU".into();
+        v["machine"]["cpu_kind"] = "another-kind".into();
         std::fs::write(&p, v.to_string()).unwrap();
     }
     let mixed = ok_json(&["experiment", "report", rs, "--json"]);
     let mut want = vec![
-        serde_json::json!({"cpu": "Another CPU", "cells": 2}),
+        serde_json::json!({"cpu": "Another CPU (another-kind)", "cells": 2}),
         serde_json::json!({"cpu": cpu, "cells": 2}),
     ];
     want.sort_by_key(|m| m["cpu"].as_str().unwrap().to_string());
@@ -3139,6 +3146,7 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
             let mut r: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
             r["machine"]["cpu"] = "Another CPU".into();
+            r["machine"]["cpu_kind"] = "another-kind".into();
             std::fs::write(&p, r.to_string()).unwrap();
         }
     }
