@@ -585,6 +585,13 @@ struct CollectedDataset {
     recorded: Option<String>,
 }
 
+impl CollectedDataset {
+    /// Made here, with the CRC-32 the collection's record names.
+    fn same(&self) -> bool {
+        self.manifest_crc32.is_some() && self.manifest_crc32 == self.recorded
+    }
+}
+
 /// The collection records of a folder: per machine, its online runs, and each dataset's
 /// manifest CRC-32 against the collection's record, with a sentence of how many are equal.
 fn collections_block(dir: &Path) -> Result<String> {
@@ -592,11 +599,7 @@ fn collections_block(dir: &Path) -> Result<String> {
     for f in json_files(dir, "", false)? {
         let r: CollectionRecord = crate::learner::run::read_json(&f)?;
         let m = &r.machine;
-        let equal = r
-            .datasets
-            .values()
-            .filter(|d| d.manifest_crc32.is_some() && d.manifest_crc32 == d.recorded)
-            .count();
+        let equal = r.datasets.values().filter(|d| d.same()).count();
         s += &format!(
             "**{}** (`results/{}/{}`): `setup --learned` on {} ({}; CPU family {}, model {}), {} threads, binary of `{}`. \
              {equal} of its {} learned-policy datasets have the manifest CRC-32s of `{}`'s records{}.\n\n\
@@ -636,12 +639,11 @@ fn collections_block(dir: &Path) -> Result<String> {
         s += "\n| dataset | manifest CRC-32 made here | the collection's record | same |\n|---|---|---|---|\n";
         let c = |x: &Option<String>| x.as_ref().map_or("-".into(), |x| format!("`{x}`"));
         for (name, d) in &r.datasets {
-            let same = d.manifest_crc32.is_some() && d.manifest_crc32 == d.recorded;
             s += &format!(
                 "| {name} | {} | {} | {} |\n",
                 c(&d.manifest_crc32),
                 c(&d.recorded),
-                if same { "yes" } else { "no" }
+                if d.same() { "yes" } else { "no" }
             );
         }
         s += "\n";

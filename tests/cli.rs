@@ -3152,7 +3152,7 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
     }
     fails_with(
         &args,
-        &["made on Another CPU", "CPU kinds", "manifest", "CRC-32"],
+        &["trained on Another CPU", "CPU kinds", "manifest", "CRC-32"],
     );
 }
 

@@ -3,12 +3,13 @@
 //! `tests/golden/`. A refactor or a kernel that changes any number shows here, bit for bit.
 //!
 //! Wall times (`step_ms`, `ms`, `seconds`) are left out. The fixture belongs to a CPU
-//! class: float results can differ in their last bits between instruction sets (gemm picks
-//! its kernels and blocking at run time), so the logs are compared bit for bit where the
-//! machine's class has a fixture (`tests/golden/<class>/`), and within a relative 1e-3 on the
-//! training losses against another class's fixture otherwise (the test says which).
+//! kind (`experiment::cpu_kind()`, the name the records and dataset collections use): float
+//! results can differ in their last bits between instruction sets (gemm picks its kernels
+//! and blocking at run time), so the logs are compared bit for bit where the machine's kind
+//! has a fixture (`tests/golden/<kind>/`), and within a relative 1e-3 on the training losses
+//! against another kind's fixture otherwise (the test says which).
 //!
-//! To record a fixture for this machine's class: `GRASPLAB_BLESS=1 cargo test --release
+//! To record a fixture for this machine's kind: `GRASPLAB_BLESS=1 cargo test --release
 //! --test golden`, then commit `tests/golden/`. A fixture changes only in a commit that says
 //! why the numbers changed.
 
@@ -25,17 +26,6 @@ fn grasplab(args: &[&str]) {
         "{args:?}: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-}
-
-/// The CPU class a fixture belongs to: the widest vector instruction set gemm can use.
-fn cpu_class() -> &'static str {
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        "x86_64-avx512"
-    } else if std::arch::is_x86_feature_detected!("fma") {
-        "x86_64-avx2-fma"
-    } else {
-        "x86_64-other"
-    }
 }
 
 /// A log as text, wall-time columns and keys removed.
@@ -180,7 +170,8 @@ fn numbers(csv: &str) -> Vec<f64> {
 fn the_golden_runs_reproduce_their_logs() {
     let dir = tempfile::tempdir().unwrap();
     let logs = golden_runs(dir.path());
-    let class = cpu_class();
+    let class = grasplab::experiment::cpu_kind();
+    let class = class.as_str();
     let own = fixture_dir(class);
     if std::env::var("GRASPLAB_BLESS").as_deref() == Ok("1") {
         std::fs::create_dir_all(&own).unwrap();

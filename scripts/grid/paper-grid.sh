@@ -8,7 +8,7 @@
 #   scripts/grid/paper-grid.sh start [WORKERS]    # WORKERS (default 2) workers, one core each
 #   scripts/grid/paper-grid.sh status             # workers, running cells, records, usable data
 #   scripts/grid/paper-grid.sh stop
-#   scripts/grid/paper-grid.sh collection-record [COMMIT]  # the record setup --learned writes
+#   scripts/grid/paper-grid.sh collection-record COMMIT  # the record setup --learned writes
 #
 # Run from anywhere; it works in the repository root. State (the frozen binary, its commit,
 # the workers' logs) is in $GRID_DIR (default /var/tmp/grasplab-grid), outside the checkout,
@@ -368,7 +368,11 @@ case "${1:-}" in
   start) shift; start "$@" ;;
   worker) shift; worker "$@" ;;
   status) status ;;
-  collection-record) shift; collection_record "${1:-$(cat "$GRID_DIR/commit")}" ;;
+  collection-record)
+    # the commit of the binary that made runs/drq_* and data32/: $GRID_DIR/commit names the
+    # binary frozen now, which a later setup may have replaced, and the runs do not say
+    [ $# -ge 2 ] || die "collection-record needs the commit of the binary that made the runs and data (setup froze it)"
+    collection_record "$2" ;;
   stop) stop ;;
   *) sed -n '2,11p' "$SELF"; exit 2 ;;
 esac

@@ -344,14 +344,14 @@ pub fn check_records(
             if now != r.dataset_manifest_crc32 {
                 let here = Machine::here(String::new());
                 let other_kind = match &r.machine.cpu_kind {
-                    Some(k) => *k != cpu_kind(),
+                    Some(k) => here.cpu_kind.as_ref() != Some(k),
                     None => here.cpu != r.machine.cpu,
                 };
                 let here = here.cpu_label();
                 let (found, expected, hint) = if other_kind {
                     (
                         format!(
-                            "{} (made on {})",
+                            "{} (recorded by a cell trained on {})",
                             r.dataset_manifest_crc32,
                             r.machine.cpu_label()
                         ),
