@@ -84,6 +84,9 @@ pub fn generate(root: &Path, check: bool) -> Result<DocsReport> {
     };
     let mut blocks = Vec::new();
     let mut differ = Vec::new();
+    // written once every file's blocks are made: a block that fails (an unknown name, a
+    // record that does not parse) leaves every doc as it was, not some of them regenerated
+    let mut writes = Vec::new();
     for rel in DOC_FILES {
         let path = root.join(rel);
         let Ok(text) = std::fs::read_to_string(&path) else {
@@ -121,8 +124,11 @@ pub fn generate(root: &Path, check: bool) -> Result<DocsReport> {
         }
         out.push_str(rest);
         if !check && out != text {
-            write_atomic(&path, out.as_bytes())?;
+            writes.push((path, out));
         }
+    }
+    for (path, out) in writes {
+        write_atomic(&path, out.as_bytes())?;
     }
     if check && !differ.is_empty() {
         return Err(Error::Other(format!(
@@ -917,6 +923,34 @@ fn policy_table(dir: &Path) -> Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A block that cannot be made (here an unknown name in the second doc) leaves every doc
+    /// as it was, the first's regenerable block included; with it mended, both are written.
+    #[test]
+    fn a_failing_block_leaves_every_doc_unwritten() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        std::fs::create_dir_all(root.join("docs")).unwrap();
+        std::fs::create_dir_all(root.join("results/none")).unwrap();
+        let readme = "# R\n<!-- generated:collections:none -->\nstale\n<!-- /generated:collections:none -->\n";
+        std::fs::write(root.join("README.md"), readme).unwrap();
+        let bad = "<!-- generated:no-such-block -->\n<!-- /generated:no-such-block -->\n";
+        std::fs::write(root.join("docs/results.md"), bad).unwrap();
+        let e = generate(root, false).unwrap_err().to_string();
+        assert!(e.contains("unknown generated block `no-such-block`"), "{e}");
+        assert_eq!(
+            std::fs::read_to_string(root.join("README.md")).unwrap(),
+            readme
+        );
+        std::fs::write(root.join("docs/results.md"), "no blocks\n").unwrap();
+        let r = generate(root, false).unwrap();
+        assert_eq!(r.blocks.len(), 1);
+        let text = std::fs::read_to_string(root.join("README.md")).unwrap();
+        assert!(
+            text.contains("No collection record in") && !text.contains("stale"),
+            "{text}"
+        );
+    }
 
     #[test]
     fn the_latency_sentence_compares_with_the_papers_figures() {
