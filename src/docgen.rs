@@ -207,8 +207,11 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(folder) = name.strip_prefix("search-quality:") {
         return search_quality_table(&root.join("results").join(folder));
     }
+    if let Some(folders) = name.strip_prefix("cell-costs:") {
+        return cell_costs_table(root, folders);
+    }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, collections:FOLDER, checks:FOLDER, regenerated:FOLDER, heatmaps:FOLDER, search-quality:FOLDER, latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, collections:FOLDER, checks:FOLDER, regenerated:FOLDER, heatmaps:FOLDER, search-quality:FOLDER, cell-costs:FOLDER,FOLDER..., latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
     )))
 }
 
@@ -857,6 +860,79 @@ fn distinct(it: impl Iterator<Item = String>) -> String {
     seen.join(", ")
 }
 
+/// What the grid's cells cost where they ran: per plan, machine (model and kind), worker
+/// threads and variant, the training ms per iteration of every cell, and the wall minutes
+/// (training and evaluation) of the cells that ran in one go, from each record's summary,
+/// as median [min, max]. A resumed cell's summary times only its last stretch (its
+/// training seconds over its ms per iteration fall short of its iterations), so its wall
+/// time is left out. `folders` is a comma-separated list of records folders under
+/// `results/`.
+fn cell_costs_table(root: &Path, folders: &str) -> Result<String> {
+    use crate::learner::harness::TrainSummary;
+    // (plan, machine, worker threads, variant) -> (training ms/it, wall s if in one go)
+    type Key = (String, String, String, String);
+    let mut groups: BTreeMap<Key, Vec<(f64, Option<f64>)>> = BTreeMap::new();
+    for folder in folders.split(',').filter(|f| !f.is_empty()) {
+        let dir = root.join("results").join(folder);
+        if !dir.is_dir() {
+            continue;
+        }
+        for f in crate::experiment::record_files(&dir)? {
+            let r: crate::experiment::CellRecord = crate::learner::run::read_json(&f)?;
+            if r.failed {
+                continue;
+            }
+            let cell = f.parent().unwrap_or(&dir);
+            let sum: TrainSummary = crate::learner::run::read_json(&cell.join("summary.json"))?;
+            let stretch = sum.train_seconds * 1000.0 / sum.ms_per_iteration;
+            let one_go = stretch >= 0.99 * sum.iterations as f64;
+            let threads = r
+                .machine
+                .worker_threads
+                .map_or("not recorded".into(), |t| t.to_string());
+            groups
+                .entry((folder.into(), r.machine.cpu_label(), threads, r.variant))
+                .or_default()
+                .push((sum.ms_per_iteration, one_go.then_some(sum.wall_seconds)));
+        }
+    }
+    if groups.is_empty() {
+        return Ok(format!("No cell record in `results/{{{folders}}}` yet.\n"));
+    }
+    fn spread(mut v: Vec<f64>, scale: f64) -> String {
+        if v.is_empty() {
+            return "-".into();
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        let m = if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            (v[n / 2 - 1] + v[n / 2]) / 2.0
+        };
+        let f = |x: f64| format!("{:.0}", x / scale);
+        if n == 1 {
+            f(m)
+        } else {
+            format!("{} [{}, {}]", f(m), f(v[0]), f(v[n - 1]))
+        }
+    }
+    let mut s = String::from(
+        "| plan | machine | worker threads | variant | cells | training ms / iteration | cells run in one go | their wall minutes |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for ((plan, machine, threads, variant), v) in groups {
+        let walls: Vec<f64> = v.iter().filter_map(|x| x.1).collect();
+        s += &format!(
+            "| {plan} | {machine} | {threads} | {variant} | {} | {} | {} | {} |\n",
+            v.len(),
+            spread(v.iter().map(|x| x.0).collect(), 1.0),
+            walls.len(),
+            spread(walls, 60.0),
+        );
+    }
+    Ok(s)
+}
+
 /// The `.json` files of `dir` whose names start with `prefix`, sorted by name. A missing
 /// folder is an error, or with `missing_ok` no files.
 fn json_files(dir: &Path, prefix: &str, missing_ok: bool) -> Result<Vec<PathBuf>> {
@@ -923,6 +999,58 @@ fn policy_table(dir: &Path) -> Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Per plan, machine, worker threads and variant: the median and range of the cells'
+    /// training ms per iteration, and of the wall minutes of those that ran in one go (a
+    /// resumed cell's summary times only its last stretch); failed cells left out.
+    #[test]
+    fn the_cell_costs_table_groups_cells_by_machine_and_variant() {
+        let dir = tempfile::tempdir().unwrap();
+        // train_seconds: 20,000 iterations at `ms`, or half of them (a resumed cell)
+        let write = |seed: u64,
+                     kind: Option<&str>,
+                     wall: f64,
+                     ms: f64,
+                     whole: bool,
+                     failed: bool| {
+            let cell = dir
+                .path()
+                .join(format!("results/p/qtopt_pso/single_random/seed{seed}"));
+            std::fs::create_dir_all(&cell).unwrap();
+            let rec = serde_json::json!({
+                "format": "grasplab/cell-record/1", "cell": format!("qtopt_pso/single_random/seed{seed}"),
+                "variant": "qtopt_pso", "dataset": "single_random", "seed": seed, "algorithm": "qtopt",
+                "plan_crc32": "0", "config_crc32": "0", "commit": "c", "dataset_dir": "d",
+                "dataset_manifest_crc32": "0", "dataset_sim_semantics": 2,
+                "machine": {"hostname": "vm", "cpu": "AMD EPYC", "threads": 2, "worker_threads": 1, "cpu_kind": kind, "device": "cpu (flex)"},
+                "train_log_rows": 1, "train_log_kept": 1, "failed": failed,
+            });
+            std::fs::write(cell.join("record.json"), rec.to_string()).unwrap();
+            let curve = serde_json::json!({"points": 2, "augsrc": 40.0, "cv": 10.0, "final_gsr": 0.5, "best_gsr": 0.5, "best_iteration": 1});
+            let sum = serde_json::json!({"command": "train", "out": "o", "iterations": 20000, "train": curve, "test": curve,
+                "wall_seconds": wall, "train_seconds": if whole { 20.0 * ms } else { 10.0 * ms }, "eval_seconds": 300.0, "ms_per_iteration": ms, "device": "cpu (flex)"});
+            if !failed {
+                std::fs::write(cell.join("summary.json"), sum.to_string()).unwrap();
+            }
+        };
+        write(100, Some("x86_64-avx512"), 1500.0, 57.0, true, false);
+        write(101, Some("x86_64-avx512"), 1800.0, 70.0, true, false);
+        write(102, Some("x86_64-avx512"), 240.0, 100.0, false, false);
+        write(103, None, 3000.0, 130.0, true, false);
+        write(104, Some("x86_64-avx512"), 9.0, 9.0, true, true);
+        let s = content(dir.path(), "cell-costs:p,absent", true).unwrap();
+        assert!(
+            s.contains("| p | AMD EPYC (x86_64-avx512) | 1 | qtopt_pso | 3 | 70 [57, 100] | 2 | 28 [25, 30] |"),
+            "{s}"
+        );
+        assert!(
+            s.contains("| p | AMD EPYC (kind not recorded) | 1 | qtopt_pso | 1 | 130 | 1 | 50 |"),
+            "{s}"
+        );
+        assert_eq!(s.lines().count(), 4, "{s}");
+        let none = content(dir.path(), "cell-costs:absent", true).unwrap();
+        assert!(none.starts_with("No cell record in"), "{none}");
+    }
 
     /// A block that cannot be made (here an unknown name in the second doc) leaves every doc
     /// as it was, the first's regenerable block included; with it mended, both are written.
