@@ -883,7 +883,7 @@ fn cell_costs_table(root: &Path, folders: &str) -> Result<String> {
                 continue;
             }
             let cell = f.parent().unwrap_or(&dir);
-            let sum: TrainSummary = crate::learner::run::read_json(&cell.join("summary.json"))?;
+            let sum = TrainSummary::load(cell)?;
             let stretch = sum.train_seconds * 1000.0 / sum.ms_per_iteration;
             let one_go = stretch >= 0.99 * sum.iterations as f64;
             let threads = r
@@ -1000,6 +1000,11 @@ fn policy_table(dir: &Path) -> Result<String> {
 mod tests {
     use super::*;
 
+    /// A summary's curve (`CurveSummary`) as a record writes it, ending at `final_gsr`.
+    fn curve_json(final_gsr: f64) -> serde_json::Value {
+        serde_json::json!({"points": 2, "augsrc": 40.0, "cv": 10.0, "final_gsr": final_gsr, "best_gsr": final_gsr, "best_iteration": 7000})
+    }
+
     /// Per plan, machine, worker threads and variant: the median and range of the cells'
     /// training ms per iteration, and of the wall minutes of those that ran in one go (a
     /// resumed cell's summary times only its last stretch); failed cells left out.
@@ -1026,7 +1031,7 @@ mod tests {
                 "train_log_rows": 1, "train_log_kept": 1, "failed": failed,
             });
             std::fs::write(cell.join("record.json"), rec.to_string()).unwrap();
-            let curve = serde_json::json!({"points": 2, "augsrc": 40.0, "cv": 10.0, "final_gsr": 0.5, "best_gsr": 0.5, "best_iteration": 1});
+            let curve = curve_json(0.5);
             let sum = serde_json::json!({"command": "train", "out": "o", "iterations": 20000, "train": curve, "test": curve,
                 "wall_seconds": wall, "train_seconds": if whole { 20.0 * ms } else { 10.0 * ms }, "eval_seconds": 300.0, "ms_per_iteration": ms, "device": "cpu (flex)"});
             if !failed {
@@ -1111,7 +1116,6 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let folder = dir.path().join("results").join("collections");
         std::fs::create_dir_all(&folder).unwrap();
-        let curve = |g: f64| serde_json::json!({"points": 2, "augsrc": 40.0, "cv": 10.0, "final_gsr": g, "best_gsr": g, "best_iteration": 7000});
         let rec = |second: &str| {
             serde_json::json!({
                 "format": "grasplab/collection-record/1",
@@ -1120,7 +1124,7 @@ mod tests {
                 "machine": {"hostname": "vm", "cpu": "AMD EPYC", "cpu_family": 26, "cpu_model": 2, "cpu_kind": "x86_64-avx512", "threads": 2},
                 "online_runs": {"drq_single": {"config_crc32": "b6326382", "evaluations": [], "summary": {
                     "command": "drqv2 train", "out": "runs/drq_single", "iterations": 7000,
-                    "train": curve(0.96), "test": curve(0.79), "ms_per_iteration": 59.55, "device": "cpu (flex)"}}},
+                    "train": curve_json(0.96), "test": curve_json(0.79), "ms_per_iteration": 59.55, "device": "cpu (flex)"}}},
                 "datasets": {
                     "single_replay": {"manifest_crc32": "7359101e", "recorded": "7359101e"},
                     "multi_drqv2": {"manifest_crc32": second, "recorded": "b3aac858"}
