@@ -3014,6 +3014,7 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
         root.join("assets/paper.toml"),
         "[variants]\ncem = \"cem\"\npso = \"pso_cql\"\nregular = \"pso_cql\"\n\
          [latency]\ncem_ms_per_action = 3.0\npso_ms_per_action = 4.0\n[baselines]\n\
+         [leads.cem]\nsingle = \"qtopt\"\n\
          [[table2]]\ndataset = \"single\"\nvariant = \"cem\"\naugsrc = 1.0\ncv = 50.0\n\
          [[table2]]\ndataset = \"single\"\nvariant = \"pso_cql\"\naugsrc = 2.0\ncv = 40.0\n",
     )
@@ -3108,6 +3109,23 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
             && other.contains("on 0 of the 0 datasets")
             && other.contains("1 more not compared"),
         "{doc}"
+    );
+    // the paper's stated leader (cem's file names pso_cql ahead on single), tested per
+    // dataset and over the same-data datasets; the other variant's lead is not stated
+    assert!(
+        same.contains(&format!(
+            "| pso_cql | {} (p = ",
+            if holds { "pso_cql" } else { "cem" }
+        )),
+        "{same}"
+    );
+    assert!(
+        same.contains(&format!(
+            "The paper names the leader on 1 dataset (single); on the 1 of them where both have every seed on the same data, it leads here on {}. Over the 1 datasets compared on the same data, P(pso_cql > cem) in AUGSRC = ",
+            holds as u8
+        )) && same.contains("| not stated | pso_cql (p = ")
+            && !other.contains("compared on the same data, P("),
+        "{same}"
     );
     std::fs::remove_dir_all(&copy).unwrap();
     // a folder finished on two kinds of CPU names both, each with its cells

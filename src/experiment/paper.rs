@@ -25,6 +25,20 @@ pub struct PaperFile {
     pub table2: Vec<PaperCell>,
     /// The claim of each baseline variant's figure, in the paper's words, by variant name.
     pub baselines: BTreeMap<String, String>,
+    /// Which learner leads on each dataset of a baseline's figure where the paper's text says
+    /// so, by baseline variant name, then dataset; datasets it does not settle are absent.
+    #[serde(default)]
+    pub leads: BTreeMap<String, BTreeMap<String, Lead>>,
+}
+
+/// Who leads on one dataset of Figure 8 or 9, as the paper's text says it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Lead {
+    /// The improved QT-Opt ahead of the baseline.
+    Qtopt,
+    /// The baseline ahead of the improved QT-Opt.
+    Baseline,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -434,7 +448,7 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             s += &format!("The paper: \"{claim}\"\n\n");
         }
         s += &format!(
-            "| dataset | {} AUGSRC | {qv} AUGSRC over its first {n} iterations | seeds ({}, {qv}) | same data (manifest CRC-32) |\n|---|---|---|---|---|\n",
+            "| dataset | {} AUGSRC | {qv} AUGSRC over its first {n} iterations | seeds ({}, {qv}) | same data (manifest CRC-32) | ahead: paper | ahead: here (one-sided permutation p) |\n|---|---|---|---|---|---|---|\n",
             v.name, v.name
         );
         let b = augsrcs(&bdir, &bplan, &v.name, n);
@@ -447,7 +461,16 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             Some(p) => data_crcs(&qdir, p, qv)?,
             None => BTreeMap::new(),
         };
+        let leads = paper.leads.get(&v.name);
+        let (bn, qn) = (
+            bplan.seeds.len(),
+            qplan.as_ref().map_or(0, |p| p.seeds.len()),
+        );
         let (mut ahead, mut both, mut other_data) = (0, 0, 0);
+        // the paper's stated leader: (leads here, datasets it names with every seed done)
+        let (mut held, mut named) = (0, 0);
+        // the same-data datasets' runs, for the test over all of them
+        let (mut xs, mut ys) = (Vec::new(), Vec::new());
         for (d, bv) in &b {
             let qv_d = q.get(d).cloned().unwrap_or_default();
             let cell = |x: &[f64]| {
@@ -474,20 +497,35 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             } else {
                 format!("**no**: {} against {}", list(bs), list(qs))
             };
+            let lead = leads.and_then(|l| l.get(d)).copied();
+            let mut here = "-".to_string();
             if !bv.is_empty() && !qv_d.is_empty() {
                 if same {
                     both += 1;
-                    ahead += (mean_std(&qv_d).0 > mean_std(bv).0) as usize;
+                    let h = lead_here(&qv_d, bv);
+                    ahead += (h.lead == Lead::Qtopt) as usize;
+                    here = format!(
+                        "{} (p = {})",
+                        lead_name(h.lead, qv, &v.name),
+                        format_p(h.p, h.exact)
+                    );
+                    if let Some(l) = lead.filter(|_| bv.len() == bn && qv_d.len() == qn) {
+                        named += 1;
+                        held += (l == h.lead) as usize;
+                    }
+                    xs.push(qv_d.clone());
+                    ys.push(bv.clone());
                 } else {
                     other_data += 1;
                 }
             }
             s += &format!(
-                "| {d} | {} | {} | {}, {} | {data} |\n",
+                "| {d} | {} | {} | {}, {} | {data} | {} | {here} |\n",
                 cell(bv),
                 cell(&qv_d),
                 bv.len(),
-                qv_d.len()
+                qv_d.len(),
+                lead.map_or("not stated".to_string(), |l| lead_name(l, qv, &v.name)),
             );
         }
         s += &format!(
@@ -499,7 +537,106 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
                 " ({other_data} more not compared: their cells trained on different data, last column)"
             );
         }
-        s += ".\n";
+        s += ".";
+        if let Some(l) = leads.filter(|l| !l.is_empty()) {
+            let names = l.keys().map(String::as_str).collect::<Vec<_>>().join(", ");
+            let plural = if l.len() == 1 { "" } else { "s" };
+            s += &format!(
+                " The paper names the leader on {} dataset{plural} ({names})",
+                l.len()
+            );
+            s += &if named == 0 {
+                "; none of them has every seed of both on the same data here.".to_string()
+            } else {
+                format!(
+                    "; on the {named} of them where both have every seed on the same data, it leads here on {held}."
+                )
+            };
+        }
+        if !xs.is_empty() {
+            let p = prob_improvement(&xs, &ys);
+            let (pp, exact) = permutation_p(&xs, &ys, 17);
+            s += &format!(
+                " Over the {} datasets compared on the same data, P({qv} > {}) in AUGSRC = {}, one-sided permutation p = {}.",
+                xs.len(),
+                v.name,
+                with_ci(p, prob_improvement_ci(&xs, &ys, 17)),
+                format_p(pp, exact)
+            );
+        }
+        s += "\n";
     }
     Ok(s)
+}
+
+/// Who leads on one dataset by mean AUGSRC, and the one-sided exact permutation p of that
+/// lead (with 3 runs each the smallest is 1/20 = 0.05, fully separated runs).
+#[derive(Debug, PartialEq)]
+struct LeadHere {
+    lead: Lead,
+    p: f64,
+    exact: bool,
+}
+
+/// [`LeadHere`] of QT-Opt's runs `q` against the baseline's `b` (a tie goes to the baseline:
+/// QT-Opt leads only when its mean is higher).
+fn lead_here(q: &[f64], b: &[f64]) -> LeadHere {
+    let (q, b) = (vec![q.to_vec()], vec![b.to_vec()]);
+    let lead = if mean_std(&q[0]).0 > mean_std(&b[0]).0 {
+        Lead::Qtopt
+    } else {
+        Lead::Baseline
+    };
+    let (p, exact) = match lead {
+        Lead::Qtopt => permutation_p(&q, &b, 17),
+        Lead::Baseline => permutation_p(&b, &q, 17),
+    };
+    LeadHere { lead, p, exact }
+}
+
+fn lead_name(l: Lead, qtopt: &str, baseline: &str) -> String {
+    match l {
+        Lead::Qtopt => qtopt.to_string(),
+        Lead::Baseline => baseline.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Fully separated runs, 3 each: the leader's exact p is 1/20; overlapping runs give a
+    /// larger p; a tie goes to the baseline.
+    #[test]
+    fn the_lead_on_a_dataset_comes_with_its_exact_permutation_p() {
+        let h = lead_here(&[60.0, 61.0, 62.0], &[10.0, 11.0, 12.0]);
+        assert_eq!(
+            h,
+            LeadHere {
+                lead: Lead::Qtopt,
+                p: 0.05,
+                exact: true
+            }
+        );
+        let h = lead_here(&[10.0, 30.0, 50.0], &[20.0, 40.0, 60.0]);
+        assert_eq!(h.lead, Lead::Baseline);
+        // baseline sums above QT-Opt's in 7 of the 20 relabellings (its own, 120, included)
+        assert!(h.exact && (h.p - 0.35).abs() < 1e-12, "{h:?}");
+        assert_eq!(lead_here(&[5.0], &[5.0]).lead, Lead::Baseline);
+    }
+
+    /// The shipped assets name a leader only where the paper's text settles one.
+    #[test]
+    fn the_shipped_paper_file_states_the_leads_of_figures_8_and_9() {
+        let p = PaperFile::load(Path::new(env!("CARGO_MANIFEST_DIR"))).unwrap();
+        let dt = &p.leads["dt"];
+        assert_eq!(dt["multi_replay"], Lead::Baseline);
+        assert_eq!(dt["single_replay"], Lead::Qtopt);
+        assert_eq!(dt.len(), 4);
+        let drq = &p.leads["drqv2_offline"];
+        assert!(drq.values().all(|&l| l == Lead::Qtopt) && !drq.contains_key("single_replay"));
+        for v in p.leads.keys() {
+            assert!(p.baselines.contains_key(v), "{v}");
+        }
+    }
 }
