@@ -29,6 +29,10 @@ pub struct PaperFile {
     /// so, by baseline variant name, then dataset; datasets it does not settle are absent.
     #[serde(default)]
     pub leads: BTreeMap<String, BTreeMap<String, Lead>>,
+    /// The kind of dataset (`random`, `replay`, `drqv2`) a baseline variant trains best on,
+    /// by variant name, where the paper says so.
+    #[serde(default)]
+    pub best_kind: BTreeMap<String, String>,
 }
 
 /// Who leads on one dataset of Figure 8 or 9, as the paper's text says it.
@@ -565,8 +569,64 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
             );
         }
         s += "\n";
+        if let Some(kind) = paper.best_kind.get(&v.name) {
+            s += &format!("\n{}\n", best_kind_line(&v.name, kind, &b, bn));
+        }
     }
     Ok(s)
+}
+
+/// Whether baseline `variant` trains best on the `kind` data of each scene (datasets are
+/// named SCENE_KIND): per scene whose datasets all have every one of the `planned` seeds,
+/// `kind`'s mean AUGSRC against the best of the scene's other datasets, with the one-sided
+/// exact permutation p that `kind`'s runs score above that runner-up's.
+fn best_kind_line(
+    variant: &str,
+    kind: &str,
+    aug: &BTreeMap<String, Vec<f64>>,
+    planned: usize,
+) -> String {
+    let mut scenes: BTreeMap<&str, Vec<(&str, &Vec<f64>)>> = BTreeMap::new();
+    for (d, v) in aug {
+        if let Some((scene, k)) = d.rsplit_once('_') {
+            scenes.entry(scene).or_default().push((k, v));
+        }
+    }
+    let (mut held, mut counted, mut parts) = (0, 0, Vec::new());
+    for (scene, ds) in &scenes {
+        let complete = ds.iter().all(|(_, v)| v.len() == planned && planned > 0);
+        let Some((_, best)) = ds.iter().find(|(k, _)| *k == kind) else {
+            continue;
+        };
+        let Some((rk, ru)) = ds
+            .iter()
+            .filter(|(k, _)| *k != kind)
+            .max_by(|a, b| mean_std(a.1).0.total_cmp(&mean_std(b.1).0))
+        else {
+            continue;
+        };
+        if !complete {
+            continue;
+        }
+        counted += 1;
+        let (m, r) = (mean_std(best).0, mean_std(ru).0);
+        held += (m > r) as usize;
+        let (p, exact) = permutation_p(&[best.to_vec()], &[ru.to_vec()], 17);
+        parts.push(format!(
+            "{scene}: {m:.1} against {scene}_{rk}'s {r:.1}, p = {}",
+            format_p(p, exact)
+        ));
+    }
+    let mut s = format!("**{variant}'s AUGSRC highest on the {kind} data of each scene**: ");
+    if counted == 0 {
+        s += "no scene has every seed of each of its datasets yet.";
+    } else {
+        s += &format!(
+            "here on {held} of {counted} scenes ({}; one-sided permutation p of the {kind} data above the scene's next best).",
+            parts.join("; ")
+        );
+    }
+    s
 }
 
 /// Who leads on one dataset by mean AUGSRC, and the one-sided exact permutation p of that
@@ -625,6 +685,37 @@ mod tests {
         assert_eq!(lead_here(&[5.0], &[5.0]).lead, Lead::Baseline);
     }
 
+    /// Per scene with every seed: the kind's mean against the next best dataset's, with its
+    /// exact p (16 of the 20 relabellings of multi reach its sum, 90); a scene with a seed
+    /// missing is not counted.
+    #[test]
+    fn the_best_kind_line_compares_each_scene_with_its_next_best_dataset() {
+        let aug: BTreeMap<String, Vec<f64>> = [
+            ("single_replay", vec![50.0, 51.0, 52.0]),
+            ("single_random", vec![10.0, 20.0, 30.0]),
+            ("single_drqv2", vec![0.0, 1.0, 2.0]),
+            ("multi_replay", vec![10.0, 30.0, 50.0]),
+            ("multi_random", vec![20.0, 40.0, 60.0]),
+            ("multi_drqv2", vec![0.0, 0.0, 0.0]),
+        ]
+        .into_iter()
+        .map(|(d, v)| (d.to_string(), v))
+        .collect();
+        let s = best_kind_line("drq", "replay", &aug, 3);
+        assert_eq!(
+            s,
+            "**drq's AUGSRC highest on the replay data of each scene**: here on 1 of 2 scenes \
+             (multi: 30.0 against multi_random's 40.0, p = 0.800; single: 51.0 against \
+             single_random's 20.0, p = 0.050; one-sided permutation p of the replay data above \
+             the scene's next best)."
+        );
+        let mut short = aug.clone();
+        short.get_mut("multi_drqv2").unwrap().pop();
+        let s = best_kind_line("drq", "replay", &short, 3);
+        assert!(s.contains("here on 1 of 1 scenes (single: "), "{s}");
+        assert!(best_kind_line("drq", "replay", &short, 4).contains("no scene has every seed"));
+    }
+
     /// The shipped assets name a leader only where the paper's text settles one.
     #[test]
     fn the_shipped_paper_file_states_the_leads_of_figures_8_and_9() {
@@ -635,8 +726,9 @@ mod tests {
         assert_eq!(dt.len(), 4);
         let drq = &p.leads["drqv2_offline"];
         assert!(drq.values().all(|&l| l == Lead::Qtopt) && !drq.contains_key("single_replay"));
-        for v in p.leads.keys() {
+        for v in p.leads.keys().chain(p.best_kind.keys()) {
             assert!(p.baselines.contains_key(v), "{v}");
         }
+        assert_eq!(p.best_kind["drqv2_offline"], "replay");
     }
 }
