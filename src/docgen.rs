@@ -18,7 +18,9 @@
 //!   `paper:baselines:BASE:QTOPT:VARIANT` and `paper:headline:FOLDER`: the paper's figures
 //!   (`assets/paper.toml`) beside the records' ([`crate::experiment::table2_block`],
 //!   [`crate::experiment::claim_block`], [`crate::experiment::baselines_block`],
-//!   [`crate::experiment::headline_block`]);
+//!   [`crate::experiment::headline_block`]); a baselines block also draws, per dataset both
+//!   trained on the same data, the paper's Figure 8 or 9 picture of the two learners'
+//!   curves (`results/BASE/<variant>_versus_QTOPT_VARIANT_<dataset>.png`);
 //!
 //! `--check` writes nothing and fails, naming each block, where a block differs from what
 //! the records give (CI runs it: a number typed into a block, or a record changed without
@@ -175,7 +177,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         return crate::experiment::claim_block(root, spec);
     }
     if let Some(spec) = name.strip_prefix("paper:baselines:") {
-        return crate::experiment::baselines_block(root, spec);
+        return crate::experiment::baselines_block(root, spec, !check);
     }
     if let Some(folder) = name.strip_prefix("paper:headline:") {
         return crate::experiment::headline_block(root, folder);

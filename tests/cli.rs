@@ -3127,6 +3127,17 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
             && !other.contains("compared on the same data, P("),
         "{same}"
     );
+    // the paper's picture, both learners' curves, only where both trained on the same data
+    // (one per baseline variant: cem's and pso_cql's against pso_cql)
+    let versus =
+        |b: &str, q: &str| root.join(format!("results/smoke/{b}_versus_{q}_pso_cql_single.png"));
+    assert!(versus("cem", "smoke").exists() && versus("pso_cql", "smoke").exists());
+    assert!(!versus("cem", "smoke-other").exists());
+    assert!(
+        same.contains("](../results/smoke/cem_versus_smoke_pso_cql_single.png)")
+            && !other.contains("versus_"),
+        "{doc}"
+    );
     std::fs::remove_dir_all(&copy).unwrap();
     // a folder finished on two kinds of CPU names both, each with its cells
     for s in ["seed0", "seed1"] {

@@ -196,6 +196,19 @@ fn regenerate_docs(records: &Path) -> Vec<PathBuf> {
                         n.starts_with("report") || n.starts_with("curves")
                     })
             }));
+            // the baselines blocks' pictures, which a record of another folder redraws
+            let folders = std::fs::read_dir(root.join("results"))
+                .into_iter()
+                .flatten();
+            for f in folders.flatten() {
+                let made = std::fs::read_dir(f.path()).into_iter().flatten().flatten();
+                files.extend(made.map(|e| e.path()).filter(|p| {
+                    p.is_file()
+                        && p.extension().is_some_and(|x| x == "png")
+                        && p.file_name()
+                            .is_some_and(|n| n.to_string_lossy().contains("_versus_"))
+                }));
+            }
             files
         }
         Err(e) => {

@@ -398,6 +398,23 @@ fn augsrcs(dir: &Path, plan: &Plan, variant: &str, iterations: u64) -> BTreeMap<
     out
 }
 
+/// The train-object curves, cut at `iterations`, of `variant`'s finished cells on dataset
+/// `d` in records folder `dir`.
+fn train_curves(dir: &Path, plan: &Plan, variant: &str, d: &str, iterations: u64) -> Vec<Curve> {
+    plan.seeds
+        .iter()
+        .map(|s| dir.join(variant).join(d).join(format!("seed{s}")))
+        .filter(|c| matches!(cell_state(c, plan.iterations), CellState::Done))
+        .map(|c| {
+            curve(&c.join("eval_log.jsonl"), "train")
+                .into_iter()
+                .filter(|&(i, _)| i <= iterations)
+                .collect::<Curve>()
+        })
+        .filter(|c| !c.is_empty())
+        .collect()
+}
+
 /// Per dataset of `plan`: the dataset manifest CRC-32s named by `variant`'s cell records in
 /// records folder `dir` (one, where every cell trained on the same data).
 fn data_crcs(dir: &Path, plan: &Plan, variant: &str) -> Result<BTreeMap<String, BTreeSet<String>>> {
@@ -423,8 +440,12 @@ fn data_crcs(dir: &Path, plan: &Plan, variant: &str) -> Result<BTreeMap<String, 
 
 /// The `paper:baselines:BASE:QTOPT:VARIANT` block: every variant of records folder BASE
 /// against QT-Opt variant VARIANT of records folder QTOPT, per dataset of BASE, both as
-/// AUGSRC over BASE's length (the QT-Opt curve cut there), with the paper's claim.
-pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
+/// AUGSRC over BASE's length (the QT-Opt curve cut there), with the paper's claim. Each
+/// dataset both trained on the same data gets the paper's picture, the two mean curves over
+/// seeds with their std bands
+/// (`results/BASE/<baseline variant>_versus_QTOPT_VARIANT_<dataset>.png`, drawn where
+/// `write`).
+pub fn baselines_block(root: &Path, spec: &str, write: bool) -> Result<String> {
     let parts: Vec<&str> = spec.split(':').collect();
     let [base, qtopt, qv] = parts[..] else {
         return Err(Error::Other(format!(
@@ -475,6 +496,7 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
         let (mut held, mut named) = (0, 0);
         // the same-data datasets' runs, for the test over all of them
         let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        let mut figures = Vec::new();
         for (d, bv) in &b {
             let qv_d = q.get(d).cloned().unwrap_or_default();
             let cell = |x: &[f64]| {
@@ -519,6 +541,25 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
                     }
                     xs.push(qv_d.clone());
                     ys.push(bv.clone());
+                    let (bcs, qcs) = (
+                        train_curves(&bdir, &bplan, &v.name, d, n),
+                        qplan
+                            .as_ref()
+                            .map(|p| train_curves(&qdir, p, qv, d, n))
+                            .unwrap_or_default(),
+                    );
+                    let series = vec![
+                        (format!("{} ({} seeds)", v.name, bcs.len()), mean_band(&bcs)),
+                        (
+                            format!("{qv} of {qtopt} ({} seeds)", qcs.len()),
+                            mean_band(&qcs),
+                        ),
+                    ];
+                    let png = bdir.join(format!("{}_versus_{qtopt}_{qv}_{d}.png", v.name));
+                    if write {
+                        plot_dataset(&png, d, &series)?;
+                    }
+                    figures.push(png);
                 } else {
                     other_data += 1;
                 }
@@ -571,6 +612,14 @@ pub fn baselines_block(root: &Path, spec: &str) -> Result<String> {
         s += "\n";
         if let Some(kind) = paper.best_kind.get(&v.name) {
             s += &format!("\n{}\n", best_kind_line(&v.name, kind, &b, bn));
+        }
+        for f in &figures {
+            let rel = f.strip_prefix(root).unwrap_or(f);
+            let name = f
+                .file_stem()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
+            s += &format!("\n![{name}]({})\n", Path::new("..").join(rel).display());
         }
     }
     Ok(s)

@@ -270,10 +270,27 @@ pub fn smooth(v: &[f64], w: usize) -> Vec<f64> {
 pub const SMOOTH_WINDOW: usize = 3;
 
 /// A named curve: (iteration, mean GSR, std) per evaluation.
-type Series = (String, Vec<(u64, f64, f64)>);
+pub(crate) type Series = (String, Vec<(u64, f64, f64)>);
 
 /// A curve: (iteration, GSR) points.
-type Curve = Vec<(u64, f64)>;
+pub(crate) type Curve = Vec<(u64, f64)>;
+
+/// The mean curve over seeds, with its std, at the iterations every seed's curve has, both
+/// smoothed over [`SMOOTH_WINDOW`] points; one seed draws no band (its spread is undefined,
+/// not zero wide).
+pub(crate) fn mean_band(curves: &[Curve]) -> Vec<(u64, f64, f64)> {
+    let n = curves.iter().map(Vec::len).min().unwrap_or(0);
+    let at = |i: usize| curves.iter().map(|c| c[i].1).collect::<Vec<_>>();
+    let means: Vec<f64> = (0..n).map(|i| mean_std(&at(i)).0).collect();
+    let stds: Vec<f64> = (0..n)
+        .map(|i| {
+            let sd = mean_std(&at(i)).1;
+            if sd.is_finite() { sd } else { 0.0 }
+        })
+        .collect();
+    let (ms, ss) = (smooth(&means, SMOOTH_WINDOW), smooth(&stds, SMOOTH_WINDOW));
+    (0..n).map(|i| (curves[0][i].0, ms[i], ss[i])).collect()
+}
 
 pub(crate) fn plot_dataset(path: &Path, dataset: &str, series: &[Series]) -> Result<()> {
     use crate::plot::{Frame, band_line, unit_chart};
@@ -534,25 +551,11 @@ pub fn report_with(
                 test_augsrc_mean: tm,
                 test_augsrc_std: tsd,
             });
-            // the mean curve over seeds at the iterations every finished seed has
             if !curves.is_empty() {
-                let n = curves.iter().map(Vec::len).min().unwrap_or(0);
-                let means: Vec<f64> = (0..n)
-                    .map(|i| mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>()).0)
-                    .collect();
-                let stds: Vec<f64> = (0..n)
-                    .map(|i| {
-                        // one seed draws no band (its spread is undefined, not zero wide)
-                        let sd = mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>()).1;
-                        if sd.is_finite() { sd } else { 0.0 }
-                    })
-                    .collect();
-                let (ms, ss) = (smooth(&means, SMOOTH_WINDOW), smooth(&stds, SMOOTH_WINDOW));
-                let pts = (0..n).map(|i| (curves[0][i].0, ms[i], ss[i])).collect();
-                by_dataset
-                    .entry(d.clone())
-                    .or_default()
-                    .push((format!("{} ({} seeds)", v.name, curves.len()), pts));
+                by_dataset.entry(d.clone()).or_default().push((
+                    format!("{} ({} seeds)", v.name, curves.len()),
+                    mean_band(&curves),
+                ));
             }
             tasks.push(fin);
             aug_tasks.push(aug);
