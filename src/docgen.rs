@@ -179,6 +179,9 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
     if let Some(spec) = name.strip_prefix("paper:baselines:") {
         return crate::experiment::baselines_block(root, spec, !check);
     }
+    if let Some(spec) = name.strip_prefix("findings:") {
+        return findings_block(root, spec);
+    }
     if let Some(folder) = name.strip_prefix("paper:headline:") {
         return crate::experiment::headline_block(root, folder);
     }
@@ -213,7 +216,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
         return cell_costs_table(root, folders);
     }
     Err(Error::Other(format!(
-        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, collections:FOLDER, checks:FOLDER, regenerated:FOLDER, heatmaps:FOLDER, search-quality:FOLDER, cell-costs:FOLDER,FOLDER..., latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER)"
+        "unknown generated block `{name}` (known: policy-table, experiment:FOLDER, datasets:FOLDER, collections:FOLDER, checks:FOLDER, regenerated:FOLDER, heatmaps:FOLDER, search-quality:FOLDER, cell-costs:FOLDER,FOLDER..., latency:FOLDER, quickstart:FOLDER, steps:FOLDER, paper:table2:FOLDER, paper:claim:CLAIM:FOLDER, paper:baselines:BASE:QTOPT:VARIANT, paper:headline:FOLDER, findings:TABLE2:BASE=QTOPT+QTOPT...:BENCH)"
     )))
 }
 
@@ -364,20 +367,9 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
     for f in files {
         let r = read(&f)?;
         let ms = |v: &serde_json::Value| v.as_f64().map_or("-".into(), |x| format!("{x:.2} ms"));
-        let row = |k: &str| {
-            r["rows"]
-                .as_array()
-                .and_then(|a| a.iter().find(|x| x["maximizer"] == k))
-                .cloned()
-                .unwrap_or_default()
-        };
+        let row = |k: &str| maximizer_row(&r, k);
         let (c, p, a) = (row("cem"), row("pso"), &r["acting"]);
-        if let (Some(x), Some(y)) = (
-            c["latency_ms_1_env"].as_f64(),
-            p["latency_ms_1_env"].as_f64(),
-        ) {
-            one_env.push((x, y));
-        }
+        one_env.extend(one_env_ms(&c, &p));
         if let (Some(x), Some(y), Some(b), Some(n)) = (
             a["latency_ms_1_env"].as_f64(),
             a["amortised_ms_per_action"].as_f64(),
@@ -421,6 +413,80 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
         ),
         &one_env,
         &acting,
+    );
+    Ok(s)
+}
+
+/// The row of maximiser `k` (`cem`, `pso`) of a `bench act` record (null where absent).
+fn maximizer_row(r: &serde_json::Value, k: &str) -> serde_json::Value {
+    r["rows"]
+        .as_array()
+        .and_then(|a| a.iter().find(|x| x["maximizer"] == k))
+        .cloned()
+        .unwrap_or_default()
+}
+
+/// A `bench act` record's (CEM, PSO) latency for one env at the training budget, from its
+/// two maximisers' rows.
+fn one_env_ms(cem: &serde_json::Value, pso: &serde_json::Value) -> Option<(f64, f64)> {
+    Some((
+        cem["latency_ms_1_env"].as_f64()?,
+        pso["latency_ms_1_env"].as_f64()?,
+    ))
+}
+
+/// The `findings:TABLE2:BASE=QTOPT+QTOPT...:BENCH` block: one row per finding of the paper,
+/// whether it holds here, and the test behind it ([`crate::experiment::findings_rows`]), then
+/// the latency from the `bench act` records of `results/BENCH`.
+fn findings_block(root: &Path, spec: &str) -> Result<String> {
+    let parts: Vec<&str> = spec.split(':').collect();
+    let (Some((&table2, rest)), Some(&bench)) = (parts.split_first(), parts.last()) else {
+        return Err(Error::Other(format!(
+            "generated block `findings:{spec}`: expected TABLE2:BASE=QTOPT+QTOPT...:BENCH"
+        )));
+    };
+    let mut baselines = Vec::new();
+    for b in &rest[..rest.len().saturating_sub(1)] {
+        let Some((base, q)) = b.split_once('=') else {
+            return Err(Error::Other(format!(
+                "generated block `findings:{spec}`: `{b}` is not BASE=QTOPT+QTOPT..."
+            )));
+        };
+        baselines.push((base, q.split('+').collect::<Vec<_>>()));
+    }
+    if parts.len() < 2 {
+        return Err(Error::Other(format!(
+            "generated block `findings:{spec}`: expected TABLE2:BASE=QTOPT+QTOPT...:BENCH"
+        )));
+    }
+    let paper = crate::experiment::PaperFile::load(root)?;
+    let mut s = String::from(
+        "| the paper's finding (the records) | in the paper | here | the test behind it |\n|---|---|---|---|\n",
+    );
+    s += &crate::experiment::findings_rows(root, table2, &baselines)?;
+    let mut one_env = Vec::new();
+    for f in json_files(&root.join("results").join(bench), "act-", true)? {
+        let r = read(&f)?;
+        let row = |k: &str| maximizer_row(&r, k);
+        one_env.extend(one_env_ms(&row("cem"), &row("pso")));
+    }
+    let (pc, pp) = (
+        paper.latency.cem_ms_per_action,
+        paper.latency.pso_ms_per_action,
+    );
+    let here = if one_env.is_empty() {
+        "no `bench act` record yet".to_string()
+    } else {
+        let max = |f: fn(&(f64, f64)) -> f64| one_env.iter().map(f).fold(f64::MIN, f64::max);
+        let (mc, mp) = (max(|v| v.0), max(|v| v.1));
+        format!(
+            "{}: at most {mc:.2} and {mp:.2} ms on {} machine(s)",
+            if mc < pc && mp < pp { "yes" } else { "no" },
+            one_env.len()
+        )
+    };
+    s += &format!(
+        "| Both searches real-time (the latency, `{bench}`) | CEM {pc:.2} ms, PSO {pp:.2} ms an action | {here} | measured: one env at the training budget (`bench act`) |\n"
     );
     Ok(s)
 }

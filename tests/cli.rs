@@ -3138,6 +3138,32 @@ fn experiment_records_are_small_reportable_and_tied_to_their_dataset() {
             && !other.contains("versus_"),
         "{doc}"
     );
+    // the findings at a glance: Table 2's claims as their blocks count them; each baseline
+    // variant against the first QT-Opt folder that trained on its data (smoke-other's cells
+    // name another manifest, so smoke's are compared); the latency without a bench record
+    let doc = generated("findings:smoke:smoke=smoke-other+smoke:no-bench");
+    let h = holds as u8;
+    assert!(
+        doc.contains(&format!(
+            "| PSO's AUGSRC above CEM's (Table 2, `smoke`) | on 1 of 1 datasets | on {h} of 1 datasets with every seed | P(pso_cql > cem) in AUGSRC = "
+        )) && doc.contains(&format!(
+            "| pso_cql ahead of cem (`smoke`, `smoke-other`, `smoke`) | on 1 of the 1 datasets its text settles | on {h} of 1 datasets compared on the same data; the paper's leader on {h} of the 1 it names with every seed | P(pso_cql > cem) in AUGSRC = "
+        )) && doc.contains("| pso_cql ahead of pso_cql (`smoke`, `smoke-other`, `smoke`) | on 0 of the 0 datasets its text settles | on 0 of 1 datasets")
+            && doc.contains("| no `bench act` record yet |"),
+        "{doc}"
+    );
+    std::fs::write(
+        root.join("docs/results.md"),
+        "<!-- generated:findings:smoke:smoke:x -->\n<!-- /generated:findings:smoke:smoke:x -->\n",
+    )
+    .unwrap();
+    fails_with(
+        &["docs", "generate", "--root", r],
+        &[
+            "findings:smoke:smoke:x",
+            "`smoke` is not BASE=QTOPT+QTOPT...",
+        ],
+    );
     std::fs::remove_dir_all(&copy).unwrap();
     // a folder finished on two kinds of CPU names both, each with its cells
     for s in ["seed0", "seed1"] {

@@ -145,6 +145,8 @@ struct Tally {
     what: &'static str,
     paper: (usize, usize),
     ours: (usize, usize),
+    /// The test behind the claim over every finished cell (empty before one).
+    test: String,
 }
 
 /// The `paper:claim:CLAIM:FOLDER` block: one claim of Table 2, dataset by dataset, the paper's
@@ -276,6 +278,7 @@ fn claim_table(
     };
     s += &format!("\n**{what}**: in the paper on {pa} of {pn} datasets; here {ours}");
     // the test behind the claim, on the claim's own metric (and final GSR beside AUGSRC)
+    let mut tested = String::new();
     if let Some(r) = rep.filter(|r| r.variants.iter().all(|v| v.runs > 0)) {
         fn pair<'a>(l: &'a [Improvement], a: &str, b: &str) -> Option<&'a Improvement> {
             l.iter().find(|i| i.a == a && i.b == b)
@@ -303,8 +306,9 @@ fn claim_table(
                 parts.push(format!("in final GSR = {}", test(i)));
             }
         }
+        tested = parts.join("; ");
         if !parts.is_empty() {
-            s += &format!(". Over every finished cell, {}", parts.join("; "));
+            s += &format!(". Over every finished cell, {tested}");
         }
     }
     s += ".\n";
@@ -312,6 +316,7 @@ fn claim_table(
         what,
         paper: (pa, pn),
         ours: (oa, on),
+        test: tested,
     };
     Ok((s, tally))
 }
@@ -438,6 +443,148 @@ fn data_crcs(dir: &Path, plan: &Plan, variant: &str) -> Result<BTreeMap<String, 
     Ok(out)
 }
 
+/// A baseline plan's records and a QT-Opt records folder, for the baselines and findings
+/// blocks.
+struct Sides {
+    base: String,
+    qtopt: String,
+    bdir: PathBuf,
+    qdir: PathBuf,
+    bplan: Plan,
+    qplan: Option<Plan>,
+}
+
+impl Sides {
+    /// None before the baseline plan's first cell.
+    fn load(root: &Path, base: &str, qtopt: &str) -> Result<Option<Self>> {
+        let (bdir, qdir) = (
+            root.join("results").join(base),
+            root.join("results").join(qtopt),
+        );
+        if !bdir.join("plan.json").exists() {
+            return Ok(None);
+        }
+        let bplan = resolved_plan(&bdir)?;
+        let qplan = qdir
+            .join("plan.json")
+            .exists()
+            .then(|| resolved_plan(&qdir))
+            .transpose()?;
+        Ok(Some(Sides {
+            base: base.into(),
+            qtopt: qtopt.into(),
+            bdir,
+            qdir,
+            bplan,
+            qplan,
+        }))
+    }
+
+    /// Per dataset of the baseline plan: baseline variant `bv` against QT-Opt variant `qv`,
+    /// both as AUGSRC over the baseline plan's length.
+    fn compare(&self, bv: &str, qv: &str) -> Result<Vec<Compared>> {
+        let n = self.bplan.iterations;
+        let b = augsrcs(&self.bdir, &self.bplan, bv, n);
+        let q = self
+            .qplan
+            .as_ref()
+            .map(|p| augsrcs(&self.qdir, p, qv, n))
+            .unwrap_or_default();
+        let bc = data_crcs(&self.bdir, &self.bplan, bv)?;
+        let qc = match &self.qplan {
+            Some(p) => data_crcs(&self.qdir, p, qv)?,
+            None => BTreeMap::new(),
+        };
+        let qn = self.qplan.as_ref().map_or(0, |p| p.seeds.len());
+        Ok(b.into_iter()
+            .map(|(d, base)| {
+                let qtopt = q.get(&d).cloned().unwrap_or_default();
+                Compared {
+                    complete: base.len() == self.bplan.seeds.len() && qtopt.len() == qn,
+                    base_crcs: bc.get(&d).cloned().unwrap_or_default(),
+                    qtopt_crcs: qc.get(&d).cloned().unwrap_or_default(),
+                    dataset: d,
+                    base,
+                    qtopt,
+                }
+            })
+            .collect())
+    }
+}
+
+/// One dataset of a baseline plan against one QT-Opt variant's records.
+struct Compared {
+    dataset: String,
+    /// The baseline's AUGSRCs, one per finished cell.
+    base: Vec<f64>,
+    /// QT-Opt's AUGSRCs over the baseline plan's length.
+    qtopt: Vec<f64>,
+    base_crcs: BTreeSet<String>,
+    qtopt_crcs: BTreeSet<String>,
+    /// Both have every planned seed.
+    complete: bool,
+}
+
+impl Compared {
+    /// Every cell of both trained on one and the same dataset.
+    fn same_data(&self) -> bool {
+        self.base_crcs.len() == 1 && self.base_crcs == self.qtopt_crcs
+    }
+
+    /// Both have finished cells on the same data.
+    fn comparable(&self) -> bool {
+        self.same_data() && !self.base.is_empty() && !self.qtopt.is_empty()
+    }
+}
+
+/// What the comparable datasets of a baseline show: where QT-Opt leads, where the paper's
+/// stated leader leads here, and the test over all of them.
+struct BaselineTally {
+    /// (QT-Opt ahead, datasets compared)
+    ahead: (usize, usize),
+    /// (the paper's leader leads here, datasets it names that have every seed)
+    held: (usize, usize),
+    /// P(QT-Opt > baseline) in AUGSRC with its CI and the permutation p; None without a
+    /// compared dataset.
+    test: Option<String>,
+}
+
+fn baseline_tally(
+    rows: &[&Compared],
+    leads: Option<&BTreeMap<String, Lead>>,
+    qv: &str,
+    bv: &str,
+) -> BaselineTally {
+    let (mut ahead, mut held, mut named) = (0, 0, 0);
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    for r in rows.iter().filter(|r| r.comparable()) {
+        let h = lead_here(&r.qtopt, &r.base);
+        ahead += (h.lead == Lead::Qtopt) as usize;
+        if let Some(&l) = leads.and_then(|l| l.get(&r.dataset)).filter(|_| r.complete) {
+            named += 1;
+            held += (l == h.lead) as usize;
+        }
+        xs.push(r.qtopt.clone());
+        ys.push(r.base.clone());
+    }
+    let test = (!xs.is_empty()).then(|| {
+        let (p, exact) = permutation_p(&xs, &ys, 17);
+        format!(
+            "P({qv} > {bv}) in AUGSRC = {}, one-sided permutation p = {}",
+            with_ci(
+                prob_improvement(&xs, &ys),
+                prob_improvement_ci(&xs, &ys, 17)
+            ),
+            format_p(p, exact)
+        )
+    });
+    BaselineTally {
+        ahead: (ahead, xs.len()),
+        held: (held, named),
+        test,
+    }
+}
+
 /// The `paper:baselines:BASE:QTOPT:VARIANT` block: every variant of records folder BASE
 /// against QT-Opt variant VARIANT of records folder QTOPT, per dataset of BASE, both as
 /// AUGSRC over BASE's length (the QT-Opt curve cut there), with the paper's claim. Each
@@ -453,22 +600,12 @@ pub fn baselines_block(root: &Path, spec: &str, write: bool) -> Result<String> {
         )));
     };
     let paper = PaperFile::load(root)?;
-    let (bdir, qdir) = (
-        root.join("results").join(base),
-        root.join("results").join(qtopt),
-    );
-    if !bdir.join("plan.json").exists() {
+    let Some(sides) = Sides::load(root, base, qtopt)? else {
         return Ok(format!("No cell of `results/{base}` has finished yet.\n"));
-    }
-    let bplan = resolved_plan(&bdir)?;
-    let qplan = qdir
-        .join("plan.json")
-        .exists()
-        .then(|| resolved_plan(&qdir))
-        .transpose()?;
-    let n = bplan.iterations;
+    };
+    let n = sides.bplan.iterations;
     let mut s = String::new();
-    for v in &bplan.variants {
+    for v in &sides.bplan.variants {
         if let Some(claim) = paper.baselines.get(&v.name) {
             s += &format!("The paper: \"{claim}\"\n\n");
         }
@@ -476,29 +613,11 @@ pub fn baselines_block(root: &Path, spec: &str, write: bool) -> Result<String> {
             "| dataset | {} AUGSRC | {qv} AUGSRC over its first {n} iterations | seeds ({}, {qv}) | same data (manifest CRC-32) | ahead: paper | ahead: here (one-sided permutation p) |\n|---|---|---|---|---|---|---|\n",
             v.name, v.name
         );
-        let b = augsrcs(&bdir, &bplan, &v.name, n);
-        let q = qplan
-            .as_ref()
-            .map(|p| augsrcs(&qdir, p, qv, n))
-            .unwrap_or_default();
-        let bc = data_crcs(&bdir, &bplan, &v.name)?;
-        let qc = match &qplan {
-            Some(p) => data_crcs(&qdir, p, qv)?,
-            None => BTreeMap::new(),
-        };
+        let rows = sides.compare(&v.name, qv)?;
         let leads = paper.leads.get(&v.name);
-        let (bn, qn) = (
-            bplan.seeds.len(),
-            qplan.as_ref().map_or(0, |p| p.seeds.len()),
-        );
-        let (mut ahead, mut both, mut other_data) = (0, 0, 0);
-        // the paper's stated leader: (leads here, datasets it names with every seed done)
-        let (mut held, mut named) = (0, 0);
-        // the same-data datasets' runs, for the test over all of them
-        let (mut xs, mut ys) = (Vec::new(), Vec::new());
         let mut figures = Vec::new();
-        for (d, bv) in &b {
-            let qv_d = q.get(d).cloned().unwrap_or_default();
+        for r in &rows {
+            let d = &r.dataset;
             let cell = |x: &[f64]| {
                 if x.is_empty() {
                     "-".to_string()
@@ -507,75 +626,53 @@ pub fn baselines_block(root: &Path, spec: &str, write: bool) -> Result<String> {
                     pm(m, sd, 1)
                 }
             };
-            let empty = BTreeSet::new();
-            let (bs, qs) = (bc.get(d).unwrap_or(&empty), qc.get(d).unwrap_or(&empty));
             let list = |x: &BTreeSet<String>| {
                 x.iter()
                     .map(|c| format!("`{c}`"))
                     .collect::<Vec<_>>()
                     .join(" ")
             };
-            let same = bs.len() == 1 && bs == qs;
-            let data = if bs.is_empty() || qs.is_empty() {
+            let data = if r.base_crcs.is_empty() || r.qtopt_crcs.is_empty() {
                 "-".to_string()
-            } else if same {
-                format!("yes, {}", list(bs))
+            } else if r.same_data() {
+                format!("yes, {}", list(&r.base_crcs))
             } else {
-                format!("**no**: {} against {}", list(bs), list(qs))
+                format!(
+                    "**no**: {} against {}",
+                    list(&r.base_crcs),
+                    list(&r.qtopt_crcs)
+                )
             };
-            let lead = leads.and_then(|l| l.get(d)).copied();
             let mut here = "-".to_string();
-            if !bv.is_empty() && !qv_d.is_empty() {
-                if same {
-                    both += 1;
-                    let h = lead_here(&qv_d, bv);
-                    ahead += (h.lead == Lead::Qtopt) as usize;
-                    here = format!(
-                        "{} (p = {})",
-                        lead_name(h.lead, qv, &v.name),
-                        format_p(h.p, h.exact)
-                    );
-                    if let Some(l) = lead.filter(|_| bv.len() == bn && qv_d.len() == qn) {
-                        named += 1;
-                        held += (l == h.lead) as usize;
-                    }
-                    xs.push(qv_d.clone());
-                    ys.push(bv.clone());
-                    let (bcs, qcs) = (
-                        train_curves(&bdir, &bplan, &v.name, d, n),
-                        qplan
-                            .as_ref()
-                            .map(|p| train_curves(&qdir, p, qv, d, n))
-                            .unwrap_or_default(),
-                    );
-                    let series = vec![
-                        (format!("{} ({} seeds)", v.name, bcs.len()), mean_band(&bcs)),
-                        (
-                            format!("{qv} of {qtopt} ({} seeds)", qcs.len()),
-                            mean_band(&qcs),
-                        ),
-                    ];
-                    let png = bdir.join(format!("{}_versus_{qtopt}_{qv}_{d}.png", v.name));
-                    if write {
-                        plot_dataset(&png, d, &series)?;
-                    }
-                    figures.push(png);
-                } else {
-                    other_data += 1;
-                }
+            if r.comparable() {
+                let h = lead_here(&r.qtopt, &r.base);
+                here = format!(
+                    "{} (p = {})",
+                    lead_name(h.lead, qv, &v.name),
+                    format_p(h.p, h.exact)
+                );
+                figures.push(versus_figure(&sides, &v.name, qv, d, write)?);
             }
             s += &format!(
                 "| {d} | {} | {} | {}, {} | {data} | {} | {here} |\n",
-                cell(bv),
-                cell(&qv_d),
-                bv.len(),
-                qv_d.len(),
-                lead.map_or("not stated".to_string(), |l| lead_name(l, qv, &v.name)),
+                cell(&r.base),
+                cell(&r.qtopt),
+                r.base.len(),
+                r.qtopt.len(),
+                leads
+                    .and_then(|l| l.get(d))
+                    .map_or("not stated".to_string(), |&l| lead_name(l, qv, &v.name)),
             );
         }
+        let all: Vec<&Compared> = rows.iter().collect();
+        let t = baseline_tally(&all, leads, qv, &v.name);
+        let other_data = rows
+            .iter()
+            .filter(|r| !r.same_data() && !r.base.is_empty() && !r.qtopt.is_empty())
+            .count();
         s += &format!(
-            "\n{qv} ahead of {} on {ahead} of the {both} datasets where both have finished seeds on the same data",
-            v.name
+            "\n{qv} ahead of {} on {} of the {} datasets where both have finished seeds on the same data",
+            v.name, t.ahead.0, t.ahead.1
         );
         if other_data > 0 {
             s += &format!(
@@ -590,28 +687,31 @@ pub fn baselines_block(root: &Path, spec: &str, write: bool) -> Result<String> {
                 " The paper names the leader on {} dataset{plural} ({names})",
                 l.len()
             );
-            s += &if named == 0 {
+            s += &if t.held.1 == 0 {
                 "; none of them has every seed of both on the same data here.".to_string()
             } else {
                 format!(
-                    "; on the {named} of them where both have every seed on the same data, it leads here on {held}."
+                    "; on the {} of them where both have every seed on the same data, it leads here on {}.",
+                    t.held.1, t.held.0
                 )
             };
         }
-        if !xs.is_empty() {
-            let p = prob_improvement(&xs, &ys);
-            let (pp, exact) = permutation_p(&xs, &ys, 17);
+        if let Some(test) = &t.test {
             s += &format!(
-                " Over the {} datasets compared on the same data, P({qv} > {}) in AUGSRC = {}, one-sided permutation p = {}.",
-                xs.len(),
-                v.name,
-                with_ci(p, prob_improvement_ci(&xs, &ys, 17)),
-                format_p(pp, exact)
+                " Over the {} datasets compared on the same data, {test}.",
+                t.ahead.1
             );
         }
         s += "\n";
         if let Some(kind) = paper.best_kind.get(&v.name) {
-            s += &format!("\n{}\n", best_kind_line(&v.name, kind, &b, bn));
+            let b: BTreeMap<String, Vec<f64>> = rows
+                .iter()
+                .map(|r| (r.dataset.clone(), r.base.clone()))
+                .collect();
+            s += &format!(
+                "\n{}\n",
+                best_kind(&v.name, kind, &b, sides.bplan.seeds.len()).0
+            );
         }
         for f in &figures {
             let rel = f.strip_prefix(root).unwrap_or(f);
@@ -625,16 +725,138 @@ pub fn baselines_block(root: &Path, spec: &str, write: bool) -> Result<String> {
     Ok(s)
 }
 
+/// The `findings:TABLE2:BASE=QTOPT+QTOPT...:...:BENCH` block's rows but the last (the
+/// latency, which docgen adds from the `bench act` records): every finding of the paper, in
+/// the paper and here, with the test behind it, from the same computations as the claims'
+/// and baselines' blocks. `specs`: Table 2's records folder, then per baseline records folder
+/// the QT-Opt records folders to compare it with (the first one that trained on a dataset's
+/// data is compared there).
+pub fn findings_rows(root: &Path, table2: &str, baselines: &[(&str, Vec<&str>)]) -> Result<String> {
+    let paper = PaperFile::load(root)?;
+    let rep = records_report(root, table2)?;
+    let mut s = String::new();
+    for c in CLAIMS {
+        let (_, t) = claim_table(&paper, rep.as_ref(), c, table2)?;
+        s += &format!(
+            "| {} (Table 2, `{table2}`) | on {} of {} datasets | on {} of {} datasets with every seed | {} |\n",
+            t.what,
+            t.paper.0,
+            t.paper.1,
+            t.ours.0,
+            t.ours.1,
+            if t.test.is_empty() { "-" } else { &t.test }
+        );
+    }
+    let qv = paper.variants.regular.as_str();
+    for (base, qtopts) in baselines {
+        let mut sides = Vec::new();
+        for q in qtopts {
+            if let Some(x) = Sides::load(root, base, q)? {
+                sides.push(x);
+            }
+        }
+        let Some(first) = sides.first() else {
+            s += &format!("| the baselines of `{base}` | - | no cell has finished yet | - |\n");
+            continue;
+        };
+        for v in &first.bplan.variants {
+            let per: Vec<Vec<Compared>> = sides
+                .iter()
+                .map(|x| x.compare(&v.name, qv))
+                .collect::<Result<_>>()?;
+            // per dataset, the first QT-Opt folder that trained on the baseline's data
+            let rows: Vec<&Compared> = per[0]
+                .iter()
+                .enumerate()
+                .map(|(k, r0)| {
+                    per.iter()
+                        .map(|p| &p[k])
+                        .find(|r| r.comparable())
+                        .unwrap_or(r0)
+                })
+                .collect();
+            let leads = paper.leads.get(&v.name);
+            let t = baseline_tally(&rows, leads, qv, &v.name);
+            let stated = leads.map_or((0, 0), |l| {
+                (l.values().filter(|&&x| x == Lead::Qtopt).count(), l.len())
+            });
+            let folders = std::iter::once(format!("`{base}`"))
+                .chain(sides.iter().map(|x| format!("`{}`", x.qtopt)))
+                .collect::<Vec<_>>()
+                .join(", ");
+            s += &format!(
+                "| {qv} ahead of {} ({folders}) | on {} of the {} datasets its text settles{} | on {} of {} datasets compared on the same data; the paper's leader on {} of the {} it names with every seed | {} |\n",
+                v.name,
+                stated.0,
+                stated.1,
+                if paper
+                    .baselines
+                    .get(&v.name)
+                    .is_some_and(|c| c.contains("most"))
+                {
+                    " (\"most datasets\")"
+                } else {
+                    ""
+                },
+                t.ahead.0,
+                t.ahead.1,
+                t.held.0,
+                t.held.1,
+                t.test.as_deref().unwrap_or("-")
+            );
+            if let Some(kind) = paper.best_kind.get(&v.name) {
+                let b: BTreeMap<String, Vec<f64>> = per[0]
+                    .iter()
+                    .map(|r| (r.dataset.clone(), r.base.clone()))
+                    .collect();
+                let (_, held, counted) = best_kind(&v.name, kind, &b, first.bplan.seeds.len());
+                s += &format!(
+                    "| {}'s AUGSRC highest on the {kind} data of each scene (`{}`) | yes (its text) | on {held} of {counted} scenes with every seed | one-sided exact permutation p per scene, in its section |\n",
+                    v.name, first.base
+                );
+            }
+        }
+    }
+    Ok(s)
+}
+
+/// The paper's Figure 8 or 9 picture for one dataset: baseline variant `bv`'s and QT-Opt
+/// variant `qv`'s mean train-object curves over seeds, with std bands, QT-Opt's cut at the
+/// baseline plan's length; drawn where `write`. Returns its path.
+fn versus_figure(sides: &Sides, bv: &str, qv: &str, d: &str, write: bool) -> Result<PathBuf> {
+    let n = sides.bplan.iterations;
+    let bcs = train_curves(&sides.bdir, &sides.bplan, bv, d, n);
+    let qcs = sides
+        .qplan
+        .as_ref()
+        .map(|p| train_curves(&sides.qdir, p, qv, d, n))
+        .unwrap_or_default();
+    let series = vec![
+        (format!("{bv} ({} seeds)", bcs.len()), mean_band(&bcs)),
+        (
+            format!("{qv} of {} ({} seeds)", sides.qtopt, qcs.len()),
+            mean_band(&qcs),
+        ),
+    ];
+    let png = sides
+        .bdir
+        .join(format!("{bv}_versus_{}_{qv}_{d}.png", sides.qtopt));
+    if write {
+        plot_dataset(&png, d, &series)?;
+    }
+    Ok(png)
+}
+
 /// Whether baseline `variant` trains best on the `kind` data of each scene (datasets are
-/// named SCENE_KIND): per scene whose datasets all have every one of the `planned` seeds,
+/// named SCENE_KIND), as one sentence and (scenes where it does, scenes counted): per scene whose datasets all have every one of the `planned` seeds,
 /// `kind`'s mean AUGSRC against the best of the scene's other datasets, with the one-sided
 /// exact permutation p that `kind`'s runs score above that runner-up's.
-fn best_kind_line(
+fn best_kind(
     variant: &str,
     kind: &str,
     aug: &BTreeMap<String, Vec<f64>>,
     planned: usize,
-) -> String {
+) -> (String, usize, usize) {
     let mut scenes: BTreeMap<&str, Vec<(&str, &Vec<f64>)>> = BTreeMap::new();
     for (d, v) in aug {
         if let Some((scene, k)) = d.rsplit_once('_') {
@@ -675,7 +897,7 @@ fn best_kind_line(
             parts.join("; ")
         );
     }
-    s
+    (s, held, counted)
 }
 
 /// Who leads on one dataset by mean AUGSRC, and the one-sided exact permutation p of that
@@ -750,7 +972,8 @@ mod tests {
         .into_iter()
         .map(|(d, v)| (d.to_string(), v))
         .collect();
-        let s = best_kind_line("drq", "replay", &aug, 3);
+        let (s, held, counted) = best_kind("drq", "replay", &aug, 3);
+        assert_eq!((held, counted), (1, 2));
         assert_eq!(
             s,
             "**drq's AUGSRC highest on the replay data of each scene**: here on 1 of 2 scenes \
@@ -760,9 +983,13 @@ mod tests {
         );
         let mut short = aug.clone();
         short.get_mut("multi_drqv2").unwrap().pop();
-        let s = best_kind_line("drq", "replay", &short, 3);
+        let s = best_kind("drq", "replay", &short, 3).0;
         assert!(s.contains("here on 1 of 1 scenes (single: "), "{s}");
-        assert!(best_kind_line("drq", "replay", &short, 4).contains("no scene has every seed"));
+        assert!(
+            best_kind("drq", "replay", &short, 4)
+                .0
+                .contains("no scene has every seed")
+        );
     }
 
     /// The shipped assets name a leader only where the paper's text settles one.
