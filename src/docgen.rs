@@ -159,16 +159,7 @@ fn content(root: &Path, name: &str, check: bool) -> Result<String> {
             ));
         }
         let rep = crate::experiment::report_with(&dir, None, None, !check)?;
-        let mut s = rep.markdown();
-        for f in &rep.figures {
-            let rel = f.strip_prefix(root).unwrap_or(f);
-            let d = f
-                .file_stem()
-                .map(|s| s.to_string_lossy().to_string())
-                .unwrap_or_default();
-            s += &format!("\n![{d}]({})\n", Path::new("..").join(rel).display());
-        }
-        return Ok(s);
+        return Ok(rep.markdown() + &figure_links(root, &rep.figures));
     }
     if let Some(folder) = name.strip_prefix("paper:table2:") {
         return crate::experiment::table2_block(root, folder);
@@ -417,6 +408,21 @@ fn latency_table(root: &Path, dir: &Path) -> Result<String> {
     Ok(s)
 }
 
+/// Markdown image links, one paragraph each, to pictures under `root`, from a doc in `docs/`
+/// (each named by its file stem).
+pub(crate) fn figure_links(root: &Path, figures: &[PathBuf]) -> String {
+    let mut s = String::new();
+    for f in figures {
+        let rel = f.strip_prefix(root).unwrap_or(f);
+        let name = f
+            .file_stem()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
+        s += &format!("\n![{name}]({})\n", Path::new("..").join(rel).display());
+    }
+    s
+}
+
 /// The row of maximiser `k` (`cem`, `pso`) of a `bench act` record (null where absent).
 fn maximizer_row(r: &serde_json::Value, k: &str) -> serde_json::Value {
     r["rows"]
@@ -440,24 +446,19 @@ fn one_env_ms(cem: &serde_json::Value, pso: &serde_json::Value) -> Option<(f64, 
 /// the latency from the `bench act` records of `results/BENCH`.
 fn findings_block(root: &Path, spec: &str) -> Result<String> {
     let parts: Vec<&str> = spec.split(':').collect();
-    let (Some((&table2, rest)), Some(&bench)) = (parts.split_first(), parts.last()) else {
+    let [table2, ref middle @ .., bench] = parts[..] else {
         return Err(Error::Other(format!(
             "generated block `findings:{spec}`: expected TABLE2:BASE=QTOPT+QTOPT...:BENCH"
         )));
     };
     let mut baselines = Vec::new();
-    for b in &rest[..rest.len().saturating_sub(1)] {
+    for b in middle {
         let Some((base, q)) = b.split_once('=') else {
             return Err(Error::Other(format!(
                 "generated block `findings:{spec}`: `{b}` is not BASE=QTOPT+QTOPT..."
             )));
         };
         baselines.push((base, q.split('+').collect::<Vec<_>>()));
-    }
-    if parts.len() < 2 {
-        return Err(Error::Other(format!(
-            "generated block `findings:{spec}`: expected TABLE2:BASE=QTOPT+QTOPT...:BENCH"
-        )));
     }
     let paper = crate::experiment::PaperFile::load(root)?;
     let mut s = String::from(

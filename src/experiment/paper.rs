@@ -713,14 +713,7 @@ pub fn baselines_block(root: &Path, spec: &str, write: bool) -> Result<String> {
                 best_kind(&v.name, kind, &b, sides.bplan.seeds.len()).0
             );
         }
-        for f in &figures {
-            let rel = f.strip_prefix(root).unwrap_or(f);
-            let name = f
-                .file_stem()
-                .map(|n| n.to_string_lossy().to_string())
-                .unwrap_or_default();
-            s += &format!("\n![{name}]({})\n", Path::new("..").join(rel).display());
-        }
+        s += &crate::docgen::figure_links(root, &figures);
     }
     Ok(s)
 }
